@@ -1,0 +1,1 @@
+//! Criterion benchmarks of rlatte live in `benches/benches/`; this crate has no library code.

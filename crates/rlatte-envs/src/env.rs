@@ -1,0 +1,96 @@
+//! The environment interface: [`Env`], its [`EnvSpec`], and the [`TimeStep`] it returns.
+//!
+//! This module links nothing: agents and wrappers depend on it without MuJoCo.
+
+use crate::error::EnvError;
+
+/// Shape of one rendered RGB frame, channels-first (`[3, height, width]`, u8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PixelShape {
+    /// Number of channels (3 for one RGB frame, `3 * k` for a stack of k frames).
+    pub channels: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Width in pixels.
+    pub width: usize,
+}
+
+impl PixelShape {
+    /// Number of bytes of one observation of this shape.
+    pub fn len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+
+    /// True when the shape holds no pixel.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// What an environment accepts and returns.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvSpec {
+    /// Task name, e.g. `cartpole_swingup`.
+    pub name: String,
+    /// Lower bound of each action dimension.
+    pub action_low: Vec<f32>,
+    /// Upper bound of each action dimension.
+    pub action_high: Vec<f32>,
+    /// Length of the flattened state observation.
+    pub state_dim: usize,
+    /// Shape of the pixel observation, when the environment renders.
+    pub pixels: Option<PixelShape>,
+    /// Control steps before the episode is truncated.
+    pub max_episode_steps: usize,
+    /// Control timestep in seconds (physics steps per control step × physics timestep).
+    pub control_timestep: f64,
+}
+
+impl EnvSpec {
+    /// Number of action dimensions.
+    pub fn action_dim(&self) -> usize {
+        self.action_low.len()
+    }
+}
+
+/// One observation: the flattened state and, when the environment renders, pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// The task's state observation, flattened in dm_control's key order.
+    pub state: Vec<f32>,
+    /// Channels-first u8 pixels (`spec().pixels` gives the shape), when rendering is on.
+    pub pixels: Option<Vec<u8>>,
+}
+
+/// What `reset` and `step` return.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimeStep {
+    /// Observation after the reset or step.
+    pub observation: Observation,
+    /// Reward of the step (0 after a reset).
+    pub reward: f64,
+    /// The episode reached a terminal state: do not bootstrap. Never true for DMC tasks.
+    pub terminated: bool,
+    /// The episode was cut by the time limit: bootstrap from the next state.
+    pub truncated: bool,
+}
+
+impl TimeStep {
+    /// True when the episode is over, by termination or truncation.
+    pub fn is_last(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// A reinforcement-learning environment with continuous actions.
+pub trait Env {
+    /// What this environment accepts and returns.
+    fn spec(&self) -> &EnvSpec;
+
+    /// Start a new episode; the same seed gives the same initial state.
+    fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError>;
+
+    /// Apply one action. Wrong length or a non-finite value is an error; finite
+    /// out-of-range values are clipped to the spec's bounds.
+    fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError>;
+}

@@ -1,0 +1,2 @@
+//! `cargo xtask`: set-up, then the rlatte binary.
+fn main() {}
