@@ -1,1 +1,30 @@
-//! Offline behaviour cloning from a replay buffer with the R-LAtte and SAC-AE encoders (the paper's Figure 4).
+//! Offline behaviour cloning from a replay buffer with the R-LAtte and SAC-AE
+//! encoders (the paper's Figure 4 and Appendix A).
+//!
+//! - [`config`]: [`BcConfig`], the architecture, augmentation, Adam, lr search, split and seeds.
+//! - [`dataset`]: the [`BcDataset`] trait, the validation [`Split`], [`InMemoryDataset`].
+//! - [`loss`]: −log π(a|s) of RAD's squashed Gaussian at dataset actions, action MSE.
+//! - [`policy`]: the [`BcPolicy`] trait the cloned actor implements, [`ClonedPolicy`].
+//! - [`preprocess`]: shape checks, random and centre crops.
+//! - [`trainer`]: one run, a whole study, the [`BcObserver`] callbacks.
+//! - [`synthetic`]: a dataset with a known expert, for tests and smoke runs.
+//!
+//! Nothing here logs, prints or writes files.
+
+pub mod config;
+pub mod dataset;
+pub mod error;
+pub mod loss;
+pub mod policy;
+pub mod preprocess;
+pub mod synthetic;
+pub mod trainer;
+
+pub use config::{AdamConfig, Augmentation, BcArchitecture, BcConfig, ValidationSplit};
+pub use dataset::{BcDataset, InMemoryDataset, ObsShape, Split};
+pub use error::{BcError, Result};
+pub use policy::{BcPolicy, ClonedPolicy, GaussianHead};
+pub use trainer::{
+    check_compatible, evaluate, run_study, train_run, BcObserver, EpochMetrics, NoObserver,
+    RunId, RunReport, StudyReport,
+};

@@ -93,4 +93,10 @@ pub trait Env {
     /// Apply one action. Wrong length or a non-finite value is an error; finite
     /// out-of-range values are clipped to the spec's bounds.
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError>;
+
+    /// Turn pixel rendering on or off for the following `reset`/`step` calls
+    /// (wrappers such as action repeat render only the last sub-step). When
+    /// off, `observation.pixels` is `None` and nothing is drawn. Environments
+    /// that never render ignore it.
+    fn set_render(&mut self, _on: bool) {}
 }

@@ -30,6 +30,48 @@ pub enum EnvError {
     /// `step` was called before `reset` or after the episode ended.
     #[error("step called {0}; call reset first")]
     NeedsReset(&'static str),
+    /// The DeepMind Control model folder is missing or lacks a model file.
+    #[error("DMC model file {path} not found ({reason}); run `cargo xtask setup` to fetch the models, or point RLATTE_DMC_MODELS / DmcConfig.models_dir at a folder holding <domain>.xml and common/")]
+    ModelsMissing {
+        /// The path looked for.
+        path: std::path::PathBuf,
+        /// Why it was not usable.
+        reason: String,
+    },
+    /// MuJoCo could not compile the model file.
+    #[error("MuJoCo could not load {path}: {message}")]
+    ModelLoad {
+        /// The model file.
+        path: std::path::PathBuf,
+        /// MuJoCo's message.
+        message: String,
+    },
+    /// The model does not hold an element the task needs (a wrong or edited XML).
+    #[error("model of task `{task}` has no {kind} named `{name}`")]
+    MissingElement {
+        /// The task.
+        task: &'static str,
+        /// Element kind (joint, geom, site, sensor, body).
+        kind: &'static str,
+        /// Element name.
+        name: &'static str,
+    },
+    /// The simulation became invalid (MuJoCo raised a warning such as a bad
+    /// acceleration); the episode is over, call reset.
+    #[error("physics became unstable: MuJoCo warning {0}; call reset")]
+    Physics(String),
+    /// A physics state of the wrong size or for a different task.
+    #[error("invalid physics state: {0}")]
+    InvalidState(String),
+    /// An argument is out of its domain (a reward helper's bounds, a rollout's inputs).
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+    /// The renderer failed (backend start-up or drawing).
+    #[error("render: {0}")]
+    Render(String),
+    /// Reading or writing a file or stream failed.
+    #[error("I/O: {0}")]
+    Io(#[from] std::io::Error),
     /// Anything else, with a message saying what to do.
     #[error("{0}")]
     Other(String),

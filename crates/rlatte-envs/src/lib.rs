@@ -5,8 +5,22 @@
 //! `mujoco` feature.
 #![warn(missing_docs)]
 
+#[cfg(feature = "mujoco")]
+pub mod dmc;
 pub mod env;
 pub mod error;
+#[cfg(feature = "mujoco")]
+pub mod render;
+pub mod rewards;
+pub mod state;
+pub mod task;
+pub mod trajectory;
+pub mod wrappers;
 
 pub use env::{Env, EnvSpec, Observation, PixelShape, TimeStep};
 pub use error::EnvError;
+pub use state::{ModelValues, PhysicsState};
+pub use task::Task;
+
+#[cfg(feature = "mujoco")]
+pub use dmc::{DmcConfig, DmcEnv};

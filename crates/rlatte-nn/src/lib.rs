@@ -5,6 +5,33 @@
 //! Adam, Polyak averaging between named parameter groups, safetensors I/O, and
 //! fast CPU convolution kernels. This crate knows nothing about RL loops or
 //! environments.
+//!
+//! Every layer implements [`candle_core::Module`] and is built with
+//! `Layer::new(&cfg, vb)`, parameters named through `vb.pp(..)`. Build layers
+//! from a [`ParamGroup`]'s [`ParamGroup::vb`] to get seeded, reproducible
+//! initial values.
 #![warn(missing_docs)]
 
+pub mod adam;
+pub mod conv2d;
+pub mod error;
+pub mod init;
 pub mod kernels;
+pub mod layer_norm;
+pub mod linear;
+pub mod mlp;
+pub mod params;
+pub mod polyak;
+pub mod spatial_softmax;
+pub mod squashed_gaussian;
+
+pub use adam::{Adam, AdamConfig};
+pub use conv2d::{Conv2d, Conv2dConfig};
+pub use error::{NnError, Result};
+pub use layer_norm::{LayerNorm, LayerNormConfig};
+pub use linear::{Linear, LinearConfig};
+pub use mlp::{Mlp, MlpConfig};
+pub use params::ParamGroup;
+pub use polyak::{soft_update, soft_update_filtered, soft_update_prefix};
+pub use spatial_softmax::{spatial_softmax, SpatialSoftmax};
+pub use squashed_gaussian::{PolicySample, SquashedGaussian};

@@ -1,11 +1,29 @@
-//! Convolution entry point used by every conv layer of rlatte, and (on CPU) the
-//! place where fast custom kernels plug in.
+//! Convolution entry point used by every conv layer of rlatte, and the place
+//! where the fast CPU kernels plug in.
 //!
-//! [`conv2d`] is the one function layers call. On non-CPU devices, and until a
-//! faster kernel exists for a case, it uses candle's own ops, so a `cuda` build
-//! keeps working.
+//! [`conv2d`] is the one function layers call. On the CPU with f32 tensors it
+//! runs a candle custom op (`conv_op`) whose forward and backward are our own
+//! im2col + sgemm kernels (`conv_cpu`), with the bias and ReLU fused and no
+//! input gradient when [`ConvParams::input_grad`] is false. On other devices
+//! and dtypes it falls back to [`reference_conv2d`] (candle's own ops), so a
+//! `cuda` build keeps working. [`adam_step`] and [`polyak`] are fused
+//! optimiser passes over raw f32 buffers.
+//!
+//! The sgemm comes from the `gemm` crate with its `x86-v4` feature: AVX-512
+//! micro-kernels chosen at run time when the CPU has them, AVX2/FMA or
+//! portable code otherwise. Nothing here needs `target-cpu=native`.
 
-use candle_core::{Result, Tensor};
+mod conv_cpu;
+mod conv_op;
+mod im2col;
+mod optim;
+mod sgemm;
+
+use candle_core::{DType, Result, Tensor};
+
+use conv_op::FastConv2d;
+use im2col::ConvGeom;
+pub use optim::{adam_step, polyak, AdamStep, LengthMismatch};
 
 /// Static parameters of one 2-D convolution (square kernel, NCHW layout).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -17,14 +35,64 @@ pub struct ConvParams {
     /// Apply ReLU to the output (fused where the kernel supports it).
     pub relu: bool,
     /// Whether the input needs a gradient. False for the first layer, whose
-    /// input is the observation: the kernel may then skip that backward pass.
+    /// input is the observation: the kernel then skips that backward pass.
     pub input_grad: bool,
 }
 
 /// `relu?(conv2d(x, w) + b)` for `x: [B, C_in, H, W]`, `w: [C_out, C_in, K, K]`,
 /// `b: [C_out]`, differentiable with respect to `x`, `w` and `b`.
+///
+/// With ReLU, the gradient passes where the output is positive (PyTorch's
+/// convention; candle's own `relu` also passes it where the pre-activation is
+/// exactly zero, a measure-zero difference).
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
-    reference_conv2d(x, w, b, p)
+    match fast_geometry(x, w, b, p) {
+        Some(geom) => {
+            let op = FastConv2d { geom, relu: p.relu, input_grad: p.input_grad };
+            let x = if p.input_grad { x.contiguous()? } else { x.detach().contiguous()? };
+            let w = w.contiguous()?;
+            let b = match b {
+                Some(b) => b.contiguous()?,
+                None => Tensor::zeros(geom.c_out, DType::F32, w.device())?,
+            };
+            x.apply_op3(&w, &b, op)
+        }
+        None => reference_conv2d(x, w, b, p),
+    }
+}
+
+/// Whether [`conv2d`] takes the fast path for these operands, and its geometry.
+fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Option<ConvGeom> {
+    let cpu = x.device().is_cpu() && w.device().is_cpu() && b.is_none_or(|b| b.device().is_cpu());
+    let f32s = x.dtype() == DType::F32 && w.dtype() == DType::F32 && b.is_none_or(|b| b.dtype() == DType::F32);
+    if !cpu || !f32s {
+        return None;
+    }
+    let (batch, c_in, h, wd) = x.dims4().ok()?;
+    let (c_out, c_in_w, kh, kw) = w.dims4().ok()?;
+    if c_in != c_in_w || kh != kw {
+        return None;
+    }
+    if let Some(b) = b {
+        if b.dims() != [c_out] {
+            return None;
+        }
+    }
+    ConvGeom::new(batch, c_in, h, wd, c_out, kh, p.stride, p.padding)
+}
+
+/// Whether [`conv2d`] would run the fast CPU kernels for these operands
+/// (rather than fall back to [`reference_conv2d`]).
+pub fn uses_fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> bool {
+    fast_geometry(x, w, b, p).is_some()
+}
+
+/// FLOPs of the forward pass of a convolution (multiply-add = 2, bias and
+/// ReLU not counted), for benchmarks: `x: [batch, c_in, h, w]`,
+/// `w: [c_out, c_in, k, k]`. `None` if the shapes form no convolution.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_flops(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, stride: usize, padding: usize) -> Option<f64> {
+    ConvGeom::new(batch, c_in, h, w, c_out, k, stride, padding).map(|g| g.forward_flops())
 }
 
 /// The same computation with candle's own ops: the reference that fast kernels

@@ -1,0 +1,2 @@
+//! The experiment configuration: composed of each crate's own config, layered from RON files and flags.
+pub mod layers;

@@ -1,0 +1,255 @@
+//! Typed CSV files of a run: `eval.csv` (the learning curve) and `train.csv`
+//! (per-episode and per-update metrics), written row by row, appended on
+//! resume, and read back by `plot` and `sweep`.
+
+use anyhow::{bail, Context, Result};
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// A row type of a CSV file: a fixed header and typed cells.
+pub trait CsvRow {
+    /// Column names, in order.
+    const HEADER: &'static [&'static str];
+    /// The cells of this row, in header order (empty string for "not applicable").
+    fn cells(&self) -> Vec<String>;
+    /// The env step of the row (rows past a resumed checkpoint are dropped).
+    fn env_step(&self) -> u64;
+}
+
+/// One evaluation: `env_step,mean_return,std_return,episodes`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalRow {
+    /// Env steps (agent steps × action repeat) when the evaluation ran.
+    pub env_step: u64,
+    /// Mean episode return over the evaluation episodes.
+    pub mean_return: f64,
+    /// Standard deviation of the episode returns (population).
+    pub std_return: f64,
+    /// Number of evaluation episodes.
+    pub episodes: usize,
+}
+
+impl CsvRow for EvalRow {
+    const HEADER: &'static [&'static str] = &["env_step", "mean_return", "std_return", "episodes"];
+    fn cells(&self) -> Vec<String> {
+        vec![
+            self.env_step.to_string(),
+            format!("{}", self.mean_return),
+            format!("{}", self.std_return),
+            self.episodes.to_string(),
+        ]
+    }
+    fn env_step(&self) -> u64 {
+        self.env_step
+    }
+}
+
+/// What one row of `train.csv` describes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainRowKind {
+    /// A finished training episode.
+    Episode,
+    /// One gradient update (logged every `log.update_every` updates).
+    Update,
+}
+
+/// One row of `train.csv`: an episode or an update; cells that do not apply are empty.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainRow {
+    /// Episode or update.
+    pub kind: TrainRowKind,
+    /// Env steps so far.
+    pub env_step: u64,
+    /// Episode index (episode rows).
+    pub episode: Option<u64>,
+    /// Episode return (episode rows).
+    pub episode_return: Option<f64>,
+    /// Episode length in agent steps (episode rows).
+    pub episode_length: Option<u64>,
+    /// Update index (update rows).
+    pub update: Option<u64>,
+    /// Critic loss (update rows).
+    pub critic_loss: Option<f64>,
+    /// Actor loss, when the actor updated this step.
+    pub actor_loss: Option<f64>,
+    /// Temperature loss, when the actor updated this step.
+    pub alpha_loss: Option<f64>,
+    /// Current temperature α.
+    pub alpha: Option<f64>,
+    /// Wall-clock seconds since the (re)start of the process.
+    pub wall_s: f64,
+}
+
+fn opt<T: ToString>(v: Option<T>) -> String {
+    v.map(|x| x.to_string()).unwrap_or_default()
+}
+
+impl CsvRow for TrainRow {
+    const HEADER: &'static [&'static str] = &[
+        "kind",
+        "env_step",
+        "episode",
+        "episode_return",
+        "episode_length",
+        "update",
+        "critic_loss",
+        "actor_loss",
+        "alpha_loss",
+        "alpha",
+        "wall_s",
+    ];
+    fn cells(&self) -> Vec<String> {
+        vec![
+            match self.kind {
+                TrainRowKind::Episode => "episode".into(),
+                TrainRowKind::Update => "update".into(),
+            },
+            self.env_step.to_string(),
+            opt(self.episode),
+            opt(self.episode_return),
+            opt(self.episode_length),
+            opt(self.update),
+            opt(self.critic_loss),
+            opt(self.actor_loss),
+            opt(self.alpha_loss),
+            opt(self.alpha),
+            format!("{:.3}", self.wall_s),
+        ]
+    }
+    fn env_step(&self) -> u64 {
+        self.env_step
+    }
+}
+
+/// Appends rows of one type to a CSV file, writing the header when the file is new.
+pub struct CsvWriter<R: CsvRow> {
+    out: BufWriter<File>,
+    path: PathBuf,
+    _row: std::marker::PhantomData<R>,
+}
+
+impl<R: CsvRow> CsvWriter<R> {
+    /// Open `path` for appending. An existing file must have the same header;
+    /// with `keep_up_to = Some(step)`, rows after `step` are dropped first (resume).
+    pub fn open(path: &Path, keep_up_to: Option<u64>) -> Result<Self> {
+        let header = R::HEADER.join(",");
+        if path.exists() {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            let mut lines = text.lines();
+            if lines.next() != Some(header.as_str()) {
+                bail!(
+                    "{} has an unexpected header (expected `{header}`); move it away or pick another run folder",
+                    path.display()
+                );
+            }
+            if let Some(step) = keep_up_to {
+                let step_col = R::HEADER.iter().position(|h| *h == "env_step").unwrap_or(0);
+                let mut kept = String::new();
+                kept.push_str(&header);
+                kept.push('\n');
+                for l in lines {
+                    let s: u64 = l
+                        .split(',')
+                        .nth(step_col)
+                        .and_then(|c| c.parse().ok())
+                        .unwrap_or(u64::MAX);
+                    if s <= step {
+                        kept.push_str(l);
+                        kept.push('\n');
+                    }
+                }
+                std::fs::write(path, kept)
+                    .with_context(|| format!("cannot rewrite {}", path.display()))?;
+            }
+        } else {
+            std::fs::write(path, format!("{header}\n"))
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        let f = OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        Ok(Self {
+            out: BufWriter::new(f),
+            path: path.to_path_buf(),
+            _row: std::marker::PhantomData,
+        })
+    }
+
+    /// Append one row and flush it (runs may be killed at any time).
+    pub fn write(&mut self, row: &R) -> Result<()> {
+        writeln!(self.out, "{}", row.cells().join(","))
+            .and_then(|_| self.out.flush())
+            .with_context(|| format!("cannot write to {}", self.path.display()))
+    }
+}
+
+/// Read an `eval.csv`.
+pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let header = EvalRow::HEADER.join(",");
+    if lines.next() != Some(header.as_str()) {
+        bail!("{} does not start with `{header}`", path.display());
+    }
+    let mut rows = Vec::new();
+    for (i, l) in lines.enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        let c: Vec<&str> = l.split(',').collect();
+        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+        if c.len() != 4 {
+            bail!(bad());
+        }
+        rows.push(EvalRow {
+            env_step: c[0].parse().with_context(bad)?,
+            mean_return: c[1].parse().with_context(bad)?,
+            std_return: c[2].parse().with_context(bad)?,
+            episodes: c[3].parse().with_context(bad)?,
+        });
+    }
+    Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eval_rows_round_trip_and_resume_truncates() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("eval.csv");
+        let mut w = CsvWriter::<EvalRow>::open(&p, None).unwrap();
+        for s in [100u64, 200, 300] {
+            w.write(&EvalRow {
+                env_step: s,
+                mean_return: s as f64 / 2.0,
+                std_return: 1.5,
+                episodes: 2,
+            })
+            .unwrap();
+        }
+        drop(w);
+        assert!(std::fs::read_to_string(&p)
+            .unwrap()
+            .starts_with("env_step,mean_return,std_return,episodes\n100,50,1.5,2\n"));
+        let w = CsvWriter::<EvalRow>::open(&p, Some(200)).unwrap();
+        drop(w);
+        let rows = read_eval(&p).unwrap();
+        assert_eq!(rows.iter().map(|r| r.env_step).collect::<Vec<_>>(), vec![100, 200]);
+        assert_eq!(rows[1].mean_return, 100.0);
+    }
+
+    #[test]
+    fn wrong_header_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("eval.csv");
+        std::fs::write(&p, "a,b\n").unwrap();
+        assert!(CsvWriter::<EvalRow>::open(&p, None).is_err());
+        assert!(read_eval(&p).is_err());
+    }
+}

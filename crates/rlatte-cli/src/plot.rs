@@ -1,0 +1,293 @@
+//! Learning-curve figures: one panel per task, one line per encoder or variant,
+//! mean ± standard deviation across seeds, x in env steps; PNG and SVG.
+//!
+//! Text in the PNG uses plotters' pure-Rust `ab_glyph` backend with a TrueType
+//! font loaded at run time (`RLATTE_FONT`, else DejaVu Sans or Liberation Sans
+//! from the usual system folders), so building needs no fontconfig. Without a
+//! font the PNG is drawn without text and a warning says how to get one; the
+//! SVG always has text (the viewer renders it).
+
+use crate::csv::EvalRow;
+use anyhow::{anyhow, bail, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// One run's learning curve, labelled.
+#[derive(Debug, Clone)]
+pub struct Curve {
+    /// Task name (one panel each).
+    pub task: String,
+    /// Encoder or variant label (one line each).
+    pub label: String,
+    /// Seed of the run.
+    pub seed: u64,
+    /// Its evaluations.
+    pub rows: Vec<EvalRow>,
+}
+
+/// Mean and standard deviation across seeds at one env step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point {
+    /// Env step.
+    pub x: u64,
+    /// Mean over the seeds that evaluated at this step.
+    pub mean: f64,
+    /// Population standard deviation over those seeds.
+    pub std: f64,
+    /// How many seeds evaluated here.
+    pub n: usize,
+}
+
+/// Group curves by task, then label, and aggregate seeds step by step.
+pub fn aggregate(curves: &[Curve]) -> BTreeMap<String, BTreeMap<String, Vec<Point>>> {
+    let mut raw: BTreeMap<String, BTreeMap<String, BTreeMap<u64, Vec<f64>>>> = BTreeMap::new();
+    for c in curves {
+        let by_step = raw
+            .entry(c.task.clone())
+            .or_default()
+            .entry(c.label.clone())
+            .or_default();
+        for r in &c.rows {
+            by_step.entry(r.env_step).or_default().push(r.mean_return);
+        }
+    }
+    raw.into_iter()
+        .map(|(task, labels)| {
+            let labels = labels
+                .into_iter()
+                .map(|(label, steps)| {
+                    let pts = steps
+                        .into_iter()
+                        .map(|(x, v)| {
+                            let n = v.len();
+                            let mean = v.iter().sum::<f64>() / n as f64;
+                            let var = v.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / n as f64;
+                            Point {
+                                x,
+                                mean,
+                                std: var.sqrt(),
+                                n,
+                            }
+                        })
+                        .collect();
+                    (label, pts)
+                })
+                .collect();
+            (task, labels)
+        })
+        .collect()
+}
+
+fn font_loaded() -> bool {
+    static LOADED: OnceLock<bool> = OnceLock::new();
+    *LOADED.get_or_init(|| {
+        let mut candidates: Vec<PathBuf> = Vec::new();
+        if let Some(p) = std::env::var_os("RLATTE_FONT") {
+            candidates.push(PathBuf::from(p));
+        }
+        for p in [
+            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+            "/usr/share/fonts/TTF/DejaVuSans.ttf",
+            "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
+            "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+            "/usr/share/fonts/liberation-sans/LiberationSans-Regular.ttf",
+            "/System/Library/Fonts/Supplemental/Arial.ttf",
+            "/Library/Fonts/Arial.ttf",
+        ] {
+            candidates.push(PathBuf::from(p));
+        }
+        for p in candidates {
+            if let Ok(bytes) = std::fs::read(&p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    tracing::debug!("plot font: {}", p.display());
+                    return true;
+                }
+            }
+        }
+        tracing::warn!(
+            "no TrueType font found: the PNG is drawn without text (the SVG has it). \
+             Install fonts-dejavu-core or set RLATTE_FONT=/path/to/font.ttf"
+        );
+        false
+    })
+}
+
+const COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+fn draw_panels<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    data: &BTreeMap<String, BTreeMap<String, Vec<Point>>>,
+    text: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("drawing failed: {e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let n = data.len();
+    let cols = n.clamp(1, 3);
+    let rows = n.div_ceil(cols);
+    let panels = root.split_evenly((rows, cols));
+    // One colour per label across all panels.
+    let mut labels: Vec<&String> = data.values().flat_map(|m| m.keys()).collect();
+    labels.sort();
+    labels.dedup();
+    for (panel, (task, lines)) in panels.iter().zip(data) {
+        let x_max = lines
+            .values()
+            .flatten()
+            .map(|p| p.x)
+            .max()
+            .unwrap_or(1)
+            .max(1) as f64;
+        let (mut y_min, mut y_max) = lines
+            .values()
+            .flatten()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.mean - p.std), hi.max(p.mean + p.std))
+            });
+        if !y_min.is_finite() {
+            (y_min, y_max) = (0.0, 1.0);
+        }
+        if y_max - y_min < 1e-9 {
+            y_max = y_min + 1.0;
+        }
+        let pad = 0.05 * (y_max - y_min);
+        let mut b = ChartBuilder::on(panel);
+        b.margin(12);
+        if text {
+            b.caption(task.replace('_', " "), ("sans-serif", 20))
+                .x_label_area_size(36)
+                .y_label_area_size(52);
+        }
+        let mut chart = b
+            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))
+            .map_err(err)?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("env steps").y_desc("return");
+        } else {
+            mesh.disable_x_mesh().disable_y_mesh().x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(err)?;
+        for (label, pts) in lines {
+            let idx = labels.iter().position(|l| *l == label).unwrap_or(0);
+            let color = COLORS[idx % COLORS.len()];
+            let band: Vec<(f64, f64)> = pts
+                .iter()
+                .map(|p| (p.x as f64, p.mean + p.std))
+                .chain(pts.iter().rev().map(|p| (p.x as f64, p.mean - p.std)))
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
+                .map_err(err)?;
+            let series = chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|p| (p.x as f64, p.mean)),
+                    color.stroke_width(2),
+                ))
+                .map_err(err)?;
+            if text {
+                series
+                    .label(label.as_str())
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+            }
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(err)?;
+        }
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Draw the curves into `<out stem>.png` and `<out stem>.svg`; returns both paths.
+pub fn plot(curves: &[Curve], out: &Path) -> Result<(PathBuf, PathBuf)> {
+    if curves.is_empty() {
+        bail!("no evaluations to plot: the run folders have empty eval.csv files");
+    }
+    let data = aggregate(curves);
+    let cols = data.len().clamp(1, 3) as u32;
+    let rows = data.len().div_ceil(cols as usize) as u32;
+    let size = (460 * cols, 360 * rows);
+    let png = out.with_extension("png");
+    let svg = out.with_extension("svg");
+    if let Some(parent) = png.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)?;
+    }
+    let text = font_loaded();
+    draw_panels(BitMapBackend::new(&png, size).into_drawing_area(), &data, text)?;
+    draw_panels(SVGBackend::new(&svg, size).into_drawing_area(), &data, true)?;
+    Ok((png, svg))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(env_step: u64, mean_return: f64) -> EvalRow {
+        EvalRow {
+            env_step,
+            mean_return,
+            std_return: 0.0,
+            episodes: 1,
+        }
+    }
+
+    #[test]
+    fn seeds_are_averaged_per_step() {
+        let curves = vec![
+            Curve {
+                task: "t".into(),
+                label: "rlatte".into(),
+                seed: 1,
+                rows: vec![row(10, 1.0), row(20, 3.0)],
+            },
+            Curve {
+                task: "t".into(),
+                label: "rlatte".into(),
+                seed: 2,
+                rows: vec![row(10, 3.0), row(20, 3.0)],
+            },
+        ];
+        let agg = aggregate(&curves);
+        let pts = &agg["t"]["rlatte"];
+        assert_eq!(pts[0], Point { x: 10, mean: 2.0, std: 1.0, n: 2 });
+        assert_eq!(pts[1], Point { x: 20, mean: 3.0, std: 0.0, n: 2 });
+    }
+
+    #[test]
+    fn png_and_svg_are_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let curves = vec![
+            Curve { task: "a".into(), label: "x".into(), seed: 1, rows: vec![row(0, 1.0), row(5, 2.0)] },
+            Curve { task: "b".into(), label: "y".into(), seed: 1, rows: vec![row(0, 0.0), row(5, 4.0)] },
+        ];
+        let (png, svg) = plot(&curves, &dir.path().join("c.png")).unwrap();
+        let img = image::open(&png).unwrap();
+        assert_eq!((img.width(), img.height()), (920, 360));
+        let s = std::fs::read_to_string(svg).unwrap();
+        assert!(s.contains("<svg") && s.contains("env steps"));
+    }
+}

@@ -1,0 +1,177 @@
+//! Run folders: naming (`<task>__<encoder>[-<variant>]__s<seed>__<time>`), creation,
+//! the recorded git commit, and the markers that tell a finished run from an
+//! unfinished one.
+
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+/// File names inside a run folder.
+pub mod files {
+    /// The resolved configuration, written before training starts.
+    pub const CONFIG: &str = "config.ron";
+    /// The git commit the binary ran from (`git rev-parse HEAD`, or `unknown`).
+    pub const GIT_COMMIT: &str = "git_commit.txt";
+    /// Evaluation curve: `env_step,mean_return,std_return,episodes`.
+    pub const EVAL_CSV: &str = "eval.csv";
+    /// Per-episode and per-update training metrics.
+    pub const TRAIN_CSV: &str = "train.csv";
+    /// Folder of checkpoints.
+    pub const CHECKPOINTS: &str = "checkpoints";
+    /// Written when the run reached its env-step budget.
+    pub const DONE: &str = "DONE";
+}
+
+/// The folder name of a run: `<task>__<encoder>[-<variant>]__s<seed>__<YYYYmmdd-HHMMSS>`.
+pub fn run_name(task: &str, encoder_label: &str, seed: u64, time: &str) -> String {
+    format!("{task}__{encoder_label}__s{seed}__{time}")
+}
+
+/// The prefix shared by all runs of one (task, encoder label, seed), used by `sweep` to find them.
+pub fn run_prefix(task: &str, encoder_label: &str, seed: u64) -> String {
+    format!("{task}__{encoder_label}__s{seed}__")
+}
+
+/// The current UTC time as `YYYYmmdd-HHMMSS`.
+pub fn timestamp() -> String {
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    format_utc(secs)
+}
+
+/// Format seconds since the Unix epoch as `YYYYmmdd-HHMMSS` (UTC).
+pub fn format_utc(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // Howard Hinnant's civil_from_days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
+}
+
+/// The commit of the working tree, or `unknown` when git or the repository is missing.
+pub fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "unknown".to_string())
+}
+
+/// An open run folder.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+impl RunDir {
+    /// Create (or reuse) the folder and its `checkpoints/` sub-folder.
+    pub fn create(root: &Path) -> Result<Self> {
+        std::fs::create_dir_all(root.join(files::CHECKPOINTS))
+            .with_context(|| format!("cannot create run folder {}", root.display()))?;
+        Ok(Self {
+            root: root.to_path_buf(),
+        })
+    }
+
+    /// Open an existing run folder (it must hold a `config.ron`).
+    pub fn open(root: &Path) -> Result<Self> {
+        if !root.join(files::CONFIG).is_file() {
+            bail!(
+                "{} is not a run folder (no {}); pass a folder made by `rlatte train`",
+                root.display(),
+                files::CONFIG
+            );
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+        })
+    }
+
+    /// The folder itself.
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    /// A file inside the folder.
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.root.join(name)
+    }
+
+    /// The checkpoints folder.
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join(files::CHECKPOINTS)
+    }
+
+    /// True when the run reached its budget.
+    pub fn is_finished(&self) -> bool {
+        self.file(files::DONE).is_file()
+    }
+
+    /// Mark the run finished at `env_step`.
+    pub fn mark_finished(&self, env_step: u64) -> Result<()> {
+        std::fs::write(self.file(files::DONE), format!("{env_step}\n"))
+            .with_context(|| format!("cannot write {}", self.file(files::DONE).display()))
+    }
+
+    /// Record the git commit.
+    pub fn write_git_commit(&self) -> Result<()> {
+        std::fs::write(self.file(files::GIT_COMMIT), format!("{}\n", git_commit()))
+            .context("cannot write the git commit file")
+    }
+}
+
+/// Runs under `root` whose name starts with `prefix`, newest name last.
+pub fn find_runs(root: &Path, prefix: &str) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(root)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .filter(|p| p.join(files::CONFIG).is_file())
+        .collect();
+    out.sort();
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_formatting_matches_known_dates() {
+        assert_eq!(format_utc(0), "19700101-000000");
+        // 2000-02-29 12:34:56 UTC
+        assert_eq!(format_utc(951_827_696), "20000229-123456");
+        // 2026-12-14 20:29:19 UTC
+        assert_eq!(format_utc(1_797_280_159), "20261214-202919");
+    }
+
+    #[test]
+    fn names_follow_the_layout() {
+        assert_eq!(
+            run_name("cartpole_swingup", "rlatte-concat", 3, "20261214-202919"),
+            "cartpole_swingup__rlatte-concat__s3__20261214-202919"
+        );
+        assert!(run_name("a", "pixel", 1, "t").starts_with(&run_prefix("a", "pixel", 1)));
+    }
+}

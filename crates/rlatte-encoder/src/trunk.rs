@@ -1,0 +1,394 @@
+//! [`EncoderTrunk`]: everything of an encoder before its head — the conv stack
+//! of the `pixel` encoder, or p, f, g, q, v, h and σ of R-LAtte — and the
+//! intermediate [`AttentionMaps`] for attention pictures.
+//!
+//! Observations are `[B, 3k, H, W]` with the k RGB frames stacked on channels,
+//! **oldest frame first** (channels 0..3 are the oldest frame, the last three the
+//! newest), holding raw pixel values 0..=255 (u8 or f32); the trunk converts to
+//! its dtype and scales by 1/255. All convs are 3×3 without padding (1×1 for
+//! q, v, h) and start delta-orthogonal with the ReLU gain √2 (RAD applies its
+//! conv init to every conv, the 1×1 ones included), biases zero, σ zero.
+
+use candle_core::{Module, Tensor};
+use candle_nn::VarBuilder;
+use rlatte_nn::{spatial_softmax, Conv2d, Conv2dConfig};
+
+use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
+use crate::error::{EncoderError, Result};
+
+/// Channels per frame (RGB).
+pub const FRAME_CHANNELS: usize = 3;
+
+/// Observation layout an encoder is built for: `[channels, height, width]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsShape {
+    /// Channels: 3 × stacked frames.
+    pub channels: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Width in pixels.
+    pub width: usize,
+}
+
+impl ObsShape {
+    /// `[3 · frames, height, width]`.
+    pub fn frames(frames: usize, height: usize, width: usize) -> Self {
+        Self {
+            channels: FRAME_CHANNELS * frames,
+            height,
+            width,
+        }
+    }
+}
+
+/// The intermediate maps of an R-LAtte trunk, each `[B, C, H', W']`
+/// (`x` has 2C channels for `concat`).
+#[derive(Debug, Clone)]
+pub struct AttentionMaps {
+    /// Output of stream f.
+    pub x_f: Tensor,
+    /// Output of stream g.
+    pub x_g: Tensor,
+    /// Attention mask A (sums to 1 over H'·W' for each sample and channel).
+    pub attention: Tensor,
+    /// Attended features x̂_f.
+    pub x_hat_f: Tensor,
+    /// Combined features x (what the head sees, before flattening).
+    pub x: Tensor,
+}
+
+fn conv_cfg(in_c: usize, out_c: usize, kernel: usize, stride: usize, relu: bool, input_grad: bool) -> Conv2dConfig {
+    Conv2dConfig {
+        in_channels: in_c,
+        out_channels: out_c,
+        kernel,
+        stride,
+        padding: 0,
+        relu,
+        input_grad,
+        ..Conv2dConfig::default()
+    }
+}
+
+/// Spatial size after each conv of a stack, or an error naming the field.
+fn check_sizes(obs: ObsShape, convs: &[Conv2dConfig]) -> Result<(usize, usize)> {
+    let (mut h, mut w) = (obs.height, obs.width);
+    for (i, c) in convs.iter().enumerate() {
+        match (c.output_size(h), c.output_size(w)) {
+            (Some(nh), Some(nw)) if nh > 0 && nw > 0 => {
+                h = nh;
+                w = nw;
+            }
+            _ => {
+                return Err(EncoderError::config(
+                    "obs_shape",
+                    format!(
+                        "input {}x{} is too small for the conv stack: conv {i} ({}x{} kernel, stride {}) gets a {h}x{w} map",
+                        obs.height, obs.width, c.kernel, c.kernel, c.stride
+                    ),
+                ))
+            }
+        }
+    }
+    Ok((h, w))
+}
+
+fn nonzero(field: &'static str, v: usize) -> Result<()> {
+    if v == 0 {
+        return Err(EncoderError::config(field, "must be at least 1"));
+    }
+    Ok(())
+}
+
+fn check_obs(obs: &Tensor, shape: ObsShape) -> Result<()> {
+    let d = obs.dims();
+    if d.len() != 4 || d[1] != shape.channels || d[2] != shape.height || d[3] != shape.width {
+        return Err(EncoderError::ObsShape {
+            got: d.to_vec(),
+            channels: shape.channels,
+            height: shape.height,
+            width: shape.width,
+        });
+    }
+    Ok(())
+}
+
+/// Convert raw 0..=255 observations to `dtype` and scale them to [0, 1].
+fn scale_obs(obs: &Tensor, like: &Tensor) -> Result<Tensor> {
+    Ok((obs.to_dtype(like.dtype())? * (1.0 / 255.0))?)
+}
+
+/// The SAC-AE / RAD conv stack.
+#[derive(Debug, Clone)]
+pub struct PixelTrunk {
+    convs: Vec<Conv2d>,
+    obs: ObsShape,
+    out: [usize; 3],
+}
+
+impl PixelTrunk {
+    /// Build `convs.0` … `convs.{n-1}` under `vb`.
+    pub fn new(cfg: &PixelEncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+        nonzero("num_filters", cfg.num_filters)?;
+        nonzero("num_layers", cfg.num_layers)?;
+        nonzero("feature_dim", cfg.feature_dim)?;
+        nonzero("obs_shape.channels", obs.channels)?;
+        let f = cfg.num_filters;
+        let cfgs: Vec<Conv2dConfig> = (0..cfg.num_layers)
+            .map(|i| {
+                if i == 0 {
+                    conv_cfg(obs.channels, f, 3, 2, true, false)
+                } else {
+                    conv_cfg(f, f, 3, 1, true, true)
+                }
+            })
+            .collect();
+        let (h, w) = check_sizes(obs, &cfgs)?;
+        let convs = cfgs
+            .iter()
+            .enumerate()
+            .map(|(i, c)| Conv2d::new(c, vb.pp(format!("convs.{i}"))))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(Self { convs, obs, out: [f, h, w] })
+    }
+
+    /// The conv map `[B, F, H', W']`.
+    pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        check_obs(obs, self.obs)?;
+        let mut x = scale_obs(obs, self.convs[0].weight())?;
+        for c in &self.convs {
+            x = c.forward(&x)?;
+        }
+        Ok(x)
+    }
+}
+
+/// The R-LAtte trunk: p (or the stacked conv), f, g, q, v, h and σ.
+#[derive(Debug, Clone)]
+pub struct RLatteTrunk {
+    variant: Variant,
+    frames: usize,
+    p: Conv2d,
+    f: Vec<Conv2d>,
+    g: Vec<Conv2d>,
+    q: Conv2d,
+    v: Option<Conv2d>,
+    h: Conv2d,
+    sigma: Option<Tensor>,
+    obs: ObsShape,
+    out: [usize; 3],
+}
+
+impl RLatteTrunk {
+    /// Build `p`, `f.{i}`, `g.{i}`, `q`, `v` (absent for `hadamard-before`),
+    /// `h` and `sigma` (absent for `add` and `concat`) under `vb`.
+    pub fn new(cfg: &RLatteConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+        nonzero("frame_filters", cfg.frame_filters)?;
+        nonzero("num_filters", cfg.num_filters)?;
+        nonzero("num_layers", cfg.num_layers)?;
+        nonzero("feature_dim", cfg.feature_dim)?;
+        if obs.channels == 0 || obs.channels % FRAME_CHANNELS != 0 {
+            return Err(EncoderError::config(
+                "obs_shape.channels",
+                format!("{} channels is not a positive multiple of 3 (RGB frames)", obs.channels),
+            ));
+        }
+        let k = obs.channels / FRAME_CHANNELS;
+        let nf = cfg.num_filters;
+        let stacked = k * cfg.frame_filters;
+        let p_cfg = match cfg.variant {
+            Variant::StackThenEncode => conv_cfg(obs.channels, stacked, 3, 2, true, false),
+            _ => conv_cfg(FRAME_CHANNELS, cfg.frame_filters, 3, 2, true, false),
+        };
+        let stream: Vec<Conv2dConfig> = (0..cfg.num_layers)
+            .map(|i| conv_cfg(if i == 0 { stacked } else { nf }, nf, 3, 1, true, true))
+            .collect();
+        let mut all = vec![p_cfg];
+        all.extend_from_slice(&stream);
+        let (h, w) = check_sizes(obs, &all)?;
+        let p = Conv2d::new(&p_cfg, vb.pp("p"))?;
+        let build_stream = |name: &str| -> Result<Vec<Conv2d>> {
+            stream
+                .iter()
+                .enumerate()
+                .map(|(i, c)| Ok(Conv2d::new(c, vb.pp(format!("{name}.{i}")))?))
+                .collect()
+        };
+        let f = build_stream("f")?;
+        let g = build_stream("g")?;
+        let one = conv_cfg(nf, nf, 1, 1, false, true);
+        let q = Conv2d::new(&one, vb.pp("q"))?;
+        let v = match cfg.variant {
+            Variant::HadamardBefore => None,
+            _ => Some(Conv2d::new(&one, vb.pp("v"))?),
+        };
+        let hh = Conv2d::new(&one, vb.pp("h"))?;
+        let sigma = if cfg.variant.has_sigma() {
+            Some(rlatte_nn::init::zeros(&vb, &[nf], "sigma")?)
+        } else {
+            None
+        };
+        let out_c = if cfg.variant == Variant::Concat { 2 * nf } else { nf };
+        Ok(Self {
+            variant: cfg.variant,
+            frames: k,
+            p,
+            f,
+            g,
+            q,
+            v,
+            h: hh,
+            sigma,
+            obs,
+            out: [out_c, h, w],
+        })
+    }
+
+    /// The variant this trunk computes.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+
+    /// σ (`[C]`), for the variants that have it.
+    pub fn sigma(&self) -> Option<&Tensor> {
+        self.sigma.as_ref()
+    }
+
+    /// The stacked per-frame features `[B, k·F, H', W']` (p applied to each
+    /// frame with shared weights; one conv over the stack for `stack-then-encode`).
+    fn encode_frames(&self, x: &Tensor) -> Result<Tensor> {
+        if self.variant == Variant::StackThenEncode {
+            return Ok(self.p.forward(x)?);
+        }
+        let (b, c, hh, ww) = x.dims4()?;
+        let per_frame = x.reshape((b * self.frames, c / self.frames, hh, ww))?;
+        let y = self.p.forward(&per_frame)?;
+        let (_, fc, h2, w2) = y.dims4()?;
+        Ok(y.reshape((b, self.frames * fc, h2, w2))?)
+    }
+
+    /// Every intermediate map for the observations `obs`.
+    pub fn forward_maps(&self, obs: &Tensor) -> Result<AttentionMaps> {
+        check_obs(obs, self.obs)?;
+        let x = scale_obs(obs, self.p.weight())?;
+        let stacked = self.encode_frames(&x)?;
+        let mut x_f = stacked.clone();
+        for c in &self.f {
+            x_f = c.forward(&x_f)?;
+        }
+        let mut x_g = stacked;
+        for c in &self.g {
+            x_g = c.forward(&x_g)?;
+        }
+        let v = || -> Result<Tensor> {
+            match &self.v {
+                Some(v) => Ok(v.forward(&x_f)?),
+                None => Err(EncoderError::config("variant", "this variant has no v")),
+            }
+        };
+        let (attention, attended) = match self.variant {
+            Variant::HadamardBefore => {
+                let a = spatial_softmax(&self.q.forward(&x_f)?.mul(&x_g)?)?;
+                (a.clone(), a)
+            }
+            Variant::HadamardAfter => {
+                let a = spatial_softmax(&self.q.forward(&x_g)?)?;
+                let av = a.mul(&v()?)?;
+                (a, av)
+            }
+            _ => {
+                let a = spatial_softmax(&self.q.forward(&x_f)?.mul(&x_g)?)?;
+                let av = a.mul(&v()?)?;
+                (a, av)
+            }
+        };
+        let x_hat_f = self.h.forward(&attended)?;
+        let x = match (self.variant, &self.sigma) {
+            (Variant::Add, _) => (&x_f + &x_hat_f)?,
+            (Variant::Concat, _) => Tensor::cat(&[&x_f, &x_hat_f], 1)?,
+            (_, Some(s)) => {
+                let c = s.dim(0)?;
+                (&x_f + x_hat_f.broadcast_mul(&s.reshape((1, c, 1, 1))?)?)?
+            }
+            (_, None) => return Err(EncoderError::config("variant", "variant with σ built without σ")),
+        };
+        Ok(AttentionMaps {
+            x_f,
+            x_g,
+            attention,
+            x_hat_f,
+            x,
+        })
+    }
+}
+
+/// The conv trunk of either encoder family.
+///
+/// Cloning a trunk clones tensor handles, not data: the clone uses the same
+/// variables. That is how the SAC actor shares the critic's trunk (see
+/// [`crate::Encoder::with_shared_trunk`]).
+#[derive(Debug, Clone)]
+pub enum EncoderTrunk {
+    /// The SAC-AE / RAD conv stack.
+    Pixel(PixelTrunk),
+    /// The R-LAtte trunk.
+    RLatte(RLatteTrunk),
+}
+
+impl EncoderTrunk {
+    /// Build the trunk of `cfg` for observations of shape `obs`, validating both.
+    pub fn new(cfg: &EncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+        Ok(match cfg {
+            EncoderConfig::Pixel(c) => EncoderTrunk::Pixel(PixelTrunk::new(c, obs, vb)?),
+            EncoderConfig::RLatte(c) => EncoderTrunk::RLatte(RLatteTrunk::new(c, obs, vb)?),
+        })
+    }
+
+    /// The observation shape the trunk was built for.
+    pub fn obs_shape(&self) -> ObsShape {
+        match self {
+            EncoderTrunk::Pixel(t) => t.obs,
+            EncoderTrunk::RLatte(t) => t.obs,
+        }
+    }
+
+    /// Shape `[C, H', W']` of the final conv map.
+    pub fn map_shape(&self) -> [usize; 3] {
+        match self {
+            EncoderTrunk::Pixel(t) => t.out,
+            EncoderTrunk::RLatte(t) => t.out,
+        }
+    }
+
+    /// Length D of the flattened output.
+    pub fn output_dim(&self) -> usize {
+        self.map_shape().iter().product()
+    }
+
+    /// The final conv map `[B, C, H', W']`.
+    pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        match self {
+            EncoderTrunk::Pixel(t) => t.forward_map(obs),
+            EncoderTrunk::RLatte(t) => Ok(t.forward_maps(obs)?.x),
+        }
+    }
+
+    /// Flattened conv features `[B, D]` of raw observations `[B, 3k, H, W]` (0..=255).
+    pub fn forward(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_map(obs)?.flatten_from(1)?)
+    }
+
+    /// The intermediate maps (R-LAtte only; `pixel` gives [`EncoderError::NoAttention`]).
+    pub fn forward_maps(&self, obs: &Tensor) -> Result<AttentionMaps> {
+        match self {
+            EncoderTrunk::Pixel(_) => Err(EncoderError::NoAttention("pixel")),
+            EncoderTrunk::RLatte(t) => t.forward_maps(obs),
+        }
+    }
+}
+
+impl Module for EncoderTrunk {
+    fn forward(&self, obs: &Tensor) -> candle_core::Result<Tensor> {
+        EncoderTrunk::forward(self, obs).map_err(candle_core::Error::wrap)
+    }
+}

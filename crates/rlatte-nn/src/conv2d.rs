@@ -1,0 +1,118 @@
+//! [`Conv2d`]: a square-kernel convolution with RAD's delta-orthogonal init,
+//! optional fused ReLU, computed by [`crate::kernels::conv2d`].
+
+use candle_core::{Module, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::init;
+use crate::kernels::{self, ConvParams};
+
+/// Configuration of a [`Conv2d`] layer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Conv2dConfig {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride in both dimensions.
+    pub stride: usize,
+    /// Zero padding on each side.
+    pub padding: usize,
+    /// Apply ReLU after the bias (fused in the kernel where possible).
+    pub relu: bool,
+    /// Whether the input needs a gradient (false for a layer fed the observation).
+    pub input_grad: bool,
+    /// Gain of the centre tap's orthogonal init (√2 for ReLU layers, RAD's choice
+    /// for every conv).
+    pub gain: f64,
+}
+
+impl Default for Conv2dConfig {
+    fn default() -> Self {
+        Self {
+            in_channels: 1,
+            out_channels: 1,
+            kernel: 3,
+            stride: 1,
+            padding: 0,
+            relu: true,
+            input_grad: true,
+            gain: init::RELU_GAIN,
+        }
+    }
+}
+
+impl Conv2dConfig {
+    /// Output spatial size for an input of size `input`, or `None` if the input
+    /// is smaller than the kernel.
+    pub fn output_size(&self, input: usize) -> Option<usize> {
+        let padded = input + 2 * self.padding;
+        if padded < self.kernel || self.stride == 0 {
+            return None;
+        }
+        Some((padded - self.kernel) / self.stride + 1)
+    }
+}
+
+/// A 2-D convolution; parameters `weight: [out, in, k, k]` and `bias: [out]`.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Tensor,
+    cfg: Conv2dConfig,
+}
+
+impl Conv2d {
+    /// Build (or reuse from `vb`) the parameters `weight` and `bias`.
+    pub fn new(cfg: &Conv2dConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.in_channels == 0 || cfg.out_channels == 0 {
+            return Err(NnError::config("in_channels/out_channels", "a conv layer needs at least one channel"));
+        }
+        if cfg.kernel == 0 {
+            return Err(NnError::config("kernel", "kernel size must be at least 1"));
+        }
+        if cfg.stride == 0 {
+            return Err(NnError::config("stride", "stride must be at least 1"));
+        }
+        let weight = init::delta_orthogonal(&vb, cfg.out_channels, cfg.in_channels, cfg.kernel, "weight", cfg.gain)?;
+        let bias = init::zeros(&vb, &[cfg.out_channels], "bias")?;
+        Ok(Self { weight, bias, cfg: *cfg })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Conv2dConfig {
+        &self.cfg
+    }
+
+    /// The kernel `[out, in, k, k]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias `[out]`.
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+}
+
+impl Module for Conv2d {
+    /// `x: [B, in, H, W] → [B, out, H', W']`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        kernels::conv2d(
+            x,
+            &self.weight,
+            Some(&self.bias),
+            ConvParams {
+                stride: self.cfg.stride,
+                padding: self.cfg.padding,
+                relu: self.cfg.relu,
+                input_grad: self.cfg.input_grad,
+            },
+        )
+    }
+}

@@ -1,0 +1,146 @@
+//! Convolution forward and backward on raw f32 slices (NCHW, contiguous):
+//! per-sample im2col + one sgemm per sample, bias and ReLU fused into the
+//! output pass, rayon over the batch, per-thread partial sums for the weight
+//! and bias gradients. A 1×1 stride-1 unpadded convolution skips im2col (the
+//! input already is the patch matrix).
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::im2col::{col2im, im2col, ConvGeom};
+use super::sgemm::{sgemm, MatRef};
+
+/// Gradients produced by [`backward`]; `None` where not requested.
+pub(crate) struct ConvGrads {
+    pub dx: Option<Vec<f32>>,
+    pub dw: Option<Vec<f32>>,
+    pub db: Option<Vec<f32>>,
+}
+
+/// Which gradients [`backward`] computes.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct GradMask {
+    pub dx: bool,
+    pub dw: bool,
+    pub db: bool,
+}
+
+/// How to split a batch: samples per rayon task, and the parallelism handed to
+/// each sgemm (all threads inside the GEMM when the batch is a single sample).
+fn split(batch: usize) -> (usize, Parallelism) {
+    let threads = rayon::current_num_threads().max(1);
+    if batch <= 1 || threads == 1 {
+        let par = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
+        (batch.max(1), par)
+    } else {
+        // a few tasks per thread so a core slowed by other work is balanced out
+        let tasks = (4 * threads).min(batch);
+        (batch.div_ceil(tasks), Parallelism::None)
+    }
+}
+
+/// `relu?(conv(x, w) + b)` for a whole batch; returns `[batch, c_out, oh, ow]`.
+pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+    let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
+    let mut y = vec![0.0f32; g.batch * out_len];
+    if y.is_empty() {
+        return y;
+    }
+    let (per, par) = split(g.batch);
+    let wm = MatRef::row_major(w, g.c_out, kdim);
+    y.par_chunks_mut(per * out_len).zip(x.par_chunks(per * in_len)).for_each(|(ys, xs)| {
+        let mut col = if g.is_pointwise() { Vec::new() } else { vec![0.0f32; kdim * ohw] };
+        for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
+            let rhs = if g.is_pointwise() {
+                MatRef::row_major(x_b, kdim, ohw)
+            } else {
+                im2col(g, x_b, &mut col);
+                MatRef::row_major(&col, kdim, ohw)
+            };
+            sgemm(y_b, wm, rhs, false, par);
+            for (row, &bc) in y_b.chunks_mut(ohw).zip(b) {
+                if relu {
+                    row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
+                } else {
+                    row.iter_mut().for_each(|v| *v += bc);
+                }
+            }
+        }
+    });
+    y
+}
+
+/// Gradients of `relu?(conv(x, w) + b)` given its output `y` and the output
+/// gradient `dy`. With ReLU the gradient passes where `y > 0`.
+pub(crate) fn backward(g: &ConvGeom, x: &[f32], w: &[f32], y: &[f32], dy: &[f32], relu: bool, need: GradMask) -> ConvGrads {
+    let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
+    let (per, par) = split(g.batch);
+    let wt = MatRef::row_major(w, g.c_out, kdim).t();
+    let dw_len = if need.dw { g.c_out * kdim } else { 0 };
+    let db_len = if need.db { g.c_out } else { 0 };
+
+    // Processes samples [first, first + n) and returns (dw, db) partial sums.
+    let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+        let n = per.min(g.batch - first);
+        let mut dw = vec![0.0f32; dw_len];
+        let mut db = vec![0.0f32; db_len];
+        let mut gbuf = if relu { vec![0.0f32; out_len] } else { Vec::new() };
+        let mut col = if need.dw && !g.is_pointwise() { vec![0.0f32; kdim * ohw] } else { Vec::new() };
+        let mut dcol = if need.dx && !g.is_pointwise() { vec![0.0f32; kdim * ohw] } else { Vec::new() };
+        let mut dx_iter = dx_chunk.map(|d| d.chunks_mut(in_len));
+        for s in first..first + n {
+            let dy_b = &dy[s * out_len..(s + 1) * out_len];
+            let gs: &[f32] = if relu {
+                let y_b = &y[s * out_len..(s + 1) * out_len];
+                for ((o, &d), &v) in gbuf.iter_mut().zip(dy_b).zip(y_b) {
+                    *o = if v > 0.0 { d } else { 0.0 };
+                }
+                &gbuf
+            } else {
+                dy_b
+            };
+            if need.db {
+                for (acc, row) in db.iter_mut().zip(gs.chunks(ohw)) {
+                    *acc += row.iter().sum::<f32>();
+                }
+            }
+            let gm = MatRef::row_major(gs, g.c_out, ohw);
+            if need.dw {
+                let x_b = &x[s * in_len..(s + 1) * in_len];
+                let colm = if g.is_pointwise() {
+                    MatRef::row_major(x_b, kdim, ohw)
+                } else {
+                    im2col(g, x_b, &mut col);
+                    MatRef::row_major(&col, kdim, ohw)
+                };
+                sgemm(&mut dw, gm, colm.t(), true, par);
+            }
+            if let Some(dx_b) = dx_iter.as_mut().and_then(|it| it.next()) {
+                if g.is_pointwise() {
+                    sgemm(dx_b, wt, gm, false, par);
+                } else {
+                    sgemm(&mut dcol, wt, gm, false, par);
+                    col2im(g, &dcol, dx_b);
+                }
+            }
+        }
+        (dw, db)
+    };
+
+    let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = match dx.as_mut() {
+        Some(dx) if !dx.is_empty() => dx.par_chunks_mut(per * in_len).enumerate().map(|(i, d)| work(i * per, Some(d))).collect(),
+        _ => (0..g.batch.div_ceil(per)).into_par_iter().map(|i| work(i * per, None)).collect(),
+    };
+    let mut dw = need.dw.then(|| vec![0.0f32; dw_len]);
+    let mut db = need.db.then(|| vec![0.0f32; db_len]);
+    for (pw, pb) in &partials {
+        if let Some(dw) = dw.as_mut() {
+            dw.iter_mut().zip(pw).for_each(|(a, b)| *a += b);
+        }
+        if let Some(db) = db.as_mut() {
+            db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
+        }
+    }
+    ConvGrads { dx, dw, db }
+}

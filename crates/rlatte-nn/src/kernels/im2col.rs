@@ -1,0 +1,185 @@
+//! Convolution geometry and the im2col / col2im transforms between an NCHW
+//! sample and the `[C_in·K·K, OH·OW]` patch matrix the GEMMs work on.
+
+/// Shapes of one 2-D convolution with a square kernel (NCHW, one sample).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct ConvGeom {
+    pub batch: usize,
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl ConvGeom {
+    /// Geometry for `x: [batch, c_in, h, w]` and `w: [c_out, c_in, k, k]`, or
+    /// `None` when the shapes do not form a valid convolution.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, stride: usize, pad: usize) -> Option<Self> {
+        if stride == 0 || k == 0 || h + 2 * pad < k || w + 2 * pad < k {
+            return None;
+        }
+        let oh = (h + 2 * pad - k) / stride + 1;
+        let ow = (w + 2 * pad - k) / stride + 1;
+        Some(Self { batch, c_in, h, w, c_out, k, stride, pad, oh, ow })
+    }
+
+    /// Elements of one input sample.
+    pub fn in_len(&self) -> usize {
+        self.c_in * self.h * self.w
+    }
+
+    /// Elements of one output sample.
+    pub fn out_len(&self) -> usize {
+        self.c_out * self.oh * self.ow
+    }
+
+    /// Output positions of one sample.
+    pub fn out_hw(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// Rows of the patch matrix (= columns of the weight matrix).
+    pub fn kdim(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+
+    /// A 1×1, stride-1, unpadded convolution: the patch matrix is the input.
+    pub fn is_pointwise(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// FLOPs of the forward pass (multiply-add = 2), bias and ReLU not counted.
+    pub fn forward_flops(&self) -> f64 {
+        2.0 * (self.batch * self.c_out * self.kdim() * self.out_hw()) as f64
+    }
+
+    /// For output index `o` along one axis and kernel tap `t`, the input index,
+    /// if it lies inside the (unpadded) input of length `len`.
+    #[inline]
+    fn src(&self, o: usize, t: usize, len: usize) -> Option<usize> {
+        let i = (o * self.stride + t).checked_sub(self.pad)?;
+        (i < len).then_some(i)
+    }
+
+    /// Range of output indices `o` along an axis of input length `len` whose
+    /// source index for tap `t` is inside the input.
+    #[inline]
+    fn valid_range(&self, t: usize, len: usize, out: usize) -> (usize, usize) {
+        // o*s + t - p >= 0  <=>  o >= ceil((p - t) / s)
+        let lo = if self.pad > t { (self.pad - t).div_ceil(self.stride) } else { 0 };
+        // o*s + t - p <= len - 1  <=>  o <= (len - 1 + p - t) / s
+        let hi = if len + self.pad > t { ((len - 1 + self.pad - t) / self.stride + 1).min(out) } else { 0 };
+        (lo.min(hi), hi)
+    }
+}
+
+/// Fill `col` (`[kdim, oh·ow]`, row-major) with the patches of one sample `x`
+/// (`[c_in, h, w]`). Out-of-image taps are zero.
+pub(crate) fn im2col(g: &ConvGeom, x: &[f32], col: &mut [f32]) {
+    let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
+    for ci in 0..g.c_in {
+        let plane = &x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+        for kh in 0..k {
+            for kw in 0..k {
+                let r = (ci * k + kh) * k + kw;
+                let row = &mut col[r * ohw..(r + 1) * ohw];
+                let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
+                for oy in 0..g.oh {
+                    let dst = &mut row[oy * g.ow..(oy + 1) * g.ow];
+                    let Some(iy) = g.src(oy, kh, g.h) else {
+                        dst.fill(0.0);
+                        continue;
+                    };
+                    dst[..ow_lo].fill(0.0);
+                    dst[ow_hi..].fill(0.0);
+                    if ow_hi > ow_lo {
+                        let ix0 = ow_lo * s + kw - g.pad;
+                        let src = &plane[iy * g.w..(iy + 1) * g.w];
+                        if s == 1 {
+                            dst[ow_lo..ow_hi].copy_from_slice(&src[ix0..ix0 + (ow_hi - ow_lo)]);
+                        } else {
+                            for (j, d) in dst[ow_lo..ow_hi].iter_mut().enumerate() {
+                                *d = src[ix0 + j * s];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Scatter-add the patch-matrix gradient `col` (`[kdim, oh·ow]`) into the
+/// input gradient `dx` of one sample (`[c_in, h, w]`), which is overwritten.
+pub(crate) fn col2im(g: &ConvGeom, col: &[f32], dx: &mut [f32]) {
+    dx.fill(0.0);
+    let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
+    for ci in 0..g.c_in {
+        let plane = &mut dx[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+        for kh in 0..k {
+            for kw in 0..k {
+                let r = (ci * k + kh) * k + kw;
+                let row = &col[r * ohw..(r + 1) * ohw];
+                let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
+                if ow_hi <= ow_lo {
+                    continue;
+                }
+                for oy in 0..g.oh {
+                    let Some(iy) = g.src(oy, kh, g.h) else { continue };
+                    let src = &row[oy * g.ow + ow_lo..oy * g.ow + ow_hi];
+                    let ix0 = ow_lo * s + kw - g.pad;
+                    let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    if s == 1 {
+                        for (d, v) in dst[ix0..ix0 + src.len()].iter_mut().zip(src) {
+                            *d += *v;
+                        }
+                    } else {
+                        for (j, v) in src.iter().enumerate() {
+                            dst[ix0 + j * s] += *v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// im2col then col2im of all-ones counts how many patches cover each pixel.
+    #[test]
+    fn col2im_counts_patch_coverage() {
+        let g = ConvGeom::new(1, 1, 4, 4, 1, 3, 1, 1).unwrap();
+        assert_eq!((g.oh, g.ow), (4, 4));
+        let x = vec![1.0f32; 16];
+        let mut col = vec![0.0f32; g.kdim() * g.out_hw()];
+        im2col(&g, &x, &mut col);
+        let ones = vec![1.0f32; col.len()];
+        let mut dx = vec![0.0f32; 16];
+        col2im(&g, &ones, &mut dx);
+        // corners are covered by 4 patches, edges by 6, the inside by 9
+        assert_eq!(dx[0], 4.0);
+        assert_eq!(dx[1], 6.0);
+        assert_eq!(dx[5], 9.0);
+        // with all-ones input, each column sums to the number of in-image taps
+        let s0: f32 = (0..9).map(|r| col[r * 16]).sum();
+        assert_eq!(s0, 4.0);
+    }
+
+    #[test]
+    fn im2col_stride2_picks_strided_pixels() {
+        let g = ConvGeom::new(1, 1, 5, 5, 1, 1, 2, 0).unwrap();
+        let x: Vec<f32> = (0..25).map(|v| v as f32).collect();
+        let mut col = vec![0.0f32; g.out_hw()];
+        im2col(&g, &x, &mut col);
+        assert_eq!(col, vec![0.0, 2.0, 4.0, 10.0, 12.0, 14.0, 20.0, 22.0, 24.0]);
+    }
+}

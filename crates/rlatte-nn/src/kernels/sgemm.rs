@@ -1,0 +1,85 @@
+//! A thin wrapper over the `gemm` crate's f32 matrix product for row- or
+//! column-strided matrices, used by the convolution kernels.
+
+use gemm::Parallelism;
+
+/// A read-only strided view of an `rows × cols` f32 matrix inside a slice.
+#[derive(Clone, Copy)]
+pub(crate) struct MatRef<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+    /// Distance between consecutive rows, in elements.
+    pub rs: usize,
+    /// Distance between consecutive columns, in elements.
+    pub cs: usize,
+}
+
+impl<'a> MatRef<'a> {
+    /// A dense row-major matrix.
+    pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Self { data, rows, cols, rs: cols, cs: 1 }
+    }
+
+    /// The transpose of `self` (no copy).
+    pub fn t(self) -> Self {
+        Self { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+    }
+
+    fn max_index(&self) -> usize {
+        if self.rows == 0 || self.cols == 0 {
+            0
+        } else {
+            (self.rows - 1) * self.rs + (self.cols - 1) * self.cs
+        }
+    }
+}
+
+/// `dst[m×n] (+)= lhs[m×k] · rhs[k×n]`, `dst` dense row-major. With
+/// `accumulate`, the product is added to `dst`; otherwise `dst` is overwritten
+/// (its previous contents are never read).
+///
+/// Shapes are checked with `assert!` (the callers derive them from validated
+/// convolution geometry, so a failure is a bug here, not bad user input).
+pub(crate) fn sgemm(dst: &mut [f32], lhs: MatRef<'_>, rhs: MatRef<'_>, accumulate: bool, par: Parallelism) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
+    assert!(dst.len() >= m * n, "sgemm: destination too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    assert!(lhs.max_index() < lhs.data.len(), "sgemm: lhs out of bounds");
+    assert!(rhs.max_index() < rhs.data.len(), "sgemm: rhs out of bounds");
+    // SAFETY: every index the product touches was bounds-checked above: dst is
+    // m×n row-major inside `dst`, lhs and rhs stay within their slices; the
+    // three regions do not alias (dst is a unique borrow).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}

@@ -1,0 +1,96 @@
+//! [`Linear`]: a fully connected layer `y = x Wᵀ + b` with RAD's init
+//! (orthogonal weight, zero bias).
+
+use candle_core::{Module, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::init;
+
+/// Configuration of a [`Linear`] layer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinearConfig {
+    /// Input features.
+    pub in_features: usize,
+    /// Output features.
+    pub out_features: usize,
+    /// Whether the layer has a bias (initialised to zero).
+    pub bias: bool,
+    /// Gain of the orthogonal weight init (1 for RAD's linear layers).
+    pub gain: f64,
+}
+
+impl Default for LinearConfig {
+    fn default() -> Self {
+        Self {
+            in_features: 1,
+            out_features: 1,
+            bias: true,
+            gain: 1.0,
+        }
+    }
+}
+
+impl LinearConfig {
+    /// `in_features → out_features` with bias and gain 1.
+    pub fn new(in_features: usize, out_features: usize) -> Self {
+        Self {
+            in_features,
+            out_features,
+            ..Self::default()
+        }
+    }
+}
+
+/// A linear layer; parameters `weight: [out, in]` and `bias: [out]`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// Build (or reuse from `vb`) the parameters `weight` and `bias`.
+    pub fn new(cfg: &LinearConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.in_features == 0 || cfg.out_features == 0 {
+            return Err(NnError::config(
+                "in_features/out_features",
+                format!("linear layer {} -> {} has a zero size", cfg.in_features, cfg.out_features),
+            ));
+        }
+        let weight = init::orthogonal(&vb, cfg.out_features, cfg.in_features, "weight", cfg.gain)?;
+        let bias = if cfg.bias {
+            Some(init::zeros(&vb, &[cfg.out_features], "bias")?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// The weight `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias `[out]`, if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    /// `x: [.., in] → [.., out]`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let w = self.weight.t()?;
+        let y = match x.rank() {
+            2 => x.matmul(&w)?,
+            _ => x.broadcast_matmul(&w)?,
+        };
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}

@@ -1,0 +1,227 @@
+//! Image augmentations on batched u8 frame stacks: none, RAD's random crop
+//! (centre crop at evaluation) and DrQ's random shift (replicate-pad, then a
+//! random crop back to the input size).
+//!
+//! All functions work on `[batch, channels, height, width]` u8 buffers; one
+//! offset is drawn per sample and shared by all its channels (every frame of a
+//! stack moves together), as RAD and DrQ do.
+
+use rand::Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SacError};
+
+/// Which augmentation the agent applies to sampled pixel batches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub enum Augmentation {
+    /// No augmentation (the paper's R-LAtte and SAC:Pixel runs): the frames
+    /// are used at the size stored.
+    #[default]
+    None,
+    /// RAD random crop to `size`×`size` in training, centre crop at evaluation.
+    Crop {
+        /// Output side in pixels (84 from 100).
+        size: usize,
+    },
+    /// DrQ random shift: replicate-pad by `pad` and crop back to the input size.
+    /// Evaluation uses the unshifted observation.
+    Shift {
+        /// Padding in pixels (4).
+        pad: usize,
+    },
+}
+
+/// Shape of a batch of images, `[batch, channels, height, width]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchShape {
+    /// Samples.
+    pub batch: usize,
+    /// Channels per sample (3 × stacked frames).
+    pub channels: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Width in pixels.
+    pub width: usize,
+}
+
+impl BatchShape {
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.batch * self.channels * self.height * self.width
+    }
+
+    /// True when the batch holds no element.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn sample_len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+}
+
+impl Augmentation {
+    /// Output `(height, width)` for an input of `(height, width)`.
+    pub fn output_hw(&self, height: usize, width: usize) -> Result<(usize, usize)> {
+        match *self {
+            Augmentation::None | Augmentation::Shift { .. } => Ok((height, width)),
+            Augmentation::Crop { size } => {
+                if size == 0 || size > height || size > width {
+                    Err(SacError::Config(format!(
+                        "crop size {size} does not fit a {height}x{width} frame"
+                    )))
+                } else {
+                    Ok((size, size))
+                }
+            }
+        }
+    }
+
+    /// Training-time augmentation of `src` into `dst` (resized as needed).
+    pub fn apply_train(
+        &self,
+        src: &[u8],
+        shape: BatchShape,
+        rng: &mut impl Rng,
+        dst: &mut Vec<u8>,
+    ) -> Result<BatchShape> {
+        check_len(src, shape)?;
+        match *self {
+            Augmentation::None => {
+                dst.clear();
+                dst.extend_from_slice(src);
+                Ok(shape)
+            }
+            Augmentation::Crop { size } => {
+                self.output_hw(shape.height, shape.width)?;
+                let offsets: Vec<(usize, usize)> = (0..shape.batch)
+                    .map(|_| {
+                        (
+                            rng.gen_range(0..=shape.height - size),
+                            rng.gen_range(0..=shape.width - size),
+                        )
+                    })
+                    .collect();
+                Ok(crop_with_offsets(src, shape, size, &offsets, dst))
+            }
+            Augmentation::Shift { pad } => {
+                let offsets: Vec<(usize, usize)> = (0..shape.batch)
+                    .map(|_| (rng.gen_range(0..=2 * pad), rng.gen_range(0..=2 * pad)))
+                    .collect();
+                Ok(shift_with_offsets(src, shape, pad, &offsets, dst))
+            }
+        }
+    }
+
+    /// Evaluation-time transform: centre crop for `Crop`, identity otherwise.
+    pub fn apply_eval(&self, src: &[u8], shape: BatchShape, dst: &mut Vec<u8>) -> Result<BatchShape> {
+        check_len(src, shape)?;
+        match *self {
+            Augmentation::None | Augmentation::Shift { .. } => {
+                dst.clear();
+                dst.extend_from_slice(src);
+                Ok(shape)
+            }
+            Augmentation::Crop { size } => {
+                self.output_hw(shape.height, shape.width)?;
+                let off = ((shape.height - size) / 2, (shape.width - size) / 2);
+                let offsets = vec![off; shape.batch];
+                Ok(crop_with_offsets(src, shape, size, &offsets, dst))
+            }
+        }
+    }
+}
+
+fn check_len(src: &[u8], shape: BatchShape) -> Result<()> {
+    if src.len() != shape.len() {
+        return Err(SacError::Input(format!(
+            "image batch has {} bytes, shape {:?} needs {}",
+            src.len(),
+            shape,
+            shape.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Crop `size`×`size` windows at per-sample `(top, left)` offsets.
+pub fn crop_with_offsets(
+    src: &[u8],
+    shape: BatchShape,
+    size: usize,
+    offsets: &[(usize, usize)],
+    dst: &mut Vec<u8>,
+) -> BatchShape {
+    let out = BatchShape {
+        height: size,
+        width: size,
+        ..shape
+    };
+    dst.resize(out.len(), 0);
+    let (h, w) = (shape.height, shape.width);
+    dst.par_chunks_mut(out.sample_len())
+        .zip(src.par_chunks(shape.sample_len()))
+        .zip(offsets.par_iter())
+        .for_each(|((d, s), &(top, left))| {
+            for c in 0..shape.channels {
+                let plane = &s[c * h * w..(c + 1) * h * w];
+                let dplane = &mut d[c * size * size..(c + 1) * size * size];
+                for y in 0..size {
+                    let row = (top + y) * w + left;
+                    dplane[y * size..(y + 1) * size].copy_from_slice(&plane[row..row + size]);
+                }
+            }
+        });
+    out
+}
+
+/// Shift each sample by per-sample offsets `(dy, dx)` in `0..=2·pad` of the
+/// replicate-padded image (output pixel `(y, x)` reads input
+/// `(clamp(y + dy − pad), clamp(x + dx − pad))`).
+pub fn shift_with_offsets(
+    src: &[u8],
+    shape: BatchShape,
+    pad: usize,
+    offsets: &[(usize, usize)],
+    dst: &mut Vec<u8>,
+) -> BatchShape {
+    dst.resize(shape.len(), 0);
+    let (h, w) = (shape.height, shape.width);
+    dst.par_chunks_mut(shape.sample_len())
+        .zip(src.par_chunks(shape.sample_len()))
+        .zip(offsets.par_iter())
+        .for_each(|((d, s), &(dy, dx))| {
+            for c in 0..shape.channels {
+                let plane = &s[c * h * w..(c + 1) * h * w];
+                let dplane = &mut d[c * h * w..(c + 1) * h * w];
+                for y in 0..h {
+                    let sy = (y + dy).saturating_sub(pad).min(h - 1);
+                    let srow = &plane[sy * w..(sy + 1) * w];
+                    let drow = &mut dplane[y * w..(y + 1) * w];
+                    shift_row(srow, drow, dx as isize - pad as isize);
+                }
+            }
+        });
+    shape
+}
+
+/// `drow[x] = srow[clamp(x + shift, 0, w − 1)]`, with straight copies.
+fn shift_row(srow: &[u8], drow: &mut [u8], shift: isize) {
+    let w = srow.len() as isize;
+    if shift.abs() >= w {
+        let v = if shift > 0 { srow[srow.len() - 1] } else { srow[0] };
+        drow.fill(v);
+    } else if shift >= 0 {
+        let s = shift as usize;
+        let n = srow.len() - s;
+        drow[..n].copy_from_slice(&srow[s..]);
+        drow[n..].fill(srow[srow.len() - 1]);
+    } else {
+        let s = (-shift) as usize;
+        let n = srow.len() - s;
+        drow[..s].fill(srow[0]);
+        drow[s..].copy_from_slice(&srow[..n]);
+    }
+}
