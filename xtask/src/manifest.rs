@@ -47,10 +47,7 @@ impl Manifest {
                 detail,
             }),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Manifest::default()),
-            Err(e) => Err(SetupError::Manifest {
-                path: path.to_path_buf(),
-                detail: e.to_string(),
-            }),
+            Err(e) => Err(SetupError::io("read", path, e)),
         }
     }
 

@@ -14,7 +14,7 @@
 //! uses in its own log π. The Jacobian term does not depend on the network
 //! (a comes from the dataset), so it shifts the NLL but not its gradient.
 
-use candle_core::{Tensor, D};
+use candle_core::{DType, Tensor, D};
 
 use crate::error::Result;
 
@@ -26,13 +26,21 @@ pub const JACOBIAN_EPS: f64 = 1e-6;
 /// Per-sample log π(a|s), shape `[B]`, of actions `action` `[B, A]` under the
 /// squashed Gaussian with pre-tanh mean `mu` and log standard deviation `log_std` (both `[B, A]`).
 pub fn squashed_gaussian_log_prob(mu: &Tensor, log_std: &Tensor, action: &Tensor) -> Result<Tensor> {
-    let a = action.clamp(-ACTION_CLIP, ACTION_CLIP)?;
+    // The action side is data, not parameters: invert the squashing in f64
+    // (f32 cannot hold 1 − 10⁻⁶ accurately), then come back to the network's dtype.
+    let a = action.to_dtype(DType::F64)?.clamp(-ACTION_CLIP, ACTION_CLIP)?;
     let u = (((&a + 1.0)?.log()? - (a.affine(-1.0, 1.0)?).log()?)? * 0.5)?;
+    let log_jacobian = a
+        .sqr()?
+        .affine(-1.0, 1.0 + JACOBIAN_EPS)?
+        .log()?
+        .sum(D::Minus1)?
+        .to_dtype(mu.dtype())?;
+    let u = u.to_dtype(mu.dtype())?.detach();
     let z = ((u - mu)? * log_std.neg()?.exp()?)?;
     let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
     let gaussian = ((z.sqr()? * -0.5)? - log_std)?.affine(1.0, -half_log_2pi)?;
-    let log_jacobian = a.sqr()?.affine(-1.0, 1.0 + JACOBIAN_EPS)?.log()?;
-    Ok((gaussian.sum(D::Minus1)? - log_jacobian.sum(D::Minus1)?)?)
+    Ok((gaussian.sum(D::Minus1)? - log_jacobian.detach())?)
 }
 
 /// The behaviour-cloning loss: mean over the batch of −log π(a|s), a scalar tensor.

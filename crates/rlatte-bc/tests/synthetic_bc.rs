@@ -95,6 +95,7 @@ struct Recorder {
 
 impl BcObserver for Recorder {
     fn on_epoch(&mut self, _run: RunId, m: &EpochMetrics) {
+        eprintln!("{m:?}");
         self.epochs.push(*m);
     }
     fn evaluate_return(

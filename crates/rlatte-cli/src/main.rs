@@ -1,6 +1,39 @@
 //! The `rlatte` binary: the experiment runner behind `cargo xtask`.
+//!
+//! Each subcommand lives in its own file under `src/commands/`; `commands/mod.rs`
+//! lists them in one macro call. Configuration is in `config/`, run folders in
+//! `run_dir.rs`, CSV files in `csv.rs`, figures in `plot.rs`, the progress bar
+//! and log routing in `progress.rs`.
+
+mod commands;
 mod config;
-fn main() {
-    eprintln!("rlatte: not implemented yet");
-    std::process::exit(2);
+mod csv;
+mod plot;
+mod progress;
+mod run_dir;
+
+use clap::Parser;
+use std::process::ExitCode;
+
+/// Reinforcement learning from pixels with the R-LAtte attention encoder.
+///
+/// Logs go to stderr through `tracing` (set RUST_LOG, default `info`).
+#[derive(Debug, Parser)]
+#[command(name = "rlatte", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: commands::Command,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    progress::init_logging();
+    match cli.command.run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            progress::clear();
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -87,3 +87,55 @@ impl Module for LayerNorm {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::check_gradients;
+    use crate::params::ParamGroup;
+    use candle_core::{DType, Device, Var};
+
+    #[test]
+    fn matches_the_fused_forward_and_normalises() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::new(0, &dev);
+        let ln = LayerNorm::new(&LayerNormConfig::new(6), g.vb()).unwrap();
+        let x = Tensor::randn(0f32, 3.0, (4, 6), &dev).unwrap();
+        let y = ln.forward(&x).unwrap();
+        let w = Tensor::ones(6, DType::F32, &dev).unwrap();
+        let b = Tensor::zeros(6, DType::F32, &dev).unwrap();
+        let fused = candle_nn::ops::layer_norm(&x, &w, &b, 1e-5).unwrap();
+        let d = (y.clone() - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-5, "{d}");
+        let mean = y.mean_keepdim(1).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(mean < 1e-5);
+    }
+
+    #[test]
+    fn gradient_check_f64() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::with_dtype(1, DType::F64, &dev);
+        let ln = LayerNorm::new(&LayerNormConfig::new(5), g.vb()).unwrap();
+        // Non-trivial affine parameters.
+        for (name, var) in g.named_vars() {
+            var.set(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap()).unwrap();
+            assert!(name == "weight" || name == "bias");
+        }
+        let x = Var::from_tensor(&Tensor::randn(0f64, 2.0, (3, 5), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (3, 5), &dev).unwrap();
+        let mut inputs = vec![x.clone()];
+        inputs.extend(g.vars());
+        let rep = check_gradients(&inputs, || ln.forward(x.as_tensor())?.mul(&r)?.sum_all(), 1e-6, 100).unwrap();
+        assert_eq!(rep.checked, 15 + 5 + 5);
+        assert!(rep.max_abs_grad > 0.1);
+        assert!(rep.max_rel_err < 1e-6, "{rep:?}");
+    }
+
+    #[test]
+    fn rejects_bad_config_and_input() {
+        let g = ParamGroup::new(0, &Device::Cpu);
+        assert!(LayerNorm::new(&LayerNormConfig::new(0), g.vb()).is_err());
+        let ln = LayerNorm::new(&LayerNormConfig::new(4), g.vb()).unwrap();
+        assert!(ln.forward(&Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap()).is_err());
+    }
+}

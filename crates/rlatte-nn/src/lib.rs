@@ -15,6 +15,7 @@
 pub mod adam;
 pub mod conv2d;
 pub mod error;
+pub mod gradcheck;
 pub mod init;
 pub mod kernels;
 pub mod layer_norm;

@@ -466,10 +466,10 @@ impl ReplayBuffer {
                 self.valid_start,
                 self.open_episode.is_some() as u64,
                 self.open_episode.unwrap_or(0),
+                self.config.frame_headroom.to_bits(),
             ] {
                 put_u64(w, v)?;
             }
-            put_f32s(w, &[self.config.frame_headroom as f32])?;
             w.write_all(&self.frames[..frames * fl])?;
             put_f32s(w, &self.states[..frames * sd])?;
             put_f32s(w, &self.actions[..slots * ad])?;
@@ -497,19 +497,18 @@ impl ReplayBuffer {
         if &magic != REPLAY_MAGIC {
             return Err(bad("not an rlatte replay file (wrong magic bytes)".into()));
         }
-        let mut h = [0u64; 15];
+        let mut h = [0u64; 16];
         for v in h.iter_mut() {
             *v = get_u64(&mut r).map_err(|_| bad("header is truncated".into()))?;
         }
-        let [version, capacity, frame_stack, frame_capacity, has_frame, fc, fh, fw, sd, ad, total_t, total_f, valid_start, open, open_first] =
+        let [version, capacity, frame_stack, frame_capacity, has_frame, fc, fh, fw, sd, ad, total_t, total_f, valid_start, open, open_first, headroom_bits] =
             h;
         if version != REPLAY_FORMAT_VERSION {
             return Err(bad(format!(
                 "replay format version {version}; this build reads version {REPLAY_FORMAT_VERSION}"
             )));
         }
-        let mut headroom = [0f32];
-        get_f32s(&mut r, &mut headroom).map_err(|_| bad("header is truncated".into()))?;
+        let headroom = f64::from_bits(headroom_bits);
         let sane = capacity > 0
             && capacity <= 1 << 32
             && frame_stack > 0
@@ -524,7 +523,9 @@ impl ReplayBuffer {
             && ad <= 1 << 16
             && valid_start <= total_t
             && total_t <= total_f
-            && open <= 1;
+            && open <= 1
+            && headroom.is_finite()
+            && headroom >= 0.0;
         if !sane {
             return Err(bad("header holds inconsistent shapes or counters".into()));
         }
@@ -540,12 +541,12 @@ impl ReplayBuffer {
         let config = ReplayConfig {
             capacity: capacity as usize,
             frame_stack: frame_stack as usize,
-            frame_headroom: headroom[0] as f64,
+            frame_headroom: headroom,
         };
         let slots = total_t.min(capacity);
         let frames = total_f.min(frame_capacity);
         let fl = fc * fh * fw;
-        let expected = 8 + 15 * 8 + 4 + frames * fl + 4 * frames * sd + 4 * slots * ad + 4 * slots
+        let expected = 8 + 16 * 8 + frames * fl + 4 * frames * sd + 4 * slots * ad + 4 * slots
             + slots
             + 16 * slots;
         if file_len != expected {

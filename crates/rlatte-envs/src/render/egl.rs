@@ -6,6 +6,7 @@
 
 use std::ffi::{CStr, c_char, c_void};
 use std::ptr;
+use std::sync::OnceLock;
 
 use libloading::Library;
 
@@ -40,7 +41,6 @@ const EGL_VENDOR: EglInt = 0x3053;
 type GetProcAddress = unsafe extern "C" fn(*const c_char) -> *mut c_void;
 type GetError = unsafe extern "C" fn() -> EglInt;
 type Initialize = unsafe extern "C" fn(EglDisplay, *mut EglInt, *mut EglInt) -> EglBoolean;
-type Terminate = unsafe extern "C" fn(EglDisplay) -> EglBoolean;
 type ChooseConfig =
     unsafe extern "C" fn(EglDisplay, *const EglInt, *mut EglConfig, EglInt, *mut EglInt) -> EglBoolean;
 type BindApi = unsafe extern "C" fn(u32) -> EglBoolean;
@@ -58,7 +58,6 @@ struct Api {
     get_proc_address: GetProcAddress,
     get_error: GetError,
     initialize: Initialize,
-    terminate: Terminate,
     choose_config: ChooseConfig,
     bind_api: BindApi,
     create_context: CreateContext,
@@ -67,14 +66,63 @@ struct Api {
     query_string: QueryString,
 }
 
-/// An EGL display, a context on it, and the library that keeps both alive.
-pub(crate) struct EglContextHandle {
+/// The process's EGL library, API table and initialised display, opened once and never closed
+/// (closing libEGL under Mesa's worker threads corrupts the heap).
+struct Egl {
     api: Api,
     display: EglDisplay,
+    vendor: String,
+    _lib: Library,
+}
+
+// SAFETY: EGL entry points and EGLDisplay handles may be used from any thread.
+unsafe impl Send for Egl {}
+// SAFETY: as above; the struct is never mutated after initialisation.
+unsafe impl Sync for Egl {}
+
+static EGL: OnceLock<Result<Egl, String>> = OnceLock::new();
+
+/// The process-wide EGL state, opened on first use.
+fn egl() -> Result<&'static Egl, String> {
+    EGL.get_or_init(open_egl).as_ref().map_err(Clone::clone)
+}
+
+/// Loads libEGL and opens a headless display.
+fn open_egl() -> Result<Egl, String> {
+    let lib = open_global(&["libEGL.so.1", "libEGL.so"])
+        .map_err(|e| format!("cannot load libEGL ({e}); install {}", missing_library_hint()))?;
+    // SAFETY: the symbol types match the EGL 1.5 C prototypes.
+    let api = unsafe {
+        macro_rules! sym {
+            ($name:literal) => {
+                *lib.get(concat!($name, "\0").as_bytes())
+                    .map_err(|e| format!("libEGL lacks {}: {e}", $name))?
+            };
+        }
+        Api {
+            get_proc_address: sym!("eglGetProcAddress"),
+            get_error: sym!("eglGetError"),
+            initialize: sym!("eglInitialize"),
+            choose_config: sym!("eglChooseConfig"),
+            bind_api: sym!("eglBindAPI"),
+            create_context: sym!("eglCreateContext"),
+            destroy_context: sym!("eglDestroyContext"),
+            make_current: sym!("eglMakeCurrent"),
+            query_string: sym!("eglQueryString"),
+        }
+    };
+    let display = open_display(&api)?;
+    // SAFETY: display is initialised; EGL_VENDOR is a valid name.
+    let vendor = unsafe { c_str_or((api.query_string)(display, EGL_VENDOR), "unknown") };
+    Ok(Egl { api, display, vendor, _lib: lib })
+}
+
+/// One EGL context on the process's display.
+pub(crate) struct EglContextHandle {
+    egl: &'static Egl,
     context: EglContext,
     /// Who answered, e.g. `Mesa Project` (for error messages and the bench report).
     pub(crate) vendor: String,
-    _lib: Library,
 }
 
 /// Where and why opening EGL failed.
@@ -83,56 +131,23 @@ pub(crate) fn missing_library_hint() -> &'static str {
 }
 
 impl EglContextHandle {
-    /// Loads libEGL, opens a headless display (first EGL device that works, else Mesa's
-    /// surfaceless platform), creates a desktop-OpenGL context and makes it current.
+    /// Opens the process's headless display on first use (first EGL device that works, else
+    /// Mesa's surfaceless platform), creates a desktop-OpenGL context and makes it current.
     pub(crate) fn new() -> Result<Self, String> {
-        let lib = open_global(&["libEGL.so.1", "libEGL.so"])
-            .map_err(|e| format!("cannot load libEGL ({e}); install {}", missing_library_hint()))?;
-        // SAFETY: the symbol types match the EGL 1.5 C prototypes.
-        let api = unsafe {
-            macro_rules! sym {
-                ($name:literal) => {
-                    *lib.get(concat!($name, "\0").as_bytes())
-                        .map_err(|e| format!("libEGL lacks {}: {e}", $name))?
-                };
-            }
-            Api {
-                get_proc_address: sym!("eglGetProcAddress"),
-                get_error: sym!("eglGetError"),
-                initialize: sym!("eglInitialize"),
-                terminate: sym!("eglTerminate"),
-                choose_config: sym!("eglChooseConfig"),
-                bind_api: sym!("eglBindAPI"),
-                create_context: sym!("eglCreateContext"),
-                destroy_context: sym!("eglDestroyContext"),
-                make_current: sym!("eglMakeCurrent"),
-                query_string: sym!("eglQueryString"),
-            }
-        };
-        let display = open_display(&api)?;
-        match create_context(&api, display) {
-            Ok(context) => {
-                // SAFETY: display is initialised; EGL_VENDOR is a valid name.
-                let vendor = unsafe { c_str_or((api.query_string)(display, EGL_VENDOR), "unknown") };
-                Ok(Self { api, display, context, vendor, _lib: lib })
-            }
-            Err(e) => {
-                // SAFETY: display was initialised by open_display.
-                unsafe { (api.terminate)(display) };
-                Err(e)
-            }
-        }
+        let egl = egl()?;
+        let context = create_context(&egl.api, egl.display)?;
+        Ok(Self { egl, context, vendor: egl.vendor.clone() })
     }
 
     /// Makes this context current on the calling thread.
     pub(crate) fn make_current(&self) -> Result<(), String> {
         // SAFETY: display and context are valid until drop; no surface is needed for FBO rendering.
         let ok = unsafe {
-            (self.api.make_current)(self.display, ptr::null_mut(), ptr::null_mut(), self.context)
+            (self.egl.api.make_current)(self.egl.display, ptr::null_mut(), ptr::null_mut(), self.context)
         };
         if ok == 0 {
             // SAFETY: plain EGL query.
-            let code = unsafe { (self.api.get_error)() };
+            let code = unsafe { (self.egl.api.get_error)() };
             return Err(format!("eglMakeCurrent failed (EGL error 0x{code:x})"));
         }
         Ok(())
@@ -141,7 +156,7 @@ impl EglContextHandle {
     /// The OpenGL version string of the current context (`glGetString(GL_VERSION)`).
     pub(crate) fn gl_version(&self) -> Option<String> {
         // SAFETY: eglGetProcAddress returns core GL entry points with Mesa (EGL_KHR_get_all_proc_addresses).
-        let f = unsafe { (self.api.get_proc_address)(c"glGetString".as_ptr()) };
+        let f = unsafe { (self.egl.api.get_proc_address)(c"glGetString".as_ptr()) };
         if f.is_null() {
             return None;
         }
@@ -158,11 +173,11 @@ impl Drop for EglContextHandle {
     fn drop(&mut self) {
         // SAFETY: releases and destroys what new() created; errors at teardown are ignored.
         unsafe {
-            (self.api.make_current)(self.display, ptr::null_mut(), ptr::null_mut(), ptr::null_mut());
-            (self.api.destroy_context)(self.display, self.context);
+            let egl = self.egl;
+            (egl.api.make_current)(egl.display, ptr::null_mut(), ptr::null_mut(), ptr::null_mut());
+            (egl.api.destroy_context)(egl.display, self.context);
         }
-        // The display is left initialised: EGL displays are per-process singletons shared by every
-        // renderer, and terminating one would pull it from under the others.
+        // The display stays initialised for the process's other and later renderers.
     }
 }
 

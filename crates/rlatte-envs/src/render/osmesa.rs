@@ -5,6 +5,8 @@
 
 use std::ffi::{CStr, c_char, c_void};
 
+use std::sync::OnceLock;
+
 use libloading::Library;
 
 use super::gl_loader::{GL_VERSION, GlString, open_global};
@@ -28,7 +30,21 @@ pub(crate) struct OsMesaContextHandle {
     buffer: Vec<u8>,
     width: i32,
     height: i32,
-    _lib: Library,
+}
+
+/// libOSMesa, loaded once and never closed (see the EGL backend on why).
+static OSMESA: OnceLock<Result<Library, String>> = OnceLock::new();
+
+/// The process's libOSMesa, loaded on first use.
+fn osmesa_library() -> Result<&'static Library, String> {
+    OSMESA
+        .get_or_init(|| {
+            open_global(&["libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"]).map_err(|e| {
+                format!("cannot load libOSMesa ({e}); install {}", missing_library_hint())
+            })
+        })
+        .as_ref()
+        .map_err(Clone::clone)
 }
 
 /// What to install when libOSMesa is missing.
@@ -40,9 +56,7 @@ impl OsMesaContextHandle {
     /// Loads libOSMesa, creates an RGBA context with depth 24 / stencil 8 (dm_control's sizes) and
     /// makes it current on a `width × height` buffer.
     pub(crate) fn new(width: usize, height: usize) -> Result<Self, String> {
-        let lib = open_global(&["libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"]).map_err(|e| {
-            format!("cannot load libOSMesa ({e}); install {}", missing_library_hint())
-        })?;
+        let lib = osmesa_library()?;
         // SAFETY: the symbol types match the OSMesa C prototypes.
         let (create, destroy, make_current, get_proc_address) = unsafe {
             macro_rules! sym {
@@ -71,7 +85,6 @@ impl OsMesaContextHandle {
             buffer: vec![0; 4 * width as usize * height as usize],
             width,
             height,
-            _lib: lib,
         };
         handle.make_current()?;
         Ok(handle)
