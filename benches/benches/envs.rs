@@ -17,8 +17,8 @@
 
 use std::time::Duration;
 
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use rand::{Rng, SeedableRng, rngs::StdRng};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use rand::{rngs::StdRng, Rng, SeedableRng};
 use rlatte_envs::render::{GlBackend, RenderConfig, Renderer, VisualMode};
 use rlatte_envs::{DmcConfig, DmcEnv, Env, Task};
 
@@ -29,7 +29,11 @@ fn actions(env: &DmcEnv) -> Vec<Vec<f32>> {
     let spec = env.spec();
     let mut rng = StdRng::seed_from_u64(0);
     (0..EPISODE)
-        .map(|_| (0..spec.action_dim()).map(|i| rng.gen_range(spec.action_low[i]..=spec.action_high[i])).collect())
+        .map(|_| {
+            (0..spec.action_dim())
+                .map(|i| rng.gen_range(spec.action_low[i]..=spec.action_high[i]))
+                .collect()
+        })
         .collect()
 }
 
@@ -39,7 +43,10 @@ fn env(task: Task) -> DmcEnv {
 
 fn bench_envs(c: &mut Criterion) {
     let mut group = c.benchmark_group("envs");
-    group.sample_size(10).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(500));
 
     for task in Task::ALL {
         let name = task.name();
@@ -83,20 +90,34 @@ fn bench_envs(c: &mut Criterion) {
         e.reset(0).unwrap();
         for size in [84usize, 100] {
             for mode in [VisualMode::Faithful, VisualMode::Fast] {
-                let cfg = RenderConfig { width: size, height: size, backend: GlBackend::Auto, mode, ..Default::default() };
+                let cfg = RenderConfig {
+                    width: size,
+                    height: size,
+                    backend: GlBackend::Auto,
+                    mode,
+                    ..Default::default()
+                };
                 let mut r = Renderer::new(e.physics().model(), &cfg).expect("renderer");
                 let id = format!(
                     "{}_{}",
                     r.backend().name(),
-                    if mode == VisualMode::Fast { "fast" } else { "faithful" }
+                    if mode == VisualMode::Fast {
+                        "fast"
+                    } else {
+                        "faithful"
+                    }
                 );
                 let mut out = Vec::new();
-                group.bench_with_input(BenchmarkId::new(format!("{name}_render_{size}"), id), &size, |b, _| {
-                    b.iter(|| {
-                        r.render(e.physics_mut().data_mut(), &mut out).unwrap();
-                        out[0]
-                    })
-                });
+                group.bench_with_input(
+                    BenchmarkId::new(format!("{name}_render_{size}"), id),
+                    &size,
+                    |b, _| {
+                        b.iter(|| {
+                            r.render(e.physics_mut().data_mut(), &mut out).unwrap();
+                            out[0]
+                        })
+                    },
+                );
             }
         }
     }

@@ -4,7 +4,7 @@
 //! observer's checkpoint protocol and the dataset/policy mismatch errors.
 //!
 //! The policy here is a tiny conv actor (RAD's squashed-Gaussian head on a
-//! two-layer conv trunk) so the test runs in seconds.
+//! two-layer conv trunk with global average pooling) so the test runs in seconds.
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
@@ -29,11 +29,9 @@ impl TinyActor {
         let map = VarMap::new();
         let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
         let s2 = Conv2dConfig { stride: 2, ..Default::default() };
-        let conv1 = candle_nn::conv2d(input.channels, 8, 3, s2, vb.pp("conv1")).unwrap();
-        let conv2 = candle_nn::conv2d(8, 8, 3, Default::default(), vb.pp("conv2")).unwrap();
-        let h = (input.height - 3) / 2 + 1 - 2;
-        let w = (input.width - 3) / 2 + 1 - 2;
-        let fc1 = candle_nn::linear(8 * h * w, 32, vb.pp("fc1")).unwrap();
+        let conv1 = candle_nn::conv2d(input.channels, 16, 3, s2, vb.pp("conv1")).unwrap();
+        let conv2 = candle_nn::conv2d(16, 16, 3, Default::default(), vb.pp("conv2")).unwrap();
+        let fc1 = candle_nn::linear(16, 32, vb.pp("fc1")).unwrap();
         let fc2 = candle_nn::linear(32, 4, vb.pp("fc2")).unwrap();
         TinyActor { conv1, conv2, fc1, fc2, vars: map.all_vars(), input }
     }
@@ -52,7 +50,8 @@ impl BcPolicy for TinyActor {
     fn gaussian(&self, obs: &Tensor) -> rlatte_bc::Result<GaussianHead> {
         let x = (obs.to_dtype(DType::F32)? / 255.0)?;
         let x = self.conv1.forward(&x)?.relu()?;
-        let x = self.conv2.forward(&x)?.relu()?.flatten_from(1)?;
+        // global average pooling: the expert is a function of channel means
+        let x = self.conv2.forward(&x)?.relu()?.mean((2, 3))?;
         let x = self.fc1.forward(&x)?.relu()?;
         let out = self.fc2.forward(&x)?;
         let mu = out.narrow(1, 0, 2)?;
@@ -75,9 +74,9 @@ fn dataset() -> rlatte_bc::InMemoryDataset {
 fn cfg(aug: Augmentation) -> BcConfig {
     BcConfig {
         augmentation: aug,
-        lr: 3e-3,
+        lr: std::env::var("BCLR").map(|v| v.parse().unwrap()).unwrap_or(3e-3),
         batch_size: 32,
-        epochs: 12,
+        epochs: std::env::var("BCEP").map(|v| v.parse().unwrap()).unwrap_or(12),
         seeds: vec![0],
         eval_every_epochs: 4,
         eval_episodes: 2,
@@ -117,6 +116,7 @@ impl BcObserver for Recorder {
             fresh.append(i, &mut obs, &mut act)?;
             let a = policy.act(&obs)?;
             let e = expert_action(&obs, DATA);
+            if i < 4 { eprintln!("a {a:?} e {e:?} act {act:?}"); }
             total -= a.iter().zip(&e).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
         }
         Ok(Some(total / fresh.len() as f64))

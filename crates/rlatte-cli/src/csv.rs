@@ -13,8 +13,18 @@ pub trait CsvRow {
     const HEADER: &'static [&'static str];
     /// The cells of this row, in header order (empty string for "not applicable").
     fn cells(&self) -> Vec<String>;
-    /// The env step of the row (rows past a resumed checkpoint are dropped).
+    /// The env step of the row.
     fn env_step(&self) -> u64;
+    /// Whether a row read back from the file (`cells` in header order) was
+    /// logged before a checkpoint taken at env step `at` (rows from `at` on are
+    /// logged again by the resumed run).
+    fn keep_on_resume(cells: &[&str], at: u64) -> bool {
+        let col = Self::HEADER.iter().position(|h| *h == "env_step").unwrap_or(0);
+        cells
+            .get(col)
+            .and_then(|c| c.parse::<u64>().ok())
+            .is_some_and(|s| s < at)
+    }
 }
 
 /// One evaluation: `env_step,mean_return,std_return,episodes`.
@@ -55,10 +65,10 @@ pub enum TrainRowKind {
 }
 
 /// One row of `train.csv`: an episode or an update; cells that do not apply are empty.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TrainRow {
     /// Episode or update.
-    pub kind: TrainRowKind,
+    pub kind: Option<TrainRowKind>,
     /// Env steps so far.
     pub env_step: u64,
     /// Episode index (episode rows).
@@ -67,16 +77,24 @@ pub struct TrainRow {
     pub episode_return: Option<f64>,
     /// Episode length in agent steps (episode rows).
     pub episode_length: Option<u64>,
+    /// Agent steps per second over the episode (episode rows).
+    pub agent_steps_per_sec: Option<f64>,
     /// Update index (update rows).
     pub update: Option<u64>,
     /// Critic loss (update rows).
-    pub critic_loss: Option<f64>,
-    /// Actor loss, when the actor updated this step.
-    pub actor_loss: Option<f64>,
-    /// Temperature loss, when the actor updated this step.
-    pub alpha_loss: Option<f64>,
-    /// Current temperature α.
-    pub alpha: Option<f64>,
+    pub critic_loss: Option<f32>,
+    /// Mean Q1 over the batch (update rows).
+    pub q1_mean: Option<f32>,
+    /// Mean bootstrap target (update rows).
+    pub target_q_mean: Option<f32>,
+    /// Actor loss, when the actor updated.
+    pub actor_loss: Option<f32>,
+    /// Temperature loss, when α updated.
+    pub alpha_loss: Option<f32>,
+    /// Temperature α.
+    pub alpha: Option<f32>,
+    /// Policy entropy estimate, when the actor updated.
+    pub entropy: Option<f32>,
     /// Wall-clock seconds since the (re)start of the process.
     pub wall_s: f64,
 }
@@ -92,33 +110,51 @@ impl CsvRow for TrainRow {
         "episode",
         "episode_return",
         "episode_length",
+        "agent_steps_per_sec",
         "update",
         "critic_loss",
+        "q1_mean",
+        "target_q_mean",
         "actor_loss",
         "alpha_loss",
         "alpha",
+        "entropy",
         "wall_s",
     ];
     fn cells(&self) -> Vec<String> {
         vec![
             match self.kind {
-                TrainRowKind::Episode => "episode".into(),
-                TrainRowKind::Update => "update".into(),
+                Some(TrainRowKind::Episode) => "episode".into(),
+                Some(TrainRowKind::Update) => "update".into(),
+                None => String::new(),
             },
             self.env_step.to_string(),
             opt(self.episode),
             opt(self.episode_return),
             opt(self.episode_length),
+            opt(self.agent_steps_per_sec.map(|x| format!("{x:.3}"))),
             opt(self.update),
             opt(self.critic_loss),
+            opt(self.q1_mean),
+            opt(self.target_q_mean),
             opt(self.actor_loss),
             opt(self.alpha_loss),
             opt(self.alpha),
+            opt(self.entropy),
             format!("{:.3}", self.wall_s),
         ]
     }
     fn env_step(&self) -> u64 {
         self.env_step
+    }
+    /// Episodes that ended at the checkpoint's step were logged before it.
+    fn keep_on_resume(cells: &[&str], at: u64) -> bool {
+        let step = cells.get(1).and_then(|c| c.parse::<u64>().ok());
+        match (cells.first(), step) {
+            (Some(&"episode"), Some(s)) => s <= at,
+            (_, Some(s)) => s < at,
+            _ => false,
+        }
     }
 }
 
@@ -131,8 +167,9 @@ pub struct CsvWriter<R: CsvRow> {
 
 impl<R: CsvRow> CsvWriter<R> {
     /// Open `path` for appending. An existing file must have the same header;
-    /// with `keep_up_to = Some(step)`, rows after `step` are dropped first (resume).
-    pub fn open(path: &Path, keep_up_to: Option<u64>) -> Result<Self> {
+    /// with `resume_at = Some(env_step)`, rows logged after a checkpoint at that
+    /// step are dropped first (see [`CsvRow::keep_on_resume`]).
+    pub fn open(path: &Path, resume_at: Option<u64>) -> Result<Self> {
         let header = R::HEADER.join(",");
         if path.exists() {
             let text = std::fs::read_to_string(path)
@@ -144,18 +181,13 @@ impl<R: CsvRow> CsvWriter<R> {
                     path.display()
                 );
             }
-            if let Some(step) = keep_up_to {
-                let step_col = R::HEADER.iter().position(|h| *h == "env_step").unwrap_or(0);
+            if let Some(at) = resume_at {
                 let mut kept = String::new();
                 kept.push_str(&header);
                 kept.push('\n');
                 for l in lines {
-                    let s: u64 = l
-                        .split(',')
-                        .nth(step_col)
-                        .and_then(|c| c.parse().ok())
-                        .unwrap_or(u64::MAX);
-                    if s <= step {
+                    let cells: Vec<&str> = l.split(',').collect();
+                    if R::keep_on_resume(&cells, at) {
                         kept.push_str(l);
                         kept.push('\n');
                     }
@@ -237,11 +269,23 @@ mod tests {
         assert!(std::fs::read_to_string(&p)
             .unwrap()
             .starts_with("env_step,mean_return,std_return,episodes\n100,50,1.5,2\n"));
-        let w = CsvWriter::<EvalRow>::open(&p, Some(200)).unwrap();
+        let w = CsvWriter::<EvalRow>::open(&p, Some(300)).unwrap();
         drop(w);
         let rows = read_eval(&p).unwrap();
         assert_eq!(rows.iter().map(|r| r.env_step).collect::<Vec<_>>(), vec![100, 200]);
         assert_eq!(rows[1].mean_return, 100.0);
+    }
+
+    #[test]
+    fn train_rows_keep_episodes_at_the_checkpoint_step() {
+        let keep = |kind: &str, step: u64| {
+            let step = step.to_string();
+            TrainRow::keep_on_resume(&[kind, step.as_str()], 1000)
+        };
+        assert!(keep("episode", 1000));
+        assert!(!keep("episode", 1008));
+        assert!(keep("update", 992));
+        assert!(!keep("update", 1000));
     }
 
     #[test]

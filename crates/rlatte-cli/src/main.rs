@@ -8,6 +8,7 @@
 mod commands;
 mod config;
 mod csv;
+mod envs;
 mod plot;
 mod progress;
 mod run_dir;

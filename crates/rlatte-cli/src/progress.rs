@@ -59,6 +59,7 @@ pub struct TrainProgress {
     bar: ProgressBar,
     started: Instant,
     start_updates: u64,
+    updates: u64,
     last_return: Option<f64>,
 }
 
@@ -81,6 +82,7 @@ impl TrainProgress {
             bar,
             started: Instant::now(),
             start_updates,
+            updates: start_updates,
             last_return: None,
         }
     }
@@ -90,10 +92,13 @@ impl TrainProgress {
         self.last_return = Some(ret);
     }
 
-    /// Move to `env_step` after `updates` gradient updates in total.
-    pub fn update(&mut self, env_step: u64, updates: u64) {
+    /// Move to `env_step`, with `updates` gradient updates done in total when known.
+    pub fn update(&mut self, env_step: u64, updates: Option<u64>) {
+        if let Some(u) = updates {
+            self.updates = u;
+        }
         let secs = self.started.elapsed().as_secs_f64().max(1e-9);
-        let ups = updates.saturating_sub(self.start_updates) as f64 / secs;
+        let ups = self.updates.saturating_sub(self.start_updates) as f64 / secs;
         let ret = self
             .last_return
             .map(|r| format!("{r:.1}"))

@@ -5,7 +5,10 @@
 //! or `RLatte((variant: Full))`; omitted fields take their defaults. The
 //! variant also has kebab-case names (`full`, `stack-then-encode`,
 //! `hadamard-before`, `hadamard-after`, `add`, `concat`) through
-//! [`std::str::FromStr`] / [`std::fmt::Display`], and serde accepts both spellings.
+//! [`std::str::FromStr`] / [`std::fmt::Display`] (CLI flags, file names, logs);
+//! serde writes the RON identifier (`StackThenEncode`) and also accepts the
+//! kebab-case name where the format allows it (JSON strings; RON does not
+//! parse a string where it expects an enum identifier).
 
 use serde::{Deserialize, Serialize};
 
@@ -173,5 +176,49 @@ impl std::str::FromStr for Variant {
                 let names: Vec<&str> = Variant::ALL.iter().map(|v| v.as_str()).collect();
                 EncoderError::config("variant", format!("unknown variant `{s}`; expected one of {}", names.join(", ")))
             })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ron_round_trip_and_defaults() {
+        for cfg in [
+            EncoderConfig::default(),
+            EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 64, tanh: false, ..Default::default() }),
+            EncoderConfig::RLatte(RLatteConfig { variant: Variant::HadamardAfter, ..Default::default() }),
+        ] {
+            let s = ron::to_string(&cfg).unwrap();
+            let back: EncoderConfig = ron::from_str(&s).unwrap();
+            assert_eq!(back, cfg, "{s}");
+        }
+        let c: EncoderConfig = ron::from_str("RLatte((variant: StackThenEncode))").unwrap();
+        assert_eq!(c, EncoderConfig::RLatte(RLatteConfig { variant: Variant::StackThenEncode, ..Default::default() }));
+        let c: EncoderConfig = ron::from_str("Pixel(())").unwrap();
+        assert_eq!(c, EncoderConfig::Pixel(PixelEncoderConfig::default()));
+        assert_eq!(PixelEncoderConfig::default().num_filters, 32);
+        assert_eq!(RLatteConfig::default().frame_filters, 10);
+    }
+
+    #[test]
+    fn unknown_fields_and_variants_are_rejected() {
+        assert!(ron::from_str::<EncoderConfig>("Pixel((num_filter: 32))").is_err());
+        assert!(ron::from_str::<EncoderConfig>("RLatte((variant: Sideways))").is_err());
+        assert!(ron::from_str::<EncoderConfig>("Attention(())").is_err());
+    }
+
+    #[test]
+    fn kebab_names() {
+        for v in Variant::ALL {
+            assert_eq!(v.to_string().parse::<Variant>().unwrap(), v);
+        }
+        assert_eq!("stack-then-encode".parse::<Variant>().unwrap(), Variant::StackThenEncode);
+        let e = "sideways".parse::<Variant>().unwrap_err().to_string();
+        assert!(e.contains("variant") && e.contains("hadamard-before"), "{e}");
+        // serde also accepts the kebab-case spelling (e.g. from JSON).
+        let v: Variant = serde_json::from_str("\"hadamard-before\"").unwrap();
+        assert_eq!(v, Variant::HadamardBefore);
     }
 }

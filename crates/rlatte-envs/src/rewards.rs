@@ -126,7 +126,12 @@ impl Tolerance {
     /// dm_control's defaults: `bounds = (0, 0)`, gaussian, `value_at_margin = 0.1`,
     /// with the given margin.
     pub fn with_margin(margin: f64) -> Result<Self, EnvError> {
-        Self::new((0.0, 0.0), margin, Sigmoid::Gaussian, DEFAULT_VALUE_AT_MARGIN)
+        Self::new(
+            (0.0, 0.0),
+            margin,
+            Sigmoid::Gaussian,
+            DEFAULT_VALUE_AT_MARGIN,
+        )
     }
 
     /// The soft indicator at `x`, in `[0, 1]` (NaN propagates as in dm_control
@@ -243,6 +248,9 @@ mod tests {
         // value_at_margin is not checked when the margin is 0, as in dm_control.
         assert!(Tolerance::new((0.0, 0.0), 0.0, Sigmoid::Gaussian, 0.0).is_ok());
         assert!(tolerance(0.0, (0.0, 0.0), 1.0, Sigmoid::Gaussian, 2.0).is_err());
-        close(tolerance(0.0, (0.0, 0.0), 1.0, Sigmoid::Gaussian, 0.1).unwrap(), 1.0);
+        close(
+            tolerance(0.0, (0.0, 0.0), 1.0, Sigmoid::Gaussian, 0.1).unwrap(),
+            1.0,
+        );
     }
 }

@@ -65,14 +65,24 @@ mod tests {
         assert!(serde_json::from_str::<ModelValues>("{\"mass\":[1.0]}").is_err());
         // Floats read back bit for bit (serde_json's float_roundtrip).
         let hard = PhysicsState {
-            qpos: vec![-0.18307911153779577, 10.370718414799361, 0.1 + 0.2, 1.0 / 3.0],
+            qpos: vec![
+                -0.18307911153779577,
+                10.370718414799361,
+                0.1 + 0.2,
+                1.0 / 3.0,
+            ],
             qvel: vec![121.93075880197661, -5e-324, 1.7976931348623157e308],
             qacc_warmstart: Some(vec![f64::MIN_POSITIVE, -680.4638265513323]),
             model: ModelValues::default(),
         };
         let back: PhysicsState =
             serde_json::from_str(&serde_json::to_string(&hard).unwrap()).unwrap();
-        for (a, b) in back.qpos.iter().chain(&back.qvel).zip(hard.qpos.iter().chain(&hard.qvel)) {
+        for (a, b) in back
+            .qpos
+            .iter()
+            .chain(&back.qvel)
+            .zip(hard.qpos.iter().chain(&hard.qvel))
+        {
             assert_eq!(a.to_bits(), b.to_bits());
         }
         assert_eq!(back, hard);

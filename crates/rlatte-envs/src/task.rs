@@ -11,30 +11,46 @@ use std::str::FromStr;
 use crate::error::EnvError;
 
 /// One of the seven DMC tasks, with dm_control 1.0.50's episode constants.
+///
+/// Each variant's doc gives its state observation: dm_control's
+/// `get_observation` dict flattened in key order (the task files in
+/// `dmc/` give the reward and reset details).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
 )]
 #[serde(rename_all = "snake_case")]
 pub enum Task {
-    /// `cartpole.swingup`: 1 RK4 step of 0.01 s per control step.
+    /// `cartpole.swingup`: 1 RK4 step of 0.01 s per control step; 1 action.
+    /// State (5): `position` = [cart x, pole xmat.zz, pole xmat.xz], `velocity` = qvel (2).
     #[serde(alias = "cartpole-swingup")]
     CartpoleSwingup,
-    /// `walker.walk`: 10 steps of 0.0025 s.
+    /// `walker.walk`: 10 steps of 0.0025 s; 6 actions.
+    /// State (24): `orientations` = [xmat.xx, xmat.xz] of the 7 bodies (14),
+    /// `height` = torso z (1), `velocity` = qvel (9).
     #[serde(alias = "walker-walk")]
     WalkerWalk,
-    /// `cheetah.run`: 1 step of 0.01 s.
+    /// `cheetah.run`: 1 step of 0.01 s; 6 actions.
+    /// State (17): `position` = qpos without root x (8), `velocity` = qvel (9).
     #[serde(alias = "cheetah-run")]
     CheetahRun,
-    /// `finger.spin`: 2 steps of 0.01 s.
+    /// `finger.spin`: 2 steps of 0.01 s; 2 actions.
+    /// State (9): `position` = [proximal, distal, tip x − spinner x, tip z − spinner z],
+    /// `velocity` = [proximal, distal, hinge] joint velocities (3),
+    /// `touch` = log1p([touchtop, touchbottom]) (2).
     #[serde(alias = "finger-spin")]
     FingerSpin,
-    /// `reacher.easy`: 1 step of 0.02 s.
+    /// `reacher.easy`: 1 step of 0.02 s; 2 actions.
+    /// State (6): `position` = qpos (2), `to_target` = target xy − finger xy (2),
+    /// `velocity` = qvel (2).
     #[serde(alias = "reacher-easy")]
     ReacherEasy,
-    /// `ball_in_cup.catch`: 10 steps of 0.002 s.
+    /// `ball_in_cup.catch`: 10 steps of 0.002 s; 2 actions.
+    /// State (8): `position` = qpos [cup x, cup z, ball x, ball z], `velocity` = qvel (4).
     #[serde(alias = "ball-in-cup-catch")]
     BallInCupCatch,
-    /// `hopper.stand`: 4 steps of 0.005 s.
+    /// `hopper.stand`: 4 steps of 0.005 s; 4 actions.
+    /// State (15): `position` = qpos without root x (6), `velocity` = qvel (7),
+    /// `touch` = log1p([touch_toe, touch_heel]) (2).
     #[serde(alias = "hopper-stand")]
     HopperStand,
 }
@@ -147,7 +163,10 @@ mod tests {
             assert_eq!(serde_json::from_str::<Task>(&kebab).unwrap(), t);
         }
         assert_eq!("Walker/Walk".parse::<Task>().unwrap(), Task::WalkerWalk);
-        assert_eq!("ball_in_cup.catch".parse::<Task>().unwrap(), Task::BallInCupCatch);
+        assert_eq!(
+            "ball_in_cup.catch".parse::<Task>().unwrap(),
+            Task::BallInCupCatch
+        );
     }
 
     #[test]

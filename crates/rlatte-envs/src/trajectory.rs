@@ -190,9 +190,11 @@ mod run {
                 ActionSource::List(list) => action.copy_from_slice(&list[t]),
             }
             let ts = env.step(&action)?;
-            if let (Some(sink), Some(px), Some(shape)) =
-                (frames.as_mut(), ts.observation.pixels.as_deref(), spec.pixels)
-            {
+            if let (Some(sink), Some(px), Some(shape)) = (
+                frames.as_mut(),
+                ts.observation.pixels.as_deref(),
+                spec.pixels,
+            ) {
                 sink(t, px, shape)?;
             }
             let d = env.physics().data();

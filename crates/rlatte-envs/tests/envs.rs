@@ -55,7 +55,11 @@ fn every_task_loads_and_steps() {
             let ts = e.step(&action(t, spec.action_dim())).unwrap();
             assert_eq!(ts.observation.state.len(), spec.state_dim);
             assert!(ts.observation.state.iter().all(|v| v.is_finite()), "{task}");
-            assert!((0.0..=1.0).contains(&ts.reward), "{task}: reward {}", ts.reward);
+            assert!(
+                (0.0..=1.0).contains(&ts.reward),
+                "{task}: reward {}",
+                ts.reward
+            );
             assert!(!ts.terminated && !ts.truncated);
         }
         assert_ne!(e.physics_state().qpos, q0, "{task}: the state did not move");
@@ -78,7 +82,11 @@ fn control_timesteps_match_dm_control() {
         let e = env(task);
         assert_eq!(e.physics().timestep(), dt, "{task}");
         assert_eq!(e.n_sub_steps(), n, "{task}");
-        assert_eq!(e.physics().is_rk4(), task == Task::CartpoleSwingup, "{task}");
+        assert_eq!(
+            e.physics().is_rk4(),
+            task == Task::CartpoleSwingup,
+            "{task}"
+        );
     }
 }
 
@@ -115,7 +123,10 @@ fn initial_states_follow_dm_control_randomisation() {
         let mut e = env(Task::CartpoleSwingup);
         e.reset(seed).unwrap();
         let s = e.physics_state();
-        assert!(s.qpos[0].abs() < 0.06 && (s.qpos[1] - PI).abs() < 0.06, "{s:?}");
+        assert!(
+            s.qpos[0].abs() < 0.06 && (s.qpos[1] - PI).abs() < 0.06,
+            "{s:?}"
+        );
         assert!(s.qvel.iter().all(|v| v.abs() < 0.06 && *v != 0.0), "{s:?}");
         // reacher: target radius in [0.05, 0.2], wrist in range, at rest.
         let mut e = env(Task::ReacherEasy);
@@ -135,7 +146,10 @@ fn initial_states_follow_dm_control_randomisation() {
         let mut e = env(Task::BallInCupCatch);
         e.reset(seed).unwrap();
         let q = e.physics_state().qpos;
-        assert!((-0.2..0.2).contains(&q[2]) && (0.2..0.5).contains(&q[3]), "{q:?}");
+        assert!(
+            (-0.2..0.2).contains(&q[2]) && (0.2..0.5).contains(&q[3]),
+            "{q:?}"
+        );
         assert_eq!(&q[..2], &[0.0, 0.0]);
         // walker and hopper: root slides untouched, limited joints in range.
         for task in [Task::WalkerWalk, Task::HopperStand] {
@@ -145,9 +159,14 @@ fn initial_states_follow_dm_control_randomisation() {
             let q = e.physics_state().qpos;
             assert_eq!(&q[..2], &[0.0, 0.0], "{task}");
             assert!(q[2].abs() <= PI, "{task}");
-            for j in 3..m.ffi().njnt as usize {
+            // Joints 3.. are the limited hinges, one qpos each, in order.
+            assert_eq!(q.len(), m.ffi().njnt as usize);
+            for (j, &qj) in q.iter().enumerate().skip(3) {
                 let [lo, hi] = m.jnt_range()[j];
-                assert!(m.jnt_limited()[j] && lo <= q[j] && q[j] <= hi, "{task} joint {j}");
+                assert!(
+                    m.jnt_limited()[j] && lo <= qj && qj <= hi,
+                    "{task} joint {j}"
+                );
             }
         }
     }
@@ -186,7 +205,10 @@ fn bad_actions_are_errors_and_leave_the_env_usable() {
     e.reset(0).unwrap();
     let before = e.physics_state();
     match e.step(&[0.0; 5]) {
-        Err(EnvError::ActionLength { expected: 6, got: 5 }) => {}
+        Err(EnvError::ActionLength {
+            expected: 6,
+            got: 5,
+        }) => {}
         other => panic!("{other:?}"),
     }
     assert!(matches!(e.step(&[]), Err(EnvError::ActionLength { .. })));
@@ -197,9 +219,16 @@ fn bad_actions_are_errors_and_leave_the_env_usable() {
         other => panic!("{other:?}"),
     }
     a[3] = f32::INFINITY;
-    assert!(matches!(e.step(&a), Err(EnvError::NonFiniteAction { index: 3, .. })));
+    assert!(matches!(
+        e.step(&a),
+        Err(EnvError::NonFiniteAction { index: 3, .. })
+    ));
     a[3] = f32::NEG_INFINITY;
-    assert!(e.step(&a).unwrap_err().to_string().contains("not a finite number"));
+    assert!(e
+        .step(&a)
+        .unwrap_err()
+        .to_string()
+        .contains("not a finite number"));
     assert_eq!(e.physics_state(), before, "a rejected action must not step");
     assert_eq!(e.steps_taken(), 0);
     e.step(&[0.0; 6]).unwrap();
@@ -283,7 +312,10 @@ fn missing_models_folder_says_to_run_setup() {
     };
     std::fs::create_dir_all(dir.join("rlatte-no-models-here")).unwrap();
     let msg = DmcEnv::new(&cfg).unwrap_err().to_string();
-    assert!(msg.contains("hopper.xml") && msg.contains("cargo xtask setup"), "{msg}");
+    assert!(
+        msg.contains("hopper.xml") && msg.contains("cargo xtask setup"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -299,13 +331,17 @@ fn physics_state_round_trips_and_replays() {
         let json = serde_json::to_string(&saved).unwrap();
         let restored: PhysicsState = serde_json::from_str(&json).unwrap();
         assert_eq!(restored, saved);
-        let first: Vec<_> = (0..5).map(|t| e.step(&action(t + 50, dim)).unwrap()).collect();
+        let first: Vec<_> = (0..5)
+            .map(|t| e.step(&action(t + 50, dim)).unwrap())
+            .collect();
         // Somewhere else entirely, then back.
         let mut f = env(task);
         f.reset(999).unwrap();
         f.set_physics_state(&restored).unwrap();
         assert_eq!(f.physics_state(), saved, "{task}");
-        let second: Vec<_> = (0..5).map(|t| f.step(&action(t + 50, dim)).unwrap()).collect();
+        let second: Vec<_> = (0..5)
+            .map(|t| f.step(&action(t + 50, dim)).unwrap())
+            .collect();
         assert_eq!(first, second, "{task}");
     }
 }
@@ -317,20 +353,33 @@ fn bad_physics_states_are_errors() {
     let good = e.physics_state();
     let mut s = good.clone();
     s.qpos.push(0.0);
-    assert!(matches!(e.set_physics_state(&s), Err(EnvError::InvalidState(_))));
+    assert!(matches!(
+        e.set_physics_state(&s),
+        Err(EnvError::InvalidState(_))
+    ));
     let mut s = good.clone();
     s.qvel[1] = f64::NAN;
-    assert!(matches!(e.set_physics_state(&s), Err(EnvError::InvalidState(_))));
+    assert!(matches!(
+        e.set_physics_state(&s),
+        Err(EnvError::InvalidState(_))
+    ));
     let mut s = good.clone();
     s.model.target_xy = None;
-    assert!(e.set_physics_state(&s).unwrap_err().to_string().contains("target_xy"));
+    assert!(e
+        .set_physics_state(&s)
+        .unwrap_err()
+        .to_string()
+        .contains("target_xy"));
     assert_eq!(e.physics_state(), good, "a rejected state changes nothing");
     // A task that randomises no model value rejects one.
     let mut c = env(Task::CartpoleSwingup);
     c.reset(0).unwrap();
     let mut s = c.physics_state();
     s.model.target_xy = Some([0.1, 0.1]);
-    assert!(matches!(c.set_physics_state(&s), Err(EnvError::InvalidState(_))));
+    assert!(matches!(
+        c.set_physics_state(&s),
+        Err(EnvError::InvalidState(_))
+    ));
 }
 
 #[test]
@@ -384,9 +433,53 @@ fn rollout_stops_at_truncation_and_records_model_values() {
     let text = String::from_utf8(buf).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), 1001);
-    assert!(lines[0].contains("\"model\":{\"target_xy\":["), "{}", lines[0]);
+    assert!(
+        lines[0].contains("\"model\":{\"target_xy\":["),
+        "{}",
+        lines[0]
+    );
     let last: TrajectoryStep = serde_json::from_str(lines[1000]).unwrap();
     assert!(last.truncated && last.t == 999);
     let before: TrajectoryStep = serde_json::from_str(lines[999]).unwrap();
     assert!(!before.truncated);
+}
+
+#[test]
+fn pixels_come_once_per_control_step_and_can_be_turned_off() {
+    common::init();
+    let cfg = DmcConfig {
+        task: Task::ReacherEasy,
+        models_dir: None,
+        render: Some(rlatte_envs::render::RenderConfig {
+            width: 64,
+            height: 48,
+            ..Default::default()
+        }),
+    };
+    let mut e = DmcEnv::new(&cfg).unwrap();
+    let shape = e.spec().pixels.expect("the spec gives the pixel shape");
+    assert_eq!((shape.channels, shape.height, shape.width), (3, 48, 64));
+    let first = e
+        .reset(4)
+        .unwrap()
+        .observation
+        .pixels
+        .expect("pixels at reset");
+    assert_eq!(first.len(), shape.len());
+    let mut moved = false;
+    for _ in 0..5 {
+        let px = e.step(&[1.0, -1.0]).unwrap().observation.pixels.unwrap();
+        assert_eq!(px.len(), shape.len());
+        moved |= px != first;
+    }
+    assert!(moved, "the arm moved, the frame must change");
+    e.set_render(false);
+    assert!(e.step(&[1.0, -1.0]).unwrap().observation.pixels.is_none());
+    e.set_render(true);
+    assert!(e.step(&[1.0, -1.0]).unwrap().observation.pixels.is_some());
+    // The same state renders the same frame.
+    let st = e.physics_state();
+    let a = e.set_physics_state(&st).unwrap().pixels.unwrap();
+    let b = e.set_physics_state(&st).unwrap().pixels.unwrap();
+    assert_eq!(a, b);
 }

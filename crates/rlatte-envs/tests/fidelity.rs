@@ -80,7 +80,12 @@ fn replay(task: Task) {
             model: fx.initial.model.clone(),
         })
         .unwrap();
-    let d0 = max_diff("observation", 0, &env.state_observation(), &fx.initial.observation);
+    let d0 = max_diff(
+        "observation",
+        0,
+        &env.state_observation(),
+        &fx.initial.observation,
+    );
     assert!(d0 <= TOL, "{task}: initial observation differs by {d0}");
     assert_eq!(obs.state.len(), spec.state_dim);
     assert_eq!(env.physics_state().model, fx.initial.model);

@@ -11,7 +11,12 @@ use render_common::*;
 use rlatte_envs::render::{GlBackend, RenderConfig, Renderer, VisualMode};
 
 fn faithful(r: &Reference) -> RenderConfig {
-    RenderConfig { width: r.width, height: r.height, backend: GlBackend::Egl, ..Default::default() }
+    RenderConfig {
+        width: r.width,
+        height: r.height,
+        backend: GlBackend::Egl,
+        ..Default::default()
+    }
 }
 
 #[test]
@@ -28,12 +33,23 @@ fn egl_frames_match_dm_control() {
         let mad = mean_abs_diff(&out, &r.chw);
         report.push(format!("{task}: {mad:.4}/255"));
         if std::env::var_os("RLATTE_SAVE_FRAMES").is_some() {
-            save_png_chw(&format!("/tmp/rlatte_{task}_egl.png"), &out, r.height, r.width);
+            save_png_chw(
+                &format!("/tmp/rlatte_{task}_egl.png"),
+                &out,
+                r.height,
+                r.width,
+            );
         }
     }
     eprintln!("mean |ours - dm_control|: {}", report.join(", "));
     for line in &report {
-        let mad: f64 = line.split(": ").nth(1).unwrap().trim_end_matches("/255").parse().unwrap();
+        let mad: f64 = line
+            .split(": ")
+            .nth(1)
+            .unwrap()
+            .trim_end_matches("/255")
+            .parse()
+            .unwrap();
         assert!(mad < 2.0, "frame differs from dm_control's: {line}");
     }
 }
@@ -44,7 +60,14 @@ fn fast_mode_changes_the_image_but_not_the_scene() {
     // picture of the same scene.
     let r = load_reference("walker_walk");
     let (model, mut data) = reference_physics("walker", &r);
-    let mut fast = Renderer::new(&model, &RenderConfig { mode: VisualMode::Fast, ..faithful(&r) }).unwrap();
+    let mut fast = Renderer::new(
+        &model,
+        &RenderConfig {
+            mode: VisualMode::Fast,
+            ..faithful(&r)
+        },
+    )
+    .unwrap();
     let mut out = Vec::new();
     fast.render(&mut data, &mut out).unwrap();
     let mad = mean_abs_diff(&out, &r.chw);
@@ -57,7 +80,12 @@ fn renders_any_size_and_repeatably() {
     let (model, mut data) = load_model("cheetah");
     data.forward();
     for (w, h) in [(100, 100), (84, 84), (64, 48)] {
-        let cfg = RenderConfig { width: w, height: h, backend: GlBackend::Egl, ..Default::default() };
+        let cfg = RenderConfig {
+            width: w,
+            height: h,
+            backend: GlBackend::Egl,
+            ..Default::default()
+        };
         let mut r = Renderer::new(&model, &cfg).unwrap();
         assert_eq!(r.shape().len(), 3 * w * h);
         let (mut a, mut b) = (Vec::new(), Vec::new());
@@ -83,7 +111,8 @@ fn image_is_top_to_bottom() {
     for c in 0..3 {
         for y in 0..h {
             let src = c * w * h + (h - 1 - y) * w;
-            flipped[c * w * h + y * w..c * w * h + (y + 1) * w].copy_from_slice(&r.chw[src..src + w]);
+            flipped[c * w * h + y * w..c * w * h + (y + 1) * w]
+                .copy_from_slice(&r.chw[src..src + w]);
         }
     }
     assert!(mean_abs_diff(&out, &r.chw) < mean_abs_diff(&out, &flipped) / 4.0);
@@ -92,23 +121,56 @@ fn image_is_top_to_bottom() {
 #[test]
 fn bad_input_is_an_error_not_a_panic() {
     let (model, _) = load_model("reacher");
-    let too_big = RenderConfig { width: 4000, height: 10, backend: GlBackend::Egl, ..Default::default() };
+    let too_big = RenderConfig {
+        width: 4000,
+        height: 10,
+        backend: GlBackend::Egl,
+        ..Default::default()
+    };
     let e = Renderer::new(&model, &too_big).unwrap_err().to_string();
     assert!(e.contains("offscreen buffer"), "{e}");
-    let empty = RenderConfig { width: 0, ..Default::default() };
+    let empty = RenderConfig {
+        width: 0,
+        ..Default::default()
+    };
     assert!(Renderer::new(&model, &empty).is_err());
-    let no_cam = RenderConfig { camera: 99, ..Default::default() };
+    let no_cam = RenderConfig {
+        camera: 99,
+        ..Default::default()
+    };
     let e = Renderer::new(&model, &no_cam).unwrap_err().to_string();
     assert!(e.contains("camera 99"), "{e}");
     // This process renders with EGL; OSMesa is refused with a reason rather than crashing.
-    let mut ok = Renderer::new(&model, &RenderConfig { backend: GlBackend::Egl, ..Default::default() });
+    let mut ok = Renderer::new(
+        &model,
+        &RenderConfig {
+            backend: GlBackend::Egl,
+            ..Default::default()
+        },
+    );
     assert!(ok.is_ok());
-    ok = Renderer::new(&model, &RenderConfig { backend: GlBackend::Osmesa, ..Default::default() });
+    ok = Renderer::new(
+        &model,
+        &RenderConfig {
+            backend: GlBackend::Osmesa,
+            ..Default::default()
+        },
+    );
     let e = ok.unwrap_err().to_string();
-    assert!(e.contains("already renders with egl") && e.contains("EGL"), "{e}");
+    assert!(
+        e.contains("already renders with egl") && e.contains("EGL"),
+        "{e}"
+    );
     // Data of another model.
     let (_, mut other) = load_model("cartpole");
     other.forward();
-    let mut r = Renderer::new(&model, &RenderConfig { backend: GlBackend::Egl, ..Default::default() }).unwrap();
+    let mut r = Renderer::new(
+        &model,
+        &RenderConfig {
+            backend: GlBackend::Egl,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert!(r.render(&mut other, &mut Vec::new()).is_err());
 }

@@ -13,14 +13,23 @@ fn osmesa_frames_match_dm_control() {
     for (task, domain) in TASKS {
         let r = load_reference(task);
         let (model, mut data) = reference_physics(domain, &r);
-        let cfg = RenderConfig { width: r.width, height: r.height, backend: GlBackend::Osmesa, ..Default::default() };
-        let mut renderer = Renderer::new(&model, &cfg).expect("OSMesa renderer (apt-get install libosmesa6)");
+        let cfg = RenderConfig {
+            width: r.width,
+            height: r.height,
+            backend: GlBackend::Osmesa,
+            ..Default::default()
+        };
+        let mut renderer =
+            Renderer::new(&model, &cfg).expect("OSMesa renderer (apt-get install libosmesa6)");
         assert_eq!(renderer.backend(), GlBackend::Osmesa);
         let mut out = Vec::new();
         renderer.render(&mut data, &mut out).unwrap();
         let mad = mean_abs_diff(&out, &r.chw);
         eprintln!("{task}: mean |osmesa - dm_control egl| = {mad:.4}/255");
-        assert!(mad < 2.0, "{task}: OSMesa frame differs from dm_control's by {mad}/255");
+        assert!(
+            mad < 2.0,
+            "{task}: OSMesa frame differs from dm_control's by {mad}/255"
+        );
         if mad > worst.0 {
             worst = (mad, task);
         }
@@ -49,10 +58,22 @@ fn osmesa_fast_mode_renders() {
 #[test]
 fn egl_is_refused_once_osmesa_renders() {
     let (model, _) = load_model("hopper");
-    let os = Renderer::new(&model, &RenderConfig { backend: GlBackend::Osmesa, ..Default::default() });
+    let os = Renderer::new(
+        &model,
+        &RenderConfig {
+            backend: GlBackend::Osmesa,
+            ..Default::default()
+        },
+    );
     assert!(os.is_ok());
-    let e = Renderer::new(&model, &RenderConfig { backend: GlBackend::Egl, ..Default::default() })
-        .unwrap_err()
-        .to_string();
+    let e = Renderer::new(
+        &model,
+        &RenderConfig {
+            backend: GlBackend::Egl,
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("already renders with osmesa"), "{e}");
 }

@@ -3,8 +3,8 @@
 
 mod wrappers_common;
 
-use rlatte_envs::Env;
 use rlatte_envs::wrappers::ActionRepeat;
+use rlatte_envs::Env;
 use wrappers_common::FakeEnv;
 
 #[test]
@@ -16,7 +16,11 @@ fn sums_rewards_and_renders_once_per_agent_step() {
     let s = env.step(&[0.5]).unwrap();
     assert_eq!(env.inner().steps, 4);
     assert_eq!(s.reward, (1 + 2 + 3 + 4) as f64);
-    assert_eq!(env.inner().renders - renders_after_reset, 1, "render only on the last sub-step");
+    assert_eq!(
+        env.inner().renders - renders_after_reset,
+        1,
+        "render only on the last sub-step"
+    );
     assert_eq!(s.observation.pixels.as_deref(), Some(&[4u8; 12][..]));
     assert_eq!(s.observation.state, vec![4.0]);
     assert!(env.inner().actions.iter().all(|a| a == &[0.5]));
@@ -67,7 +71,10 @@ fn repeat_one_is_the_inner_env_and_zero_is_refused() {
     let mut env = ActionRepeat::new(FakeEnv::new(5), 1).unwrap();
     env.reset(0).unwrap();
     let s = env.step(&[0.1]).unwrap();
-    assert_eq!((s.reward, env.inner().steps, env.inner().renders), (1.0, 1, 2));
+    assert_eq!(
+        (s.reward, env.inner().steps, env.inner().renders),
+        (1.0, 1, 2)
+    );
     assert!(ActionRepeat::new(FakeEnv::new(5), 0).is_err());
 }
 

@@ -28,10 +28,17 @@ fn area_resize_100_to_84_keeps_constants_and_mean() {
     }
     let out = area_resize(&ramp, c, 100, 100, 84, 84).unwrap();
     for ch in 0..c {
-        let mean_in: f64 = ramp[ch * 10000..(ch + 1) * 10000].iter().map(|&v| v as f64).sum::<f64>() / 10000.0;
+        let mean_in: f64 = ramp[ch * 10000..(ch + 1) * 10000]
+            .iter()
+            .map(|&v| v as f64)
+            .sum::<f64>()
+            / 10000.0;
         let plane = &out[ch * 84 * 84..(ch + 1) * 84 * 84];
         let mean_out: f64 = plane.iter().map(|&v| v as f64).sum::<f64>() / (84.0 * 84.0);
-        assert!((mean_in - mean_out).abs() < 0.5, "channel {ch}: {mean_in} vs {mean_out}");
+        assert!(
+            (mean_in - mean_out).abs() < 0.5,
+            "channel {ch}: {mean_in} vs {mean_out}"
+        );
         // First output column covers source columns 0..1.19: (0*1 + 2*0.19)/1.19 ≈ 0.32 -> 0.
         assert_eq!(plane[0], (ch * 10) as u8);
         // Monotone along x.

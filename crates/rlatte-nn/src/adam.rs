@@ -207,3 +207,112 @@ impl Adam {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Scalar Adam as torch.optim.Adam computes it.
+    fn reference(p0: f64, grads: &[f64], c: AdamConfig) -> f64 {
+        let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+        for (t, g) in grads.iter().enumerate() {
+            let t = (t + 1) as i32;
+            m = c.beta1 * m + (1.0 - c.beta1) * g;
+            v = c.beta2 * v + (1.0 - c.beta2) * g * g;
+            let bc1 = 1.0 - c.beta1.powi(t);
+            let bc2 = 1.0 - c.beta2.powi(t);
+            p -= c.lr / bc1 * m / (v.sqrt() / bc2.sqrt() + c.eps);
+        }
+        p
+    }
+
+    fn group(dev: &Device) -> ParamGroup {
+        let g = ParamGroup::with_dtype(0, DType::F64, dev);
+        crate::init::constant(&g.vb(), &[3], "w", 1.0).unwrap();
+        crate::init::constant(&g.vb(), &[2], "unused", 1.0).unwrap();
+        g
+    }
+
+    #[test]
+    fn matches_torch_adam_on_a_quadratic() {
+        let dev = Device::Cpu;
+        let g = group(&dev);
+        let cfg = AdamConfig { lr: 0.05, beta1: 0.5, beta2: 0.9, eps: 1e-8 };
+        let mut opt = Adam::new(&g, cfg).unwrap();
+        let w = g.get("w").unwrap();
+        let target = Tensor::new(&[3.0f64, -1.0, 0.5], &dev).unwrap();
+        let mut grads_seen = vec![vec![]; 3];
+        for _ in 0..5 {
+            let cur = w.as_tensor().to_vec1::<f64>().unwrap();
+            for i in 0..3 {
+                grads_seen[i].push(2.0 * (cur[i] - [3.0, -1.0, 0.5][i]));
+            }
+            let loss = (w.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        let got = w.as_tensor().to_vec1::<f64>().unwrap();
+        for i in 0..3 {
+            let want = reference(1.0, &grads_seen[i], cfg);
+            assert!((got[i] - want).abs() < 1e-12, "{i}: {} vs {want}", got[i]);
+            assert!((got[i] - 1.0).abs() > 0.1);
+        }
+        // The parameter without gradient was not touched and has step 0.
+        assert_eq!(g.get("unused").unwrap().as_tensor().to_vec1::<f64>().unwrap(), vec![1.0, 1.0]);
+        let st = opt.state_tensors().unwrap();
+        assert_eq!(st["unused.step"].to_scalar::<i64>().unwrap(), 0);
+        assert_eq!(st["w.step"].to_scalar::<i64>().unwrap(), 5);
+    }
+
+    #[test]
+    fn state_round_trip_continues_identically() {
+        let dev = Device::Cpu;
+        let run = |restore: bool| {
+            let g = group(&dev);
+            let mut opt = Adam::new(&g, AdamConfig::default()).unwrap();
+            let w = g.get("w").unwrap();
+            let step = |opt: &mut Adam| {
+                let loss = w.as_tensor().sqr().unwrap().sum_all().unwrap();
+                opt.backward_step(&loss).unwrap();
+            };
+            step(&mut opt);
+            step(&mut opt);
+            if restore {
+                let st = opt.state_tensors().unwrap();
+                opt = Adam::new(&g, AdamConfig::default()).unwrap();
+                opt.load_state_tensors(&st).unwrap();
+            }
+            step(&mut opt);
+            w.as_tensor().to_vec1::<f64>().unwrap()
+        };
+        let a = run(false);
+        let b = run(true);
+        assert_eq!(a, b);
+        // A fresh optimizer (bias correction restarting) would give another value.
+        let g = group(&dev);
+        let mut opt = Adam::new(&g, AdamConfig::default()).unwrap();
+        let w = g.get("w").unwrap();
+        for _ in 0..2 {
+            opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        }
+        opt = Adam::new(&g, AdamConfig::default()).unwrap();
+        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        assert_ne!(w.as_tensor().to_vec1::<f64>().unwrap(), a);
+    }
+
+    #[test]
+    fn bad_config_and_bad_state_are_errors() {
+        let dev = Device::Cpu;
+        let g = group(&dev);
+        assert!(Adam::new(&g, AdamConfig { beta1: 1.0, ..AdamConfig::default() }).is_err());
+        assert!(Adam::new(&g, AdamConfig { lr: f64::NAN, ..AdamConfig::default() }).is_err());
+        let mut opt = Adam::new(&g, AdamConfig::default()).unwrap();
+        let mut st = opt.state_tensors().unwrap();
+        st.remove("w.m");
+        let e = opt.load_state_tensors(&st).unwrap_err().to_string();
+        assert!(e.contains("w.m"), "{e}");
+        let mut st = opt.state_tensors().unwrap();
+        st.insert("w.m".into(), Tensor::zeros(4, DType::F64, &dev).unwrap());
+        assert!(matches!(opt.load_state_tensors(&st), Err(NnError::ParamShape { .. })));
+    }
+}

@@ -116,3 +116,48 @@ impl Module for Conv2d {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamGroup;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn matches_candle_conv_with_bias_and_relu() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::new(0, &dev);
+        let cfg = Conv2dConfig { in_channels: 3, out_channels: 4, stride: 2, ..Conv2dConfig::default() };
+        let c = Conv2d::new(&cfg, g.vb()).unwrap();
+        // Give the kernel and bias arbitrary values so every tap matters.
+        g.get("weight").unwrap().set(&Tensor::randn(0f32, 1.0, (4, 3, 3, 3), &dev).unwrap()).unwrap();
+        g.get("bias").unwrap().set(&Tensor::new(&[0.5f32, -0.5, 0.0, 1.0], &dev).unwrap()).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 9, 9), &dev).unwrap();
+        let y = c.forward(&x).unwrap();
+        assert_eq!(y.dims(), &[2, 4, 4, 4]);
+        assert_eq!(cfg.output_size(9), Some(4));
+        let want = x
+            .conv2d(c.weight(), 0, 2, 1, 1)
+            .unwrap()
+            .broadcast_add(&c.bias().reshape((1, 4, 1, 1)).unwrap())
+            .unwrap()
+            .relu()
+            .unwrap();
+        let d = (y - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-5, "{d}");
+    }
+
+    #[test]
+    fn bad_configs_are_errors() {
+        let g = ParamGroup::new(0, &Device::Cpu);
+        for cfg in [
+            Conv2dConfig { in_channels: 0, ..Conv2dConfig::default() },
+            Conv2dConfig { kernel: 0, ..Conv2dConfig::default() },
+            Conv2dConfig { stride: 0, ..Conv2dConfig::default() },
+        ] {
+            assert!(Conv2d::new(&cfg, g.vb()).is_err());
+        }
+        assert_eq!(Conv2dConfig::default().output_size(2), None);
+        let _ = DType::F32;
+    }
+}

@@ -94,3 +94,35 @@ impl Module for Linear {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamGroup;
+    use candle_core::Device;
+
+    #[test]
+    fn computes_x_w_t_plus_b_with_orthogonal_rows() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::with_dtype(0, candle_core::DType::F64, &dev);
+        let l = Linear::new(&LinearConfig::new(6, 4), g.vb()).unwrap();
+        g.get("bias").unwrap().set(&Tensor::new(&[1.0f64, 2.0, 3.0, 4.0], &dev).unwrap()).unwrap();
+        let w = l.weight().to_vec2::<f64>().unwrap();
+        for a in 0..4 {
+            for b in 0..4 {
+                let d: f64 = (0..6).map(|j| w[a][j] * w[b][j]).sum();
+                assert!((d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-12);
+            }
+        }
+        let x = Tensor::randn(0f64, 1.0, (3, 6), &dev).unwrap();
+        let y = l.forward(&x).unwrap().to_vec2::<f64>().unwrap();
+        let xv = x.to_vec2::<f64>().unwrap();
+        for i in 0..3 {
+            for o in 0..4 {
+                let want: f64 = (0..6).map(|j| xv[i][j] * w[o][j]).sum::<f64>() + (o + 1) as f64;
+                assert!((y[i][o] - want).abs() < 1e-12);
+            }
+        }
+        assert!(Linear::new(&LinearConfig::new(0, 4), g.vb().pp("z")).is_err());
+    }
+}

@@ -78,3 +78,29 @@ impl Module for Mlp {
         Ok(h)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamGroup;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn shapes_names_and_relu_between_layers() {
+        let g = ParamGroup::new(0, &Device::Cpu);
+        let cfg = MlpConfig { input_dim: 5, hidden_dims: vec![8, 8], output_dim: 3 };
+        let mlp = Mlp::new(&cfg, g.vb().pp("pi")).unwrap();
+        assert_eq!(g.names(), vec!["pi.fc0.bias", "pi.fc0.weight", "pi.fc1.bias", "pi.fc1.weight", "pi.fc2.bias", "pi.fc2.weight"]);
+        let x = Tensor::randn(0f32, 1.0, (4, 5), &Device::Cpu).unwrap();
+        let y = mlp.forward(&x).unwrap();
+        assert_eq!(y.dims(), &[4, 3]);
+        // By hand: relu between layers, linear at the end (biases are zero).
+        let l = mlp.layers();
+        let h = l[1].forward(&l[0].forward(&x).unwrap().relu().unwrap()).unwrap().relu().unwrap();
+        let want = l[2].forward(&h).unwrap();
+        let d = (y - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0);
+        assert!(Mlp::new(&MlpConfig { hidden_dims: vec![0], ..cfg.clone() }, g.vb()).is_err());
+        let _ = DType::F32;
+    }
+}

@@ -320,3 +320,69 @@ pub fn load_tensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Ten
     let map = candle_core::safetensors::load(path, device)?;
     Ok(map.into_iter().collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(g: &ParamGroup) {
+        crate::init::orthogonal(&g.vb().pp("net"), 4, 3, "weight", 1.0).unwrap();
+        crate::init::zeros(&g.vb().pp("net"), &[4], "bias").unwrap();
+        crate::init::constant(&g.vb(), &[1], "alpha", 0.5).unwrap();
+    }
+
+    #[test]
+    fn names_are_sorted_and_counted() {
+        let g = ParamGroup::new(0, &Device::Cpu);
+        model(&g);
+        assert_eq!(g.names(), vec!["alpha", "net.bias", "net.weight"]);
+        assert_eq!(g.num_params(), 17);
+        assert_eq!(g.len(), 3);
+    }
+
+    #[test]
+    fn save_load_round_trip_and_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.safetensors");
+        let a = ParamGroup::new(1, &Device::Cpu);
+        model(&a);
+        a.save(&path).unwrap();
+        // Only the final file is left behind.
+        let files: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(files.len(), 1);
+        let b = ParamGroup::new(2, &Device::Cpu);
+        model(&b);
+        assert_ne!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+        b.load(&path).unwrap();
+        assert_eq!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+
+        // Extra parameter in the receiver: the file misses it.
+        let c = ParamGroup::new(3, &Device::Cpu);
+        model(&c);
+        crate::init::zeros(&c.vb(), &[2], "extra").unwrap();
+        let e = c.load(&path).unwrap_err().to_string();
+        assert!(e.contains("extra"), "{e}");
+        // Mis-shaped parameter.
+        let d = ParamGroup::new(3, &Device::Cpu);
+        crate::init::orthogonal(&d.vb().pp("net"), 5, 3, "weight", 1.0).unwrap();
+        crate::init::zeros(&d.vb().pp("net"), &[4], "bias").unwrap();
+        crate::init::constant(&d.vb(), &[1], "alpha", 0.5).unwrap();
+        let e = d.load(&path).unwrap_err();
+        assert!(matches!(e, NnError::ParamShape { ref name, .. } if name == "net.weight"), "{e}");
+        // Missing file.
+        assert!(matches!(a.load(dir.path().join("nope")), Err(NnError::Io { .. })));
+    }
+
+    #[test]
+    fn copy_from_makes_equal_and_clone_shares() {
+        let a = ParamGroup::new(1, &Device::Cpu);
+        model(&a);
+        let b = ParamGroup::new(9, &Device::Cpu);
+        model(&b);
+        b.copy_from(&a).unwrap();
+        assert_eq!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+        let shared = a.clone();
+        shared.get("alpha").unwrap().set(&Tensor::new(&[2f32], &Device::Cpu).unwrap()).unwrap();
+        assert_eq!(a.get("alpha").unwrap().as_tensor().to_vec1::<f32>().unwrap(), vec![2.0]);
+    }
+}

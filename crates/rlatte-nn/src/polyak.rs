@@ -47,3 +47,61 @@ pub fn soft_update_filtered(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Tensor};
+
+    fn group(vals: &[(&str, &[f64])]) -> ParamGroup {
+        let g = ParamGroup::with_dtype(0, DType::F64, &Device::Cpu);
+        for (name, v) in vals {
+            let t = crate::init::zeros(&g.vb(), &[v.len()], name).unwrap();
+            g.get(name).unwrap().set(&Tensor::new(*v, &Device::Cpu).unwrap()).unwrap();
+            drop(t);
+        }
+        g
+    }
+
+    fn val(g: &ParamGroup, n: &str) -> Vec<f64> {
+        g.get(n).unwrap().as_tensor().to_vec1::<f64>().unwrap()
+    }
+
+    #[test]
+    fn soft_update_mixes_by_name() {
+        let target = group(&[("a", &[0.0, 10.0]), ("b", &[1.0])]);
+        let source = group(&[("b", &[3.0]), ("a", &[1.0, 0.0])]);
+        soft_update(&target, &source, 0.25).unwrap();
+        assert_eq!(val(&target, "a"), vec![0.25, 7.5]);
+        assert_eq!(val(&target, "b"), vec![1.5]);
+        assert_eq!(val(&source, "a"), vec![1.0, 0.0]);
+    }
+
+    #[test]
+    fn prefix_updates_only_matching_names() {
+        let target = group(&[("encoder.w", &[0.0]), ("q1.w", &[0.0])]);
+        let source = group(&[("encoder.w", &[1.0]), ("q1.w", &[1.0])]);
+        soft_update_prefix(&target, &source, 0.5, "encoder.").unwrap();
+        assert_eq!(val(&target, "encoder.w"), vec![0.5]);
+        assert_eq!(val(&target, "q1.w"), vec![0.0]);
+    }
+
+    #[test]
+    fn mismatches_are_errors_and_change_nothing() {
+        let target = group(&[("a", &[0.0]), ("b", &[0.0])]);
+        let source = group(&[("a", &[1.0]), ("c", &[1.0])]);
+        match soft_update(&target, &source, 0.5) {
+            Err(NnError::NameMismatch { missing, unexpected }) => {
+                assert_eq!(missing, vec!["b".to_string()]);
+                assert_eq!(unexpected, vec!["c".to_string()]);
+            }
+            other => panic!("expected a name mismatch, got {other:?}"),
+        }
+        assert_eq!(val(&target, "a"), vec![0.0]);
+        let source = group(&[("a", &[1.0, 2.0]), ("b", &[1.0])]);
+        assert!(matches!(soft_update(&target, &source, 0.5), Err(NnError::ParamShape { .. })));
+        assert_eq!(val(&target, "b"), vec![0.0]);
+        let source = group(&[("a", &[1.0]), ("b", &[1.0])]);
+        assert!(soft_update(&target, &source, 1.5).is_err());
+    }
+}

@@ -128,3 +128,84 @@ pub fn standard_normal<R: Rng + ?Sized>(shape: &[usize], device: &Device, rng: &
     let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
     Ok(Tensor::from_vec(v, shape, device)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::check_gradients;
+    use candle_core::{DType, Var};
+    use rand::SeedableRng;
+
+    #[test]
+    fn log_prob_matches_the_formula_by_hand() {
+        let dev = Device::Cpu;
+        let mu = [0.3f64, -0.7, 1.1];
+        let raw = [0.2f64, -1.5, 0.9];
+        let eps = [0.5f64, -1.2, 0.1];
+        let d = SquashedGaussian::from_raw(
+            Tensor::new(&[mu], &dev).unwrap(),
+            &Tensor::new(&[raw], &dev).unwrap(),
+        )
+        .unwrap();
+        let s = d.sample_with_noise(&Tensor::new(&[eps], &dev).unwrap()).unwrap();
+        let mut lp = 0.0;
+        let mut acts = vec![];
+        for i in 0..3 {
+            let ls = -10.0 + 6.0 * (raw[i].tanh() + 1.0);
+            let a = (mu[i] + ls.exp() * eps[i]).tanh();
+            acts.push(a);
+            lp += -0.5 * eps[i] * eps[i] - ls - 0.5 * (2.0 * std::f64::consts::PI).ln();
+            lp -= (1.0 - a * a + 1e-6).ln();
+        }
+        let got = s.log_prob.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        assert_eq!(s.log_prob.dims(), &[1, 1]);
+        assert!((got[0] - lp).abs() < 1e-10, "{} vs {lp}", got[0]);
+        let a = s.action.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for i in 0..3 {
+            assert!((a[i] - acts[i]).abs() < 1e-12);
+        }
+        let m = d.mode().unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        assert!((m[2] - 1.1f64.tanh()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn log_std_is_bounded() {
+        let dev = Device::Cpu;
+        let raw = Tensor::new(&[[-100f32, 0.0, 100.0]], &dev).unwrap();
+        let ls = rescale_log_std(&raw).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((ls[0] - -10.0).abs() < 1e-5 && (ls[1] - -4.0).abs() < 1e-5 && (ls[2] - 2.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn gradient_check_of_log_prob_and_action_f64() {
+        let dev = Device::Cpu;
+        let mu = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2), &dev).unwrap()).unwrap();
+        let raw = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2), &dev).unwrap()).unwrap();
+        let eps = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
+        let f = || {
+            let d = SquashedGaussian::from_raw(mu.as_tensor().clone(), raw.as_tensor()).map_err(candle_core::Error::wrap)?;
+            let s = d.sample_with_noise(&eps).map_err(candle_core::Error::wrap)?;
+            s.log_prob.sum_all()? + s.action.mul(&r)?.sum_all()?
+        };
+        let rep = check_gradients(&[mu.clone(), raw.clone()], f, 1e-6, 100).unwrap();
+        assert_eq!(rep.checked, 12);
+        assert!(rep.max_abs_grad > 0.1);
+        assert!(rep.max_rel_err < 1e-6, "{rep:?}");
+    }
+
+    #[test]
+    fn seeded_sampling_is_reproducible_and_shapes_are_checked() {
+        let dev = Device::Cpu;
+        let out = Tensor::zeros((4, 6), DType::F32, &dev).unwrap();
+        let d = SquashedGaussian::from_actor_output(&out).unwrap();
+        assert_eq!(d.mu().dims(), &[4, 3]);
+        let s1 = d.sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3)).unwrap();
+        let s2 = d.sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3)).unwrap();
+        let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(v(&s1.action), v(&s2.action));
+        assert!(v(&s1.action).iter().all(|a| a.abs() < 1.0));
+        assert!(SquashedGaussian::from_actor_output(&Tensor::zeros((4, 5), DType::F32, &dev).unwrap()).is_err());
+        assert!(d.sample_with_noise(&Tensor::zeros((4, 2), DType::F32, &dev).unwrap()).is_err());
+    }
+}

@@ -128,8 +128,13 @@ fn random_shapes_strides_paddings_match_candle() {
     for _ in 0..60 {
         let k = [1usize, 2, 3, 3, 5][rng.gen_range(0..5)];
         let padding = rng.gen_range(0..=2usize);
-        let h = rng.gen_range(k.max(1)..=11);
-        let w = rng.gen_range(k.max(1)..=11);
+        let stride = rng.gen_range(1..=3usize);
+        let h = rng.gen_range(k..=11);
+        // candle's own conv2d backward derives the output padding of its
+        // transposed conv from the height alone, so the reference needs both
+        // axes to leave the same remainder modulo the stride; the width still
+        // differs from the height.
+        let w = h + stride * rng.gen_range(0..=2usize);
         let c = Case {
             batch: [1usize, 2, 3, 5, 7][rng.gen_range(0..5)],
             c_in: rng.gen_range(1..=6),
@@ -137,7 +142,7 @@ fn random_shapes_strides_paddings_match_candle() {
             w,
             c_out: rng.gen_range(1..=7),
             k,
-            stride: rng.gen_range(1..=3),
+            stride,
             padding,
             relu: rng.gen_bool(0.5),
             bias: rng.gen_bool(0.7),
@@ -213,9 +218,11 @@ fn non_contiguous_input_gives_the_same_result() {
     assert!(rel_err(&a, &b) <= RTOL);
 }
 
-/// Central finite differences of `L = ½ Σ (y ⊙ r)²` through the fast op, on
-/// every element of w, b and x; coordinates where the ±ε perturbation flips a
-/// ReLU are skipped (at most a few).
+/// Central finite differences through the fast op, on every element of x, w
+/// and b. Without ReLU the loss is `L = ½ Σ (y ⊙ r)²` (quadratic, so central
+/// differences are exact up to rounding); with ReLU it is `L = Σ y ⊙ r` with a
+/// small ε, and coordinates whose ±ε perturbation flips a ReLU are skipped
+/// (few; the test fails if they are not).
 #[test]
 fn finite_differences_match_fast_gradients() {
     let dev = Device::Cpu;
@@ -236,20 +243,32 @@ fn finite_differences_match_fast_gradients() {
             let y = conv2d(&x, &w, Some(&b), p).unwrap();
             let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let l: f64 = yv.iter().zip(&rv).map(|(a, b)| 0.5 * (*a as f64 * *b as f64).powi(2)).sum();
+            let l: f64 = yv
+                .iter()
+                .zip(&rv)
+                .map(|(a, b)| {
+                    let t = *a as f64 * *b as f64;
+                    if relu {
+                        t
+                    } else {
+                        0.5 * t * t
+                    }
+                })
+                .sum();
             (l, yv)
         };
         let x = Var::from_vec(xv.clone(), (bn, ci, hw, hw), &dev).unwrap();
         let w = Var::from_vec(wv.clone(), (co, ci, k, k), &dev).unwrap();
         let b = Var::from_vec(bv.clone(), co, &dev).unwrap();
         let y = conv2d(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), p).unwrap();
-        let loss = ((&y * &r).unwrap().sqr().unwrap().sum_all().unwrap() * 0.5).unwrap();
+        let yr = (&y * &r).unwrap();
+        let loss = if relu { yr.sum_all().unwrap() } else { (yr.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap() };
         let g = loss.backward().unwrap();
         let grads: Vec<Vec<f32>> = [x.as_tensor(), w.as_tensor(), b.as_tensor()]
             .iter()
             .map(|t| g.get(t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap())
             .collect();
-        let eps = 2e-2f32;
+        let eps = if relu { 2e-3f32 } else { 2e-2 };
         let (mut checked, mut skipped) = (0, 0);
         for which in 0..3 {
             let n = [xv.len(), wv.len(), bv.len()][which];

@@ -8,6 +8,13 @@ pub enum SacError {
     /// A tensor operation failed.
     #[error("tensor error: {0}")]
     Candle(#[from] candle_core::Error),
+    /// A layer, optimizer or parameter-group operation failed (includes
+    /// Polyak/checkpoint name mismatches).
+    #[error("nn error: {0}")]
+    Nn(#[from] rlatte_nn::NnError),
+    /// Building or running the encoder failed.
+    #[error("encoder error: {0}")]
+    Encoder(#[from] rlatte_encoder::EncoderError),
     /// The environment failed.
     #[error("environment error: {0}")]
     Env(#[from] rlatte_envs::EnvError),

@@ -65,6 +65,8 @@ enum Node {
 #[derive(Debug, Clone, PartialEq)]
 struct StructNode {
     name: Option<Token>,
+    /// `Name((fields))`: a newtype enum variant or struct around a struct.
+    newtype: bool,
     open: Origin,
     fields: Vec<(Token, Node)>,
 }
@@ -299,15 +301,23 @@ impl Parser {
             && self.is(1, "(")
             && self.peek(2).is_some_and(is_ident)
             && self.is(3, ":");
+        let newtype = self.peek(0).is_some_and(is_ident)
+            && self.is(1, "(")
+            && self.is(2, "(")
+            && self.peek(3).is_some_and(is_ident)
+            && self.is(4, ":");
         let anonymous = self.is(0, "(") && self.peek(1).is_some_and(is_ident) && self.is(2, ":");
-        if named || anonymous {
-            let name = if named {
+        if named || anonymous || newtype {
+            let name = if named || newtype {
                 let t = self.tokens[self.pos].clone();
                 self.pos += 1;
                 Some(t)
             } else {
                 None
             };
+            if newtype {
+                self.pos += 1;
+            }
             let open = self.tokens[self.pos].origin.clone();
             self.pos += 1;
             let mut fields: Vec<(Token, Node)> = Vec::new();
@@ -342,7 +352,18 @@ impl Parser {
                     return Err(self.error_here("expected `,` or `)` after the value"));
                 }
             }
-            return Ok(Node::Struct(StructNode { name, open, fields }));
+            if newtype {
+                if !self.is(0, ")") {
+                    return Err(self.error_here("expected `)` closing the newtype"));
+                }
+                self.pos += 1;
+            }
+            return Ok(Node::Struct(StructNode {
+                name,
+                newtype,
+                open,
+                fields,
+            }));
         }
         // A leaf: everything up to a `,` or an unmatched closer at depth 0.
         let start = self.pos;
@@ -473,6 +494,20 @@ impl Layers {
         }
     }
 
+    /// The variant or struct name at a dotted path: `RLatte` for
+    /// `RLatte((..))`, `State` for the leaf `State`; `None` when unnamed or unset.
+    pub fn name_at(&self, path: &str) -> Option<String> {
+        let mut node = &self.root;
+        for part in path.split('.') {
+            let Node::Struct(s) = node else { return None };
+            node = &s.fields.iter().find(|(k, _)| k.text == part)?.1;
+        }
+        match node {
+            Node::Struct(s) => s.name.as_ref().map(|t| t.text.clone()),
+            Node::Leaf(toks) => toks.first().filter(|t| is_ident(t)).map(|t| t.text.clone()),
+        }
+    }
+
     /// The merged document as RON text with its position map.
     pub fn emit(&self) -> Emitted {
         let mut out = Emitter {
@@ -537,6 +572,7 @@ fn merge(base: &mut Node, over: Node) {
             }
             if o.name.is_some() {
                 b.name = o.name;
+                b.newtype = o.newtype;
             }
             for (k, v) in o.fields {
                 if let Some((bk, bv)) = b.fields.iter_mut().find(|(bk, _)| bk.text == k.text) {
@@ -590,7 +626,7 @@ impl Emitter {
                     self.token(n, false);
                 }
                 self.spans.push((self.line, self.col, s.open.clone()));
-                self.raw("(");
+                self.raw(if s.newtype { "((" } else { "(" });
                 self.newline();
                 for (k, v) in &s.fields {
                     self.raw(&"    ".repeat(indent + 1));
@@ -601,7 +637,7 @@ impl Emitter {
                     self.newline();
                 }
                 self.raw(&"    ".repeat(indent));
-                self.raw(")");
+                self.raw(if s.newtype { "))" } else { ")" });
             }
         }
     }
@@ -669,6 +705,30 @@ mod tests {
         l.overlay(Layers::parse("(inner: (kind: (pad: 8)))", "o").unwrap());
         let v: Outer = l.deserialize().unwrap();
         assert_eq!(v.inner.kind, Kind::Shift { pad: 8 });
+    }
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    enum Obs {
+        Pixels(Px),
+        State,
+    }
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Px {
+        size: u32,
+        kind: Kind,
+    }
+
+    #[test]
+    fn newtype_variants_merge_field_by_field() {
+        let mut l = Layers::parse("Pixels((size: 3, kind: One))", "b").unwrap();
+        l.overlay(Layers::parse("(kind: Two)", "o").unwrap());
+        assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::Pixels(Px { size: 3, kind: Kind::Two }));
+        l.overlay(Layers::parse("State", "o2").unwrap());
+        assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::State);
+        l.overlay(Layers::parse("Pixels((size: 5, kind: One))", "o3").unwrap());
+        assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::Pixels(Px { size: 5, kind: Kind::One }));
     }
 
     #[test]

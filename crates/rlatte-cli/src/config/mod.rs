@@ -10,7 +10,9 @@ use anyhow::Result;
 use layers::{Layers, LocatedError};
 use rlatte_envs::render::RenderConfig;
 use rlatte_envs::task::Task;
-use rlatte_sac::{Augmentation, ReplayConfig};
+use rlatte_encoder::{EncoderConfig, Variant};
+use rlatte_sac::config::{ObservationConfig, SacConfig, TrainConfig};
+use rlatte_sac::Augmentation;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -51,12 +53,10 @@ pub fn task_ron(task: Task) -> (&'static str, &'static str) {
     }
 }
 
-/// Which observation and encoder an agent uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
-#[serde(rename_all = "snake_case")]
+/// Which observation and encoder an agent uses (derived from `sac.observation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EncoderKind {
     /// R-LAtte attention encoder over stacked frames.
-    #[default]
     Rlatte,
     /// SAC-AE / RAD convolutional encoder (SAC:Pixel).
     Pixel,
@@ -73,39 +73,24 @@ impl EncoderKind {
             EncoderKind::State => "state",
         }
     }
-}
 
-/// What to run: task, observation/encoder, seed and budget.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ExperimentSection {
-    /// The DMC task.
-    pub task: Task,
-    /// Encoder (and so observation) kind.
-    pub encoder: EncoderKind,
-    /// Seed of everything random (environment resets, networks, replay sampling).
-    pub seed: u64,
-    /// Training budget in env steps (agent steps × action repeat).
-    pub env_steps: u64,
-}
-
-impl Default for ExperimentSection {
-    fn default() -> Self {
-        Self {
-            task: Task::CartpoleSwingup,
-            encoder: EncoderKind::Rlatte,
-            seed: 1,
-            env_steps: 100_000,
+    /// The `sac.observation` a `--encoder` flag sets (paper defaults of that
+    /// encoder; the augmentation is kept by the overlay).
+    pub fn observation_ron(self) -> &'static str {
+        match self {
+            EncoderKind::Rlatte => "Pixels((encoder: RLatte((frame_filters: 10, num_filters: 32, num_layers: 3, feature_dim: 50, tanh: true, variant: Full)), augmentation: None))",
+            EncoderKind::Pixel => "Pixels((encoder: Pixel((num_filters: 32, num_layers: 4, feature_dim: 50, tanh: true)), augmentation: None))",
+            EncoderKind::State => "State",
         }
     }
 }
 
-/// How observations are produced from the task.
+/// The task and how its observations are produced.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvSection {
-    /// Env steps per agent step; rewards are summed (Table 1, per task).
-    pub action_repeat: usize,
+    /// The DMC task.
+    pub task: Task,
     /// Rendering (Table 1: 100×100 from camera 0).
     pub render: RenderConfig,
     /// Side of the frames the encoder sees (Table 1: 84). Without crop
@@ -119,7 +104,7 @@ pub struct EnvSection {
 impl Default for EnvSection {
     fn default() -> Self {
         Self {
-            action_repeat: 8,
+            task: Task::CartpoleSwingup,
             render: RenderConfig::default(),
             image_size: 84,
             models_dir: None,
@@ -142,17 +127,17 @@ impl Default for LogSection {
 }
 
 /// Everything one run needs; written to the run folder as `config.ron`.
+///
+/// Each section is the owning crate's own type: the CLI only composes them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
-    /// Task, encoder kind, seed, budget.
-    pub experiment: ExperimentSection,
-    /// Observation pipeline.
+    /// Task and observation pipeline.
     pub env: EnvSection,
-    /// Replay buffer (rlatte-sac).
-    pub replay: ReplayConfig,
-    /// Augmentation of sampled batches (rlatte-sac).
-    pub augment: Augmentation,
+    /// The agent: observation (encoder, augmentation), networks, optimisers (rlatte-sac).
+    pub sac: SacConfig,
+    /// The training loop: seed, budget, action repeat, evaluation, checkpoints, replay (rlatte-sac).
+    pub train: TrainConfig,
     /// Logging.
     pub log: LogSection,
 }
@@ -160,7 +145,7 @@ pub struct ExperimentConfig {
 /// An impossible value: the dotted path of the field and what is wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Invalid {
-    /// Dotted path, e.g. `replay.capacity`.
+    /// Dotted path, e.g. `sac.batch_size`.
     pub path: &'static str,
     /// What is wrong and what to do.
     pub message: String,
@@ -179,41 +164,52 @@ impl ExperimentConfig {
     /// Values no run can use, each with the field that holds it.
     pub fn validate(&self) -> Vec<Invalid> {
         let mut v = Vec::new();
-        check(&mut v, self.experiment.env_steps > 0, "experiment.env_steps", "must be at least 1");
-        check(&mut v, self.env.action_repeat > 0, "env.action_repeat", "must be at least 1");
-        check(&mut v, self.env.image_size > 0, "env.image_size", "must be at least 1");
-        check(
-            &mut v,
-            self.env.render.width > 0 && self.env.render.height > 0,
-            "env.render",
-            "width and height must be at least 1",
-        );
-        check(&mut v, self.replay.capacity > 0, "replay.capacity", "must be at least 1");
-        check(&mut v, self.replay.frame_stack > 0, "replay.frame_stack", "must be at least 1");
-        if self.experiment.encoder != EncoderKind::State {
+        let t = &self.train;
+        check(&mut v, t.total_env_steps > 0, "train.total_env_steps", "must be at least 1");
+        check(&mut v, t.action_repeat > 0, "train.action_repeat", "must be at least 1");
+        check(&mut v, t.eval_every_agent_steps > 0, "train.eval_every_agent_steps", "must be at least 1 (evaluation frequency in agent steps)");
+        check(&mut v, t.eval_episodes > 0, "train.eval_episodes", "must be at least 1");
+        check(&mut v, t.updates_per_step > 0, "train.updates_per_step", "must be at least 1");
+        check(&mut v, t.checkpoint_every_agent_steps != Some(0), "train.checkpoint_every_agent_steps", "must be at least 1, or None");
+        check(&mut v, t.replay.capacity > 0, "train.replay.capacity", "must be at least 1");
+        check(&mut v, t.replay.frame_stack > 0, "train.replay.frame_stack", "must be at least 1");
+        check(&mut v, self.sac.batch_size > 0, "sac.batch_size", "must be at least 1");
+        check(&mut v, (0.0..=1.0).contains(&self.sac.discount), "sac.discount", "must be in [0, 1]");
+        check(&mut v, self.sac.init_temperature > 0.0, "sac.init_temperature", "must be above 0");
+        check(&mut v, (0.0..=1.0).contains(&self.sac.critic_tau), "sac.critic_tau", "must be in [0, 1]");
+        check(&mut v, (0.0..=1.0).contains(&self.sac.encoder_tau), "sac.encoder_tau", "must be in [0, 1]");
+        check(&mut v, self.sac.actor_update_every > 0, "sac.actor_update_every", "must be at least 1");
+        check(&mut v, self.sac.target_update_every > 0, "sac.target_update_every", "must be at least 1");
+        check(&mut v, !self.sac.hidden_dims.contains(&0), "sac.hidden_dims", "must not contain 0");
+        for (path, lr) in [
+            ("sac.critic_optimizer", self.sac.critic_optimizer.lr),
+            ("sac.actor_optimizer", self.sac.actor_optimizer.lr),
+            ("sac.alpha_optimizer", self.sac.alpha_optimizer.lr),
+        ] {
+            check(&mut v, lr > 0.0 && lr.is_finite(), path, format!("lr must be above 0, got {lr}"));
+        }
+        check(&mut v, self.log.update_every > 0, "log.update_every", "must be at least 1");
+        if let ObservationConfig::Pixels(px) = &self.sac.observation {
             let (w, h) = (self.env.render.width, self.env.render.height);
-            match self.augment {
-                Augmentation::Crop { size } => {
-                    check(
-                        &mut v,
-                        size == self.env.image_size,
-                        "augment",
-                        format!(
-                            "crop size {size} must equal env.image_size {}",
-                            self.env.image_size
-                        ),
-                    );
-                    check(
-                        &mut v,
-                        size <= w.min(h),
-                        "augment",
-                        format!("crop size {size} is larger than the {w}x{h} render"),
-                    );
-                }
+            check(&mut v, w > 0 && h > 0, "env.render", "width and height must be at least 1");
+            check(&mut v, self.env.image_size > 0, "env.image_size", "must be at least 1");
+            check(
+                &mut v,
+                self.env.image_size <= w.min(h),
+                "env.image_size",
+                format!("{} is larger than the {w}x{h} render", self.env.image_size),
+            );
+            match px.augmentation {
+                Augmentation::Crop { size } => check(
+                    &mut v,
+                    size == self.env.image_size,
+                    "sac.observation.augmentation",
+                    format!("crop size {size} must equal env.image_size {}", self.env.image_size),
+                ),
                 Augmentation::Shift { pad } => check(
                     &mut v,
                     pad < self.env.image_size,
-                    "augment",
+                    "sac.observation.augmentation",
                     format!("shift pad {pad} must be below env.image_size"),
                 ),
                 Augmentation::None => {}
@@ -222,17 +218,60 @@ impl ExperimentConfig {
         v
     }
 
+    /// [`ExperimentConfig::validate`] as an error listing every problem (no positions).
+    pub fn validate_or_bail(&self) -> Result<()> {
+        let v = self.validate();
+        if v.is_empty() {
+            return Ok(());
+        }
+        let lines: Vec<String> = v.iter().map(|i| format!("`{}` {}", i.path, i.message)).collect();
+        anyhow::bail!("invalid configuration:\n{}", lines.join("\n"))
+    }
+
+    /// Which encoder kind the observation config selects.
+    pub fn encoder_kind(&self) -> EncoderKind {
+        match &self.sac.observation {
+            ObservationConfig::State => EncoderKind::State,
+            ObservationConfig::Pixels(px) => match px.encoder {
+                EncoderConfig::Pixel(_) => EncoderKind::Pixel,
+                EncoderConfig::RLatte(_) => EncoderKind::Rlatte,
+            },
+        }
+    }
+
+    /// The R-LAtte variant, for R-LAtte agents.
+    pub fn variant(&self) -> Option<Variant> {
+        match &self.sac.observation {
+            ObservationConfig::Pixels(px) => match px.encoder {
+                EncoderConfig::RLatte(c) => Some(c.variant),
+                EncoderConfig::Pixel(_) => None,
+            },
+            ObservationConfig::State => None,
+        }
+    }
+
+    /// The augmentation (none for state agents).
+    pub fn augmentation(&self) -> Augmentation {
+        match &self.sac.observation {
+            ObservationConfig::Pixels(px) => px.augmentation,
+            ObservationConfig::State => Augmentation::None,
+        }
+    }
+
     /// Side of the frames stored in replay (render size with crop augmentation, else `image_size`).
     pub fn stored_size(&self) -> usize {
-        match self.augment {
+        match self.augmentation() {
             Augmentation::Crop { .. } => self.env.render.width,
             _ => self.env.image_size,
         }
     }
 
-    /// `<encoder>[-<variant>]`, as in run folder names.
+    /// `<encoder>[-<variant>]`, as in run folder names (`rlatte`, `rlatte-concat`, `pixel`, `state`).
     pub fn label(&self) -> String {
-        self.experiment.encoder.name().to_string()
+        match self.variant() {
+            Some(Variant::Full) | None => self.encoder_kind().name().to_string(),
+            Some(v) => format!("rlatte-{v}"),
+        }
     }
 
     /// Pretty RON of the whole configuration.
@@ -242,14 +281,8 @@ impl ExperimentConfig {
     }
 }
 
-/// One layer of a composition: where it came from and its text.
-#[derive(Debug, Clone)]
-pub struct Source {
-    /// Name used in error messages (a path or `command line (--flag)`).
-    pub name: String,
-    /// RON text.
-    pub text: String,
-}
+/// The `--aug crop` value: `IMAGE_SIZE` is replaced by the layered `env.image_size`.
+pub const CROP_TO_IMAGE_SIZE: &str = "Crop(size: IMAGE_SIZE)";
 
 /// Flag overrides, as dotted paths and RON values.
 #[derive(Debug, Clone, Default)]
@@ -269,17 +302,6 @@ impl FlagOverrides {
 #[derive(Debug, thiserror::Error)]
 #[error("{}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n"))]
 pub struct ConfigErrors(pub Vec<LocatedError>);
-
-/// Layer `sources` in order, then validate.
-pub fn compose_sources(sources: &[Source]) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
-    let mut it = sources.iter();
-    let first = it.next().expect("at least the base layer");
-    let mut layers = Layers::parse(&first.text, &first.name).map_err(|e| ConfigErrors(vec![e]))?;
-    for s in it {
-        layers.overlay(Layers::parse(&s.text, &s.name).map_err(|e| ConfigErrors(vec![e]))?);
-    }
-    finish(layers)
-}
 
 fn finish(layers: Layers) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
     let cfg: ExperimentConfig = layers.deserialize().map_err(|e| ConfigErrors(vec![e]))?;
@@ -309,6 +331,8 @@ pub struct Request {
     pub config_file: Option<PathBuf>,
     /// `--variant` (an ablation file name).
     pub variant: Option<String>,
+    /// `--encoder`: applied after `--config`, keeping its encoder settings when of this kind.
+    pub encoder: Option<EncoderKind>,
     /// Flag overrides, applied last.
     pub flags: FlagOverrides,
 }
@@ -335,11 +359,18 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
         }
         None => None,
     };
+    let mut sized = layers.clone();
+    if let Some(u) = &user {
+        sized.overlay(u.clone());
+    }
+    let image_size = sized.leaf_text("env.image_size").unwrap_or_else(|| "84".into());
     let flag_layers = req
         .flags
         .items
         .iter()
-        .map(|(flag, path, value)| Layers::from_flag(path, value, flag))
+        .map(|(flag, path, value)| {
+            Layers::from_flag(path, &value.replace("IMAGE_SIZE", &image_size), flag)
+        })
         .collect::<Result<Vec<_>, _>>()
         .map_err(wrap)?;
     // Which task's file to take: the last layer that names one.
@@ -350,10 +381,10 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     for f in &flag_layers {
         probe.overlay(f.clone());
     }
-    let task: Task = match probe.leaf_text("experiment.task") {
+    let task: Task = match probe.leaf_text("env.task") {
         Some(t) => t.parse().map_err(|e| {
             wrap(LocatedError {
-                origin: probe.origin_of("experiment.task").expect("set"),
+                origin: probe.origin_of("env.task").expect("set"),
                 message: format!("{e}"),
             })
         })?,
@@ -379,6 +410,24 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     }
     if let Some(u) = user {
         layers.overlay(u);
+    }
+    if let Some(kind) = req.encoder {
+        // Keep the layered encoder settings (e.g. a small test network) when
+        // they already are of the asked kind; otherwise take its defaults.
+        let same = match kind {
+            EncoderKind::State => layers.name_at("sac.observation").as_deref() == Some("State"),
+            EncoderKind::Rlatte | EncoderKind::Pixel => {
+                layers.name_at("sac.observation").as_deref() == Some("Pixels")
+                    && layers.name_at("sac.observation.encoder").as_deref()
+                        == Some(if kind == EncoderKind::Pixel { "Pixel" } else { "RLatte" })
+            }
+        };
+        if !same {
+            layers.overlay(
+                Layers::from_flag("sac.observation", kind.observation_ron(), "--encoder")
+                    .map_err(wrap)?,
+            );
+        }
     }
     for f in flag_layers {
         layers.overlay(f);
@@ -448,9 +497,9 @@ mod tests {
     fn every_embedded_file_composes() {
         for t in Task::ALL {
             let mut req = Request::default();
-            req.flags.set("--task", "experiment.task", t.name().into());
+            req.flags.set("--task", "env.task", t.name().into());
             let (cfg, _) = compose(&req).unwrap_or_else(|e| panic!("{t}: {e}"));
-            assert_eq!(cfg.experiment.task, t);
+            assert_eq!(cfg.env.task, t);
         }
         for (v, _, _) in ABLATIONS {
             let req = Request {
@@ -465,30 +514,40 @@ mod tests {
     fn table_one_values_per_task() {
         let get = |t: Task| {
             let mut req = Request::default();
-            req.flags.set("--task", "experiment.task", t.name().into());
+            req.flags.set("--task", "env.task", t.name().into());
             compose(&req).unwrap().0
         };
-        assert_eq!(get(Task::CartpoleSwingup).env.action_repeat, 8);
-        assert_eq!(get(Task::WalkerWalk).env.action_repeat, 2);
-        assert_eq!(get(Task::FingerSpin).env.action_repeat, 2);
-        assert_eq!(get(Task::CheetahRun).env.action_repeat, 4);
-        assert_eq!(get(Task::ReacherEasy).env.action_repeat, 4);
+        let c = get(Task::CartpoleSwingup);
+        assert_eq!((c.train.action_repeat, c.train.eval_every_agent_steps), (8, 2500));
+        let w = get(Task::WalkerWalk);
+        assert_eq!((w.train.action_repeat, w.train.eval_every_agent_steps), (2, 1000));
+        assert_eq!(get(Task::FingerSpin).train.action_repeat, 2);
+        let h = get(Task::CheetahRun);
+        assert_eq!(h.train.action_repeat, 4);
+        assert_eq!((h.sac.critic_optimizer.lr, h.sac.actor_optimizer.lr), (2e-4, 2e-4));
+        assert_eq!(c.sac.critic_optimizer.lr, 1e-3);
+        assert_eq!(get(Task::ReacherEasy).train.action_repeat, 4);
+        // The default run: R-LAtte, no augmentation, Table 1's SAC constants.
+        assert_eq!(c.label(), "rlatte");
+        assert_eq!(c.sac.batch_size, 128);
+        assert_eq!(c.sac.alpha_optimizer.lr, 1e-4);
+        assert_eq!(c.train.replay.capacity, 100_000);
     }
 
     #[test]
     fn flags_beat_config_files_and_impossible_values_are_located() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("over.ron");
-        std::fs::write(&p, "(\n  replay: (capacity: 0),\n  experiment: (seed: 5),\n)\n").unwrap();
+        std::fs::write(&p, "(\n  sac: (batch_size: 0),\n  train: (seed: 5),\n)\n").unwrap();
         let mut req = Request {
             config_file: Some(p.clone()),
             ..Request::default()
         };
         let e = compose(&req).unwrap_err().to_string();
-        assert!(e.contains(&format!("{}:2:12", p.display())), "{e}");
-        assert!(e.contains("replay.capacity"), "{e}");
-        std::fs::write(&p, "(experiment: (seed: 5))").unwrap();
-        req.flags.set("--seed", "experiment.seed", "9".into());
-        assert_eq!(compose(&req).unwrap().0.experiment.seed, 9);
+        assert!(e.contains(&format!("{}:2:9", p.display())), "{e}");
+        assert!(e.contains("sac.batch_size"), "{e}");
+        std::fs::write(&p, "(train: (seed: 5))").unwrap();
+        req.flags.set("--seed", "train.seed", "9".into());
+        assert_eq!(compose(&req).unwrap().0.train.seed, 9);
     }
 }

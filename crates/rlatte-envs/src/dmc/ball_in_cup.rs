@@ -47,7 +47,11 @@ impl BallInCupCatch {
 }
 
 impl TaskLogic for BallInCupCatch {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         for _ in 0..MAX_ATTEMPTS {
             let x = uniform(rng, -0.2, 0.2);
             let z = uniform(rng, 0.2, 0.5);

@@ -52,7 +52,11 @@ impl CartpoleSwingup {
 }
 
 impl TaskLogic for CartpoleSwingup {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         let slider = 0.01 * randn(rng);
         let hinge = std::f64::consts::PI + 0.01 * randn(rng);
         let d = p.data_mut();

@@ -33,7 +33,7 @@ pub(crate) struct CheetahRun {
 impl CheetahRun {
     pub(crate) fn new(p: &mut Physics) -> Result<Self, EnvError> {
         let m = p.model();
-        if m.ffi().nq as i64 != m.ffi().njnt as i64 {
+        if m.ffi().nq != m.ffi().njnt {
             return Err(EnvError::Other(format!(
                 "{TASK}: the model must have one qpos per joint (nq {}, njnt {})",
                 m.ffi().nq,
@@ -49,7 +49,11 @@ impl CheetahRun {
 }
 
 impl TaskLogic for CheetahRun {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         for &(adr, lo, hi) in &self.limited {
             p.data_mut().qpos_mut()[adr] = uniform(rng, lo, hi);
         }

@@ -78,7 +78,11 @@ impl FingerSpin {
 }
 
 impl TaskLogic for FingerSpin {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         self.apply_model_edits(p);
         for _ in 0..MAX_ATTEMPTS {
             self.joints.apply(p, rng);

@@ -53,7 +53,11 @@ impl HopperStand {
 }
 
 impl TaskLogic for HopperStand {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         self.joints.apply(p, rng);
         Ok(())
     }

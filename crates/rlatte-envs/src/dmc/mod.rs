@@ -45,7 +45,8 @@ pub use physics::{MjDataOwned, Physics, MODELS_ENV};
 /// What one task does on top of the physics.
 pub(crate) trait TaskLogic: std::fmt::Debug {
     /// Randomise the initial state (after `mj_resetData`, before the final forward).
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError>;
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng)
+        -> Result<(), EnvError>;
     /// Reward of the current state (and the controls in `ctrl`).
     fn reward(&self, p: &Physics) -> f64;
     /// Append the flattened state observation to `out`.

@@ -61,6 +61,20 @@ pub fn resolve_models_dir(explicit: Option<&Path>) -> Result<PathBuf, EnvError> 
     })
 }
 
+/// Keep MuJoCo's warnings (e.g. cheetah.xml's "settotalmass is deprecated"
+/// at load) on the console instead of also appending them to
+/// `MUJOCO_LOG.TXT` in the working directory.
+///
+/// # Safety
+/// Changes MuJoCo's process-wide log configuration: call it at program start,
+/// before any other thread loads a model or steps a simulation.
+pub unsafe fn mujoco_log_console_only() {
+    let mut cfg = mujoco_rs::prelude::log_config();
+    cfg.set_logto_file(false);
+    // SAFETY: forwarded to the caller (see above).
+    unsafe { mujoco_rs::prelude::set_log_config(cfg) };
+}
+
 /// A model and its data, stepped the dm_control way.
 pub struct Physics {
     data: MjDataOwned,
@@ -169,7 +183,11 @@ impl Physics {
     }
 
     fn snapshot_warnings(&mut self) {
-        for (b, w) in self.warnings_before.iter_mut().zip(self.data.warning().iter()) {
+        for (b, w) in self
+            .warnings_before
+            .iter_mut()
+            .zip(self.data.warning().iter())
+        {
             *b = w.number;
         }
     }

@@ -73,8 +73,8 @@ impl JointRandomizer {
                     let angle = rng.gen::<f64>() * j.range[1];
                     let (s, c) = (0.5 * angle).sin_cos();
                     qpos[a] = c;
-                    for k in 0..3 {
-                        qpos[a + 1 + k] = axis[k] / norm * s;
+                    for (q, x) in qpos[a + 1..a + 4].iter_mut().zip(axis) {
+                        *q = x / norm * s;
                     }
                 }
                 (mjtJoint::mjJNT_HINGE, false) => {

@@ -51,7 +51,11 @@ impl ReacherEasy {
 }
 
 impl TaskLogic for ReacherEasy {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         p.model_values_mut().geom_size_mut()[self.target][0] = TARGET_SIZE;
         self.joints.apply(p, rng);
         let angle = uniform(rng, 0.0, 2.0 * std::f64::consts::PI);
@@ -86,9 +90,9 @@ impl TaskLogic for ReacherEasy {
     }
 
     fn set_model_values(&mut self, p: &mut Physics, v: &ModelValues) -> Result<(), EnvError> {
-        let xy = v.target_xy.ok_or_else(|| {
-            EnvError::InvalidState(format!("{TASK} needs model.target_xy"))
-        })?;
+        let xy = v
+            .target_xy
+            .ok_or_else(|| EnvError::InvalidState(format!("{TASK} needs model.target_xy")))?;
         let pos = &mut p.model_values_mut().geom_pos_mut()[self.target];
         pos[0] = xy[0];
         pos[1] = xy[1];

@@ -61,7 +61,11 @@ impl WalkerWalk {
 }
 
 impl TaskLogic for WalkerWalk {
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng) -> Result<(), EnvError> {
+    fn initialize_episode(
+        &mut self,
+        p: &mut Physics,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EnvError> {
         self.joints.apply(p, rng);
         Ok(())
     }

@@ -4,13 +4,13 @@
 //! offscreen framebuffer object, so no window or pbuffer is needed. Nothing links libEGL at build
 //! time; a machine without it gets an error naming the library and the OSMesa fallback.
 
-use std::ffi::{CStr, c_char, c_void};
+use std::ffi::{c_char, c_void, CStr};
 use std::ptr;
 use std::sync::OnceLock;
 
 use libloading::Library;
 
-use super::gl_loader::{GL_VERSION, GlString, open_global};
+use super::gl_loader::{open_global, GlString, GL_VERSION};
 
 type EglDisplay = *mut c_void;
 type EglConfig = *mut c_void;
@@ -41,8 +41,13 @@ const EGL_VENDOR: EglInt = 0x3053;
 type GetProcAddress = unsafe extern "C" fn(*const c_char) -> *mut c_void;
 type GetError = unsafe extern "C" fn() -> EglInt;
 type Initialize = unsafe extern "C" fn(EglDisplay, *mut EglInt, *mut EglInt) -> EglBoolean;
-type ChooseConfig =
-    unsafe extern "C" fn(EglDisplay, *const EglInt, *mut EglConfig, EglInt, *mut EglInt) -> EglBoolean;
+type ChooseConfig = unsafe extern "C" fn(
+    EglDisplay,
+    *const EglInt,
+    *mut EglConfig,
+    EglInt,
+    *mut EglInt,
+) -> EglBoolean;
 type BindApi = unsafe extern "C" fn(u32) -> EglBoolean;
 type CreateContext =
     unsafe extern "C" fn(EglDisplay, EglConfig, EglContext, *const EglInt) -> EglContext;
@@ -89,8 +94,12 @@ fn egl() -> Result<&'static Egl, String> {
 
 /// Loads libEGL and opens a headless display.
 fn open_egl() -> Result<Egl, String> {
-    let lib = open_global(&["libEGL.so.1", "libEGL.so"])
-        .map_err(|e| format!("cannot load libEGL ({e}); install {}", missing_library_hint()))?;
+    let lib = open_global(&["libEGL.so.1", "libEGL.so"]).map_err(|e| {
+        format!(
+            "cannot load libEGL ({e}); install {}",
+            missing_library_hint()
+        )
+    })?;
     // SAFETY: the symbol types match the EGL 1.5 C prototypes.
     let api = unsafe {
         macro_rules! sym {
@@ -114,7 +123,12 @@ fn open_egl() -> Result<Egl, String> {
     let display = open_display(&api)?;
     // SAFETY: display is initialised; EGL_VENDOR is a valid name.
     let vendor = unsafe { c_str_or((api.query_string)(display, EGL_VENDOR), "unknown") };
-    Ok(Egl { api, display, vendor, _lib: lib })
+    Ok(Egl {
+        api,
+        display,
+        vendor,
+        _lib: lib,
+    })
 }
 
 /// One EGL context on the process's display.
@@ -136,14 +150,28 @@ impl EglContextHandle {
     pub(crate) fn new() -> Result<Self, String> {
         let egl = egl()?;
         let context = create_context(&egl.api, egl.display)?;
-        Ok(Self { egl, context, vendor: egl.vendor.clone() })
+        Ok(Self {
+            egl,
+            context,
+            vendor: egl.vendor.clone(),
+        })
+    }
+
+    /// The native context handle, as a number.
+    pub(crate) fn handle(&self) -> usize {
+        self.context as usize
     }
 
     /// Makes this context current on the calling thread.
     pub(crate) fn make_current(&self) -> Result<(), String> {
         // SAFETY: display and context are valid until drop; no surface is needed for FBO rendering.
         let ok = unsafe {
-            (self.egl.api.make_current)(self.egl.display, ptr::null_mut(), ptr::null_mut(), self.context)
+            (self.egl.api.make_current)(
+                self.egl.display,
+                ptr::null_mut(),
+                ptr::null_mut(),
+                self.context,
+            )
         };
         if ok == 0 {
             // SAFETY: plain EGL query.
@@ -174,7 +202,12 @@ impl Drop for EglContextHandle {
         // SAFETY: releases and destroys what new() created; errors at teardown are ignored.
         unsafe {
             let egl = self.egl;
-            (egl.api.make_current)(egl.display, ptr::null_mut(), ptr::null_mut(), ptr::null_mut());
+            (egl.api.make_current)(
+                egl.display,
+                ptr::null_mut(),
+                ptr::null_mut(),
+                ptr::null_mut(),
+            );
             (egl.api.destroy_context)(egl.display, self.context);
         }
         // The display stays initialised for the process's other and later renderers.
@@ -232,8 +265,9 @@ fn open_display(api: &Api) -> Result<EglDisplay, String> {
         }
     }
     // SAFETY: EGL_DEFAULT_DISPLAY (null) is valid for the surfaceless platform.
-    let display =
-        unsafe { get_platform_display(EGL_PLATFORM_SURFACELESS_MESA, ptr::null_mut(), ptr::null()) };
+    let display = unsafe {
+        get_platform_display(EGL_PLATFORM_SURFACELESS_MESA, ptr::null_mut(), ptr::null())
+    };
     if let Some(d) = initialise(api, display) {
         return Ok(d);
     }

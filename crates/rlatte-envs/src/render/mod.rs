@@ -101,7 +101,13 @@ pub struct RenderConfig {
 
 impl Default for RenderConfig {
     fn default() -> Self {
-        Self { width: 100, height: 100, camera: 0, backend: GlBackend::Auto, mode: VisualMode::Faithful }
+        Self {
+            width: 100,
+            height: 100,
+            camera: 0,
+            backend: GlBackend::Auto,
+            mode: VisualMode::Faithful,
+        }
     }
 }
 
@@ -111,12 +117,39 @@ enum GlContext {
     OsMesa(OsMesaContextHandle),
 }
 
+thread_local! {
+    /// The GL context current on this thread (its address), to skip redundant make-current calls.
+    static CURRENT: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
 impl GlContext {
+    /// The native context handle, which identifies the context while it lives.
+    fn key(&self) -> usize {
+        match self {
+            GlContext::Egl(c) => c.handle(),
+            GlContext::OsMesa(c) => c.handle(),
+        }
+    }
+
     fn make_current(&self) -> Result<(), String> {
+        if CURRENT.with(|c| c.get()) == self.key() {
+            return Ok(());
+        }
         match self {
             GlContext::Egl(c) => c.make_current(),
             GlContext::OsMesa(c) => c.make_current(),
-        }
+        }?;
+        CURRENT.with(|c| c.set(self.key()));
+        Ok(())
+    }
+
+    /// Forgets that this context is current (before it is destroyed).
+    fn forget_current(&self) {
+        CURRENT.with(|c| {
+            if c.get() == self.key() {
+                c.set(0)
+            }
+        });
     }
 
     fn gl_version(&self) -> Option<String> {
@@ -237,7 +270,10 @@ pub struct Renderer {
 
 impl std::fmt::Debug for Renderer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Renderer").field("config", &self.config).field("backend", &self.backend).finish()
+        f.debug_struct("Renderer")
+            .field("config", &self.config)
+            .field("backend", &self.backend)
+            .finish()
     }
 }
 
@@ -249,7 +285,10 @@ impl Renderer {
     /// missing libraries and the other backend).
     pub fn new(model: &MjModel, cfg: &RenderConfig) -> Result<Renderer, EnvError> {
         let global = &model.vis().global;
-        let (offw, offh) = (global.offwidth.max(0) as usize, global.offheight.max(0) as usize);
+        let (offw, offh) = (
+            global.offwidth.max(0) as usize,
+            global.offheight.max(0) as usize,
+        );
         if cfg.width == 0 || cfg.height == 0 {
             return Err(EnvError::Render(format!(
                 "render size {}x{} is empty; width and height must be at least 1",
@@ -277,7 +316,10 @@ impl Renderer {
         gl.make_current().map_err(EnvError::Render)?;
         // MuJoCo aborts the process when the current context lacks OpenGL 1.5: check first.
         let version = gl.gl_version().ok_or_else(|| {
-            EnvError::Render(format!("the {} context answers no GL_VERSION", backend.name()))
+            EnvError::Render(format!(
+                "the {} context answers no GL_VERSION",
+                backend.name()
+            ))
         })?;
         if !gl_version_at_least(&version, 1, 5) {
             return Err(EnvError::Render(format!(
@@ -337,13 +379,21 @@ impl Renderer {
 
     /// Shape of one frame: `[3, height, width]`.
     pub fn shape(&self) -> PixelShape {
-        PixelShape { channels: 3, height: self.config.height, width: self.config.width }
+        PixelShape {
+            channels: 3,
+            height: self.config.height,
+            width: self.config.width,
+        }
     }
 
     /// Renders the current state of `data` (its kinematics must be up to date, e.g. after
     /// `mj_forward` or a step) into `out`, resized to `3 * height * width`: channels-first u8,
     /// rows top-to-bottom.
-    pub fn render<M: ModelType>(&mut self, data: &mut MjData<M>, out: &mut Vec<u8>) -> Result<(), EnvError> {
+    pub fn render<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        out: &mut Vec<u8>,
+    ) -> Result<(), EnvError> {
         let parts = &mut *self.gl_parts;
         if !parts.scene.is_compatible_with_model(data.model()) {
             return Err(EnvError::Render(
@@ -352,7 +402,9 @@ impl Renderer {
         }
         let _guard = gl_lock();
         parts.gl.make_current().map_err(EnvError::Render)?;
-        parts.scene.update(data, &self.option, &self.perturb, &mut self.camera);
+        parts
+            .scene
+            .update(data, &self.option, &self.perturb, &mut self.camera);
         let (w, h) = (self.config.width, self.config.height);
         let viewport = MjrRectangle::new(0, 0, w as i32, h as i32);
         parts.scene.render(&viewport, &parts.context);
@@ -372,6 +424,7 @@ impl Drop for Renderer {
         // the lock held until the fields (dropped after this body) are gone.
         let guard = gl_lock();
         let _ = self.gl_parts.gl.make_current();
+        self.gl_parts.gl.forget_current();
         // SAFETY: dropped exactly once, here, and never touched again.
         unsafe { ManuallyDrop::drop(&mut self.gl_parts) };
         drop(guard);
@@ -396,9 +449,17 @@ pub fn bottom_up_hwc_to_chw(hwc: &[u8], w: usize, h: usize, out: &mut [u8]) {
 /// True when a GL_VERSION string such as `4.5 (Compatibility Profile) Mesa 22.3.6` is at least
 /// `major.minor`.
 fn gl_version_at_least(version: &str, major: u32, minor: u32) -> bool {
-    let mut parts = version.split(|c: char| !c.is_ascii_digit()).filter(|s| !s.is_empty());
-    let maj = parts.next().and_then(|s| s.parse::<u32>().ok()).unwrap_or(0);
-    let min = parts.next().and_then(|s| s.parse::<u32>().ok()).unwrap_or(0);
+    let mut parts = version
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|s| !s.is_empty());
+    let maj = parts
+        .next()
+        .and_then(|s| s.parse::<u32>().ok())
+        .unwrap_or(0);
+    let min = parts
+        .next()
+        .and_then(|s| s.parse::<u32>().ok())
+        .unwrap_or(0);
     (maj, min) >= (major, minor)
 }
 
@@ -421,7 +482,11 @@ mod tests {
 
     #[test]
     fn gl_versions() {
-        assert!(gl_version_at_least("4.5 (Compatibility Profile) Mesa 22.3.6", 1, 5));
+        assert!(gl_version_at_least(
+            "4.5 (Compatibility Profile) Mesa 22.3.6",
+            1,
+            5
+        ));
         assert!(gl_version_at_least("1.5", 1, 5));
         assert!(!gl_version_at_least("1.4 Mesa", 1, 5));
         assert!(!gl_version_at_least("garbage", 1, 5));
@@ -430,16 +495,27 @@ mod tests {
     #[test]
     fn mujoco_gl_values() {
         assert_eq!(GlBackend::from_mujoco_gl(None).unwrap(), GlBackend::Auto);
-        assert_eq!(GlBackend::from_mujoco_gl(Some("EGL")).unwrap(), GlBackend::Egl);
-        assert_eq!(GlBackend::from_mujoco_gl(Some("osmesa")).unwrap(), GlBackend::Osmesa);
-        let err = GlBackend::from_mujoco_gl(Some("glfw")).unwrap_err().to_string();
+        assert_eq!(
+            GlBackend::from_mujoco_gl(Some("EGL")).unwrap(),
+            GlBackend::Egl
+        );
+        assert_eq!(
+            GlBackend::from_mujoco_gl(Some("osmesa")).unwrap(),
+            GlBackend::Osmesa
+        );
+        let err = GlBackend::from_mujoco_gl(Some("glfw"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("egl") && err.contains("osmesa"), "{err}");
     }
 
     #[test]
     fn config_serde_defaults_and_unknown_fields() {
         let cfg: RenderConfig = serde_json::from_str(r#"{"width": 84, "mode": "Fast"}"#).unwrap();
-        assert_eq!((cfg.width, cfg.height, cfg.mode), (84, 100, VisualMode::Fast));
+        assert_eq!(
+            (cfg.width, cfg.height, cfg.mode),
+            (84, 100, VisualMode::Fast)
+        );
         assert!(serde_json::from_str::<RenderConfig>(r#"{"widht": 84}"#).is_err());
     }
 }

@@ -3,13 +3,13 @@
 //! The fallback when EGL cannot start. The context draws into a small client-memory buffer of
 //! our own; MuJoCo renders into its offscreen framebuffer object, so that buffer is never read.
 
-use std::ffi::{CStr, c_char, c_void};
+use std::ffi::{c_char, c_void, CStr};
 
 use std::sync::OnceLock;
 
 use libloading::Library;
 
-use super::gl_loader::{GL_VERSION, GlString, open_global};
+use super::gl_loader::{open_global, GlString, GL_VERSION};
 
 type OsMesaContext = *mut c_void;
 
@@ -40,7 +40,10 @@ fn osmesa_library() -> Result<&'static Library, String> {
     OSMESA
         .get_or_init(|| {
             open_global(&["libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"]).map_err(|e| {
-                format!("cannot load libOSMesa ({e}); install {}", missing_library_hint())
+                format!(
+                    "cannot load libOSMesa ({e}); install {}",
+                    missing_library_hint()
+                )
             })
         })
         .as_ref()
@@ -88,6 +91,11 @@ impl OsMesaContextHandle {
         };
         handle.make_current()?;
         Ok(handle)
+    }
+
+    /// The native context handle, as a number.
+    pub(crate) fn handle(&self) -> usize {
+        self.context as usize
     }
 
     /// Makes this context current on the calling thread.

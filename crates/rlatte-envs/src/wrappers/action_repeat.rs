@@ -30,12 +30,20 @@ impl<E: Env> ActionRepeat<E> {
     /// `control_timestep = inner * repeat`.
     pub fn new(inner: E, repeat: usize) -> Result<Self, EnvError> {
         if repeat == 0 {
-            return Err(EnvError::InvalidArgument("action repeat must be at least 1".into()));
+            return Err(EnvError::InvalidArgument(
+                "action repeat must be at least 1".into(),
+            ));
         }
         let mut spec = inner.spec().clone();
         spec.max_episode_steps = spec.max_episode_steps.div_ceil(repeat);
         spec.control_timestep *= repeat as f64;
-        Ok(Self { inner, repeat, spec, inner_steps: 0, render: true })
+        Ok(Self {
+            inner,
+            repeat,
+            spec,
+            inner_steps: 0,
+            render: true,
+        })
     }
 
     /// The wrapped environment.

@@ -31,8 +31,17 @@ impl<E: Env> FrameStack<E> {
             ))
         })?;
         let mut spec = inner.spec().clone();
-        spec.pixels = Some(PixelShape { channels: frame.channels * k, ..frame });
-        Ok(Self { inner, k, frame, spec, frames: VecDeque::with_capacity(k) })
+        spec.pixels = Some(PixelShape {
+            channels: frame.channels * k,
+            ..frame
+        });
+        Ok(Self {
+            inner,
+            k,
+            frame,
+            spec,
+            frames: VecDeque::with_capacity(k),
+        })
     }
 
     /// The wrapped environment.

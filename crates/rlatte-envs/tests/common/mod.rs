@@ -11,9 +11,7 @@ static INIT: Once = Once::new();
 /// MuJoCo while the global configuration changes.
 pub fn init() {
     INIT.call_once(|| {
-        let mut cfg = mujoco_rs::prelude::log_config();
-        cfg.set_logto_file(false);
         // SAFETY: see above: all MuJoCo use in this binary waits for this Once.
-        unsafe { mujoco_rs::prelude::set_log_config(cfg) };
+        unsafe { rlatte_envs::dmc::physics::mujoco_log_console_only() };
     });
 }

@@ -8,7 +8,9 @@ use mujoco_rs::prelude::*;
 
 /// Folder of the DMC model files (RLATTE_DMC_MODELS, set by .cargo/config.toml).
 pub fn models_dir() -> PathBuf {
-    PathBuf::from(std::env::var("RLATTE_DMC_MODELS").expect("RLATTE_DMC_MODELS is set by .cargo/config.toml"))
+    PathBuf::from(
+        std::env::var("RLATTE_DMC_MODELS").expect("RLATTE_DMC_MODELS is set by .cargo/config.toml"),
+    )
 }
 
 /// Loads `<domain>.xml` and makes its data.
@@ -22,7 +24,10 @@ pub fn load_model(domain: &str) -> (Box<MjModel>, MjData<Box<MjModel>>) {
 /// Writes a CHW u8 frame as an RGB PNG (for looking at a frame by hand).
 pub fn save_png_chw(path: &str, chw: &[u8], h: usize, w: usize) {
     let hwc = chw_to_hwc(chw, h, w);
-    image::RgbImage::from_raw(w as u32, h as u32, hwc).unwrap().save(path).unwrap();
+    image::RgbImage::from_raw(w as u32, h as u32, hwc)
+        .unwrap()
+        .save(path)
+        .unwrap();
 }
 
 /// Channels-first to interleaved.
@@ -76,18 +81,34 @@ pub fn load_reference(task: &str) -> Reference {
     let text = std::fs::read_to_string(dir.join(format!("{task}.json"))).expect("fixture json");
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     let nums = |key: &str| -> Vec<f64> {
-        v[key].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+        v[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
     };
     let model = v["model"]
         .as_array()
         .unwrap()
         .iter()
         .map(|o| {
-            let vals = o["value"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-            (o["field"].as_str().unwrap().to_owned(), o["index"].as_u64().unwrap() as usize, vals)
+            let vals = o["value"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            (
+                o["field"].as_str().unwrap().to_owned(),
+                o["index"].as_u64().unwrap() as usize,
+                vals,
+            )
         })
         .collect();
-    let img = image::open(dir.join(format!("{task}.png"))).expect("fixture png").to_rgb8();
+    let img = image::open(dir.join(format!("{task}.png")))
+        .expect("fixture png")
+        .to_rgb8();
     let (w, h) = (img.width() as usize, img.height() as usize);
     let hwc = img.into_raw();
     let plane = w * h;
@@ -97,8 +118,22 @@ pub fn load_reference(task: &str) -> Reference {
             chw[c * plane + i] = hwc[3 * i + c];
         }
     }
-    assert_eq!((w, h), (v["width"].as_u64().unwrap() as usize, v["height"].as_u64().unwrap() as usize));
-    Reference { task: task.to_owned(), width: w, height: h, chw, qpos: nums("qpos"), qvel: nums("qvel"), model }
+    assert_eq!(
+        (w, h),
+        (
+            v["width"].as_u64().unwrap() as usize,
+            v["height"].as_u64().unwrap() as usize
+        )
+    );
+    Reference {
+        task: task.to_owned(),
+        width: w,
+        height: h,
+        chw,
+        qpos: nums("qpos"),
+        qvel: nums("qvel"),
+        model,
+    }
 }
 
 /// Writes the recorded model values into `model` (the fields the seven tasks change).
@@ -116,7 +151,10 @@ pub fn apply_model_values(model: &mut MjModel, values: &[(String, usize, Vec<f64
                         "site_size" => (m.site_size, m.nsite),
                         _ => (m.body_pos, m.nbody),
                     };
-                    assert!((*row as i64) < n as i64 && vals.len() == 3, "{field}[{row}]");
+                    assert!(
+                        (*row as i64) < n as i64 && vals.len() == 3,
+                        "{field}[{row}]"
+                    );
                     for (k, &x) in vals.iter().enumerate() {
                         *ptr.add(3 * row + k) = x;
                     }
@@ -127,12 +165,17 @@ pub fn apply_model_values(model: &mut MjModel, values: &[(String, usize, Vec<f64
                         "site_rgba" => (m.site_rgba, m.nsite),
                         _ => (m.mat_rgba, m.nmat),
                     };
-                    assert!((*row as i64) < n as i64 && vals.len() == 4, "{field}[{row}]");
+                    assert!(
+                        (*row as i64) < n as i64 && vals.len() == 4,
+                        "{field}[{row}]"
+                    );
                     for (k, &x) in vals.iter().enumerate() {
                         *ptr.add(4 * row + k) = x as f32;
                     }
                 }
-                other => panic!("fixture changes model field {other}, which this test cannot apply"),
+                other => {
+                    panic!("fixture changes model field {other}, which this test cannot apply")
+                }
             }
         }
     }
@@ -153,5 +196,9 @@ pub fn reference_physics(domain: &str, r: &Reference) -> (Box<MjModel>, MjData<B
 /// Mean absolute difference of two equally long u8 images, in units of 1/255.
 pub fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>() / a.len() as f64
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64
 }

@@ -4,7 +4,11 @@
 use rlatte_envs::{Env, EnvError, EnvSpec, Observation, PixelShape, TimeStep};
 
 /// Frames are 3 × 2 × 2; frame t (t control steps after reset) is filled with the byte t.
-pub const SHAPE: PixelShape = PixelShape { channels: 3, height: 2, width: 2 };
+pub const SHAPE: PixelShape = PixelShape {
+    channels: 3,
+    height: 2,
+    width: 2,
+};
 
 /// Counts everything the wrappers do to it.
 pub struct FakeEnv {
@@ -45,7 +49,10 @@ impl FakeEnv {
             self.renders += 1;
             vec![self.t as u8; SHAPE.len()]
         });
-        Observation { state: vec![self.t as f32], pixels }
+        Observation {
+            state: vec![self.t as f32],
+            pixels,
+        }
     }
 }
 
@@ -56,7 +63,12 @@ impl Env for FakeEnv {
 
     fn reset(&mut self, _seed: u64) -> Result<TimeStep, EnvError> {
         self.t = 0;
-        Ok(TimeStep { observation: self.observe(), reward: 0.0, terminated: false, truncated: false })
+        Ok(TimeStep {
+            observation: self.observe(),
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+        })
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
@@ -69,7 +81,12 @@ impl Env for FakeEnv {
         let terminated = self.terminate_at == Some(self.t);
         let truncated = !terminated && self.t >= self.spec.max_episode_steps;
         // Reward t, so sums say which sub-steps ran.
-        Ok(TimeStep { observation: self.observe(), reward: self.t as f64, terminated, truncated })
+        Ok(TimeStep {
+            observation: self.observe(),
+            reward: self.t as f64,
+            terminated,
+            truncated,
+        })
     }
 
     fn set_render(&mut self, on: bool) {

@@ -1,0 +1,121 @@
+//! Pieces shared by several commands: the experiment flags and how they
+//! become configuration overrides, and the "not available yet" error.
+
+use crate::config::{self, EncoderKind, ExperimentConfig, Request};
+use anyhow::{anyhow, Result};
+use rlatte_envs::task::Task;
+use std::path::PathBuf;
+
+/// Augmentation choices on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AugKind {
+    /// No augmentation (the paper's R-LAtte and SAC:Pixel).
+    None,
+    /// RAD random crop (render size → env.image_size; centre crop at evaluation).
+    Crop,
+    /// DrQ random shift (pad 4, crop back).
+    Shift,
+}
+
+/// Flags that choose and override an experiment's configuration.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ExperimentFlags {
+    /// Task, e.g. cartpole_swingup, walker_walk, cheetah_run, finger_spin,
+    /// reacher_easy, ball_in_cup_catch, hopper_stand [default: cartpole_swingup].
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Encoder and observation kind [default: rlatte].
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderKind>,
+    /// R-LAtte variant: full, stack-then-encode, hadamard-before, hadamard-after, add, concat.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// Augmentation of sampled batches [default: none].
+    #[arg(long, value_enum)]
+    pub aug: Option<AugKind>,
+    /// Seed [default: 1].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Training budget in env steps [default: 500000].
+    #[arg(long)]
+    pub env_steps: Option<u64>,
+    /// A RON file overlaid on the base and task configuration (any subset of fields).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+}
+
+impl ExperimentFlags {
+    /// The configuration request these flags make.
+    pub fn request(&self) -> Result<Request> {
+        let mut req = Request {
+            config_file: self.config.clone(),
+            ..Request::default()
+        };
+        if let Some(t) = &self.task {
+            let task: Task = t
+                .parse()
+                .map_err(|e| anyhow!("--task: {e}"))?;
+            req.flags.set("--task", "env.task", task.name().into());
+        }
+        req.encoder = self.encoder;
+        if self.encoder == Some(EncoderKind::State) && (self.variant.is_some() || self.aug.is_some()) {
+            return Err(anyhow!(
+                "--encoder state has no image encoder: drop --variant and --aug"
+            ));
+        }
+        if self.variant.as_deref().is_some_and(|v| v != "full") && self.encoder == Some(EncoderKind::Pixel) {
+            return Err(anyhow!("--variant is an R-LAtte variant: use --encoder rlatte (the default)"));
+        }
+        if let Some(v) = &self.variant {
+            if v != "full" {
+                if config::ablation_ron(v).is_none() {
+                    return Err(anyhow!(
+                        "--variant: unknown variant `{v}`; use one of full, {}",
+                        config::ABLATIONS
+                            .iter()
+                            .map(|a| a.0)
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ));
+                }
+                req.variant = Some(v.clone());
+            }
+        }
+        if let Some(a) = self.aug {
+            let v = match a {
+                AugKind::None => "None".to_string(),
+                AugKind::Crop => config::CROP_TO_IMAGE_SIZE.to_string(),
+                AugKind::Shift => "Shift(pad: 4)".to_string(),
+            };
+            req.flags.set("--aug", "sac.observation.augmentation", v);
+        }
+        if let Some(s) = self.seed {
+            req.flags.set("--seed", "train.seed", s.to_string());
+        }
+        if let Some(s) = self.env_steps {
+            req.flags.set("--env-steps", "train.total_env_steps", s.to_string());
+        }
+        Ok(req)
+    }
+
+    /// Compose and validate the configuration these flags ask for.
+    pub fn resolve(&self) -> Result<ExperimentConfig> {
+        let req = self.request()?;
+        Ok(config::compose(&req)?.0)
+    }
+}
+
+/// The error of a command whose building blocks have not landed yet.
+pub fn not_available(what: &str) -> anyhow::Error {
+    anyhow!("not available yet: {what}")
+}
+
+/// A channels-first RGB frame (`[3, H, W]` u8) as an image.
+pub fn chw_to_rgb(px: &[u8], shape: rlatte_envs::PixelShape) -> image::RgbImage {
+    let (h, w) = (shape.height, shape.width);
+    let plane = h * w;
+    image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        image::Rgb([px[i], px[plane + i], px[2 * plane + i]])
+    })
+}

@@ -1,0 +1,270 @@
+//! `rlatte train`: compose and check the configuration, build the environment
+//! stack and the trainer, create the run folder (config.ron and the git commit
+//! first), then train with a progress bar, CSV logs and checkpoints; or resume
+//! a run folder from its latest checkpoint.
+
+use super::common::ExperimentFlags;
+use crate::config::{load_run_config, ExperimentConfig};
+use crate::csv::{CsvWriter, EvalRow, TrainRow, TrainRowKind};
+use crate::envs;
+use crate::progress::TrainProgress;
+use crate::run_dir::{self, files, RunDir};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use rlatte_sac::checkpoint::read_checkpoint_dir;
+use rlatte_sac::{DirCheckpointSink, EpisodeMetrics, EvalMetrics, TrainObserver, Trainer, UpdateMetrics};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Arguments of `rlatte train`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub flags: ExperimentFlags,
+    /// Run folder [default: <runs-root>/<task>__<encoder>[-<variant>]__s<seed>__<time>].
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
+    /// Where run folders are created when --run-dir is not given.
+    #[arg(long, value_name = "DIR", default_value = "runs")]
+    pub runs_root: PathBuf,
+    /// Resume the run in DIR from its latest checkpoint (only --env-steps may change).
+    #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
+    pub resume: Option<PathBuf>,
+}
+
+/// Writes metrics to the run's CSV files, the progress bar and the log.
+struct Observer {
+    eval: CsvWriter<EvalRow>,
+    train: CsvWriter<TrainRow>,
+    progress: TrainProgress,
+    started: Instant,
+    update_every: u64,
+    action_repeat: u64,
+    init_steps: u64,
+    updates_per_step: u64,
+    env_step: u64,
+    error: Option<anyhow::Error>,
+}
+
+impl Observer {
+    fn record<T>(&mut self, r: Result<T>) {
+        if let Err(e) = r {
+            if self.error.is_none() {
+                self.error = Some(e);
+            }
+        }
+    }
+}
+
+impl TrainObserver for Observer {
+    fn on_episode(&mut self, m: &EpisodeMetrics) {
+        self.env_step = m.total_env_steps;
+        self.progress.episode(m.episode_return);
+        let row = TrainRow {
+            kind: Some(TrainRowKind::Episode),
+            env_step: m.total_env_steps,
+            episode: Some(m.episode),
+            episode_return: Some(m.episode_return),
+            episode_length: Some(m.agent_steps),
+            agent_steps_per_sec: Some(m.agent_steps_per_sec),
+            wall_s: self.started.elapsed().as_secs_f64(),
+            ..TrainRow::default()
+        };
+        let r = self.train.write(&row);
+        self.record(r);
+        self.progress.update(m.total_env_steps, None);
+    }
+
+    fn on_update(&mut self, m: &UpdateMetrics) {
+        // Update k runs at agent step init_steps + k / updates_per_step.
+        let agent_step = self.init_steps + m.update / self.updates_per_step.max(1);
+        let env_step = agent_step * self.action_repeat;
+        self.progress.update(env_step, Some(m.update + 1));
+        if m.update % self.update_every != 0 {
+            return;
+        }
+        let row = TrainRow {
+            kind: Some(TrainRowKind::Update),
+            env_step,
+            update: Some(m.update),
+            critic_loss: Some(m.critic_loss),
+            q1_mean: Some(m.q1_mean),
+            target_q_mean: Some(m.target_q_mean),
+            actor_loss: m.actor_loss,
+            alpha_loss: m.alpha_loss,
+            alpha: Some(m.alpha),
+            entropy: m.entropy,
+            wall_s: self.started.elapsed().as_secs_f64(),
+            ..TrainRow::default()
+        };
+        let r = self.train.write(&row);
+        self.record(r);
+    }
+
+    fn on_eval(&mut self, m: &EvalMetrics) {
+        let n = m.returns.len();
+        let std = if n > 0 {
+            (m.returns.iter().map(|r| (r - m.mean_return).powi(2)).sum::<f64>() / n as f64).sqrt()
+        } else {
+            0.0
+        };
+        tracing::info!(
+            "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
+            m.env_steps,
+            m.mean_return,
+            std,
+            n
+        );
+        let row = EvalRow {
+            env_step: m.env_steps,
+            mean_return: m.mean_return,
+            std_return: std,
+            episodes: n,
+        };
+        let r = self.eval.write(&row);
+        self.record(r);
+    }
+}
+
+/// The default run folder of a configuration.
+pub fn default_run_dir(root: &Path, cfg: &ExperimentConfig) -> PathBuf {
+    root.join(run_dir::run_name(
+        cfg.env.task.name(),
+        &cfg.label(),
+        cfg.train.seed,
+        &run_dir::timestamp(),
+    ))
+}
+
+/// Run the command.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    let device = Device::Cpu;
+    match &args.resume {
+        Some(dir) => resume(args, dir, &device),
+        None => {
+            let cfg = args.flags.resolve()?;
+            let dir = args
+                .run_dir
+                .clone()
+                .unwrap_or_else(|| default_run_dir(&args.runs_root, &cfg));
+            fresh(&cfg, &dir, &device)
+        }
+    }
+}
+
+fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device) -> Result<()> {
+    if dir.join(files::CONFIG).exists() {
+        bail!(
+            "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
+            dir.display(),
+            dir.display()
+        );
+    }
+    // Everything that can be checked is checked before the run folder exists.
+    let mut env = envs::build(cfg)?;
+    let mut eval_env = envs::build(cfg)?;
+    let mut trainer = Trainer::new(&cfg.sac, &cfg.train, env.spec(), device)
+        .context("the configuration does not fit the environment")?;
+    let run = RunDir::create(dir)?;
+    std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)
+        .with_context(|| format!("cannot write {}", run.file(files::CONFIG).display()))?;
+    run.write_git_commit()?;
+    tracing::info!(
+        "training {} on {} (seed {}, {} env steps) in {}",
+        cfg.label(),
+        cfg.env.task,
+        cfg.train.seed,
+        cfg.train.total_env_steps,
+        run.path().display()
+    );
+    drive(cfg, &run, &mut trainer, &mut *env, &mut *eval_env, None)
+}
+
+fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
+    let f = &args.flags;
+    if f.task.is_some()
+        || f.encoder.is_some()
+        || f.variant.is_some()
+        || f.aug.is_some()
+        || f.seed.is_some()
+        || f.config.is_some()
+    {
+        bail!("a resumed run keeps its config.ron; only --env-steps may be given with --resume");
+    }
+    let run = RunDir::open(dir)?;
+    let mut cfg = load_run_config(&run.file(files::CONFIG))?;
+    let latest = DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
+        format!(
+            "{} has no checkpoint yet; delete the folder and start again with `train --run-dir {}`",
+            dir.display(),
+            dir.display()
+        )
+    })?;
+    if let Some(steps) = f.env_steps {
+        cfg.train.total_env_steps = steps;
+        cfg.validate_or_bail()?;
+        std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)?;
+    }
+    let ckpt = read_checkpoint_dir(&latest, device)
+        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    let start = ckpt.meta.trainer.counter.env_steps();
+    let mut env = envs::build(&cfg)?;
+    let mut eval_env = envs::build(&cfg)?;
+    let mut trainer = Trainer::resume(ckpt, env.spec(), device)
+        .context("the checkpoint does not fit the environment")?;
+    trainer.set_total_env_steps(cfg.train.total_env_steps);
+    tracing::info!(
+        "resuming {} from {} at env step {start}",
+        run.path().display(),
+        latest.display()
+    );
+    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(start))
+}
+
+fn drive(
+    cfg: &ExperimentConfig,
+    run: &RunDir,
+    trainer: &mut Trainer,
+    env: &mut dyn rlatte_envs::Env,
+    eval_env: &mut dyn rlatte_envs::Env,
+    resumed_at: Option<u64>,
+) -> Result<()> {
+    // On resume, drop what was logged after the checkpoint: the resumed run
+    // logs it again.
+    let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), resumed_at)?;
+    let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed_at)?;
+    let start = resumed_at.unwrap_or(0);
+    let updates = trainer.agent().updates();
+    let mut obs = Observer {
+        eval,
+        train,
+        progress: TrainProgress::new(start, cfg.train.total_env_steps, updates),
+        started: Instant::now(),
+        update_every: cfg.log.update_every.max(1),
+        action_repeat: cfg.train.action_repeat,
+        init_steps: cfg.train.init_steps,
+        updates_per_step: cfg.train.updates_per_step,
+        env_step: start,
+        error: None,
+    };
+    let mut sink = DirCheckpointSink::new(run.checkpoints())?;
+    let result = trainer.run(env, eval_env, &mut obs, &mut sink);
+    let Observer { progress, error, .. } = obs;
+    progress.finish();
+    let summary = result.context("training failed")?;
+    if let Some(e) = error {
+        return Err(e.context("writing the run's CSV files failed"));
+    }
+    run.mark_finished(summary.env_steps)?;
+    tracing::info!(
+        "done: {} env steps, {} episodes{}; run folder {}",
+        summary.env_steps,
+        summary.episodes,
+        summary
+            .last_eval
+            .map(|e| format!(", last eval return {:.2}", e.mean_return))
+            .unwrap_or_default(),
+        run.path().display()
+    );
+    Ok(())
+}

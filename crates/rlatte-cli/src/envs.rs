@@ -1,0 +1,96 @@
+//! Building the environment stack of a run from its configuration: the DMC
+//! task (rendering when the agent sees pixels), action repeat, and the area
+//! resize from the render size to `env.image_size` (skipped with crop
+//! augmentation, which crops in the agent). Frame stacking is the replay
+//! buffer's job (it stores each frame once).
+
+use crate::config::ExperimentConfig;
+use anyhow::{Context, Result};
+use rlatte_envs::dmc::{DmcConfig, DmcEnv};
+use rlatte_envs::wrappers::{image_ops, ActionRepeat};
+use rlatte_envs::{Env, EnvError, EnvSpec, PixelShape, TimeStep};
+use rlatte_sac::ObservationConfig;
+
+/// Area-resizes every pixel observation to `size`×`size`.
+pub struct Resize<E> {
+    inner: E,
+    spec: EnvSpec,
+    from: PixelShape,
+}
+
+impl<E: Env> Resize<E> {
+    /// Wrap `inner`, whose spec must have pixels.
+    pub fn new(inner: E, size: usize) -> Result<Self, EnvError> {
+        let from = inner.spec().pixels.ok_or_else(|| {
+            EnvError::InvalidArgument("Resize needs an environment that renders".into())
+        })?;
+        let mut spec = inner.spec().clone();
+        spec.pixels = Some(PixelShape {
+            channels: from.channels,
+            height: size,
+            width: size,
+        });
+        Ok(Self { inner, spec, from })
+    }
+
+    fn map(&self, mut ts: TimeStep) -> Result<TimeStep, EnvError> {
+        if let Some(px) = ts.observation.pixels.take() {
+            let to = self.spec.pixels.expect("set in new");
+            ts.observation.pixels = Some(image_ops::area_resize(
+                &px,
+                self.from.channels,
+                self.from.height,
+                self.from.width,
+                to.height,
+                to.width,
+            )?);
+        }
+        Ok(ts)
+    }
+}
+
+impl<E: Env> Env for Resize<E> {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
+        let ts = self.inner.reset(seed)?;
+        self.map(ts)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        let ts = self.inner.step(action)?;
+        self.map(ts)
+    }
+    fn set_render(&mut self, on: bool) {
+        self.inner.set_render(on)
+    }
+}
+
+/// The DMC task of `cfg`, rendering only when the agent sees pixels.
+pub fn dmc(cfg: &ExperimentConfig) -> Result<DmcEnv> {
+    let pixels = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
+    DmcEnv::new(&DmcConfig {
+        task: cfg.env.task,
+        models_dir: cfg.env.models_dir.clone(),
+        render: pixels.then(|| cfg.env.render.clone()),
+    })
+    .with_context(|| {
+        format!(
+            "cannot create {} (run `cargo xtask setup` if MuJoCo or the DMC models are missing)",
+            cfg.env.task
+        )
+    })
+}
+
+/// The full stack a run trains and evaluates on: task → action repeat → resize.
+pub fn build(cfg: &ExperimentConfig) -> Result<Box<dyn Env>> {
+    let env = ActionRepeat::new(dmc(cfg)?, cfg.train.action_repeat as usize)?;
+    let pixels = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
+    let crop = matches!(cfg.augmentation(), rlatte_sac::Augmentation::Crop { .. });
+    let (w, h, size) = (cfg.env.render.width, cfg.env.render.height, cfg.env.image_size);
+    if pixels && !crop && (w != size || h != size) {
+        Ok(Box::new(Resize::new(env, size)?))
+    } else {
+        Ok(Box::new(env))
+    }
+}

@@ -1,0 +1,85 @@
+//! What the PyTorch fixtures are made from, shared by the exporter example
+//! (`examples/export_fixture_weights.rs`) and the fixture test: the encoder
+//! configurations, their seeds, the deterministic parameter perturbation, and
+//! the input formulas (regenerated here and in `scripts/make_encoder_fixtures.py`
+//! instead of being stored).
+#![allow(dead_code)]
+
+use candle_core::{DType, Device, Tensor};
+use rlatte_encoder::{Encoder, EncoderConfig, ObsShape, PixelEncoderConfig, RLatteConfig, Variant};
+use rlatte_nn::ParamGroup;
+
+/// Batch size of the fixture inputs.
+pub const BATCH: usize = 2;
+/// Observation shape of the fixtures: 3 frames, 84×84.
+pub fn obs_shape() -> ObsShape {
+    ObsShape::frames(3, 84, 84)
+}
+
+/// `(fixture name, config, seed)` of every encoder in the fixture file.
+pub fn cases() -> Vec<(String, EncoderConfig, u64)> {
+    let mut v = vec![("pixel".to_string(), EncoderConfig::Pixel(PixelEncoderConfig::default()), 100)];
+    for (i, variant) in Variant::ALL.into_iter().enumerate() {
+        v.push((
+            format!("rlatte-{variant}"),
+            EncoderConfig::RLatte(RLatteConfig { variant, ..Default::default() }),
+            200 + i as u64,
+        ));
+    }
+    v
+}
+
+/// Build the encoder of a case and move biases, LayerNorm parameters and σ off
+/// their constant init with fixed formulas, so the fixtures exercise them.
+pub fn build(cfg: &EncoderConfig, seed: u64) -> (ParamGroup, Encoder) {
+    let g = ParamGroup::new(seed, &Device::Cpu);
+    let enc = Encoder::new(cfg, obs_shape(), g.vb()).unwrap();
+    for (name, var) in g.named_vars() {
+        let n = var.elem_count();
+        let vals: Option<Vec<f32>> = if name.ends_with("sigma") {
+            Some((0..n).map(|c| 0.2 + 0.6 * (c as f32 / n as f32)).collect())
+        } else if name.ends_with("bias") {
+            Some((0..n).map(|c| 0.05 * ((c as f32) * 0.7).sin()).collect())
+        } else if name.ends_with("ln.weight") {
+            Some((0..n).map(|c| 1.0 + 0.1 * ((c as f32) * 0.3).cos()).collect())
+        } else {
+            None
+        };
+        if let Some(vals) = vals {
+            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu).unwrap()).unwrap();
+        }
+    }
+    (g, enc)
+}
+
+/// Observations `[B, 9, 84, 84]` with `obs[i] = ((i·1103515245 + 12345) >> 8) mod 256`
+/// over the flat index `i` (u8 values as f32).
+pub fn observation() -> Tensor {
+    let s = obs_shape();
+    let n = BATCH * s.channels * s.height * s.width;
+    let v: Vec<f32> = (0..n as u64).map(|i| (((i * 1_103_515_245 + 12_345) >> 8) % 256) as f32).collect();
+    Tensor::from_vec(v, (BATCH, s.channels, s.height, s.width), &Device::Cpu).unwrap()
+}
+
+/// Action dimension of the policy fixture.
+pub const ACTION_DIM: usize = 6;
+
+/// Policy inputs `(μ, raw log σ, ε)`, each `[B, A]`, from flat index `i`:
+/// `μ = 0.8 sin(0.37 i)`, `raw = 1.5 cos(0.23 i)`, `ε = 1.2 sin(1.7 i + 0.3)`.
+pub fn policy_inputs() -> (Tensor, Tensor, Tensor) {
+    let n = BATCH * ACTION_DIM;
+    let f = |g: &dyn Fn(f64) -> f64| {
+        let v: Vec<f32> = (0..n).map(|i| g(i as f64) as f32).collect();
+        Tensor::from_vec(v, (BATCH, ACTION_DIM), &Device::Cpu).unwrap()
+    };
+    (
+        f(&|i| 0.8 * (0.37 * i).sin()),
+        f(&|i| 1.5 * (0.23 * i).cos()),
+        f(&|i| 1.2 * (1.7 * i + 0.3).sin()),
+    )
+}
+
+/// f32 values of a tensor, flattened.
+pub fn values(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}

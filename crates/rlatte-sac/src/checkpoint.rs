@@ -1,0 +1,249 @@
+//! Checkpoints: what the training loop hands a [`crate::CheckpointSink`]
+//! ([`Checkpoint`]), a folder format written atomically (temporary folder,
+//! then rename) and read back ([`write_checkpoint_dir`],
+//! [`read_checkpoint_dir`]), and [`DirCheckpointSink`], a sink that keeps
+//! numbered checkpoint folders and a `latest` pointer file.
+//!
+//! A folder holds `agent.safetensors` (every parameter group and optimizer
+//! state), `state.ron` ([`CheckpointMeta`]: format version, configs, step
+//! counters, generator states, failure report) and optionally `replay.bin`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use rlatte_envs::EnvSpec;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{AgentMeta, SacAgent};
+use crate::config::{SacConfig, TrainConfig};
+use crate::error::{Result, SacError};
+use crate::fileio::atomic_write;
+use crate::replay::ReplayBuffer;
+use crate::train::TrainerState;
+
+/// Version of the checkpoint folder format.
+pub const CHECKPOINT_FORMAT_VERSION: u32 = 1;
+
+/// Why a checkpoint was taken.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum CheckpointKind {
+    /// Every `checkpoint_every_agent_steps` (at an episode end).
+    Periodic,
+    /// At the end of the run.
+    Final,
+    /// A loss became non-finite; the state is the one that produced it.
+    Failure(FailureReport),
+}
+
+/// What is needed to inspect a non-finite loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FailureReport {
+    /// The update number.
+    pub update: u64,
+    /// Which quantity (`critic_loss`, `actor_loss`, `alpha_loss`).
+    pub quantity: String,
+    /// Its value.
+    pub value: f32,
+    /// Replay positions (`0..len()` of the saved replay) of the offending batch.
+    pub batch_positions: Vec<usize>,
+}
+
+/// A checkpoint as the loop hands it over (borrowed, nothing copied).
+#[derive(Debug)]
+pub struct Checkpoint<'a> {
+    /// Agent configuration.
+    pub sac: &'a SacConfig,
+    /// Loop configuration.
+    pub train: &'a TrainConfig,
+    /// The env's spec.
+    pub spec: &'a EnvSpec,
+    /// The agent.
+    pub agent: &'a SacAgent,
+    /// Loop state.
+    pub state: &'a TrainerState,
+    /// The replay, when checkpoints include it.
+    pub replay: Option<&'a ReplayBuffer>,
+}
+
+/// The `state.ron` of a checkpoint folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointMeta {
+    /// [`CHECKPOINT_FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// Why it was taken.
+    pub kind: CheckpointKind,
+    /// Agent configuration.
+    pub sac: SacConfig,
+    /// Loop configuration.
+    pub train: TrainConfig,
+    /// The env's spec.
+    pub spec: EnvSpec,
+    /// Agent non-tensor state.
+    pub agent: AgentMeta,
+    /// Loop state.
+    pub trainer: TrainerState,
+    /// Whether `replay.bin` is present.
+    pub has_replay: bool,
+}
+
+/// A checkpoint read back from a folder.
+#[derive(Debug)]
+pub struct LoadedCheckpoint {
+    /// `state.ron`.
+    pub meta: CheckpointMeta,
+    /// `agent.safetensors`.
+    pub tensors: BTreeMap<String, Tensor>,
+    /// `replay.bin`, when present.
+    pub replay: Option<ReplayBuffer>,
+}
+
+const AGENT_FILE: &str = "agent.safetensors";
+const STATE_FILE: &str = "state.ron";
+const REPLAY_FILE: &str = "replay.bin";
+
+/// Write `ckpt` as folder `dir`, atomically: everything goes to a temporary
+/// sibling folder which is renamed to `dir` once complete (an existing `dir`
+/// is replaced).
+pub fn write_checkpoint_dir(ckpt: &Checkpoint<'_>, kind: &CheckpointKind, dir: &Path) -> Result<()> {
+    let name = dir
+        .file_name()
+        .ok_or_else(|| SacError::Input(format!("checkpoint path {} has no name", dir.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
+    }
+    fs::create_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
+    let result = (|| -> Result<()> {
+        let tensors: HashMap<String, Tensor> = ckpt.agent.state_tensors()?.into_iter().collect();
+        let agent_path = tmp.join(AGENT_FILE);
+        candle_core::safetensors::save(&tensors, &agent_path)?;
+        fs::File::open(&agent_path)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| SacError::io(&agent_path, e))?;
+        let meta = CheckpointMeta {
+            format_version: CHECKPOINT_FORMAT_VERSION,
+            kind: kind.clone(),
+            sac: ckpt.sac.clone(),
+            train: ckpt.train.clone(),
+            spec: ckpt.spec.clone(),
+            agent: ckpt.agent.meta(),
+            trainer: ckpt.state.clone(),
+            has_replay: ckpt.replay.is_some(),
+        };
+        let text = ron::ser::to_string_pretty(&meta, ron::ser::PrettyConfig::default())
+            .map_err(|e| SacError::Input(format!("cannot serialise checkpoint state: {e}")))?;
+        atomic_write(&tmp.join(STATE_FILE), |w| std::io::Write::write_all(w, text.as_bytes()))?;
+        if let Some(r) = ckpt.replay {
+            r.save(&tmp.join(REPLAY_FILE))?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    if dir.exists() {
+        let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
+        fs::rename(dir, &old).map_err(|e| SacError::io(dir, e))?;
+        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
+        let _ = fs::remove_dir_all(&old);
+    } else {
+        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
+    }
+    Ok(())
+}
+
+/// Read a folder written by [`write_checkpoint_dir`], tensors onto `device`.
+pub fn read_checkpoint_dir(dir: &Path, device: &Device) -> Result<LoadedCheckpoint> {
+    let state_path = dir.join(STATE_FILE);
+    let text = fs::read_to_string(&state_path).map_err(|e| SacError::io(&state_path, e))?;
+    let meta: CheckpointMeta = ron::from_str(&text).map_err(|e| SacError::BadFile {
+        path: state_path.clone(),
+        reason: format!("not a checkpoint state of this version: {e}"),
+    })?;
+    if meta.format_version != CHECKPOINT_FORMAT_VERSION {
+        return Err(SacError::BadFile {
+            path: state_path,
+            reason: format!(
+                "checkpoint format version {}; this build reads {CHECKPOINT_FORMAT_VERSION}",
+                meta.format_version
+            ),
+        });
+    }
+    let agent_path = dir.join(AGENT_FILE);
+    let tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(&agent_path, device)
+        .map_err(|e| SacError::BadFile {
+            path: agent_path.clone(),
+            reason: e.to_string(),
+        })?
+        .into_iter()
+        .collect();
+    let replay = if meta.has_replay {
+        Some(ReplayBuffer::load(&dir.join(REPLAY_FILE))?)
+    } else {
+        None
+    };
+    Ok(LoadedCheckpoint {
+        meta,
+        tensors,
+        replay,
+    })
+}
+
+/// A sink writing `<root>/step-<agent steps>` folders (`final`, and
+/// `failure-<update>` for a non-finite loss) and an atomically replaced
+/// `<root>/latest` file naming the newest complete one.
+#[derive(Debug, Clone)]
+pub struct DirCheckpointSink {
+    root: PathBuf,
+    written: Vec<PathBuf>,
+}
+
+impl DirCheckpointSink {
+    /// A sink under `root` (created if missing).
+    pub fn new(root: impl Into<PathBuf>) -> Result<Self> {
+        let root = root.into();
+        fs::create_dir_all(&root).map_err(|e| SacError::io(&root, e))?;
+        Ok(Self {
+            root,
+            written: Vec::new(),
+        })
+    }
+
+    /// Folders written so far, in order.
+    pub fn written(&self) -> &[PathBuf] {
+        &self.written
+    }
+
+    /// The folder `<root>/latest` names, if any.
+    pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
+        let p = root.join("latest");
+        match fs::read_to_string(&p) {
+            Ok(name) => Ok(Some(root.join(name.trim()))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(SacError::io(p, e)),
+        }
+    }
+}
+
+impl crate::train::CheckpointSink for DirCheckpointSink {
+    fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> Result<()> {
+        let name = match kind {
+            CheckpointKind::Periodic => format!("step-{:010}", ckpt.state.counter.agent_steps()),
+            CheckpointKind::Final => "final".to_string(),
+            CheckpointKind::Failure(r) => format!("failure-{:010}", r.update),
+        };
+        let dir = self.root.join(&name);
+        write_checkpoint_dir(ckpt, kind, &dir)?;
+        if !matches!(kind, CheckpointKind::Failure(_)) {
+            atomic_write(&self.root.join("latest"), |w| std::io::Write::write_all(w, name.as_bytes()))?;
+        }
+        self.written.push(dir);
+        Ok(())
+    }
+}

@@ -1,0 +1,220 @@
+//! Typed configuration of the SAC agent ([`SacConfig`]) and of the training
+//! loop ([`TrainConfig`]); defaults are the paper's Table 1 and RAD's code
+//! (see `shared/reference/sac-rad.md`). Every constant used by the agent and
+//! the loop lives here.
+
+use rlatte_encoder::EncoderConfig;
+use rlatte_nn::AdamConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::augment::Augmentation;
+use crate::error::{Result, SacError};
+use crate::replay::ReplayConfig;
+
+/// What the agent observes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub enum ObservationConfig {
+    /// Stacked RGB frames through a conv encoder (SAC:Pixel, R-LAtte, ablations).
+    Pixels(PixelObservationConfig),
+    /// The flattened state vector, fed to the actor and Q MLPs directly (SAC:State).
+    State,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        ObservationConfig::Pixels(PixelObservationConfig::default())
+    }
+}
+
+/// Pixel observation settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct PixelObservationConfig {
+    /// The encoder (R-LAtte full by default).
+    pub encoder: EncoderConfig,
+    /// Augmentation of sampled batches (none for the paper's runs).
+    pub augmentation: Augmentation,
+}
+
+/// The entropy the temperature is tuned towards.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub enum TargetEntropy {
+    /// −|A| (RAD, SAC).
+    #[default]
+    NegActionDim,
+    /// A fixed value.
+    Value(f64),
+}
+
+/// Hyperparameters of the SAC agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Pixels (with encoder and augmentation) or state.
+    pub observation: ObservationConfig,
+    /// Hidden widths of the actor and Q MLPs (Table 1: 1024, 1024).
+    pub hidden_dims: Vec<usize>,
+    /// Discount γ (0.99).
+    pub discount: f64,
+    /// Initial temperature α (0.1).
+    pub init_temperature: f64,
+    /// Target entropy for the temperature loss.
+    pub target_entropy: TargetEntropy,
+    /// Adam of the critic, encoder trunk and head included (lr 1e-3, betas 0.9/0.999).
+    pub critic_optimizer: AdamConfig,
+    /// Adam of the actor head and MLP (lr 1e-3, betas 0.9/0.999).
+    pub actor_optimizer: AdamConfig,
+    /// Adam of log α (lr 1e-4, betas 0.5/0.999).
+    pub alpha_optimizer: AdamConfig,
+    /// Polyak rate of the target Q networks (0.01).
+    pub critic_tau: f64,
+    /// Polyak rate of the target encoder (0.05).
+    pub encoder_tau: f64,
+    /// Update the actor and α every this many updates (2).
+    pub actor_update_every: u64,
+    /// Polyak-update the target critic every this many updates (2).
+    pub target_update_every: u64,
+    /// Batch size (128).
+    pub batch_size: usize,
+    /// The actor update reuses the detached trunk features of `obs` computed
+    /// for the critic update of the same batch, i.e. from the trunk weights
+    /// *before* the critic step (saves one conv forward per actor update;
+    /// RAD recomputes them after the critic step, which is the default `false`).
+    pub actor_reuses_critic_trunk: bool,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            observation: ObservationConfig::default(),
+            hidden_dims: vec![1024, 1024],
+            discount: 0.99,
+            init_temperature: 0.1,
+            target_entropy: TargetEntropy::NegActionDim,
+            critic_optimizer: AdamConfig {
+                lr: 1e-3,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+            },
+            actor_optimizer: AdamConfig {
+                lr: 1e-3,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+            },
+            alpha_optimizer: AdamConfig {
+                lr: 1e-4,
+                beta1: 0.5,
+                beta2: 0.999,
+                eps: 1e-8,
+            },
+            critic_tau: 0.01,
+            encoder_tau: 0.05,
+            actor_update_every: 2,
+            target_update_every: 2,
+            batch_size: 128,
+            actor_reuses_critic_trunk: false,
+        }
+    }
+}
+
+impl SacConfig {
+    /// SAC:State with the paper's constants.
+    pub fn state() -> Self {
+        Self {
+            observation: ObservationConfig::State,
+            ..Self::default()
+        }
+    }
+
+    /// Check ranges; called by the agent's constructor.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(SacError::Config(m));
+        if !(0.0..=1.0).contains(&self.discount) {
+            return bad(format!("discount must be in [0, 1], got {}", self.discount));
+        }
+        if !(self.init_temperature > 0.0 && self.init_temperature.is_finite()) {
+            return bad(format!("init_temperature must be > 0, got {}", self.init_temperature));
+        }
+        for (name, tau) in [("critic_tau", self.critic_tau), ("encoder_tau", self.encoder_tau)] {
+            if !(0.0..=1.0).contains(&tau) {
+                return bad(format!("{name} must be in [0, 1], got {tau}"));
+            }
+        }
+        if self.actor_update_every == 0 || self.target_update_every == 0 {
+            return bad("actor_update_every and target_update_every must be >= 1".into());
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be >= 1".into());
+        }
+        if self.hidden_dims.contains(&0) {
+            return bad("hidden_dims must not contain 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// Settings of the training loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Seed of everything random in the run (networks, noise, replay sampling, episode seeds).
+    pub seed: u64,
+    /// Budget in env steps (agent steps × action repeat).
+    pub total_env_steps: u64,
+    /// Action repeat of the env stack (used for step accounting only; the env repeats).
+    pub action_repeat: u64,
+    /// Agent steps of uniform random actions before updates start (1000).
+    pub init_steps: u64,
+    /// Updates per agent step once updates start (1).
+    pub updates_per_step: u64,
+    /// Evaluate every this many agent steps (1000; 2500 for cartpole swingup).
+    /// Step 0 is evaluated too, and the end of the run.
+    pub eval_every_agent_steps: u64,
+    /// Evaluation episodes, deterministic action (10).
+    pub eval_episodes: usize,
+    /// Checkpoint at the first episode end after every this many agent steps
+    /// (`None`: only at the end of the run).
+    pub checkpoint_every_agent_steps: Option<u64>,
+    /// Put the replay buffer in checkpoints (needed for an exact resume).
+    pub checkpoint_replay: bool,
+    /// Replay buffer size and frame stack.
+    pub replay: ReplayConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            total_env_steps: 500_000,
+            action_repeat: 1,
+            init_steps: 1000,
+            updates_per_step: 1,
+            eval_every_agent_steps: 1000,
+            eval_episodes: 10,
+            checkpoint_every_agent_steps: None,
+            checkpoint_replay: true,
+            replay: ReplayConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Check ranges; called by the trainer's constructor.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(SacError::Config(m.into()));
+        if self.action_repeat == 0 {
+            return bad("action_repeat must be >= 1");
+        }
+        if self.eval_every_agent_steps == 0 {
+            return bad("eval_every_agent_steps must be >= 1");
+        }
+        if self.checkpoint_every_agent_steps == Some(0) {
+            return bad("checkpoint_every_agent_steps must be >= 1");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,60 @@
+//! Typed metrics the agent and the training loop hand to the caller (who logs them).
+
+use serde::{Deserialize, Serialize};
+
+/// What one SAC update measured.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct UpdateMetrics {
+    /// 0-based index of this update.
+    pub update: u64,
+    /// MSE(Q1, y) + MSE(Q2, y).
+    pub critic_loss: f32,
+    /// Mean Q1(s, a) over the batch.
+    pub q1_mean: f32,
+    /// Mean Q2(s, a) over the batch.
+    pub q2_mean: f32,
+    /// Mean bootstrap target y.
+    pub target_q_mean: f32,
+    /// Temperature α used in this update (before the α step).
+    pub alpha: f32,
+    /// Actor loss, when the actor was updated.
+    pub actor_loss: Option<f32>,
+    /// Temperature loss, when α was updated.
+    pub alpha_loss: Option<f32>,
+    /// −mean log π(a|s) of the actor's samples, when the actor was updated.
+    pub entropy: Option<f32>,
+    /// Whether the target critic was Polyak-updated.
+    pub target_updated: bool,
+}
+
+/// One finished training episode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    /// 0-based episode index.
+    pub episode: u64,
+    /// Sum of rewards.
+    pub episode_return: f64,
+    /// Agent steps in the episode.
+    pub agent_steps: u64,
+    /// Agent steps of the run so far.
+    pub total_agent_steps: u64,
+    /// Env steps of the run so far (agent steps × action repeat).
+    pub total_env_steps: u64,
+    /// Whether it ended by termination (otherwise truncation).
+    pub terminated: bool,
+    /// Agent steps per wall-clock second over this episode.
+    pub agent_steps_per_sec: f64,
+}
+
+/// One evaluation (several deterministic episodes on the eval env).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    /// Agent steps of training when it ran.
+    pub agent_steps: u64,
+    /// Env steps of training when it ran.
+    pub env_steps: u64,
+    /// Return of each evaluation episode.
+    pub returns: Vec<f64>,
+    /// Mean of `returns`.
+    pub mean_return: f64,
+}
