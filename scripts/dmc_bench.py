@@ -10,6 +10,10 @@ Actions: 1000 seeded uniform actions, replayed. Prints a table and, with --json,
 object per task.
 
 Usage: MUJOCO_GL=egl python scripts/dmc_bench.py [--seconds 2] [--json out.json] [--tasks a,b]
+       python scripts/dmc_bench.py --load out.json --criterion target/criterion [--backend egl]
+The second form times nothing: it reads dm_control figures saved with --json and the criterion
+estimates of `cargo bench -p rlatte-benches --bench envs`, and prints the comparison tables
+(markdown) of docs/benchmarks.md.
 """
 
 import argparse
@@ -45,12 +49,61 @@ def rate(fn, seconds):
             return n / dt
 
 
+def criterion_rate(root, bench_id):
+    """Iterations per second from criterion's median estimate of `envs/<bench_id>`, or None."""
+    path = os.path.join(root, "envs", *bench_id.split("/"), "new", "estimates.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        ns = json.load(f)["median"]["point_estimate"]
+    return 1e9 / ns
+
+
+def compare(dmc_rows, root, backend):
+    """Prints the step and render tables: Rust (criterion) against dm_control."""
+    print("| task | raw mj_step /s | dm-style physics /s | Rust step /s | step / raw physics "
+          "| step / dm-style physics | dm_control env.step /s | Rust / dm_control |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for row in dmc_rows:
+        t = row["task"]
+        phys, step = criterion_rate(root, f"{t}_physics"), criterion_rate(root, f"{t}_step")
+        legacy = criterion_rate(root, f"{t}_physics_dmc")
+        if phys is None or step is None:
+            continue
+        legacy_s = f"{legacy:,.0f}" if legacy else "-"
+        legacy_r = f"{legacy / step:.2f}x" if legacy else "-"
+        print(f"| {t} | {phys:,.0f} | {legacy_s} | {step:,.0f} | {phys / step:.2f}x | {legacy_r} | "
+              f"{row['step_per_s']:,.0f} | {step / row['step_per_s']:.2f}x |")
+    print()
+    print(f"| task | size | Rust faithful /s ({backend}) | Rust fast /s ({backend}) "
+          f"| dm_control /s ({row['mujoco_gl']}) | faithful / dm_control | fast / faithful |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for row in dmc_rows:
+        t = row["task"]
+        for size in (84, 100):
+            faithful = criterion_rate(root, f"{t}_render_{size}/{backend}_faithful")
+            fast = criterion_rate(root, f"{t}_render_{size}/{backend}_fast")
+            if faithful is None or fast is None:
+                continue
+            ref = row[f"render_{size}_per_s"]
+            print(f"| {t} | {size} | {faithful:.1f} | {fast:.1f} | {ref:.1f} | "
+                  f"{faithful / ref:.2f}x | {fast / faithful:.1f}x |")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--json")
     ap.add_argument("--tasks", default="")
+    ap.add_argument("--load", help="dm_control figures saved earlier with --json")
+    ap.add_argument("--criterion", help="criterion folder (target/criterion) to compare with")
+    ap.add_argument("--backend", default="egl", help="backend of the Rust render benches")
     args = ap.parse_args()
+    if args.load:
+        with open(args.load) as f:
+            rows = json.load(f)
+        compare(rows, args.criterion or "target/criterion", args.backend)
+        return
     wanted = set(filter(None, args.tasks.split(",")))
     results = []
     for domain, task in TASKS:
@@ -103,6 +156,9 @@ def main():
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)
+    if args.criterion:
+        print()
+        compare(results, args.criterion, args.backend)
 
 
 if __name__ == "__main__":

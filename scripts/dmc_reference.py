@@ -13,7 +13,9 @@ task seed, resets it, records the physics state (qpos, qvel, the solver warm
 start, the model values the task randomised) and the first observation, then
 applies a fixed pseudo-random action sequence and records, per control step,
 the action, reward, qpos, qvel and the state observation flattened in
-get_observation's key order. One JSON file per task: <task>.json.
+get_observation's key order. One JSON file per task: <task>.json. The
+numbers the task drew from numpy during reset are recorded too ("draws"),
+so the Rust test can replay dm_control's reset itself with them.
 
 Actions are float32 values (the Rust Env takes f32), drawn uniformly in the
 action bounds, held for `hold` control steps, times `scale` (a scale above 1
@@ -50,6 +52,40 @@ TASKS = {
 }
 
 
+class RecordingRandom:
+    """Wraps the task's numpy RandomState and records every number it hands out.
+
+    Each draw becomes {"u": [low, high, value]}, {"n": value} or {"r": value}
+    (uniform, randn, rand), element by element for array draws, so the Rust
+    test can replay dm_control's reset with the same numbers.
+    """
+
+    def __init__(self, random):
+        self._random = random
+        self.draws = []
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        out = self._random.uniform(low, high, size)
+        shape = np.shape(out)
+        for lo, hi, v in zip(np.ravel(np.broadcast_to(low, shape)),
+                             np.ravel(np.broadcast_to(high, shape)), np.ravel(out)):
+            self.draws.append({"u": [float(lo), float(hi), float(v)]})
+        return out
+
+    def randn(self, *shape):
+        out = self._random.randn(*shape)
+        self.draws.extend({"n": float(v)} for v in np.ravel(out))
+        return out
+
+    def rand(self, *shape):
+        out = self._random.rand(*shape)
+        self.draws.extend({"r": float(v)} for v in np.ravel(out))
+        return out
+
+    def __getattr__(self, name):
+        raise AttributeError(f"RecordingRandom does not record `{name}`; add it")
+
+
 def flat_obs(obs):
     return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()])
 
@@ -68,7 +104,11 @@ def reference(name):
     domain, task, seed, action_seed, hold, scale, check = TASKS[name]
     env = suite.load(domain, task, task_kwargs={"random": seed})
     physics = env.physics
+    recorder = RecordingRandom(env.task.random)
+    env.task._random = recorder
     ts = env.reset()
+    draws = recorder.draws
+    env.task._random = recorder._random
     spec = env.action_spec()
     initial = {
         "qpos": floats(physics.data.qpos),
@@ -76,6 +116,7 @@ def reference(name):
         "qacc_warmstart": floats(physics.data.qacc_warmstart),
         "model": model_values(name, physics),
         "observation": floats(flat_obs(ts.observation)),
+        "draws": draws,
     }
     rng = np.random.RandomState(action_seed)
     steps = []

@@ -2,6 +2,8 @@
 //!
 //! - `envs/<task>_physics`: the raw `mj_step` calls of one control step (ctrl written, no task
 //!   logic): the floor a control step is compared to.
+//! - `envs/<task>_physics_dmc`: the same steps the dm_control way (`mj_step2`, `mj_step`s, then a
+//!   trailing `mj_step1` so the reward sees up-to-date kinematics): the physics share of a step.
 //! - `envs/<task>_step`: a full `DmcEnv::step` (action checks, dm_control-style stepping, reward,
 //!   state observation), state only.
 //! - `envs/<task>_render_{84,100}/<backend>_<mode>`: one `Renderer::render` of camera 0.
@@ -67,6 +69,24 @@ fn bench_envs(c: &mut Criterion) {
                     *c = f64::from(a);
                 }
                 p.raw_steps(n_sub);
+                k += 1;
+            })
+        });
+
+        let mut e = env(task);
+        e.reset(0).unwrap();
+        let mut k = 0;
+        group.bench_function(format!("{name}_physics_dmc"), |b| {
+            b.iter(|| {
+                if k == EPISODE {
+                    e.reset(0).unwrap();
+                    k = 0;
+                }
+                let p = e.physics_mut();
+                for (c, &a) in p.data_mut().ctrl_mut().iter_mut().zip(&acts[k]) {
+                    *c = f64::from(a);
+                }
+                p.step(n_sub).unwrap();
                 k += 1;
             })
         });

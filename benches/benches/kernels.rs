@@ -36,15 +36,85 @@ const B: usize = 128;
 
 const SHAPES: &[Shape] = &[
     // pixel encoder: 9→32 s2 at 84, then 3 × 32→32 s1 at 41, 39, 37
-    Shape { name: "pixel_l1_9to32_s2_84", batch: B, c_in: 9, hw: 84, c_out: 32, k: 3, stride: 2, input_grad: false, relu: true },
-    Shape { name: "pixel_l2_32to32_s1_41", batch: B, c_in: 32, hw: 41, c_out: 32, k: 3, stride: 1, input_grad: true, relu: true },
-    Shape { name: "pixel_l3_32to32_s1_39", batch: B, c_in: 32, hw: 39, c_out: 32, k: 3, stride: 1, input_grad: true, relu: true },
-    Shape { name: "pixel_l4_32to32_s1_37", batch: B, c_in: 32, hw: 37, c_out: 32, k: 3, stride: 1, input_grad: true, relu: true },
+    Shape {
+        name: "pixel_l1_9to32_s2_84",
+        batch: B,
+        c_in: 9,
+        hw: 84,
+        c_out: 32,
+        k: 3,
+        stride: 2,
+        input_grad: false,
+        relu: true,
+    },
+    Shape {
+        name: "pixel_l2_32to32_s1_41",
+        batch: B,
+        c_in: 32,
+        hw: 41,
+        c_out: 32,
+        k: 3,
+        stride: 1,
+        input_grad: true,
+        relu: true,
+    },
+    Shape {
+        name: "pixel_l3_32to32_s1_39",
+        batch: B,
+        c_in: 32,
+        hw: 39,
+        c_out: 32,
+        k: 3,
+        stride: 1,
+        input_grad: true,
+        relu: true,
+    },
+    Shape {
+        name: "pixel_l4_32to32_s1_37",
+        batch: B,
+        c_in: 32,
+        hw: 37,
+        c_out: 32,
+        k: 3,
+        stride: 1,
+        input_grad: true,
+        relu: true,
+    },
     // R-LAtte: shared per-frame p (3→10 s2, frames as batch 3B), first f/g layer
     // 30→32 at 41, and the 1×1 q/v/h convs at 35
-    Shape { name: "rlatte_p_3to10_s2_84_b384", batch: 3 * B, c_in: 3, hw: 84, c_out: 10, k: 3, stride: 2, input_grad: false, relu: true },
-    Shape { name: "rlatte_f1_30to32_s1_41", batch: B, c_in: 30, hw: 41, c_out: 32, k: 3, stride: 1, input_grad: true, relu: true },
-    Shape { name: "rlatte_1x1_32to32_35", batch: B, c_in: 32, hw: 35, c_out: 32, k: 1, stride: 1, input_grad: true, relu: false },
+    Shape {
+        name: "rlatte_p_3to10_s2_84_b384",
+        batch: 3 * B,
+        c_in: 3,
+        hw: 84,
+        c_out: 10,
+        k: 3,
+        stride: 2,
+        input_grad: false,
+        relu: true,
+    },
+    Shape {
+        name: "rlatte_f1_30to32_s1_41",
+        batch: B,
+        c_in: 30,
+        hw: 41,
+        c_out: 32,
+        k: 3,
+        stride: 1,
+        input_grad: true,
+        relu: true,
+    },
+    Shape {
+        name: "rlatte_1x1_32to32_35",
+        batch: B,
+        c_in: 32,
+        hw: 35,
+        c_out: 32,
+        k: 1,
+        stride: 1,
+        input_grad: true,
+        relu: false,
+    },
 ];
 
 fn tensors(s: &Shape) -> (Var, Var, Var) {
@@ -58,24 +128,35 @@ fn tensors(s: &Shape) -> (Var, Var, Var) {
 fn bench_convs(c: &mut Criterion) {
     for s in SHAPES {
         let flops = conv2d_flops(s.batch, s.c_in, s.hw, s.hw, s.c_out, s.k, s.stride, 0).unwrap();
-        let p = ConvParams { stride: s.stride, padding: 0, relu: s.relu, input_grad: s.input_grad };
+        let p = ConvParams {
+            stride: s.stride,
+            padding: 0,
+            relu: s.relu,
+            input_grad: s.input_grad,
+        };
         let (x, w, b) = tensors(s);
         let impls: [(&str, ConvFn); 2] = [("ours", conv2d), ("candle", reference_conv2d)];
 
         let mut g = c.benchmark_group(format!("conv_fwd/{}", s.name));
-        g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+        g.sample_size(10)
+            .warm_up_time(Duration::from_millis(500))
+            .measurement_time(Duration::from_secs(3));
         g.throughput(Throughput::Elements(flops as u64));
         for (name, f) in impls {
             // the forward alone: the input is a plain tensor, nothing is recorded
             let xt = x.as_tensor().detach();
             let wt = w.as_tensor().detach();
             let bt = b.as_tensor().detach();
-            g.bench_function(name, |bch| bch.iter(|| black_box(f(&xt, &wt, Some(&bt), p).unwrap())));
+            g.bench_function(name, |bch| {
+                bch.iter(|| black_box(f(&xt, &wt, Some(&bt), p).unwrap()))
+            });
         }
         g.finish();
 
         let mut g = c.benchmark_group(format!("conv_fwdbwd/{}", s.name));
-        g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(4));
+        g.sample_size(10)
+            .warm_up_time(Duration::from_millis(500))
+            .measurement_time(Duration::from_secs(4));
         let passes = if s.input_grad { 3.0 } else { 2.0 };
         g.throughput(Throughput::Elements((passes * flops) as u64));
         for (name, f) in impls {
@@ -140,21 +221,35 @@ fn fma_kernel() -> Option<(&'static str, fn(f32) -> f32, f64)> {
     {
         if is_x86_feature_detected!("avx512f") {
             // SAFETY: the feature was detected at run time.
-            return Some(("avx512", |s| unsafe { fma_loop_avx512(s) }, (FMA_ITERS * 16 * 2) as f64));
+            return Some((
+                "avx512",
+                |s| unsafe { fma_loop_avx512(s) },
+                (FMA_ITERS * 16 * 2) as f64,
+            ));
         }
         if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             // SAFETY: the features were detected at run time.
-            return Some(("avx2", |s| unsafe { fma_loop_avx2(s) }, (FMA_ITERS * 8 * 2) as f64));
+            return Some((
+                "avx2",
+                |s| unsafe { fma_loop_avx2(s) },
+                (FMA_ITERS * 8 * 2) as f64,
+            ));
         }
     }
     None
 }
 
 fn bench_fma_peak(c: &mut Criterion) {
-    let Some((isa, kernel, flops)) = fma_kernel() else { return };
-    let threads_all = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let Some((isa, kernel, flops)) = fma_kernel() else {
+        return;
+    };
+    let threads_all = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mut g = c.benchmark_group(format!("fma_peak_{isa}"));
-    g.sample_size(20).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    g.sample_size(20)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3));
     for threads in [1, threads_all] {
         g.throughput(Throughput::Elements((flops * threads as f64) as u64));
         g.bench_function(format!("threads_{threads}"), |bch| {

@@ -32,7 +32,13 @@ impl TinyActor {
         let conv1 = candle_nn::conv2d(input.channels, 16, 3, s2, vb.pp("conv1")).unwrap();
         let conv2 = candle_nn::conv2d(16, 16, 3, Default::default(), vb.pp("conv2")).unwrap();
         let fc1 = candle_nn::linear(16, 32, vb.pp("fc1")).unwrap();
-        let fc2 = candle_nn::linear(32, 4, vb.pp("fc2")).unwrap();
+        // A small output layer, as RAD's orthogonal init with zero bias: μ ≈ 0, log σ ≈ −4.
+        let w2 = vb
+            .pp("fc2")
+            .get_with_hints((4, 32), "weight", candle_nn::Init::Randn { mean: 0.0, stdev: 0.01 })
+            .unwrap();
+        let b2 = vb.pp("fc2").get_with_hints(4, "bias", candle_nn::Init::Const(0.0)).unwrap();
+        let fc2 = candle_nn::Linear::new(w2, Some(b2));
         TinyActor { conv1, conv2, fc1, fc2, vars: map.all_vars(), input }
     }
 }

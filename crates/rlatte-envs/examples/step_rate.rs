@@ -5,7 +5,8 @@
 //! For each task: `env.step` (checks, clip, dm_control's legacy stepping,
 //! reward, observation; no pixels) against the raw physics of one control
 //! step (`n_sub_steps` plain `mj_step` calls with the same controls, from
-//! the same initial states), alternating `rounds` times and keeping each
+//! the same initial states) and against dm_control's stepping alone
+//! (`Physics::step`, with the trailing `mj_step1`), alternating `rounds` times and keeping each
 //! side's best rate (the machine may be shared). A measurement, printed,
 //! never asserted.
 
@@ -39,8 +40,14 @@ fn env_rate(env: &mut DmcEnv, acts: &[Vec<f32>], budget: Duration) -> Result<f64
     Ok(n as f64 / start.elapsed().as_secs_f64())
 }
 
-/// Control steps per second of the raw physics, same resets and controls.
-fn raw_rate(env: &mut DmcEnv, acts: &[Vec<f32>], budget: Duration) -> Result<f64, EnvError> {
+/// Control steps per second of the raw physics (`legacy`: dm_control's
+/// stepping, with its trailing `mj_step1`), same resets and controls.
+fn raw_rate(
+    env: &mut DmcEnv,
+    acts: &[Vec<f32>],
+    budget: Duration,
+    legacy: bool,
+) -> Result<f64, EnvError> {
     let n_sub = env.n_sub_steps();
     let (mut n, mut episode, start) = (0usize, 0u64, Instant::now());
     env.reset(episode)?;
@@ -51,7 +58,11 @@ fn raw_rate(env: &mut DmcEnv, acts: &[Vec<f32>], budget: Duration) -> Result<f64
             for (c, &v) in p.data_mut().ctrl_mut().iter_mut().zip(a) {
                 *c = f64::from(v.clamp(-1.0, 1.0));
             }
-            p.raw_steps(n_sub);
+            if legacy {
+                p.step(n_sub)?;
+            } else {
+                p.raw_steps(n_sub);
+            }
             n += 1;
             in_episode += 1;
             if in_episode == 1000 {
@@ -70,24 +81,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let rounds: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(3);
     let budget = Duration::from_secs_f64(secs);
     println!(
-        "{:<18} {:>5} {:>12} {:>12} {:>10}",
-        "task", "n_sub", "env.step/s", "raw/s", "raw/step"
+        "{:<18} {:>5} {:>11} {:>11} {:>11} {:>9} {:>9}",
+        "task", "n_sub", "env.step/s", "raw/s", "legacy/s", "raw/step", "leg/step"
     );
     for task in Task::ALL {
         let mut env = DmcEnv::new(&DmcConfig::state(task))?;
         let acts = actions(env.spec().action_dim());
-        let (mut best_env, mut best_raw) = (0f64, 0f64);
+        let (mut best_env, mut best_raw, mut best_leg) = (0f64, 0f64, 0f64);
         for _ in 0..rounds {
             best_env = best_env.max(env_rate(&mut env, &acts, budget)?);
-            best_raw = best_raw.max(raw_rate(&mut env, &acts, budget)?);
+            best_raw = best_raw.max(raw_rate(&mut env, &acts, budget, false)?);
+            best_leg = best_leg.max(raw_rate(&mut env, &acts, budget, true)?);
         }
         println!(
-            "{:<18} {:>5} {:>12.0} {:>12.0} {:>10.3}",
+            "{:<18} {:>5} {:>11.0} {:>11.0} {:>11.0} {:>9.3} {:>9.3}",
             task.name(),
             env.n_sub_steps(),
             best_env,
             best_raw,
-            best_raw / best_env
+            best_leg,
+            best_raw / best_env,
+            best_leg / best_env
         );
     }
     Ok(())

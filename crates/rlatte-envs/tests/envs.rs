@@ -483,3 +483,90 @@ fn pixels_come_once_per_control_step_and_can_be_turned_off() {
     let b = e.set_physics_state(&st).unwrap().pixels.unwrap();
     assert_eq!(a, b);
 }
+
+/// Every pose field the shortcut computes, as bits.
+fn pose_bits(d: &rlatte_envs::dmc::MjDataOwned) -> Vec<u64> {
+    let mut v = Vec::new();
+    let mut add = |xs: &[f64]| v.extend(xs.iter().map(|x| x.to_bits()));
+    for a in d.xpos() {
+        add(a);
+    }
+    for a in d.xmat() {
+        add(a);
+    }
+    for a in d.xipos() {
+        add(a);
+    }
+    for a in d.geom_xpos() {
+        add(a);
+    }
+    for a in d.geom_xmat() {
+        add(a);
+    }
+    for a in d.site_xpos() {
+        add(a);
+    }
+    for a in d.cam_xpos() {
+        add(a);
+    }
+    for a in d.cam_xmat() {
+        add(a);
+    }
+    for a in d.light_xpos() {
+        add(a);
+    }
+    for a in d.light_xdir() {
+        add(a);
+    }
+    for a in d.subtree_com() {
+        add(a);
+    }
+    v
+}
+
+#[test]
+fn cartpole_pose_only_finish_equals_a_full_step1() {
+    let mut e = env(Task::CartpoleSwingup);
+    assert!(e.physics().finishes_with_poses_only());
+    for task in Task::ALL
+        .into_iter()
+        .filter(|t| *t != Task::CartpoleSwingup)
+    {
+        assert!(!env(task).physics().finishes_with_poses_only(), "{task}");
+    }
+    e.reset(2).unwrap();
+    for t in 0..200 {
+        let ts = e.step(&action(t, 1)).unwrap();
+        let before = pose_bits(e.physics().data());
+        let obs = e.state_observation();
+        let reward = e.current_reward();
+        assert_eq!(reward, ts.reward);
+        // A full mj_step1 from the same state recomputes the same poses.
+        e.physics_mut().data_mut().step1();
+        assert_eq!(pose_bits(e.physics().data()), before, "step {t}");
+        assert_eq!(e.state_observation(), obs);
+        assert_eq!(e.current_reward().to_bits(), reward.to_bits());
+    }
+}
+
+#[test]
+fn cartpole_frames_after_a_step_equal_frames_after_a_forward() {
+    common::init();
+    let cfg = DmcConfig {
+        task: Task::CartpoleSwingup,
+        models_dir: None,
+        render: Some(rlatte_envs::render::RenderConfig {
+            width: 64,
+            height: 64,
+            ..Default::default()
+        }),
+    };
+    let mut e = DmcEnv::new(&cfg).unwrap();
+    e.reset(1).unwrap();
+    for t in 0..3 {
+        let stepped = e.step(&action(t, 1)).unwrap().observation.pixels.unwrap();
+        let st = e.physics_state();
+        let forwarded = e.set_physics_state(&st).unwrap().pixels.unwrap();
+        assert_eq!(stepped, forwarded, "step {t}");
+    }
+}

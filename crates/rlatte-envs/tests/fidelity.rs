@@ -1,14 +1,16 @@
 //! Fidelity against dm_control 1.0.50: replays the reference trajectories
 //! that `scripts/dmc_reference.py` recorded (tests/fixtures/<task>.json) and
 //! checks rewards, qpos, qvel and the state observation within 1e-6 at every
-//! control step, for every task.
+//! control step, for every task; and replays dm_control's reset itself with
+//! the random numbers numpy drew, checking the initial state.
 #![cfg(feature = "mujoco")]
 
 use std::path::PathBuf;
 
 mod common;
 
-use rlatte_envs::{DmcConfig, DmcEnv, Env, ModelValues, PhysicsState, Task};
+use rlatte_envs::dmc::Draw;
+use rlatte_envs::{DmcConfig, DmcEnv, Env, EnvError, ModelValues, PhysicsState, Task};
 
 const TOL: f64 = 1e-6;
 
@@ -19,6 +21,7 @@ struct Initial {
     qacc_warmstart: Vec<f64>,
     model: ModelValues,
     observation: Vec<f64>,
+    draws: Vec<Draw>,
 }
 
 #[derive(serde::Deserialize)]
@@ -139,6 +142,80 @@ fn replay(task: Task) {
         worst[2],
         worst[3]
     );
+}
+
+/// Reset with dm_control's recorded draws: the same initial state.
+fn replay_reset(task: Task) {
+    common::init();
+    let fx = load(task);
+    let mut env = DmcEnv::new(&DmcConfig::state(task)).unwrap();
+    assert!(!fx.initial.draws.is_empty());
+    env.reset_with_draws(fx.initial.draws.clone())
+        .unwrap_or_else(|e| panic!("{task}: {e}"));
+    let st = env.physics_state();
+    let d = [
+        max_diff("qpos", 0, &st.qpos, &fx.initial.qpos),
+        max_diff("qvel", 0, &st.qvel, &fx.initial.qvel),
+        max_diff(
+            "observation",
+            0,
+            &env.state_observation(),
+            &fx.initial.observation,
+        ),
+    ];
+    assert!(d.iter().all(|&x| x <= TOL), "{task}: reset differs {d:?}");
+    // The warm start only matters for cheetah (200 settling steps); compare loosely.
+    let w = max_diff(
+        "qacc_warmstart",
+        0,
+        &st.qacc_warmstart.unwrap(),
+        &fx.initial.qacc_warmstart,
+    );
+    assert!(w <= 1e-4, "{task}: warm start differs by {w}");
+    match (st.model.target_xy, fx.initial.model.target_xy) {
+        (Some(a), Some(b)) => assert!((a[0] - b[0]).abs() <= TOL && (a[1] - b[1]).abs() <= TOL),
+        (None, None) => {}
+        other => panic!("{task}: model values {other:?}"),
+    }
+    println!(
+        "{task}: reset from {} recorded draws, max |diff| {:.1e}",
+        fx.initial.draws.len(),
+        d.iter().fold(0.0f64, |a, &b| a.max(b))
+    );
+}
+
+#[test]
+fn resets_match_dm_control_with_its_draws() {
+    for task in Task::ALL {
+        replay_reset(task);
+    }
+}
+
+#[test]
+fn a_replay_that_does_not_fit_the_task_is_an_error() {
+    common::init();
+    let fx = load(Task::ReacherEasy);
+    let mut env = DmcEnv::new(&DmcConfig::state(Task::ReacherEasy)).unwrap();
+    let mut short = fx.initial.draws.clone();
+    short.pop();
+    assert!(matches!(
+        env.reset_with_draws(short),
+        Err(EnvError::InvalidArgument(_))
+    ));
+    let mut long = fx.initial.draws.clone();
+    long.push(Draw::Normal(0.0));
+    assert!(env.reset_with_draws(long).is_err());
+    let mut wrong = fx.initial.draws.clone();
+    wrong[0] = Draw::Normal(0.5);
+    let msg = env.reset_with_draws(wrong).unwrap_err().to_string();
+    assert!(msg.contains("uniform"), "{msg}");
+    let mut bounds = fx.initial.draws.clone();
+    bounds[0] = Draw::Uniform([-1.0, 1.0, 0.5]);
+    assert!(env.reset_with_draws(bounds).is_err());
+    // A failed reset leaves the env needing a reset.
+    assert!(env.step(&[0.0, 0.0]).is_err());
+    env.reset_with_draws(fx.initial.draws.clone()).unwrap();
+    env.step(&[0.0, 0.0]).unwrap();
 }
 
 #[test]

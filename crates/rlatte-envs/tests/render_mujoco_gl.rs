@@ -11,12 +11,19 @@ use rlatte_envs::render::{GlBackend, RenderConfig, Renderer};
 fn auto_follows_mujoco_gl() {
     let (model, mut data) = load_model("finger");
     data.forward();
-    let cfg = RenderConfig { width: 32, height: 32, ..Default::default() };
+    let cfg = RenderConfig {
+        width: 32,
+        height: 32,
+        ..Default::default()
+    };
     assert_eq!(cfg.backend, GlBackend::Auto);
 
     std::env::set_var("MUJOCO_GL", "glfw");
     let e = Renderer::new(&model, &cfg).unwrap_err().to_string();
-    assert!(e.contains("MUJOCO_GL=glfw is not supported") && e.contains("osmesa"), "{e}");
+    assert!(
+        e.contains("MUJOCO_GL=glfw is not supported") && e.contains("osmesa"),
+        "{e}"
+    );
 
     std::env::set_var("MUJOCO_GL", "osmesa");
     let mut r = Renderer::new(&model, &cfg).unwrap();

@@ -36,7 +36,10 @@ fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
     let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(a.len(), b.len(), "shapes differ");
     let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-20);
-    let diff = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    let diff = a
+        .iter()
+        .zip(&b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
     diff / scale
 }
 
@@ -52,13 +55,27 @@ fn run(
     let x = Var::from_vec(data.0.clone(), (c.batch, c.c_in, c.h, c.w), &dev).unwrap();
     let w = Var::from_vec(data.1.clone(), (c.c_out, c.c_in, c.k, c.k), &dev).unwrap();
     let b = Var::from_vec(data.2.clone(), c.c_out, &dev).unwrap();
-    let p = ConvParams { stride: c.stride, padding: c.padding, relu: c.relu, input_grad: c.input_grad };
-    let y = f(x.as_tensor(), w.as_tensor(), c.bias.then_some(b.as_tensor()), p).unwrap();
+    let p = ConvParams {
+        stride: c.stride,
+        padding: c.padding,
+        relu: c.relu,
+        input_grad: c.input_grad,
+    };
+    let y = f(
+        x.as_tensor(),
+        w.as_tensor(),
+        c.bias.then_some(b.as_tensor()),
+        p,
+    )
+    .unwrap();
     let r = Tensor::from_vec(data.3.clone(), y.shape(), &dev).unwrap();
     let loss = (&y * &r).unwrap().sum_all().unwrap();
     let grads = loss.backward().unwrap();
     let dx = grads.get(x.as_tensor()).cloned();
-    let dw = grads.get(w.as_tensor()).cloned().expect("weight gradient missing");
+    let dw = grads
+        .get(w.as_tensor())
+        .cloned()
+        .expect("weight gradient missing");
     let db = grads.get(b.as_tensor()).cloned();
     (y, dx, dw, db)
 }
@@ -75,8 +92,16 @@ fn check(case: &Case, rng: &mut ChaCha8Rng) {
     );
     let x = Tensor::from_vec(data.0.clone(), (c.batch, c.c_in, c.h, c.w), &Device::Cpu).unwrap();
     let w = Tensor::from_vec(data.1.clone(), (c.c_out, c.c_in, c.k, c.k), &Device::Cpu).unwrap();
-    let p = ConvParams { stride: c.stride, padding: c.padding, relu: c.relu, input_grad: c.input_grad };
-    assert!(uses_fast_path(&x, &w, None, p), "{c:?} should take the fast path");
+    let p = ConvParams {
+        stride: c.stride,
+        padding: c.padding,
+        relu: c.relu,
+        input_grad: c.input_grad,
+    };
+    assert!(
+        uses_fast_path(&x, &w, None, p),
+        "{c:?} should take the fast path"
+    );
 
     let (yf, dxf, dwf, dbf) = run(c, &data, conv2d);
     let (yr, dxr, dwr, dbr) = run(c, &data, reference_conv2d);
@@ -87,12 +112,19 @@ fn check(case: &Case, rng: &mut ChaCha8Rng) {
     assert!(e <= RTOL, "{c:?}: dw rel err {e}");
     match (dxf, dxr) {
         (Some(a), Some(b)) => {
-            assert!(c.input_grad, "{c:?}: input gradient although input_grad is false");
+            assert!(
+                c.input_grad,
+                "{c:?}: input gradient although input_grad is false"
+            );
             let e = rel_err(&a, &b);
             assert!(e <= RTOL, "{c:?}: dx rel err {e}");
         }
         (None, None) => assert!(!c.input_grad, "{c:?}: input gradient missing"),
-        (a, b) => panic!("{c:?}: input gradient presence differs: fast {} reference {}", a.is_some(), b.is_some()),
+        (a, b) => panic!(
+            "{c:?}: input gradient presence differs: fast {} reference {}",
+            a.is_some(),
+            b.is_some()
+        ),
     }
     match (dbf, dbr) {
         (Some(a), Some(b)) => {
@@ -101,21 +133,68 @@ fn check(case: &Case, rng: &mut ChaCha8Rng) {
             assert!(e <= RTOL, "{c:?}: db rel err {e}");
         }
         (None, None) => assert!(!c.bias, "{c:?}: bias gradient missing"),
-        (a, b) => panic!("{c:?}: bias gradient presence differs: fast {} reference {}", a.is_some(), b.is_some()),
+        (a, b) => panic!(
+            "{c:?}: bias gradient presence differs: fast {} reference {}",
+            a.is_some(),
+            b.is_some()
+        ),
     }
 }
 
 #[test]
 fn encoder_like_shapes_match_candle() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let base = Case { batch: 3, c_in: 9, h: 20, w: 20, c_out: 8, k: 3, stride: 2, padding: 0, relu: true, bias: true, input_grad: false };
+    let base = Case {
+        batch: 3,
+        c_in: 9,
+        h: 20,
+        w: 20,
+        c_out: 8,
+        k: 3,
+        stride: 2,
+        padding: 0,
+        relu: true,
+        bias: true,
+        input_grad: false,
+    };
     let cases = [
-        base,                                                                 // first pixel layer (3k → F, stride 2)
-        Case { batch: 1, ..base },                                            // batch 1
-        Case { c_in: 8, h: 11, w: 11, stride: 1, input_grad: true, ..base },  // 32→32 stride 1
-        Case { batch: 9, c_in: 3, c_out: 5, ..base },                         // per-frame p as batch 3B
-        Case { c_in: 8, h: 7, w: 7, k: 1, stride: 1, relu: false, input_grad: true, ..base }, // 1×1 q, v, h
-        Case { batch: 1, c_in: 8, h: 7, w: 7, k: 1, stride: 1, relu: false, input_grad: true, ..base },
+        base,                      // first pixel layer (3k → F, stride 2)
+        Case { batch: 1, ..base }, // batch 1
+        Case {
+            c_in: 8,
+            h: 11,
+            w: 11,
+            stride: 1,
+            input_grad: true,
+            ..base
+        }, // 32→32 stride 1
+        Case {
+            batch: 9,
+            c_in: 3,
+            c_out: 5,
+            ..base
+        }, // per-frame p as batch 3B
+        Case {
+            c_in: 8,
+            h: 7,
+            w: 7,
+            k: 1,
+            stride: 1,
+            relu: false,
+            input_grad: true,
+            ..base
+        }, // 1×1 q, v, h
+        Case {
+            batch: 1,
+            c_in: 8,
+            h: 7,
+            w: 7,
+            k: 1,
+            stride: 1,
+            relu: false,
+            input_grad: true,
+            ..base
+        },
     ];
     for c in &cases {
         check(c, &mut rng);
@@ -155,15 +234,41 @@ fn random_shapes_strides_paddings_match_candle() {
 #[test]
 fn input_grad_off_gives_no_input_gradient_and_weight_grad_unchanged() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let c = Case { batch: 2, c_in: 3, h: 9, w: 9, c_out: 4, k: 3, stride: 2, padding: 0, relu: true, bias: true, input_grad: false };
+    let c = Case {
+        batch: 2,
+        c_in: 3,
+        h: 9,
+        w: 9,
+        c_out: 4,
+        k: 3,
+        stride: 2,
+        padding: 0,
+        relu: true,
+        bias: true,
+        input_grad: false,
+    };
     check(&c, &mut rng);
-    let on = Case { input_grad: true, ..c };
-    let data = (randn(&mut rng, 2 * 3 * 81), randn(&mut rng, 4 * 27), randn(&mut rng, 4), randn(&mut rng, 2 * 4 * 16));
+    let on = Case {
+        input_grad: true,
+        ..c
+    };
+    let data = (
+        randn(&mut rng, 2 * 3 * 81),
+        randn(&mut rng, 4 * 27),
+        randn(&mut rng, 4),
+        randn(&mut rng, 2 * 4 * 16),
+    );
     let (_, dx_off, dw_off, _) = run(&c, &data, conv2d);
     let (_, dx_on, dw_on, _) = run(&on, &data, conv2d);
-    assert!(dx_off.is_none(), "input gradient computed although input_grad is false");
+    assert!(
+        dx_off.is_none(),
+        "input gradient computed although input_grad is false"
+    );
     assert!(dx_on.is_some(), "input gradient missing with input_grad on");
-    assert!(rel_err(&dw_off, &dw_on) == 0.0, "weight gradient depends on input_grad");
+    assert!(
+        rel_err(&dw_off, &dw_on) == 0.0,
+        "weight gradient depends on input_grad"
+    );
 }
 
 #[test]
@@ -173,9 +278,17 @@ fn constant_weights_still_give_input_gradient() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let xv = randn(&mut rng, 2 * 4 * 6 * 6);
     let wv = randn(&mut rng, 3 * 4 * 9);
-    let p = ConvParams { stride: 1, padding: 1, relu: true, input_grad: true };
+    let p = ConvParams {
+        stride: 1,
+        padding: 1,
+        relu: true,
+        input_grad: true,
+    };
     let mut dxs = vec![];
-    for f in [conv2d as fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>, reference_conv2d] {
+    for f in [
+        conv2d as fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>,
+        reference_conv2d,
+    ] {
         let x = Var::from_vec(xv.clone(), (2, 4, 6, 6), &dev).unwrap();
         let w = Tensor::from_vec(wv.clone(), (3, 4, 3, 3), &dev).unwrap();
         let y = f(x.as_tensor(), &w, None, p).unwrap();
@@ -192,12 +305,24 @@ fn non_f32_falls_back_to_candle() {
     let x = Tensor::randn(0f64, 1.0, (2, 3, 7, 7), &dev).unwrap();
     let w = Tensor::randn(0f64, 1.0, (4, 3, 3, 3), &dev).unwrap();
     let b = Tensor::randn(0f64, 1.0, 4, &dev).unwrap();
-    let p = ConvParams { stride: 2, padding: 1, relu: true, input_grad: true };
+    let p = ConvParams {
+        stride: 2,
+        padding: 1,
+        relu: true,
+        input_grad: true,
+    };
     assert!(!uses_fast_path(&x, &w, Some(&b), p));
     let y = conv2d(&x, &w, Some(&b), p).unwrap();
     let r = reference_conv2d(&x, &w, Some(&b), p).unwrap();
     assert_eq!(y.dtype(), DType::F64);
-    let d = (y - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+    let d = (y - r)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
     assert_eq!(d, 0.0);
     // f32 on the CPU does take the fast path
     let xf = x.to_dtype(DType::F32).unwrap();
@@ -212,7 +337,12 @@ fn non_contiguous_input_gives_the_same_result() {
     let x = Tensor::from_vec(randn(&mut rng, 2 * 3 * 8 * 8), (2, 3, 8, 8), &dev).unwrap();
     let xt = x.transpose(2, 3).unwrap(); // non-contiguous view
     let w = Tensor::from_vec(randn(&mut rng, 5 * 27), (5, 3, 3, 3), &dev).unwrap();
-    let p = ConvParams { stride: 1, padding: 0, relu: true, input_grad: true };
+    let p = ConvParams {
+        stride: 1,
+        padding: 0,
+        relu: true,
+        input_grad: true,
+    };
     let a = conv2d(&xt, &w, None, p).unwrap();
     let b = reference_conv2d(&xt, &w, None, p).unwrap();
     assert!(rel_err(&a, &b) <= RTOL);
@@ -226,13 +356,22 @@ fn non_contiguous_input_gives_the_same_result() {
 #[test]
 fn finite_differences_match_fast_gradients() {
     let dev = Device::Cpu;
-    for (seed, relu, stride, padding) in [(1u64, false, 1usize, 1usize), (2, true, 2, 0), (3, true, 1, 1)] {
+    for (seed, relu, stride, padding) in [
+        (1u64, false, 1usize, 1usize),
+        (2, true, 2, 0),
+        (3, true, 1, 1),
+    ] {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (bn, ci, hw, co, k) = (2usize, 2usize, 5usize, 3usize, 3usize);
         let xv = randn(&mut rng, bn * ci * hw * hw);
         let wv = randn(&mut rng, co * ci * k * k);
         let bv = randn(&mut rng, co);
-        let p = ConvParams { stride, padding, relu, input_grad: true };
+        let p = ConvParams {
+            stride,
+            padding,
+            relu,
+            input_grad: true,
+        };
         let oh = (hw + 2 * padding - k) / stride + 1;
         let rv = randn(&mut rng, bn * co * oh * oh);
         let r = Tensor::from_vec(rv, (bn, co, oh, oh), &dev).unwrap();
@@ -262,11 +401,22 @@ fn finite_differences_match_fast_gradients() {
         let b = Var::from_vec(bv.clone(), co, &dev).unwrap();
         let y = conv2d(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), p).unwrap();
         let yr = (&y * &r).unwrap();
-        let loss = if relu { yr.sum_all().unwrap() } else { (yr.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap() };
+        let loss = if relu {
+            yr.sum_all().unwrap()
+        } else {
+            (yr.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap()
+        };
         let g = loss.backward().unwrap();
         let grads: Vec<Vec<f32>> = [x.as_tensor(), w.as_tensor(), b.as_tensor()]
             .iter()
-            .map(|t| g.get(t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .map(|t| {
+                g.get(t)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
             .collect();
         let eps = if relu { 2e-3f32 } else { 2e-2 };
         let (mut checked, mut skipped) = (0, 0);
@@ -285,10 +435,16 @@ fn finite_differences_match_fast_gradients() {
                 let fd = (lp - lm) / (2.0 * eps as f64);
                 let an = grads[which][i] as f64;
                 let tol = 3e-3 * (1.0 + an.abs());
-                assert!((fd - an).abs() <= tol, "seed {seed} arg {which} index {i}: fd {fd} vs analytic {an}");
+                assert!(
+                    (fd - an).abs() <= tol,
+                    "seed {seed} arg {which} index {i}: fd {fd} vs analytic {an}"
+                );
                 checked += 1;
             }
         }
-        assert!(checked > 10 * skipped.max(1), "too many skipped coordinates: {checked} checked, {skipped} skipped");
+        assert!(
+            checked > 10 * skipped.max(1),
+            "too many skipped coordinates: {checked} checked, {skipped} skipped"
+        );
     }
 }

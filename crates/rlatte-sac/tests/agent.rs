@@ -216,6 +216,13 @@ fn check_tied_trunk(encoder: EncoderConfig) {
     assert!(agent.actor_params().names().iter().any(|n| n.starts_with("encoder.head.")));
     let trunk = trunk_vars(&agent);
     assert!(!trunk.is_empty());
+    // R-LAtte's σ starts at 0, which blocks the attention stream's gradient:
+    // open it so every trunk weight must receive a critic gradient.
+    for (n, v) in &trunk {
+        if n.ends_with("sigma") {
+            v.set(&v.as_tensor().ones_like().unwrap()).unwrap();
+        }
+    }
     let batch = pixel_batch(4, shape, 2, 0);
     let noise = Tensor::full(0.5f32, (4, 2), &DEV).unwrap();
 

@@ -9,12 +9,10 @@
 //! * State observation (8): `position` = qpos = [cup x, cup z, ball x, ball z],
 //!   `velocity` = qvel = 4.
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::uniform;
+use super::randomizers::Sampler;
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::task::Task;
@@ -47,18 +45,14 @@ impl BallInCupCatch {
 }
 
 impl TaskLogic for BallInCupCatch {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         for _ in 0..MAX_ATTEMPTS {
-            let x = uniform(rng, -0.2, 0.2);
-            let z = uniform(rng, 0.2, 0.5);
+            let x = rng.uniform(-0.2, 0.2);
+            let z = rng.uniform(0.2, 0.5);
             p.data_mut().qpos_mut()[self.ball_x] = x;
             p.data_mut().qpos_mut()[self.ball_z] = z;
             p.forward()?;
-            if p.ncon() == 0 {
+            if p.ncon() == 0 || rng.failed() {
                 return Ok(());
             }
         }

@@ -10,12 +10,10 @@
 //! * State observation (5): `position` = [cart_x, pole xmat.zz, pole xmat.xz],
 //!   `velocity` = qvel = [cart velocity, pole angular velocity].
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::randn;
+use super::randomizers::Sampler;
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::rewards::{Sigmoid, Tolerance};
@@ -52,18 +50,14 @@ impl CartpoleSwingup {
 }
 
 impl TaskLogic for CartpoleSwingup {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
-        let slider = 0.01 * randn(rng);
-        let hinge = std::f64::consts::PI + 0.01 * randn(rng);
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
+        let slider = 0.01 * rng.randn();
+        let hinge = std::f64::consts::PI + 0.01 * rng.randn();
         let d = p.data_mut();
         d.qpos_mut()[self.slider_qpos] = slider;
         d.qpos_mut()[self.hinge_qpos] = hinge;
         for v in d.qvel_mut() {
-            *v = 0.01 * randn(rng);
+            *v = 0.01 * rng.randn();
         }
         Ok(())
     }

@@ -9,10 +9,8 @@
 //! * State observation (17): `position` = qpos[1..] (root x dropped) = 8,
 //!   `velocity` = qvel = 9.
 
-use rand_chacha::ChaCha8Rng;
-
 use super::physics::Physics;
-use super::randomizers::{uniform, JointRandomizer};
+use super::randomizers::{JointRandomizer, Sampler};
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::rewards::{Sigmoid, Tolerance};
@@ -49,13 +47,9 @@ impl CheetahRun {
 }
 
 impl TaskLogic for CheetahRun {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         for &(adr, lo, hi) in &self.limited {
-            p.data_mut().qpos_mut()[adr] = uniform(rng, lo, hi);
+            p.data_mut().qpos_mut()[adr] = rng.uniform(lo, hi);
         }
         p.step(SETTLE_STEPS)?;
         p.data_mut().set_time(0.0);

@@ -13,12 +13,10 @@
 //!   `touch` = log1p([touchtop, touchbottom]) = 2. The touch sensors lag one
 //!   physics step, as in dm_control.
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::JointRandomizer;
+use super::randomizers::{JointRandomizer, Sampler};
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::task::Task;
@@ -78,16 +76,12 @@ impl FingerSpin {
 }
 
 impl TaskLogic for FingerSpin {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         self.apply_model_edits(p);
         for _ in 0..MAX_ATTEMPTS {
             self.joints.apply(p, rng);
             p.forward()?;
-            if p.ncon() == 0 {
+            if p.ncon() == 0 || rng.failed() {
                 return Ok(());
             }
         }

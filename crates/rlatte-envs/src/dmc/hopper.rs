@@ -12,12 +12,10 @@
 //!   `velocity` = qvel = 7, `touch` = log1p([touch_toe, touch_heel]) = 2. The
 //!   touch sensors lag one physics step, as in dm_control.
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::JointRandomizer;
+use super::randomizers::{JointRandomizer, Sampler};
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::rewards::{Sigmoid, Tolerance};
@@ -53,11 +51,7 @@ impl HopperStand {
 }
 
 impl TaskLogic for HopperStand {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         self.joints.apply(p, rng);
         Ok(())
     }

@@ -19,7 +19,7 @@
 //! One file per task holds its constants, reward and observation layout.
 
 pub mod physics;
-mod randomizers;
+pub mod randomizers;
 
 mod ball_in_cup;
 mod cartpole;
@@ -31,9 +31,6 @@ mod walker;
 
 use std::path::PathBuf;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
 use crate::env::{Env, EnvSpec, Observation, TimeStep};
 use crate::error::EnvError;
 use crate::render::{RenderConfig, Renderer};
@@ -41,12 +38,12 @@ use crate::state::{ModelValues, PhysicsState};
 use crate::task::Task;
 
 pub use physics::{MjDataOwned, Physics, MODELS_ENV};
+pub use randomizers::{Draw, Sampler};
 
 /// What one task does on top of the physics.
 pub(crate) trait TaskLogic: std::fmt::Debug {
     /// Randomise the initial state (after `mj_resetData`, before the final forward).
-    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut ChaCha8Rng)
-        -> Result<(), EnvError>;
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError>;
     /// Reward of the current state (and the controls in `ctrl`).
     fn reward(&self, p: &Physics) -> f64;
     /// Append the flattened state observation to `out`.
@@ -286,6 +283,31 @@ impl DmcEnv {
         self.logic.reward(&self.physics)
     }
 
+    /// Reset drawing the given random numbers instead of the seeded stream:
+    /// for fidelity tests that replay the draws numpy made inside dm_control.
+    /// An error when the task asks for another kind of draw, other bounds,
+    /// or a different number of draws than recorded.
+    pub fn reset_with_draws(&mut self, draws: Vec<Draw>) -> Result<TimeStep, EnvError> {
+        self.reset_from(Sampler::replay(draws))
+    }
+
+    fn reset_from(&mut self, mut rng: Sampler) -> Result<TimeStep, EnvError> {
+        self.phase = Phase::Over;
+        self.physics.reset();
+        let init = self.logic.initialize_episode(&mut self.physics, &mut rng);
+        rng.finish()?;
+        init?;
+        self.physics.forward()?;
+        self.steps = 0;
+        self.phase = Phase::Running;
+        Ok(TimeStep {
+            observation: self.observe()?,
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+        })
+    }
+
     fn observe(&mut self) -> Result<Observation, EnvError> {
         self.obs.clear();
         self.logic.observation(&self.physics, &mut self.obs);
@@ -342,19 +364,7 @@ impl Env for DmcEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
-        self.phase = Phase::Over;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.physics.reset();
-        self.logic.initialize_episode(&mut self.physics, &mut rng)?;
-        self.physics.forward()?;
-        self.steps = 0;
-        self.phase = Phase::Running;
-        Ok(TimeStep {
-            observation: self.observe()?,
-            reward: 0.0,
-            terminated: false,
-            truncated: false,
-        })
+        self.reset_from(Sampler::seeded(seed))
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {

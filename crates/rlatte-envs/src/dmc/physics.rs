@@ -10,6 +10,14 @@
 //!   position/velocity sensors) describe the new state when the reward and
 //!   observation are computed; acceleration-stage sensors (touch) lag one
 //!   physics step, as in dm_control.
+//! * One shortcut, with the same results: for an RK4 model without sensors,
+//!   tendons, flexes or skins (cartpole), the trailing `mj_step1` is cut to
+//!   the parts whose outputs anything reads before the next step
+//!   (`mj_kinematics`, `mj_comPos`, `mj_camlight`: body, geom, site, camera
+//!   and light poses for the reward, observation and renderer). The next
+//!   `mj_step` starts with a full `mj_forward`, so the trajectory is the same
+//!   bit for bit; a test checks that a full `mj_step1` afterwards changes
+//!   none of those fields.
 //! * `forward` runs `mj_forward` with actuation disabled, as dm_control's
 //!   `Physics.reset` / `after_reset` do.
 //! * Any new MuJoCo warning during a step or forward (bad qacc, ...) is an
@@ -79,6 +87,8 @@ pub unsafe fn mujoco_log_console_only() {
 pub struct Physics {
     data: MjDataOwned,
     rk4: bool,
+    /// RK4 and nothing `mj_step1` computes beyond poses is read (see the module doc).
+    poses_only_finish: bool,
     warnings_before: [i32; NWARNING],
 }
 
@@ -117,9 +127,13 @@ impl Physics {
             message: format!("mj_makeData failed: {e:?}"),
         })?;
         let rk4 = data.model().opt().integrator == mjtIntegrator::mjINT_RK4 as i32;
+        let m = data.model().ffi();
+        let poses_only_finish =
+            rk4 && m.nsensor == 0 && m.ntendon == 0 && m.nflex == 0 && m.nskin == 0;
         Ok(Self {
             data,
             rk4,
+            poses_only_finish,
             warnings_before: [0; NWARNING],
         })
     }
@@ -151,6 +165,12 @@ impl Physics {
     /// True when the model integrates with RK4 (cartpole).
     pub fn is_rk4(&self) -> bool {
         self.rk4
+    }
+
+    /// True when a control step ends with poses only instead of a full
+    /// `mj_step1` (RK4 without sensors, tendons, flexes or skins; see the module doc).
+    pub fn finishes_with_poses_only(&self) -> bool {
+        self.poses_only_finish
     }
 
     /// Physics timestep in seconds.
@@ -241,7 +261,13 @@ impl Physics {
                 self.data.step();
             }
         }
-        self.data.step1();
+        if self.poses_only_finish {
+            self.data.kinematics();
+            self.data.com_pos();
+            self.data.camlight();
+        } else {
+            self.data.step1();
+        }
         self.check_warnings()
     }
 

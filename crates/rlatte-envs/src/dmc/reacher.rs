@@ -11,12 +11,10 @@
 //! * State observation (6): `position` = qpos = 2, `to_target` = target xy −
 //!   finger xy (geom positions) = 2, `velocity` = qvel = 2.
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::{uniform, JointRandomizer};
+use super::randomizers::{JointRandomizer, Sampler};
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::rewards::{Sigmoid, Tolerance};
@@ -51,15 +49,11 @@ impl ReacherEasy {
 }
 
 impl TaskLogic for ReacherEasy {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         p.model_values_mut().geom_size_mut()[self.target][0] = TARGET_SIZE;
         self.joints.apply(p, rng);
-        let angle = uniform(rng, 0.0, 2.0 * std::f64::consts::PI);
-        let radius = uniform(rng, 0.05, 0.20);
+        let angle = rng.uniform(0.0, 2.0 * std::f64::consts::PI);
+        let radius = rng.uniform(0.05, 0.20);
         let pos = &mut p.model_values_mut().geom_pos_mut()[self.target];
         pos[0] = radius * angle.sin();
         pos[1] = radius * angle.cos();

@@ -13,12 +13,10 @@
 //!   1..7 (torso, right thigh/leg/foot, left thigh/leg/foot) = 14, `height` =
 //!   torso z = 1, `velocity` = qvel = 9.
 
-use rand_chacha::ChaCha8Rng;
-
 use mujoco_rs::prelude::MjtObjBase;
 
 use super::physics::Physics;
-use super::randomizers::JointRandomizer;
+use super::randomizers::{JointRandomizer, Sampler};
 use super::TaskLogic;
 use crate::error::EnvError;
 use crate::rewards::{Sigmoid, Tolerance, DEFAULT_VALUE_AT_MARGIN};
@@ -61,11 +59,7 @@ impl WalkerWalk {
 }
 
 impl TaskLogic for WalkerWalk {
-    fn initialize_episode(
-        &mut self,
-        p: &mut Physics,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(), EnvError> {
+    fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError> {
         self.joints.apply(p, rng);
         Ok(())
     }

@@ -151,10 +151,7 @@ pub fn apply_model_values(model: &mut MjModel, values: &[(String, usize, Vec<f64
                         "site_size" => (m.site_size, m.nsite),
                         _ => (m.body_pos, m.nbody),
                     };
-                    assert!(
-                        (*row as i64) < n as i64 && vals.len() == 3,
-                        "{field}[{row}]"
-                    );
+                    assert!((*row as i64) < n && vals.len() == 3, "{field}[{row}]");
                     for (k, &x) in vals.iter().enumerate() {
                         *ptr.add(3 * row + k) = x;
                     }
@@ -165,10 +162,7 @@ pub fn apply_model_values(model: &mut MjModel, values: &[(String, usize, Vec<f64
                         "site_rgba" => (m.site_rgba, m.nsite),
                         _ => (m.mat_rgba, m.nmat),
                     };
-                    assert!(
-                        (*row as i64) < n as i64 && vals.len() == 4,
-                        "{field}[{row}]"
-                    );
+                    assert!((*row as i64) < n && vals.len() == 4, "{field}[{row}]");
                     for (k, &x) in vals.iter().enumerate() {
                         *ptr.add(4 * row + k) = x as f32;
                     }

@@ -30,7 +30,11 @@ pub(crate) struct GradMask {
 fn split(batch: usize) -> (usize, Parallelism) {
     let threads = rayon::current_num_threads().max(1);
     if batch <= 1 || threads == 1 {
-        let par = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
+        let par = if threads > 1 {
+            Parallelism::Rayon(threads)
+        } else {
+            Parallelism::None
+        };
         (batch.max(1), par)
     } else {
         // a few tasks per thread so a core slowed by other work is balanced out
@@ -48,31 +52,45 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
     }
     let (per, par) = split(g.batch);
     let wm = MatRef::row_major(w, g.c_out, kdim);
-    y.par_chunks_mut(per * out_len).zip(x.par_chunks(per * in_len)).for_each(|(ys, xs)| {
-        let mut col = if g.is_pointwise() { Vec::new() } else { vec![0.0f32; kdim * ohw] };
-        for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
-            let rhs = if g.is_pointwise() {
-                MatRef::row_major(x_b, kdim, ohw)
+    y.par_chunks_mut(per * out_len)
+        .zip(x.par_chunks(per * in_len))
+        .for_each(|(ys, xs)| {
+            let mut col = if g.is_pointwise() {
+                Vec::new()
             } else {
-                im2col(g, x_b, &mut col);
-                MatRef::row_major(&col, kdim, ohw)
+                vec![0.0f32; kdim * ohw]
             };
-            sgemm(y_b, wm, rhs, false, par);
-            for (row, &bc) in y_b.chunks_mut(ohw).zip(b) {
-                if relu {
-                    row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
+            for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
+                let rhs = if g.is_pointwise() {
+                    MatRef::row_major(x_b, kdim, ohw)
                 } else {
-                    row.iter_mut().for_each(|v| *v += bc);
+                    im2col(g, x_b, &mut col);
+                    MatRef::row_major(&col, kdim, ohw)
+                };
+                sgemm(y_b, wm, rhs, false, par);
+                for (row, &bc) in y_b.chunks_mut(ohw).zip(b) {
+                    if relu {
+                        row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
+                    } else {
+                        row.iter_mut().for_each(|v| *v += bc);
+                    }
                 }
             }
-        }
-    });
+        });
     y
 }
 
 /// Gradients of `relu?(conv(x, w) + b)` given its output `y` and the output
 /// gradient `dy`. With ReLU the gradient passes where `y > 0`.
-pub(crate) fn backward(g: &ConvGeom, x: &[f32], w: &[f32], y: &[f32], dy: &[f32], relu: bool, need: GradMask) -> ConvGrads {
+pub(crate) fn backward(
+    g: &ConvGeom,
+    x: &[f32],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
     let (per, par) = split(g.batch);
     let wt = MatRef::row_major(w, g.c_out, kdim).t();
@@ -84,9 +102,21 @@ pub(crate) fn backward(g: &ConvGeom, x: &[f32], w: &[f32], y: &[f32], dy: &[f32]
         let n = per.min(g.batch - first);
         let mut dw = vec![0.0f32; dw_len];
         let mut db = vec![0.0f32; db_len];
-        let mut gbuf = if relu { vec![0.0f32; out_len] } else { Vec::new() };
-        let mut col = if need.dw && !g.is_pointwise() { vec![0.0f32; kdim * ohw] } else { Vec::new() };
-        let mut dcol = if need.dx && !g.is_pointwise() { vec![0.0f32; kdim * ohw] } else { Vec::new() };
+        let mut gbuf = if relu {
+            vec![0.0f32; out_len]
+        } else {
+            Vec::new()
+        };
+        let mut col = if need.dw && !g.is_pointwise() {
+            vec![0.0f32; kdim * ohw]
+        } else {
+            Vec::new()
+        };
+        let mut dcol = if need.dx && !g.is_pointwise() {
+            vec![0.0f32; kdim * ohw]
+        } else {
+            Vec::new()
+        };
         let mut dx_iter = dx_chunk.map(|d| d.chunks_mut(in_len));
         for s in first..first + n {
             let dy_b = &dy[s * out_len..(s + 1) * out_len];
@@ -129,8 +159,15 @@ pub(crate) fn backward(g: &ConvGeom, x: &[f32], w: &[f32], y: &[f32], dy: &[f32]
 
     let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
     let partials: Vec<(Vec<f32>, Vec<f32>)> = match dx.as_mut() {
-        Some(dx) if !dx.is_empty() => dx.par_chunks_mut(per * in_len).enumerate().map(|(i, d)| work(i * per, Some(d))).collect(),
-        _ => (0..g.batch.div_ceil(per)).into_par_iter().map(|i| work(i * per, None)).collect(),
+        Some(dx) if !dx.is_empty() => dx
+            .par_chunks_mut(per * in_len)
+            .enumerate()
+            .map(|(i, d)| work(i * per, Some(d)))
+            .collect(),
+        _ => (0..g.batch.div_ceil(per))
+            .into_par_iter()
+            .map(|i| work(i * per, None))
+            .collect(),
     };
     let mut dw = need.dw.then(|| vec![0.0f32; dw_len]);
     let mut db = need.db.then(|| vec![0.0f32; db_len]);

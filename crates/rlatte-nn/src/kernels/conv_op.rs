@@ -29,7 +29,9 @@ fn with_cpu_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) 
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         Storage::Cpu(cs) => f(f32_slice(cs, layout, what)?),
-        _ => Err(Error::Msg(format!("fast conv2d: {what} must live on the CPU"))),
+        _ => Err(Error::Msg(format!(
+            "fast conv2d: {what} must live on the CPU"
+        ))),
     }
 }
 
@@ -38,21 +40,45 @@ impl CustomOp3 for FastConv2d {
         "rlatte-fast-conv2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = &self.geom;
         let x = f32_slice(s1, l1, "input")?;
         let w = f32_slice(s2, l2, "weight")?;
         let b = f32_slice(s3, l3, "bias")?;
         if x.len() != g.batch * g.in_len() || w.len() != g.c_out * g.kdim() || b.len() != g.c_out {
-            return Err(Error::Msg("fast conv2d: operand sizes do not match the geometry".into()));
+            return Err(Error::Msg(
+                "fast conv2d: operand sizes do not match the geometry".into(),
+            ));
         }
         let y = forward(g, x, w, b, self.relu);
-        Ok((CpuStorage::F32(y), Shape::from((g.batch, g.c_out, g.oh, g.ow))))
+        Ok((
+            CpuStorage::F32(y),
+            Shape::from((g.batch, g.c_out, g.oh, g.ow)),
+        ))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = &self.geom;
-        let need = GradMask { dx: self.input_grad && x.track_op(), dw: w.track_op(), db: b.track_op() };
+        let need = GradMask {
+            dx: self.input_grad && x.track_op(),
+            dw: w.track_op(),
+            db: b.track_op(),
+        };
         if !(need.dx || need.dw || need.db) {
             return Ok((None, None, None));
         }
@@ -63,7 +89,9 @@ impl CustomOp3 for FastConv2d {
                 with_cpu_f32(&res, "output", |ys| {
                     with_cpu_f32(&grad, "output gradient", |dys| {
                         if dys.len() != g.batch * g.out_len() || ys.len() != dys.len() {
-                            return Err(Error::Msg("fast conv2d: gradient size does not match the output".into()));
+                            return Err(Error::Msg(
+                                "fast conv2d: gradient size does not match the output".into(),
+                            ));
                         }
                         Ok(backward(g, xs, ws, ys, dys, self.relu, need))
                     })
@@ -71,9 +99,18 @@ impl CustomOp3 for FastConv2d {
             })
         })?;
         let dev = x.device();
-        let dx = grads.dx.map(|v| Tensor::from_vec(v, (g.batch, g.c_in, g.h, g.w), dev)).transpose()?;
-        let dw = grads.dw.map(|v| Tensor::from_vec(v, (g.c_out, g.c_in, g.k, g.k), dev)).transpose()?;
-        let db = grads.db.map(|v| Tensor::from_vec(v, g.c_out, dev)).transpose()?;
+        let dx = grads
+            .dx
+            .map(|v| Tensor::from_vec(v, (g.batch, g.c_in, g.h, g.w), dev))
+            .transpose()?;
+        let dw = grads
+            .dw
+            .map(|v| Tensor::from_vec(v, (g.c_out, g.c_in, g.k, g.k), dev))
+            .transpose()?;
+        let db = grads
+            .db
+            .map(|v| Tensor::from_vec(v, g.c_out, dev))
+            .transpose()?;
         Ok((dx, dw, db))
     }
 }

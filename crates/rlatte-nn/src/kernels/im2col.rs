@@ -20,13 +20,33 @@ impl ConvGeom {
     /// Geometry for `x: [batch, c_in, h, w]` and `w: [c_out, c_in, k, k]`, or
     /// `None` when the shapes do not form a valid convolution.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, stride: usize, pad: usize) -> Option<Self> {
+    pub fn new(
+        batch: usize,
+        c_in: usize,
+        h: usize,
+        w: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Option<Self> {
         if stride == 0 || k == 0 || h + 2 * pad < k || w + 2 * pad < k {
             return None;
         }
         let oh = (h + 2 * pad - k) / stride + 1;
         let ow = (w + 2 * pad - k) / stride + 1;
-        Some(Self { batch, c_in, h, w, c_out, k, stride, pad, oh, ow })
+        Some(Self {
+            batch,
+            c_in,
+            h,
+            w,
+            c_out,
+            k,
+            stride,
+            pad,
+            oh,
+            ow,
+        })
     }
 
     /// Elements of one input sample.
@@ -72,9 +92,17 @@ impl ConvGeom {
     #[inline]
     fn valid_range(&self, t: usize, len: usize, out: usize) -> (usize, usize) {
         // o*s + t - p >= 0  <=>  o >= ceil((p - t) / s)
-        let lo = if self.pad > t { (self.pad - t).div_ceil(self.stride) } else { 0 };
+        let lo = if self.pad > t {
+            (self.pad - t).div_ceil(self.stride)
+        } else {
+            0
+        };
         // o*s + t - p <= len - 1  <=>  o <= (len - 1 + p - t) / s
-        let hi = if len + self.pad > t { ((len - 1 + self.pad - t) / self.stride + 1).min(out) } else { 0 };
+        let hi = if len + self.pad > t {
+            ((len - 1 + self.pad - t) / self.stride + 1).min(out)
+        } else {
+            0
+        };
         (lo.min(hi), hi)
     }
 }
@@ -131,7 +159,9 @@ pub(crate) fn col2im(g: &ConvGeom, col: &[f32], dx: &mut [f32]) {
                     continue;
                 }
                 for oy in 0..g.oh {
-                    let Some(iy) = g.src(oy, kh, g.h) else { continue };
+                    let Some(iy) = g.src(oy, kh, g.h) else {
+                        continue;
+                    };
                     let src = &row[oy * g.ow + ow_lo..oy * g.ow + ow_hi];
                     let ix0 = ow_lo * s + kw - g.pad;
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];

@@ -23,7 +23,7 @@ use candle_core::{DType, Result, Tensor};
 
 use conv_op::FastConv2d;
 use im2col::ConvGeom;
-pub use optim::{adam_step, polyak, AdamStep, LengthMismatch};
+pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
 
 /// Static parameters of one 2-D convolution (square kernel, NCHW layout).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -48,8 +48,16 @@ pub struct ConvParams {
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
     match fast_geometry(x, w, b, p) {
         Some(geom) => {
-            let op = FastConv2d { geom, relu: p.relu, input_grad: p.input_grad };
-            let x = if p.input_grad { x.contiguous()? } else { x.detach().contiguous()? };
+            let op = FastConv2d {
+                geom,
+                relu: p.relu,
+                input_grad: p.input_grad,
+            };
+            let x = if p.input_grad {
+                x.contiguous()?
+            } else {
+                x.detach().contiguous()?
+            };
             let w = w.contiguous()?;
             let b = match b {
                 Some(b) => b.contiguous()?,
@@ -64,7 +72,9 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Resu
 /// Whether [`conv2d`] takes the fast path for these operands, and its geometry.
 fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Option<ConvGeom> {
     let cpu = x.device().is_cpu() && w.device().is_cpu() && b.is_none_or(|b| b.device().is_cpu());
-    let f32s = x.dtype() == DType::F32 && w.dtype() == DType::F32 && b.is_none_or(|b| b.dtype() == DType::F32);
+    let f32s = x.dtype() == DType::F32
+        && w.dtype() == DType::F32
+        && b.is_none_or(|b| b.dtype() == DType::F32);
     if !cpu || !f32s {
         return None;
     }
@@ -91,13 +101,27 @@ pub fn uses_fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams)
 /// ReLU not counted), for benchmarks: `x: [batch, c_in, h, w]`,
 /// `w: [c_out, c_in, k, k]`. `None` if the shapes form no convolution.
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d_flops(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, stride: usize, padding: usize) -> Option<f64> {
+pub fn conv2d_flops(
+    batch: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+) -> Option<f64> {
     ConvGeom::new(batch, c_in, h, w, c_out, k, stride, padding).map(|g| g.forward_flops())
 }
 
 /// The same computation with candle's own ops: the reference that fast kernels
 /// are tested against, and the path on devices without a custom kernel.
-pub fn reference_conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
+pub fn reference_conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    p: ConvParams,
+) -> Result<Tensor> {
     let x = if p.input_grad { x.clone() } else { x.detach() };
     let mut y = x.conv2d(w, p.padding, p.stride, 1, 1)?;
     if let Some(b) = b {

@@ -18,12 +18,24 @@ pub(crate) struct MatRef<'a> {
 impl<'a> MatRef<'a> {
     /// A dense row-major matrix.
     pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self { data, rows, cols, rs: cols, cs: 1 }
+        Self {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
     }
 
     /// The transpose of `self` (no copy).
     pub fn t(self) -> Self {
-        Self { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+        Self {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
     }
 
     fn max_index(&self) -> usize {
@@ -41,7 +53,13 @@ impl<'a> MatRef<'a> {
 ///
 /// Shapes are checked with `assert!` (the callers derive them from validated
 /// convolution geometry, so a failure is a bug here, not bad user input).
-pub(crate) fn sgemm(dst: &mut [f32], lhs: MatRef<'_>, rhs: MatRef<'_>, accumulate: bool, par: Parallelism) {
+pub(crate) fn sgemm(
+    dst: &mut [f32],
+    lhs: MatRef<'_>,
+    rhs: MatRef<'_>,
+    accumulate: bool,
+    par: Parallelism,
+) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
     assert!(dst.len() >= m * n, "sgemm: destination too small");

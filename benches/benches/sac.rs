@@ -1,0 +1,121 @@
+//! End-to-end SAC benchmarks on the CPU: one full update at batch 128 (critic
+//! step with the target computation; actor and α step every second update,
+//! amortised over two updates; Polyak target updates) and one deterministic
+//! action at batch 1, for the R-LAtte and the pixel encoder, 84×84, 3 frames.
+//!
+//! Run: `cargo bench -p rlatte-benches --bench sac`; compare side by side with
+//! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks-kernels.md).
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use criterion::{criterion_group, criterion_main, Criterion};
+use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
+use rlatte_envs::PixelShape;
+use rlatte_sac::{
+    AgentObsSpec, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent, SacConfig,
+};
+
+const BATCH: usize = 128;
+const ACTION_DIM: usize = 6; // walker
+const SHAPE: PixelShape = PixelShape {
+    channels: 9,
+    height: 84,
+    width: 84,
+};
+
+fn agent(encoder: EncoderConfig) -> SacAgent {
+    let cfg = SacConfig {
+        observation: ObservationConfig::Pixels(PixelObservationConfig {
+            encoder,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    SacAgent::new(
+        &cfg,
+        AgentObsSpec::Pixels(SHAPE),
+        ACTION_DIM,
+        0,
+        &Device::Cpu,
+    )
+    .expect("agent")
+}
+
+fn pixels(n: usize, seed: u64) -> Vec<u8> {
+    // a cheap deterministic byte pattern with some structure
+    (0..n)
+        .map(|i| ((i as u64).wrapping_mul(2654435761).wrapping_add(seed) >> 7) as u8)
+        .collect()
+}
+
+fn batch() -> Batch {
+    let dev = Device::Cpu;
+    let n = BATCH * SHAPE.channels * SHAPE.height * SHAPE.width;
+    let shape = (BATCH, SHAPE.channels, SHAPE.height, SHAPE.width);
+    let obs = Tensor::from_vec(pixels(n, 1), shape, &dev)
+        .unwrap()
+        .to_dtype(candle_core::DType::F32)
+        .unwrap();
+    let next_obs = Tensor::from_vec(pixels(n, 2), shape, &dev)
+        .unwrap()
+        .to_dtype(candle_core::DType::F32)
+        .unwrap();
+    Batch {
+        obs,
+        next_obs,
+        action: Tensor::rand(-1f32, 1.0, (BATCH, ACTION_DIM), &dev).unwrap(),
+        reward: Tensor::rand(0f32, 1.0, (BATCH, 1), &dev).unwrap(),
+        not_terminated: Tensor::ones((BATCH, 1), candle_core::DType::F32, &dev).unwrap(),
+    }
+}
+
+fn encoders() -> [(&'static str, EncoderConfig); 2] {
+    [
+        ("rlatte", EncoderConfig::default()),
+        ("pixel", EncoderConfig::Pixel(PixelEncoderConfig::default())),
+    ]
+}
+
+fn bench_update(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sac_update");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(20));
+    let b = batch();
+    for (name, enc) in encoders() {
+        let mut a = agent(enc);
+        g.bench_function(format!("{name}_b{BATCH}"), |bch| {
+            // two updates per iteration (one with, one without the actor step),
+            // reported per update
+            bch.iter_custom(|iters| {
+                let start = Instant::now();
+                for _ in 0..iters {
+                    black_box(a.update(&b).unwrap());
+                    black_box(a.update(&b).unwrap());
+                }
+                start.elapsed() / 2
+            })
+        });
+    }
+    g.finish();
+}
+
+fn bench_act(c: &mut Criterion) {
+    let mut g = c.benchmark_group("act");
+    g.sample_size(30)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3));
+    let px = pixels(SHAPE.channels * SHAPE.height * SHAPE.width, 3);
+    for (name, enc) in encoders() {
+        let mut a = agent(enc);
+        g.bench_function(format!("{name}_b1"), |bch| {
+            bch.iter(|| black_box(a.act(ObsRef::Pixels(&px), true).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_act, bench_update);
+criterion_main!(benches);

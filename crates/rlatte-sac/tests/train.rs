@@ -1,0 +1,236 @@
+//! Training-loop tests on a fake point-mass env: SAC:State learns (a threshold
+//! random actions never reach), step accounting in env steps, a pixel run with
+//! crop augmentation and a replay checkpoint, exact resume from a checkpoint,
+//! and a NaN reward stopping the run with a failure checkpoint.
+
+mod common;
+
+use candle_core::Device;
+use common::{random_returns, PointMass};
+use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
+use rlatte_sac::checkpoint::read_checkpoint_dir;
+use rlatte_sac::{
+    Augmentation, CheckpointKind, DirCheckpointSink, EpisodeMetrics, EvalMetrics, NoopObserver, ObservationConfig,
+    PixelObservationConfig, ReplayBuffer, ReplayConfig, SacConfig, SacError, TrainConfig, TrainObserver, Trainer,
+    UpdateMetrics,
+};
+
+#[derive(Default)]
+struct Recorder {
+    episodes: Vec<EpisodeMetrics>,
+    updates: Vec<UpdateMetrics>,
+    evals: Vec<EvalMetrics>,
+}
+
+impl TrainObserver for Recorder {
+    fn on_episode(&mut self, m: &EpisodeMetrics) {
+        self.episodes.push(*m);
+    }
+    fn on_update(&mut self, m: &UpdateMetrics) {
+        self.updates.push(*m);
+    }
+    fn on_eval(&mut self, m: &EvalMetrics) {
+        self.evals.push(m.clone());
+    }
+}
+
+const EP: usize = 50;
+
+#[test]
+fn sac_state_learns_the_point_mass() {
+    let threshold = -10.0;
+    let random = random_returns(30, EP);
+    let best_random = random.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(best_random < threshold, "random actions reach {best_random}: the task is too easy");
+
+    let sac = SacConfig { hidden_dims: vec![64, 64], batch_size: 64, ..SacConfig::state() };
+    let train = TrainConfig {
+        seed: 1,
+        total_env_steps: 3000,
+        init_steps: 500,
+        eval_every_agent_steps: 1000,
+        eval_episodes: 5,
+        replay: ReplayConfig { capacity: 10_000, frame_stack: 1, frame_headroom: 0.1 },
+        ..TrainConfig::default()
+    };
+    let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
+    let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
+    let mut rec = Recorder::default();
+    let summary = trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    assert_eq!(summary.agent_steps, 3000);
+    assert_eq!(rec.updates.len(), 2500);
+    assert_eq!(rec.episodes.len(), 60);
+    let evals: Vec<f64> = rec.evals.iter().map(|e| e.mean_return).collect();
+    assert_eq!(rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(), vec![0, 1000, 2000, 3000]);
+    let last = *evals.last().unwrap();
+    assert!(last > threshold, "evaluation returns {evals:?} (random best {best_random})");
+    assert!(rec.updates.iter().all(|u| u.critic_loss.is_finite()));
+}
+
+fn env_spec(env: &PointMass) -> &rlatte_envs::EnvSpec {
+    rlatte_envs::Env::spec(env)
+}
+
+#[test]
+fn budget_counts_env_steps() {
+    let sac = SacConfig { hidden_dims: vec![8], batch_size: 8, ..SacConfig::state() };
+    let train = TrainConfig {
+        total_env_steps: 100,
+        action_repeat: 8,
+        init_steps: 5,
+        eval_every_agent_steps: 1000,
+        eval_episodes: 1,
+        checkpoint_replay: false,
+        replay: ReplayConfig { capacity: 100, frame_stack: 1, frame_headroom: 0.1 },
+        ..TrainConfig::default()
+    };
+    let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
+    let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
+    let mut rec = Recorder::default();
+    let s = trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    assert_eq!((s.agent_steps, s.env_steps), (13, 104));
+    assert_eq!(rec.updates.len(), 8);
+    assert_eq!(rec.evals.len(), 2); // step 0 and the end
+}
+
+fn pixel_setup() -> (SacConfig, TrainConfig) {
+    let sac = SacConfig {
+        observation: ObservationConfig::Pixels(PixelObservationConfig {
+            encoder: EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 4, num_layers: 2, feature_dim: 8, tanh: true }),
+            augmentation: Augmentation::Crop { size: 12 },
+        }),
+        hidden_dims: vec![16],
+        batch_size: 8,
+        ..SacConfig::default()
+    };
+    let train = TrainConfig {
+        seed: 3,
+        total_env_steps: 150,
+        init_steps: 50,
+        eval_every_agent_steps: 100,
+        eval_episodes: 2,
+        checkpoint_every_agent_steps: Some(50),
+        replay: ReplayConfig { capacity: 1000, ..ReplayConfig::default() },
+        ..TrainConfig::default()
+    };
+    (sac, train)
+}
+
+#[test]
+fn pixel_run_with_crop_writes_checkpoints_with_replay() {
+    let (sac, train) = pixel_setup();
+    let (mut env, mut eval_env) = (PointMass::new(EP, true), PointMass::new(EP, true));
+    let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
+    let mut rec = Recorder::default();
+    trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    assert_eq!(rec.updates.len(), 100);
+    assert_eq!(rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(), vec![0, 100, 150]);
+    let names: Vec<String> = sink.written().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert_eq!(names, vec!["step-0000000050", "step-0000000100", "step-0000000150", "final"]);
+    assert_eq!(DirCheckpointSink::latest(dir.path()).unwrap().unwrap(), dir.path().join("final"));
+    let replay = ReplayBuffer::load(&dir.path().join("final/replay.bin")).unwrap();
+    assert_eq!(replay.len(), 150);
+    assert_eq!(replay.stacked_shape().unwrap().channels, 9);
+    // No temporary folder is left behind.
+    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp")));
+    // A pixel env returning stacked frames is refused with a clear message.
+    let mut stacked = PointMass::new(EP, true);
+    let spec = {
+        let mut s = env_spec(&stacked).clone();
+        s.pixels.as_mut().unwrap().channels = 9;
+        s
+    };
+    let err = Trainer::new(&sac, &train, &spec, &Device::Cpu).unwrap_err();
+    assert!(err.to_string().contains("FrameStack"), "{err}");
+    let _ = &mut stacked;
+}
+
+#[test]
+fn resume_from_a_checkpoint_continues_the_run_exactly() {
+    let (sac, train) = pixel_setup();
+    let run_full = |dir: &std::path::Path| {
+        let (mut env, mut eval_env) = (PointMass::new(EP, true), PointMass::new(EP, true));
+        let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
+        let mut sink = DirCheckpointSink::new(dir).unwrap();
+        let mut rec = Recorder::default();
+        trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+        (trainer, rec)
+    };
+    let dir_a = tempfile::tempdir().unwrap();
+    let (full, rec_a) = run_full(dir_a.path());
+
+    let ckpt = read_checkpoint_dir(&dir_a.path().join("step-0000000100"), &Device::Cpu).unwrap();
+    assert_eq!(ckpt.meta.kind, CheckpointKind::Periodic);
+    let (mut env, mut eval_env) = (PointMass::new(EP, true), PointMass::new(EP, true));
+    let mut resumed = Trainer::resume(ckpt, env_spec(&env), &Device::Cpu).unwrap();
+    assert_eq!(resumed.state().counter.agent_steps(), 100);
+    let dir_b = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir_b.path()).unwrap();
+    let mut rec_b = Recorder::default();
+    resumed.run(&mut env, &mut eval_env, &mut rec_b, &mut sink).unwrap();
+
+    // The updates after step 100 and the final evaluation match bit for bit.
+    let tail_a: Vec<_> = rec_a.updates.iter().filter(|u| u.update >= 50).cloned().collect();
+    assert_eq!(tail_a.len(), 50);
+    assert_eq!(rec_b.updates, tail_a);
+    assert_eq!(rec_b.evals.last(), rec_a.evals.last());
+    let (ta, tb) = (full.agent().state_tensors().unwrap(), resumed.agent().state_tensors().unwrap());
+    assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
+    for (k, a) in &ta {
+        let b = &tb[k];
+        let d = (a.to_dtype(candle_core::DType::F64).unwrap() - b.to_dtype(candle_core::DType::F64).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert_eq!(d, 0.0, "{k} differs after resume");
+    }
+}
+
+#[test]
+fn nan_reward_stops_the_run_with_a_failure_checkpoint() {
+    let sac = SacConfig { hidden_dims: vec![8], batch_size: 16, ..SacConfig::state() };
+    let train = TrainConfig {
+        total_env_steps: 400,
+        init_steps: 100,
+        eval_every_agent_steps: 1000,
+        eval_episodes: 1,
+        replay: ReplayConfig { capacity: 1000, frame_stack: 1, frame_headroom: 0.1 },
+        ..TrainConfig::default()
+    };
+    let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
+    env.nan_after = Some(120);
+    let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
+    let err = trainer.run(&mut env, &mut eval_env, &mut NoopObserver, &mut sink).unwrap_err();
+    let SacError::NonFinite { update, quantity, .. } = err else { panic!("expected NonFinite, got {err}") };
+    assert_eq!(quantity, "critic_loss");
+    assert!(update >= 20, "update {update}");
+    let failure = sink.written().last().unwrap().clone();
+    assert!(failure.file_name().unwrap().to_string_lossy().starts_with("failure-"));
+    let ckpt = read_checkpoint_dir(&failure, &Device::Cpu).unwrap();
+    match &ckpt.meta.kind {
+        CheckpointKind::Failure(r) => {
+            assert_eq!(r.update, update);
+            assert_eq!(r.batch_positions.len(), 16);
+            // The saved replay lets one rebuild the offending batch: it holds a NaN reward.
+            let replay = ckpt.replay.as_ref().unwrap();
+            let mut out = rlatte_sac::SampleBuffers::default();
+            replay.gather_into(&r.batch_positions, &mut out).unwrap();
+            assert!(out.reward.iter().any(|x| x.is_nan()));
+        }
+        k => panic!("expected a failure checkpoint, got {k:?}"),
+    }
+}
