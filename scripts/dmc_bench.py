@@ -6,7 +6,9 @@ Per task, with dm_control 1.0.50 / MuJoCo 3.17.0 on the same machine:
   step     `env.step(action)` of the suite environment (state observations), reset every 1000
   render   `physics.render(size, size, camera_id=0)` at 84 and 100 (dm_control's own visual
            settings; the backend is MUJOCO_GL)
-Actions: 1000 seeded uniform actions, replayed. Prints a table and, with --json, writes one
+Physics and step rates are per second of the thread's CPU time (time.thread_time, as the Rust
+benches), so other jobs on a shared machine do not inflate them; render rates are per second of
+wall time (llvmpipe draws on worker threads). Actions: 1000 seeded uniform actions, replayed. Prints a table and, with --json, writes one
 object per task.
 
 Usage: MUJOCO_GL=egl python scripts/dmc_bench.py [--seconds 2] [--json out.json] [--tasks a,b]
@@ -23,9 +25,6 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import suite  # noqa: E402
 
 TASKS = [
     ("cartpole", "swingup"), ("walker", "walk"), ("cheetah", "run"), ("finger", "spin"),
@@ -34,17 +33,18 @@ TASKS = [
 EPISODE = 1000
 
 
-def rate(fn, seconds):
-    """Calls fn() until `seconds` have passed (after a short warm-up); returns calls per second."""
-    t_end = time.perf_counter() + 0.3
-    while time.perf_counter() < t_end:
+def rate(fn, seconds, clock=time.perf_counter):
+    """Calls fn() until `seconds` of `clock` have passed (after a short warm-up); returns calls
+    per second of that clock."""
+    t_end = clock() + 0.3
+    while clock() < t_end:
         fn()
-    n, t0 = 0, time.perf_counter()
+    n, t0 = 0, clock()
     while True:
         for _ in range(20):
             fn()
         n += 20
-        dt = time.perf_counter() - t0
+        dt = clock() - t0
         if dt >= seconds:
             return n / dt
 
@@ -104,6 +104,10 @@ def main():
             rows = json.load(f)
         compare(rows, args.criterion or "target/criterion", args.backend)
         return
+    import mujoco  # dm_control's own MuJoCo; imported here so --load needs neither
+    import numpy as np
+    from dm_control import suite
+
     wanted = set(filter(None, args.tasks.split(",")))
     results = []
     for domain, task in TASKS:
@@ -129,7 +133,7 @@ def main():
             mujoco.mj_step(model, data, n_sub)
             k[0] += 1
 
-        physics_rate = rate(raw, args.seconds)
+        physics_rate = rate(raw, args.seconds, time.thread_time)
 
         env.reset()
         k[0] = 0
@@ -141,7 +145,7 @@ def main():
             env.step(actions[k[0]])
             k[0] += 1
 
-        step_rate = rate(step, args.seconds)
+        step_rate = rate(step, args.seconds, time.thread_time)
 
         env.reset()
         renders = {}
@@ -151,7 +155,7 @@ def main():
                "step_per_s": step_rate, "render_84_per_s": renders[84],
                "render_100_per_s": renders[100], "mujoco_gl": os.environ["MUJOCO_GL"]}
         results.append(row)
-        print(f"{name:18s} physics {physics_rate:9.0f}/s  env.step {step_rate:8.0f}/s  "
+        print(f"{name:18s} physics {physics_rate:9.0f}/s cpu  env.step {step_rate:8.0f}/s cpu  "
               f"render84 {renders[84]:6.1f}/s  render100 {renders[100]:6.1f}/s", flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -10,6 +10,9 @@
 //! Run: `cargo bench -p rlatte-benches --bench kernels` (filter e.g. with
 //! `-- conv_fwd/pixel_l2`). Set `RAYON_NUM_THREADS` to fix the thread count.
 
+// `criterion_group!` generates an undocumented `pub fn`.
+#![allow(missing_docs)]
+
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 

@@ -6,6 +6,9 @@
 //! Run: `cargo bench -p rlatte-benches --bench sac`; compare side by side with
 //! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks-kernels.md).
 
+// `criterion_group!` generates an undocumented `pub fn`.
+#![allow(missing_docs)]
+
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 

@@ -76,6 +76,8 @@ fn raw_rate(
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // SAFETY: called first, before anything else uses MuJoCo (single thread).
+    unsafe { rlatte_envs::dmc::physics::mujoco_log_console_only() };
     let mut args = std::env::args().skip(1);
     let secs: f64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(1.0);
     let rounds: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(3);

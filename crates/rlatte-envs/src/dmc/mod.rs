@@ -41,7 +41,7 @@ pub use physics::{MjDataOwned, Physics, MODELS_ENV};
 pub use randomizers::{Draw, Sampler};
 
 /// What one task does on top of the physics.
-pub(crate) trait TaskLogic: std::fmt::Debug {
+pub(crate) trait TaskLogic: std::fmt::Debug + Send {
     /// Randomise the initial state (after `mj_resetData`, before the final forward).
     fn initialize_episode(&mut self, p: &mut Physics, rng: &mut Sampler) -> Result<(), EnvError>;
     /// Reward of the current state (and the controls in `ctrl`).

@@ -24,3 +24,15 @@ pub(crate) fn open_global(names: &[&str]) -> Result<Library, String> {
     }
     Err(last)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_library_is_an_error_naming_it() {
+        let e = open_global(&["librlatte_no_such_gl.so.1"]).unwrap_err();
+        assert!(e.contains("librlatte_no_such_gl.so.1"), "{e}");
+        assert!(open_global(&[]).is_err());
+    }
+}
