@@ -98,6 +98,7 @@ def main():
     ap.add_argument("--load", help="dm_control figures saved earlier with --json")
     ap.add_argument("--criterion", help="criterion folder (target/criterion) to compare with")
     ap.add_argument("--backend", default="egl", help="backend of the Rust render benches")
+    ap.add_argument("--no-render", action="store_true", help="time physics and env.step only")
     args = ap.parse_args()
     if args.load:
         with open(args.load) as f:
@@ -150,6 +151,9 @@ def main():
         env.reset()
         renders = {}
         for size in (84, 100):
+            if args.no_render:
+                renders[size] = float("nan")
+                continue
             renders[size] = rate(lambda: physics.render(size, size, camera_id=0), args.seconds)
         row = {"task": name, "n_sub_steps": n_sub, "physics_per_s": physics_rate,
                "step_per_s": step_rate, "render_84_per_s": renders[84],

@@ -261,14 +261,23 @@ mod tests {
         let c = BcConfig::default();
         assert_eq!(c.lr, 3e-4);
         assert_eq!(c.lr_search, vec![1e-3, 3e-4, 3e-3]);
-        assert_eq!(c.adam, AdamConfig { beta1: 0.9, beta2: 0.999, eps: 1e-8 });
+        assert_eq!(
+            c.adam,
+            AdamConfig {
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8
+            }
+        );
         assert_eq!(c.batch_size, 128);
         assert_eq!(c.seeds.len(), 3);
         assert_eq!(c.eval_episodes, 10);
         c.validate().unwrap();
         let f4 = BcConfig::figure4();
         assert_eq!(
-            f4.iter().map(|c| c.architecture.label()).collect::<Vec<_>>(),
+            f4.iter()
+                .map(|c| c.architecture.label())
+                .collect::<Vec<_>>(),
             ["rlatte-32", "pixel-32", "pixel-64"]
         );
         assert_eq!(f4[1].augmentation, Augmentation::Crop);
@@ -276,28 +285,55 @@ mod tests {
 
     #[test]
     fn validate_names_the_bad_field() {
-        let c = BcConfig { batch_size: 0, ..BcConfig::default() };
+        let c = BcConfig {
+            batch_size: 0,
+            ..BcConfig::default()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("batch_size"));
-        let c = BcConfig { validation: ValidationSplit::ByIndex { fraction: 1.0 }, ..BcConfig::default() };
-        assert!(c.validate().unwrap_err().to_string().contains("validation fraction"));
-        let c = BcConfig { lr: -1.0, ..BcConfig::default() };
+        let c = BcConfig {
+            validation: ValidationSplit::ByIndex { fraction: 1.0 },
+            ..BcConfig::default()
+        };
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("validation fraction"));
+        let c = BcConfig {
+            lr: -1.0,
+            ..BcConfig::default()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("lr"));
     }
 
     #[test]
     fn checkpoints() {
-        let c = BcConfig { epochs: 7, eval_every_epochs: 3, ..BcConfig::default() };
+        let c = BcConfig {
+            epochs: 7,
+            eval_every_epochs: 3,
+            ..BcConfig::default()
+        };
         let at: Vec<usize> = (1..=7).filter(|&e| c.is_checkpoint(e)).collect();
         assert_eq!(at, [3, 6, 7]);
-        let c = BcConfig { epochs: 4, eval_every_epochs: 0, ..BcConfig::default() };
-        assert_eq!((1..=4).filter(|&e| c.is_checkpoint(e)).collect::<Vec<_>>(), [4]);
+        let c = BcConfig {
+            epochs: 4,
+            eval_every_epochs: 0,
+            ..BcConfig::default()
+        };
+        assert_eq!(
+            (1..=4).filter(|&e| c.is_checkpoint(e)).collect::<Vec<_>>(),
+            [4]
+        );
     }
 
     #[test]
     fn serde_rejects_unknown_fields() {
         let json = r#"{"lr": 0.001, "bogus": 1}"#;
         assert!(serde_json::from_str::<BcConfig>(json).is_err());
-        let c: BcConfig = serde_json::from_str(r#"{"architecture": {"Pixel": {"num_filters": 64}}, "augmentation": "Crop"}"#).unwrap();
+        let c: BcConfig = serde_json::from_str(
+            r#"{"architecture": {"Pixel": {"num_filters": 64}}, "augmentation": "Crop"}"#,
+        )
+        .unwrap();
         assert_eq!(c.architecture, BcArchitecture::Pixel { num_filters: 64 });
         assert_eq!(c.batch_size, 128);
     }

@@ -57,6 +57,19 @@ pub trait BcDataset {
     /// Append the observation (`obs_shape().len()` bytes) and the action
     /// (`action_dim()` values) of transition `index` to the two buffers.
     fn append(&self, index: usize, obs: &mut Vec<u8>, actions: &mut Vec<f32>) -> Result<()>;
+
+    /// [`append`](BcDataset::append) for every index of `indices`, in order
+    /// (override when a batched read is cheaper).
+    fn append_batch(
+        &self,
+        indices: &[usize],
+        obs: &mut Vec<u8>,
+        actions: &mut Vec<f32>,
+    ) -> Result<()> {
+        indices
+            .iter()
+            .try_for_each(|&i| self.append(i, obs, actions))
+    }
 }
 
 /// Indices of the training and validation transitions, both sorted.
@@ -122,12 +135,17 @@ fn held_out_count(n: usize, fraction: f64) -> usize {
 /// Check every action of `data` is finite and within [-1, 1].
 pub fn check_actions(data: &dyn BcDataset) -> Result<()> {
     let (mut obs, mut act) = (Vec::new(), Vec::new());
-    for i in 0..data.len() {
+    let all: Vec<usize> = (0..data.len()).collect();
+    let dim = data.action_dim();
+    for chunk in all.chunks(256) {
         obs.clear();
         act.clear();
-        data.append(i, &mut obs, &mut act)?;
-        if let Some(&value) = act.iter().find(|a| !(a.is_finite() && a.abs() <= 1.0)) {
-            return Err(BcError::ActionRange { index: i, value });
+        data.append_batch(chunk, &mut obs, &mut act)?;
+        if let Some(k) = act.iter().position(|a| !(a.is_finite() && a.abs() <= 1.0)) {
+            return Err(BcError::ActionRange {
+                index: chunk[k / dim],
+                value: act[k],
+            });
         }
     }
     Ok(())
@@ -220,7 +238,11 @@ mod tests {
     use super::*;
 
     fn data(episodes: usize, per_episode: usize) -> InMemoryDataset {
-        let shape = ObsShape { channels: 3, height: 2, width: 2 };
+        let shape = ObsShape {
+            channels: 3,
+            height: 2,
+            width: 2,
+        };
         let mut d = InMemoryDataset::new(shape, 1).unwrap();
         for e in 0..episodes {
             for t in 0..per_episode {
@@ -241,7 +263,10 @@ mod tests {
         assert_eq!(val_eps.len(), 2);
         assert!(s.train.iter().all(|&i| !val_eps.contains(&d.episode(i))));
         // Same seed, same split; another seed, (here) another split.
-        assert_eq!(s, Split::new(&d, ValidationSplit::ByEpisode { fraction: 0.2 }, 3).unwrap());
+        assert_eq!(
+            s,
+            Split::new(&d, ValidationSplit::ByEpisode { fraction: 0.2 }, 3).unwrap()
+        );
     }
 
     #[test]
@@ -257,9 +282,15 @@ mod tests {
     fn push_checks_lengths_and_actions_are_checked() {
         let mut d = data(1, 1);
         assert!(d.push(&[0; 11], &[0.0], 0).is_err());
-        assert!(matches!(d.push(&[0; 12], &[0.0, 0.0], 0), Err(BcError::ActionDim { .. })));
+        assert!(matches!(
+            d.push(&[0; 12], &[0.0, 0.0], 0),
+            Err(BcError::ActionDim { .. })
+        ));
         check_actions(&d).unwrap();
         d.push(&[0; 12], &[1.5], 0).unwrap();
-        assert!(matches!(check_actions(&d), Err(BcError::ActionRange { index: 1, .. })));
+        assert!(matches!(
+            check_actions(&d),
+            Err(BcError::ActionRange { index: 1, .. })
+        ));
     }
 }

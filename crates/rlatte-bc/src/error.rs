@@ -40,7 +40,9 @@ pub enum BcError {
         policy: usize,
     },
     /// A dataset action lies outside [-1, 1] or is not finite (index of the transition).
-    #[error("dataset action of transition {index} is {value}: actions must be finite and in [-1, 1]")]
+    #[error(
+        "dataset action of transition {index} is {value}: actions must be finite and in [-1, 1]"
+    )]
     ActionRange {
         /// Transition index.
         index: usize,
@@ -60,6 +62,10 @@ pub enum BcError {
     /// Building the policy or the dataset failed outside this crate.
     #[error("{0}")]
     External(String),
+    /// rlatte-sac failed: loading the replay file (truncated, wrong version,
+    /// foreign file) or building the actor.
+    #[error(transparent)]
+    Sac(#[from] rlatte_sac::SacError),
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -7,6 +7,7 @@
 //! - [`policy`]: the [`BcPolicy`] trait the cloned actor implements, [`ClonedPolicy`].
 //! - [`preprocess`]: shape checks, random and centre crops.
 //! - [`trainer`]: one run, a whole study, the [`BcObserver`] callbacks.
+//! - [`sac`]: rlatte-sac's actor as a [`BcPolicy`] ([`sac::SacBcPolicy`]) and a saved replay file as a dataset ([`sac::ReplayDataset`]).
 //! - [`synthetic`]: a dataset with a known expert, for tests and smoke runs.
 //!
 //! Nothing here logs, prints or writes files.
@@ -17,6 +18,7 @@ pub mod error;
 pub mod loss;
 pub mod policy;
 pub mod preprocess;
+pub mod sac;
 pub mod synthetic;
 pub mod trainer;
 
@@ -25,6 +27,6 @@ pub use dataset::{BcDataset, InMemoryDataset, ObsShape, Split};
 pub use error::{BcError, Result};
 pub use policy::{BcPolicy, ClonedPolicy, GaussianHead};
 pub use trainer::{
-    check_compatible, evaluate, run_study, train_run, BcObserver, EpochMetrics, NoObserver,
-    RunId, RunReport, StudyReport,
+    check_compatible, evaluate, run_study, train_run, BcObserver, EpochMetrics, NoObserver, RunId,
+    RunReport, StudyReport,
 };

@@ -25,10 +25,16 @@ pub const JACOBIAN_EPS: f64 = 1e-6;
 
 /// Per-sample log π(a|s), shape `[B]`, of actions `action` `[B, A]` under the
 /// squashed Gaussian with pre-tanh mean `mu` and log standard deviation `log_std` (both `[B, A]`).
-pub fn squashed_gaussian_log_prob(mu: &Tensor, log_std: &Tensor, action: &Tensor) -> Result<Tensor> {
+pub fn squashed_gaussian_log_prob(
+    mu: &Tensor,
+    log_std: &Tensor,
+    action: &Tensor,
+) -> Result<Tensor> {
     // The action side is data, not parameters: invert the squashing in f64
     // (f32 cannot hold 1 − 10⁻⁶ accurately), then come back to the network's dtype.
-    let a = action.to_dtype(DType::F64)?.clamp(-ACTION_CLIP, ACTION_CLIP)?;
+    let a = action
+        .to_dtype(DType::F64)?
+        .clamp(-ACTION_CLIP, ACTION_CLIP)?;
     let u = (((&a + 1.0)?.log()? - (a.affine(-1.0, 1.0)?).log()?)? * 0.5)?;
     let log_jacobian = a
         .sqr()?
@@ -70,7 +76,9 @@ mod tests {
         let a = a.clamp(-ACTION_CLIP, ACTION_CLIP);
         let u = a.atanh();
         let z = (u - mu) / log_std.exp();
-        -0.5 * z * z - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()
+        -0.5 * z * z
+            - log_std
+            - 0.5 * (2.0 * std::f64::consts::PI).ln()
             - (1.0 - a * a + JACOBIAN_EPS).ln()
     }
 
@@ -86,13 +94,21 @@ mod tests {
         for i in 0..4 {
             let r = reference(mu[i] as f64, ls[i] as f64, a[i] as f64);
             assert!(lp[i].is_finite());
-            assert!((lp[i] as f64 - r).abs() < 2e-3 * r.abs().max(1.0), "{i}: {} vs {r}", lp[i]);
+            assert!(
+                (lp[i] as f64 - r).abs() < 2e-3 * r.abs().max(1.0),
+                "{i}: {} vs {r}",
+                lp[i]
+            );
         }
         // Two dimensions sum.
-        let two = squashed_gaussian_log_prob(&t(&mu[..2], (1, 2)), &t(&ls[..2], (1, 2)), &t(&a[..2], (1, 2)))
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()[0];
+        let two = squashed_gaussian_log_prob(
+            &t(&mu[..2], (1, 2)),
+            &t(&ls[..2], (1, 2)),
+            &t(&a[..2], (1, 2)),
+        )
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()[0];
         assert!((two - (lp[0] + lp[1])).abs() < 1e-4);
     }
 
@@ -131,11 +147,29 @@ mod tests {
         let ls = Var::from_tensor(&t(&ls0, (3, 2))).unwrap();
         let loss = bc_nll(mu.as_tensor(), ls.as_tensor(), &act).unwrap();
         let grads = loss.backward().unwrap();
-        let g_mu = grads.get(mu.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let g_ls = grads.get(ls.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let g_mu = grads
+            .get(mu.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let g_ls = grads
+            .get(ls.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let f = |m: &[f32], l: &[f32]| -> f64 {
-            let m = Tensor::from_slice(m, (3, 2), &dev).unwrap().to_dtype(candle_core::DType::F64).unwrap();
-            let l = Tensor::from_slice(l, (3, 2), &dev).unwrap().to_dtype(candle_core::DType::F64).unwrap();
+            let m = Tensor::from_slice(m, (3, 2), &dev)
+                .unwrap()
+                .to_dtype(candle_core::DType::F64)
+                .unwrap();
+            let l = Tensor::from_slice(l, (3, 2), &dev)
+                .unwrap()
+                .to_dtype(candle_core::DType::F64)
+                .unwrap();
             let a = act.to_dtype(candle_core::DType::F64).unwrap();
             bc_nll(&m, &l, &a).unwrap().to_scalar::<f64>().unwrap()
         };
@@ -153,7 +187,11 @@ mod tests {
                 }
                 let fd = (f(&mp, &lp) - f(&mm, &lm)) / (2.0 * h as f64);
                 let tol = 2e-3 * fd.abs().max(1.0);
-                assert!((g[i] as f64 - fd).abs() < tol, "param {which} idx {i}: {} vs {fd}", g[i]);
+                assert!(
+                    (g[i] as f64 - fd).abs() < tol,
+                    "param {which} idx {i}: {} vs {fd}",
+                    g[i]
+                );
             }
         }
     }
@@ -162,7 +200,10 @@ mod tests {
     fn mse_uses_tanh_of_the_mean() {
         let mu = t(&[0.0, 100.0], (1, 2));
         let a = t(&[0.5, 1.0], (1, 2));
-        let se = action_squared_error(&mu, &a).unwrap().to_vec1::<f32>().unwrap()[0];
+        let se = action_squared_error(&mu, &a)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()[0];
         assert!((se - 0.25).abs() < 1e-6);
     }
 }

@@ -47,7 +47,11 @@ pub struct ClonedPolicy<'a> {
 impl<'a> ClonedPolicy<'a> {
     /// Wrap `policy` for observations shaped like the dataset's (`obs_shape`).
     pub fn new(policy: &'a dyn BcPolicy, obs_shape: ObsShape) -> Result<Self> {
-        check_shapes(obs_shape, policy.input_shape(), crate::config::Augmentation::None)?;
+        check_shapes(
+            obs_shape,
+            policy.input_shape(),
+            crate::config::Augmentation::None,
+        )?;
         Ok(Self { policy, obs_shape })
     }
 

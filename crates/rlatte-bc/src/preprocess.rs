@@ -22,10 +22,14 @@ pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Resul
         hint,
     };
     if data.channels != input.channels {
-        return Err(err("the channel counts (3 × stacked frames) must match: check frame_stack"));
+        return Err(err(
+            "the channel counts (3 × stacked frames) must match: check frame_stack",
+        ));
     }
     if data.height < input.height || data.width < input.width {
-        return Err(err("frames smaller than the encoder input: collect at a larger render size"));
+        return Err(err(
+            "frames smaller than the encoder input: collect at a larger render size",
+        ));
     }
     if aug == Augmentation::Crop && (data.height == input.height && data.width == input.width) {
         return Err(err(
@@ -38,11 +42,18 @@ pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Resul
 
 /// Top-left corner of the centre crop of `input` out of `data`.
 pub fn centre_offset(data: ObsShape, input: ObsShape) -> (usize, usize) {
-    ((data.height - input.height) / 2, (data.width - input.width) / 2)
+    (
+        (data.height - input.height) / 2,
+        (data.width - input.width) / 2,
+    )
 }
 
 /// A uniformly random top-left corner (inclusive range, as RAD's `random_crop`).
-pub fn random_offset<R: Rng + ?Sized>(data: ObsShape, input: ObsShape, rng: &mut R) -> (usize, usize) {
+pub fn random_offset<R: Rng + ?Sized>(
+    data: ObsShape,
+    input: ObsShape,
+    rng: &mut R,
+) -> (usize, usize) {
     (
         rng.gen_range(0..=data.height - input.height),
         rng.gen_range(0..=data.width - input.width),
@@ -91,14 +102,24 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    const D: ObsShape = ObsShape { channels: 2, height: 4, width: 5 };
-    const I: ObsShape = ObsShape { channels: 2, height: 2, width: 3 };
+    const D: ObsShape = ObsShape {
+        channels: 2,
+        height: 4,
+        width: 5,
+    };
+    const I: ObsShape = ObsShape {
+        channels: 2,
+        height: 2,
+        width: 3,
+    };
 
     #[test]
     fn crops_pick_the_right_pixels() {
         // pixel value = 100·c + 10·y + x
         let src: Vec<u8> = (0..2)
-            .flat_map(|c| (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as u8)))
+            .flat_map(|c| {
+                (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as u8))
+            })
             .collect();
         let mut dst = Vec::new();
         crop_batch(&src, D, I, &[centre_offset(D, I)], &mut dst).unwrap();

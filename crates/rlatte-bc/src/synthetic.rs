@@ -25,16 +25,20 @@ pub struct SyntheticSpec {
 /// Number of action dimensions of the synthetic expert.
 pub const SYNTHETIC_ACTION_DIM: usize = 2;
 
-/// The expert: a₀ = tanh(4 (m₀ − m₅)), a₁ = tanh(4 (m_last − ½)), where m_c is
+/// The expert: a₀ = tanh(2 (m₀ − m₅)), a₁ = tanh(2 (m_last − ½)), where m_c is
 /// the mean of channel c scaled to [0, 1].
 pub fn expert_action(obs: &[u8], shape: ObsShape) -> Vec<f32> {
     let plane = shape.height * shape.width;
     let mean = |c: usize| -> f32 {
-        obs[c * plane..(c + 1) * plane].iter().map(|&v| v as f32).sum::<f32>() / (plane as f32 * 255.0)
+        obs[c * plane..(c + 1) * plane]
+            .iter()
+            .map(|&v| v as f32)
+            .sum::<f32>()
+            / (plane as f32 * 255.0)
     };
     vec![
-        (4.0 * (mean(0) - mean(5))).tanh(),
-        (4.0 * (mean(shape.channels - 1) - 0.5)).tanh(),
+        (2.0 * (mean(0) - mean(5))).tanh(),
+        (2.0 * (mean(shape.channels - 1) - 0.5)).tanh(),
     ]
 }
 

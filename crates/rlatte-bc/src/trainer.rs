@@ -156,21 +156,32 @@ impl<'d> Batcher<'d> {
         self.actions.clear();
         self.cropped.clear();
         self.offsets.clear();
-        for &i in indices {
-            self.data.append(i, &mut self.raw, &mut self.actions)?;
-        }
+        self.data
+            .append_batch(indices, &mut self.raw, &mut self.actions)?;
         match rng {
-            Some(rng) => self
-                .offsets
-                .extend(indices.iter().map(|_| random_offset(data_shape, input, rng))),
+            Some(rng) => self.offsets.extend(
+                indices
+                    .iter()
+                    .map(|_| random_offset(data_shape, input, rng)),
+            ),
             None => self
                 .offsets
                 .extend(indices.iter().map(|_| centre_offset(data_shape, input))),
         }
-        crop_batch(&self.raw, data_shape, input, &self.offsets, &mut self.cropped)?;
+        crop_batch(
+            &self.raw,
+            data_shape,
+            input,
+            &self.offsets,
+            &mut self.cropped,
+        )?;
         let dev = policy.device();
         let b = indices.len();
-        let obs = Tensor::from_slice(&self.cropped, (b, input.channels, input.height, input.width), &dev)?;
+        let obs = Tensor::from_slice(
+            &self.cropped,
+            (b, input.channels, input.height, input.width),
+            &dev,
+        )?;
         let act = Tensor::from_slice(&self.actions, (b, self.data.action_dim()), &dev)?;
         Ok((obs, act))
     }
@@ -184,7 +195,9 @@ pub fn evaluate(
     batch_size: usize,
 ) -> Result<(f64, f64)> {
     if indices.is_empty() || batch_size == 0 {
-        return Err(BcError::Dataset("evaluation needs at least one transition and batch_size ≥ 1".into()));
+        return Err(BcError::Dataset(
+            "evaluation needs at least one transition and batch_size ≥ 1".into(),
+        ));
     }
     let mut batcher = Batcher::new(data);
     let (mut nll, mut se) = (0.0f64, 0.0f64);
@@ -192,7 +205,10 @@ pub fn evaluate(
         let (obs, act) = batcher.batch(policy, chunk, None)?;
         let head = policy.gaussian(&obs)?;
         let lp = squashed_gaussian_log_prob(&head.mu.detach(), &head.log_std.detach(), &act)?;
-        nll -= lp.to_dtype(candle_core::DType::F64)?.sum_all()?.to_scalar::<f64>()?;
+        nll -= lp
+            .to_dtype(candle_core::DType::F64)?
+            .sum_all()?
+            .to_scalar::<f64>()?;
         se += action_squared_error(&head.mu.detach(), &act)?
             .to_dtype(candle_core::DType::F64)?
             .sum_all()?
@@ -215,7 +231,9 @@ pub fn train_run(
 ) -> Result<RunReport> {
     check_compatible(cfg, policy, data)?;
     if split.train.is_empty() || split.validation.is_empty() {
-        return Err(BcError::Dataset("both the training and the validation split must be non-empty".into()));
+        return Err(BcError::Dataset(
+            "both the training and the validation split must be non-empty".into(),
+        ));
     }
     let mut opt = AdamW::new(
         policy.trainable_vars(),
@@ -231,7 +249,13 @@ pub fn train_run(
     observer.on_run_start(run);
 
     let (val_nll, val_mse) = evaluate(policy, data, &split.validation, cfg.batch_size)?;
-    let first = EpochMetrics { epoch: 0, train_nll: None, val_nll, val_mse, env_return: None };
+    let first = EpochMetrics {
+        epoch: 0,
+        train_nll: None,
+        val_nll,
+        val_mse,
+        env_return: None,
+    };
     observer.on_epoch(run, &first);
     let mut history = vec![first];
 
@@ -247,7 +271,11 @@ pub fn train_run(
             let loss = bc_nll(&head.mu, &head.log_std, &act)?;
             let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
             if !value.is_finite() {
-                return Err(BcError::NonFinite { what: "training loss", epoch, lr: run.lr });
+                return Err(BcError::NonFinite {
+                    what: "training loss",
+                    epoch,
+                    lr: run.lr,
+                });
             }
             opt.backward_step(&loss)?;
             sum += value * chunk.len() as f64;
@@ -255,7 +283,11 @@ pub fn train_run(
         }
         let (val_nll, val_mse) = evaluate(policy, data, &split.validation, cfg.batch_size)?;
         if !(val_nll.is_finite() && val_mse.is_finite()) {
-            return Err(BcError::NonFinite { what: "validation metric", epoch, lr: run.lr });
+            return Err(BcError::NonFinite {
+                what: "validation metric",
+                epoch,
+                lr: run.lr,
+            });
         }
         let env_return = if cfg.is_checkpoint(epoch) {
             let cloned = ClonedPolicy::new(policy, data.obs_shape())?;
@@ -298,7 +330,14 @@ pub fn run_study(
         let mut total = 0.0;
         for &seed in &cfg.seeds {
             let policy = build(seed)?;
-            let report = train_run(cfg, RunId { lr, seed }, policy.as_ref(), data, &split, observer)?;
+            let report = train_run(
+                cfg,
+                RunId { lr, seed },
+                policy.as_ref(),
+                data,
+                &split,
+                observer,
+            )?;
             total += report.final_val_nll();
             runs.push(report);
         }
@@ -307,5 +346,8 @@ pub fn run_study(
             best = (mean, lr);
         }
     }
-    Ok(StudyReport { runs, best_lr: best.1 })
+    Ok(StudyReport {
+        runs,
+        best_lr: best.1,
+    })
 }

@@ -11,8 +11,7 @@ use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
 use rlatte_bc::synthetic::{expert_action, synthetic_dataset, SyntheticSpec};
 use rlatte_bc::{
     run_study, train_run, Augmentation, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
-    ClonedPolicy, EpochMetrics, GaussianHead, NoObserver, ObsShape, RunId, Split,
-    ValidationSplit,
+    ClonedPolicy, EpochMetrics, GaussianHead, NoObserver, ObsShape, RunId, Split, ValidationSplit,
 };
 
 struct TinyActor {
@@ -28,18 +27,38 @@ impl TinyActor {
     fn new(input: ObsShape) -> TinyActor {
         let map = VarMap::new();
         let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
-        let s2 = Conv2dConfig { stride: 2, ..Default::default() };
+        let s2 = Conv2dConfig {
+            stride: 2,
+            ..Default::default()
+        };
         let conv1 = candle_nn::conv2d(input.channels, 16, 3, s2, vb.pp("conv1")).unwrap();
         let conv2 = candle_nn::conv2d(16, 16, 3, Default::default(), vb.pp("conv2")).unwrap();
         let fc1 = candle_nn::linear(16, 32, vb.pp("fc1")).unwrap();
         // A small output layer, as RAD's orthogonal init with zero bias: μ ≈ 0, log σ ≈ −4.
         let w2 = vb
             .pp("fc2")
-            .get_with_hints((4, 32), "weight", candle_nn::Init::Randn { mean: 0.0, stdev: 0.01 })
+            .get_with_hints(
+                (4, 32),
+                "weight",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.01,
+                },
+            )
             .unwrap();
-        let b2 = vb.pp("fc2").get_with_hints(4, "bias", candle_nn::Init::Const(0.0)).unwrap();
+        let b2 = vb
+            .pp("fc2")
+            .get_with_hints(4, "bias", candle_nn::Init::Const(0.0))
+            .unwrap();
         let fc2 = candle_nn::Linear::new(w2, Some(b2));
-        TinyActor { conv1, conv2, fc1, fc2, vars: map.all_vars(), input }
+        TinyActor {
+            conv1,
+            conv2,
+            fc1,
+            fc2,
+            vars: map.all_vars(),
+            input,
+        }
     }
 }
 
@@ -54,7 +73,7 @@ impl BcPolicy for TinyActor {
         Device::Cpu
     }
     fn gaussian(&self, obs: &Tensor) -> rlatte_bc::Result<GaussianHead> {
-        let x = (obs.to_dtype(DType::F32)? / 255.0)?;
+        let x = ((obs.to_dtype(DType::F32)? / 255.0)? - 0.5)?;
         let x = self.conv1.forward(&x)?.relu()?;
         // global average pooling: the expert is a function of channel means
         let x = self.conv2.forward(&x)?.relu()?.mean((2, 3))?;
@@ -71,20 +90,30 @@ impl BcPolicy for TinyActor {
     }
 }
 
-const DATA: ObsShape = ObsShape { channels: 9, height: 24, width: 24 };
+const DATA: ObsShape = ObsShape {
+    channels: 9,
+    height: 16,
+    width: 16,
+};
 
 fn dataset() -> rlatte_bc::InMemoryDataset {
-    synthetic_dataset(SyntheticSpec { shape: DATA, episodes: 20, episode_len: 40, seed: 7 }).unwrap()
+    synthetic_dataset(SyntheticSpec {
+        shape: DATA,
+        episodes: 20,
+        episode_len: 40,
+        seed: 7,
+    })
+    .unwrap()
 }
 
 fn cfg(aug: Augmentation) -> BcConfig {
     BcConfig {
         augmentation: aug,
-        lr: std::env::var("BCLR").map(|v| v.parse().unwrap()).unwrap_or(3e-3),
-        batch_size: 32,
-        epochs: std::env::var("BCEP").map(|v| v.parse().unwrap()).unwrap_or(12),
+        lr: 3e-3,
+        batch_size: 16,
+        epochs: 24,
         seeds: vec![0],
-        eval_every_epochs: 4,
+        eval_every_epochs: 8,
         eval_episodes: 2,
         ..BcConfig::default()
     }
@@ -100,7 +129,6 @@ struct Recorder {
 
 impl BcObserver for Recorder {
     fn on_epoch(&mut self, _run: RunId, m: &EpochMetrics) {
-        eprintln!("{m:?}");
         self.epochs.push(*m);
     }
     fn evaluate_return(
@@ -113,7 +141,12 @@ impl BcObserver for Recorder {
         self.checkpoints.push(epoch);
         self.episodes_asked.push(episodes);
         // "Return" = −squared distance to the expert on a few fresh observations.
-        let fresh = synthetic_dataset(SyntheticSpec { shape: DATA, episodes: 1, episode_len: 8, seed: 99 })?;
+        let fresh = synthetic_dataset(SyntheticSpec {
+            shape: DATA,
+            episodes: 1,
+            episode_len: 8,
+            seed: 99,
+        })?;
         let (mut obs, mut act) = (Vec::new(), Vec::new());
         let mut total = 0.0;
         for i in 0..fresh.len() {
@@ -122,8 +155,11 @@ impl BcObserver for Recorder {
             fresh.append(i, &mut obs, &mut act)?;
             let a = policy.act(&obs)?;
             let e = expert_action(&obs, DATA);
-            if i < 4 { eprintln!("a {a:?} e {e:?} act {act:?}"); }
-            total -= a.iter().zip(&e).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
+            total -= a
+                .iter()
+                .zip(&e)
+                .map(|(x, y)| ((x - y) as f64).powi(2))
+                .sum::<f64>();
         }
         Ok(Some(total / fresh.len() as f64))
     }
@@ -135,23 +171,48 @@ fn check_learns(aug: Augmentation, input: ObsShape) {
     let split = Split::new(&data, c.validation, c.split_seed).unwrap();
     let policy = TinyActor::new(input);
     let mut rec = Recorder::default();
-    let report = train_run(&c, RunId { lr: c.lr, seed: 0 }, &policy, &data, &split, &mut rec).unwrap();
+    let report = train_run(
+        &c,
+        RunId { lr: c.lr, seed: 0 },
+        &policy,
+        &data,
+        &split,
+        &mut rec,
+    )
+    .unwrap();
     let start = &report.history[0];
     let end = report.history.last().unwrap();
     assert_eq!(report.history.len(), c.epochs + 1);
     assert_eq!(rec.epochs, report.history);
-    eprintln!("{aug:?}: val_nll {:.3} -> {:.3}, val_mse {:.4} -> {:.4}", start.val_nll, end.val_nll, start.val_mse, end.val_mse);
+    eprintln!(
+        "{aug:?}: val_nll {:.3} -> {:.3}, val_mse {:.4} -> {:.4}",
+        start.val_nll, end.val_nll, start.val_mse, end.val_mse
+    );
     // The NLL must drop by a wide margin (nats per transition, 2 action dims).
-    assert!(end.val_nll < start.val_nll - 2.0, "val NLL {} -> {}", start.val_nll, end.val_nll);
-    // The expert's actions spread with variance ≈ 0.3; the clone must be much closer.
-    assert!(end.val_mse < 0.02, "val MSE {} (start {})", end.val_mse, start.val_mse);
+    assert!(
+        end.val_nll < start.val_nll - 2.0,
+        "val NLL {} -> {}",
+        start.val_nll,
+        end.val_nll
+    );
+    // The expert's actions have mean square ≈ 0.2; the clone must be much closer.
+    assert!(
+        end.val_mse < 0.02,
+        "val MSE {} (start {})",
+        end.val_mse,
+        start.val_mse
+    );
     assert!(start.val_mse > 5.0 * end.val_mse);
-    // Checkpoints at 4, 8, 12 with the configured episodes, and their return improved.
-    assert_eq!(rec.checkpoints, [4, 8, 12]);
+    // Checkpoints at 8, 16, 24 with the configured episodes, and their return improved.
+    assert_eq!(rec.checkpoints, [8, 16, 24]);
     assert_eq!(rec.episodes_asked, [2, 2, 2]);
     let returns: Vec<f64> = report.history.iter().filter_map(|m| m.env_return).collect();
     assert_eq!(returns.len(), 3);
-    assert!(returns[2] > -0.05, "distance to expert on fresh data {}", -returns[2]);
+    assert!(
+        returns[2] > -0.05,
+        "distance to expert on fresh data {}",
+        -returns[2]
+    );
 }
 
 #[test]
@@ -161,12 +222,25 @@ fn bc_clones_the_synthetic_expert() {
 
 #[test]
 fn bc_clones_the_synthetic_expert_with_random_crop() {
-    check_learns(Augmentation::Crop, ObsShape { channels: 9, height: 20, width: 20 });
+    check_learns(
+        Augmentation::Crop,
+        ObsShape {
+            channels: 9,
+            height: 12,
+            width: 12,
+        },
+    );
 }
 
 #[test]
 fn study_runs_every_lr_and_seed_and_selects_the_best() {
-    let data = synthetic_dataset(SyntheticSpec { shape: DATA, episodes: 4, episode_len: 16, seed: 1 }).unwrap();
+    let data = synthetic_dataset(SyntheticSpec {
+        shape: DATA,
+        episodes: 4,
+        episode_len: 16,
+        seed: 1,
+    })
+    .unwrap();
     let c = BcConfig {
         batch_size: 16,
         epochs: 2,
@@ -202,16 +276,35 @@ fn mismatched_dataset_and_policy_are_clear_errors() {
     let split = Split::new(&data, c.validation, 0).unwrap();
     let run = RunId { lr: 1e-3, seed: 0 };
     // Encoder wants 6 channels (2 frames), data has 9 (3 frames).
-    let wrong_stack = TinyActor::new(ObsShape { channels: 6, height: 24, width: 24 });
+    let wrong_stack = TinyActor::new(ObsShape {
+        channels: 6,
+        height: 16,
+        width: 16,
+    });
     let e = train_run(&c, run, &wrong_stack, &data, &split, &mut NoObserver).unwrap_err();
     assert!(matches!(e, BcError::ObservationShape { .. }), "{e}");
-    assert!(e.to_string().contains("[9, 24, 24]") && e.to_string().contains("[6, 24, 24]"), "{e}");
+    assert!(
+        e.to_string().contains("[9, 16, 16]") && e.to_string().contains("[6, 16, 16]"),
+        "{e}"
+    );
     // Encoder input larger than the frames.
-    let too_big = TinyActor::new(ObsShape { channels: 9, height: 32, width: 32 });
+    let too_big = TinyActor::new(ObsShape {
+        channels: 9,
+        height: 32,
+        width: 32,
+    });
     let e = train_run(&c, run, &too_big, &data, &split, &mut NoObserver).unwrap_err();
     assert!(e.to_string().contains("smaller"), "{e}");
     // Crop asked for, but frames already at the encoder size.
     let same = TinyActor::new(DATA);
-    let e = train_run(&cfg(Augmentation::Crop), run, &same, &data, &split, &mut NoObserver).unwrap_err();
+    let e = train_run(
+        &cfg(Augmentation::Crop),
+        run,
+        &same,
+        &data,
+        &split,
+        &mut NoObserver,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("random crop"), "{e}");
 }

@@ -66,9 +66,9 @@ impl<E: Env> Env for Resize<E> {
     }
 }
 
-/// The DMC task of `cfg`, rendering only when the agent sees pixels.
-pub fn dmc(cfg: &ExperimentConfig) -> Result<DmcEnv> {
-    let pixels = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
+/// The DMC task of `cfg`, rendering when the agent sees pixels or `render` is set.
+pub fn dmc(cfg: &ExperimentConfig, render: bool) -> Result<DmcEnv> {
+    let pixels = render || matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
     DmcEnv::new(&DmcConfig {
         task: cfg.env.task,
         models_dir: cfg.env.models_dir.clone(),
@@ -84,8 +84,13 @@ pub fn dmc(cfg: &ExperimentConfig) -> Result<DmcEnv> {
 
 /// The full stack a run trains and evaluates on: task → action repeat → resize.
 pub fn build(cfg: &ExperimentConfig) -> Result<Box<dyn Env>> {
-    let env = ActionRepeat::new(dmc(cfg)?, cfg.train.action_repeat as usize)?;
-    let pixels = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
+    build_with(cfg, false)
+}
+
+/// [`build`], rendering even for a state agent when `render` is set.
+pub fn build_with(cfg: &ExperimentConfig, render: bool) -> Result<Box<dyn Env>> {
+    let env = ActionRepeat::new(dmc(cfg, render)?, cfg.train.action_repeat as usize)?;
+    let pixels = render || matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
     let crop = matches!(cfg.augmentation(), rlatte_sac::Augmentation::Crop { .. });
     let (w, h, size) = (cfg.env.render.width, cfg.env.render.height, cfg.env.image_size);
     if pixels && !crop && (w != size || h != size) {

@@ -177,9 +177,21 @@ where
         let mut chart = b
             .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))
             .map_err(err)?;
+        let x_fmt = |x: &f64| {
+            if x_max >= 10_000.0 {
+                format!("{:.0}k", x / 1000.0)
+            } else {
+                format!("{x:.0}")
+            }
+        };
+        let y_fmt = |y: &f64| format!("{y:.0}");
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("env steps").y_desc("return");
+            mesh.x_desc("env steps")
+                .y_desc("return")
+                .x_labels(6)
+                .x_label_formatter(&x_fmt)
+                .y_label_formatter(&y_fmt);
         } else {
             mesh.disable_x_mesh().disable_y_mesh().x_labels(0).y_labels(0);
         }

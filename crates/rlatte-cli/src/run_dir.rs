@@ -63,16 +63,26 @@ pub fn format_utc(secs: u64) -> String {
     )
 }
 
-/// The commit of the working tree, or `unknown` when git or the repository is missing.
+/// The commit of the sources: `git rev-parse HEAD` in the current folder,
+/// else in the crate's source folder (runs started outside the repository),
+/// else `unknown`.
 pub fn git_commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .and_then(|o| String::from_utf8(o.stdout).ok())
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
+    let try_in = |dir: Option<&str>| {
+        let mut cmd = std::process::Command::new("git");
+        if let Some(d) = dir {
+            cmd.args(["-C", d]);
+        }
+        cmd.args(["rev-parse", "HEAD"])
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| String::from_utf8(o.stdout).ok())
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty())
+    };
+    try_in(None)
+        .or_else(|| try_in(Some(env!("CARGO_MANIFEST_DIR"))))
         .unwrap_or_else(|| "unknown".to_string())
 }
 

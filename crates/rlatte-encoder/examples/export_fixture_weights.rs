@@ -11,7 +11,9 @@ mod common;
 use std::collections::BTreeMap;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let dir = std::env::args().nth(1).unwrap_or_else(|| "/tmp/rlatte-fixture-weights".to_string());
+    let dir = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "/tmp/rlatte-fixture-weights".to_string());
     std::fs::create_dir_all(&dir)?;
     let x = common::observation();
     let mut outputs = BTreeMap::new();
@@ -28,7 +30,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     outputs.insert("policy.action".into(), common::values(&s.action));
     outputs.insert("policy.log_prob".into(), common::values(&s.log_prob));
     outputs.insert("policy.mode".into(), common::values(&d.mode()?));
-    std::fs::write(format!("{dir}/rust_outputs.json"), serde_json::to_string(&outputs)?)?;
+    std::fs::write(
+        format!("{dir}/rust_outputs.json"),
+        serde_json::to_string(&outputs)?,
+    )?;
     println!("wrote {dir}");
     Ok(())
 }

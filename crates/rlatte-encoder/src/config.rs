@@ -174,7 +174,13 @@ impl std::str::FromStr for Variant {
             .find(|v| v.as_str() == s)
             .ok_or_else(|| {
                 let names: Vec<&str> = Variant::ALL.iter().map(|v| v.as_str()).collect();
-                EncoderError::config("variant", format!("unknown variant `{s}`; expected one of {}", names.join(", ")))
+                EncoderError::config(
+                    "variant",
+                    format!(
+                        "unknown variant `{s}`; expected one of {}",
+                        names.join(", ")
+                    ),
+                )
             })
     }
 }
@@ -187,15 +193,28 @@ mod tests {
     fn ron_round_trip_and_defaults() {
         for cfg in [
             EncoderConfig::default(),
-            EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 64, tanh: false, ..Default::default() }),
-            EncoderConfig::RLatte(RLatteConfig { variant: Variant::HadamardAfter, ..Default::default() }),
+            EncoderConfig::Pixel(PixelEncoderConfig {
+                num_filters: 64,
+                tanh: false,
+                ..Default::default()
+            }),
+            EncoderConfig::RLatte(RLatteConfig {
+                variant: Variant::HadamardAfter,
+                ..Default::default()
+            }),
         ] {
             let s = ron::to_string(&cfg).unwrap();
             let back: EncoderConfig = ron::from_str(&s).unwrap();
             assert_eq!(back, cfg, "{s}");
         }
         let c: EncoderConfig = ron::from_str("RLatte((variant: StackThenEncode))").unwrap();
-        assert_eq!(c, EncoderConfig::RLatte(RLatteConfig { variant: Variant::StackThenEncode, ..Default::default() }));
+        assert_eq!(
+            c,
+            EncoderConfig::RLatte(RLatteConfig {
+                variant: Variant::StackThenEncode,
+                ..Default::default()
+            })
+        );
         let c: EncoderConfig = ron::from_str("Pixel(())").unwrap();
         assert_eq!(c, EncoderConfig::Pixel(PixelEncoderConfig::default()));
         assert_eq!(PixelEncoderConfig::default().num_filters, 32);
@@ -214,9 +233,15 @@ mod tests {
         for v in Variant::ALL {
             assert_eq!(v.to_string().parse::<Variant>().unwrap(), v);
         }
-        assert_eq!("stack-then-encode".parse::<Variant>().unwrap(), Variant::StackThenEncode);
+        assert_eq!(
+            "stack-then-encode".parse::<Variant>().unwrap(),
+            Variant::StackThenEncode
+        );
         let e = "sideways".parse::<Variant>().unwrap_err().to_string();
-        assert!(e.contains("variant") && e.contains("hadamard-before"), "{e}");
+        assert!(
+            e.contains("variant") && e.contains("hadamard-before"),
+            "{e}"
+        );
         // serde also accepts the kebab-case spelling (e.g. from JSON).
         let v: Variant = serde_json::from_str("\"hadamard-before\"").unwrap();
         assert_eq!(v, Variant::HadamardBefore);

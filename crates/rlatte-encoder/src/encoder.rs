@@ -47,9 +47,22 @@ impl Encoder {
     /// An encoder that reuses `trunk` (typically the critic's, cloned) with a
     /// head of its own built under `vb.pp("head")`. `cfg` gives the head's
     /// width and tanh; it must describe the same encoder as the trunk.
-    pub fn with_shared_trunk(cfg: &EncoderConfig, trunk: EncoderTrunk, vb: VarBuilder) -> Result<Self> {
-        let head = EncoderHead::new(trunk.output_dim(), cfg.feature_dim(), head_tanh(cfg), vb.pp("head"))?;
-        Ok(Self { cfg: *cfg, trunk, head })
+    pub fn with_shared_trunk(
+        cfg: &EncoderConfig,
+        trunk: EncoderTrunk,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let head = EncoderHead::new(
+            trunk.output_dim(),
+            cfg.feature_dim(),
+            head_tanh(cfg),
+            vb.pp("head"),
+        )?;
+        Ok(Self {
+            cfg: *cfg,
+            trunk,
+            head,
+        })
     }
 
     /// The configuration.

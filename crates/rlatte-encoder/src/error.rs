@@ -16,7 +16,9 @@ pub enum EncoderError {
         reason: String,
     },
     /// An observation batch does not have the shape the encoder was built for.
-    #[error("observation shape {got:?} does not match the encoder's [B, {channels}, {height}, {width}]")]
+    #[error(
+        "observation shape {got:?} does not match the encoder's [B, {channels}, {height}, {width}]"
+    )]
     ObsShape {
         /// Shape received.
         got: Vec<usize>,

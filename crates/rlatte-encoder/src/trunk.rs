@@ -57,7 +57,14 @@ pub struct AttentionMaps {
     pub x: Tensor,
 }
 
-fn conv_cfg(in_c: usize, out_c: usize, kernel: usize, stride: usize, relu: bool, input_grad: bool) -> Conv2dConfig {
+fn conv_cfg(
+    in_c: usize,
+    out_c: usize,
+    kernel: usize,
+    stride: usize,
+    relu: bool,
+    input_grad: bool,
+) -> Conv2dConfig {
     Conv2dConfig {
         in_channels: in_c,
         out_channels: out_c,
@@ -149,7 +156,11 @@ impl PixelTrunk {
             .enumerate()
             .map(|(i, c)| Conv2d::new(c, vb.pp(format!("convs.{i}"))))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        Ok(Self { convs, obs, out: [f, h, w] })
+        Ok(Self {
+            convs,
+            obs,
+            out: [f, h, w],
+        })
     }
 
     /// The conv map `[B, F, H', W']`.
@@ -190,7 +201,10 @@ impl RLatteTrunk {
         if obs.channels == 0 || obs.channels % FRAME_CHANNELS != 0 {
             return Err(EncoderError::config(
                 "obs_shape.channels",
-                format!("{} channels is not a positive multiple of 3 (RGB frames)", obs.channels),
+                format!(
+                    "{} channels is not a positive multiple of 3 (RGB frames)",
+                    obs.channels
+                ),
             ));
         }
         let k = obs.channels / FRAME_CHANNELS;
@@ -228,7 +242,11 @@ impl RLatteTrunk {
         } else {
             None
         };
-        let out_c = if cfg.variant == Variant::Concat { 2 * nf } else { nf };
+        let out_c = if cfg.variant == Variant::Concat {
+            2 * nf
+        } else {
+            nf
+        };
         Ok(Self {
             variant: cfg.variant,
             frames: k,
@@ -310,7 +328,12 @@ impl RLatteTrunk {
                 let c = s.dim(0)?;
                 (&x_f + x_hat_f.broadcast_mul(&s.reshape((1, c, 1, 1))?)?)?
             }
-            (_, None) => return Err(EncoderError::config("variant", "variant with σ built without σ")),
+            (_, None) => {
+                return Err(EncoderError::config(
+                    "variant",
+                    "variant with σ built without σ",
+                ))
+            }
         };
         Ok(AttentionMaps {
             x_f,

@@ -4,7 +4,8 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use rlatte_encoder::{
-    param_count, Encoder, EncoderConfig, EncoderError, ObsShape, PixelEncoderConfig, RLatteConfig, Variant,
+    param_count, Encoder, EncoderConfig, EncoderError, ObsShape, PixelEncoderConfig, RLatteConfig,
+    Variant,
 };
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::ParamGroup;
@@ -13,19 +14,29 @@ fn obs(b: usize, shape: ObsShape, dtype: DType) -> Tensor {
     // Deterministic pseudo-image with values in 0..=255.
     let n = b * shape.channels * shape.height * shape.width;
     let v: Vec<f32> = (0..n).map(|i| ((i * 7919 + 13) % 256) as f32).collect();
-    Tensor::from_vec(v, (b, shape.channels, shape.height, shape.width), &Device::Cpu)
-        .unwrap()
-        .to_dtype(dtype)
-        .unwrap()
+    Tensor::from_vec(
+        v,
+        (b, shape.channels, shape.height, shape.width),
+        &Device::Cpu,
+    )
+    .unwrap()
+    .to_dtype(dtype)
+    .unwrap()
 }
 
 fn all_configs() -> Vec<EncoderConfig> {
     let mut v = vec![
         EncoderConfig::Pixel(PixelEncoderConfig::default()),
-        EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 64, ..Default::default() }),
+        EncoderConfig::Pixel(PixelEncoderConfig {
+            num_filters: 64,
+            ..Default::default()
+        }),
     ];
     for variant in Variant::ALL {
-        v.push(EncoderConfig::RLatte(RLatteConfig { variant, ..Default::default() }));
+        v.push(EncoderConfig::RLatte(RLatteConfig {
+            variant,
+            ..Default::default()
+        }));
     }
     v
 }
@@ -49,7 +60,12 @@ fn shapes_for_84_and_100_pixels() {
                 EncoderConfig::RLatte(c) if c.variant == Variant::Concat => 2 * c.num_filters,
                 EncoderConfig::RLatte(c) => c.num_filters,
             };
-            assert_eq!(enc.trunk_dim(), filters * side * side, "{} at {px}", cfg.name());
+            assert_eq!(
+                enc.trunk_dim(),
+                filters * side * side,
+                "{} at {px}",
+                cfg.name()
+            );
             assert_eq!(enc.feature_dim(), 50);
             let x = obs(2, shape, DType::U8);
             let t = enc.forward_trunk(&x).unwrap();
@@ -64,10 +80,20 @@ fn shapes_for_84_and_100_pixels() {
                 assert_eq!(m.x_g.dims(), &[2, 32, side, side]);
                 assert_eq!(m.attention.dims(), &[2, 32, side, side]);
                 assert_eq!(m.x_hat_f.dims(), &[2, 32, side, side]);
-                let sums = m.attention.sum((2, 3)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let sums = m
+                    .attention
+                    .sum((2, 3))
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
                 assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-4));
             } else {
-                assert!(matches!(enc.forward_maps(&x), Err(EncoderError::NoAttention(_))));
+                assert!(matches!(
+                    enc.forward_maps(&x),
+                    Err(EncoderError::NoAttention(_))
+                ));
             }
         }
     }
@@ -81,53 +107,118 @@ fn bad_configs_name_the_field() {
         Err(EncoderError::InvalidConfig { field, .. }) => field,
         other => panic!("expected InvalidConfig, got {other:?}"),
     };
-    let zero = EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 0, ..Default::default() });
+    let zero = EncoderConfig::Pixel(PixelEncoderConfig {
+        num_filters: 0,
+        ..Default::default()
+    });
     assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "num_filters");
-    let zero = EncoderConfig::RLatte(RLatteConfig { frame_filters: 0, ..Default::default() });
+    let zero = EncoderConfig::RLatte(RLatteConfig {
+        frame_filters: 0,
+        ..Default::default()
+    });
     assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "frame_filters");
-    let zero = EncoderConfig::RLatte(RLatteConfig { num_layers: 0, ..Default::default() });
+    let zero = EncoderConfig::RLatte(RLatteConfig {
+        num_layers: 0,
+        ..Default::default()
+    });
     assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "num_layers");
-    let zero = EncoderConfig::RLatte(RLatteConfig { feature_dim: 0, ..Default::default() });
+    let zero = EncoderConfig::RLatte(RLatteConfig {
+        feature_dim: 0,
+        ..Default::default()
+    });
     assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "feature_dim");
     // Too small for the strides: 84 → 41 → ... needs at least 9 px for R-LAtte.
     for cfg in all_configs() {
         let r = Encoder::new(&cfg, ObsShape::frames(3, 8, 8), g.vb().pp("small"));
         assert_eq!(field(r), "obs_shape", "{}", cfg.name());
     }
-    let e = Encoder::new(&EncoderConfig::default(), ObsShape::frames(3, 84, 5), g.vb())
-        .unwrap_err()
-        .to_string();
+    let e = Encoder::new(
+        &EncoderConfig::default(),
+        ObsShape::frames(3, 84, 5),
+        g.vb(),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("too small"), "{e}");
     // Channels not a multiple of 3.
-    let bad = ObsShape { channels: 8, height: 84, width: 84 };
-    assert_eq!(field(Encoder::new(&EncoderConfig::default(), bad, g.vb())), "obs_shape.channels");
+    let bad = ObsShape {
+        channels: 8,
+        height: 84,
+        width: 84,
+    };
+    assert_eq!(
+        field(Encoder::new(&EncoderConfig::default(), bad, g.vb())),
+        "obs_shape.channels"
+    );
     // A wrong observation at run time is an error, not a panic.
     let enc = Encoder::new(&EncoderConfig::default(), shape, g.vb().pp("ok")).unwrap();
     let wrong = obs(2, ObsShape::frames(3, 100, 100), DType::F32);
-    assert!(matches!(enc.forward(&wrong), Err(EncoderError::ObsShape { .. })));
+    assert!(matches!(
+        enc.forward(&wrong),
+        Err(EncoderError::ObsShape { .. })
+    ));
 }
 
 #[test]
 fn sigma_zero_gives_exactly_the_x_f_output() {
     let shape = ObsShape::frames(3, 24, 24);
     let x = obs(2, shape, DType::F32);
-    for variant in [Variant::Full, Variant::StackThenEncode, Variant::HadamardBefore, Variant::HadamardAfter] {
-        let cfg = EncoderConfig::RLatte(RLatteConfig { variant, ..Default::default() });
+    for variant in [
+        Variant::Full,
+        Variant::StackThenEncode,
+        Variant::HadamardBefore,
+        Variant::HadamardAfter,
+    ] {
+        let cfg = EncoderConfig::RLatte(RLatteConfig {
+            variant,
+            ..Default::default()
+        });
         let g = ParamGroup::new(3, &Device::Cpu);
         let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
         let m = enc.forward_maps(&x).unwrap();
-        let d = (&m.x - &m.x_f).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (&m.x - &m.x_f)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(d, 0.0, "{variant}");
         // x̂_f itself is not zero, so σ really is what switches attention off.
-        let xh = m.x_hat_f.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let xh = m
+            .x_hat_f
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(xh > 0.0, "{variant}");
         let trunk = enc.forward_trunk(&x).unwrap();
         let flat_xf = m.x_f.flatten_from(1).unwrap();
-        assert_eq!((trunk - flat_xf).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(
+            (trunk - flat_xf)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0
+        );
         // With σ ≠ 0 the output differs.
         set_sigma(&g, 0.5);
         let m = enc.forward_maps(&x).unwrap();
-        let d = (&m.x - &m.x_f).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (&m.x - &m.x_f)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d > 0.0, "{variant}");
     }
 }
@@ -152,7 +243,14 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
                 .map(|(n, v)| {
                     let gn = grads
                         .get(v.as_tensor())
-                        .map(|t| t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+                        .map(|t| {
+                            t.abs()
+                                .unwrap()
+                                .sum_all()
+                                .unwrap()
+                                .to_scalar::<f32>()
+                                .unwrap()
+                        })
                         .unwrap_or(0.0);
                     (n, gn)
                 })
@@ -160,9 +258,16 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
         };
         if let Some(_) = g.get("trunk.sigma") {
             for (n, gn) in grad_norms(&g) {
-                let attention_only = ["trunk.q.", "trunk.v.", "trunk.h.", "trunk.g."].iter().any(|p| n.starts_with(p));
+                let attention_only = ["trunk.q.", "trunk.v.", "trunk.h.", "trunk.g."]
+                    .iter()
+                    .any(|p| n.starts_with(p));
                 if attention_only {
-                    assert_eq!(gn, 0.0, "{}: {n} should have no gradient at σ = 0", cfg.name());
+                    assert_eq!(
+                        gn,
+                        0.0,
+                        "{}: {n} should have no gradient at σ = 0",
+                        cfg.name()
+                    );
                 } else {
                     assert!(gn > 0.0, "{}: {n} has no gradient at σ = 0", cfg.name());
                 }
@@ -172,7 +277,11 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
         let norms = grad_norms(&g);
         assert!(norms.len() >= 4);
         for (n, gn) in norms {
-            assert!(gn > 0.0 && gn.is_finite(), "{}: {n} has gradient {gn}", cfg.name());
+            assert!(
+                gn > 0.0 && gn.is_finite(),
+                "{}: {n} has gradient {gn}",
+                cfg.name()
+            );
         }
     }
 }
@@ -204,7 +313,12 @@ fn gradient_check_of_the_attention_trunks_f64() {
         let vars: Vec<Var> = g.vars();
         let rep = check_gradients(
             &vars,
-            || enc.forward(&x).map_err(candle_core::Error::wrap)?.mul(&r)?.sum_all(),
+            || {
+                enc.forward(&x)
+                    .map_err(candle_core::Error::wrap)?
+                    .mul(&r)?
+                    .sum_all()
+            },
             1e-6,
             40,
         )
@@ -222,22 +336,54 @@ fn actor_shares_the_critic_trunk_with_its_own_head() {
     let critic = ParamGroup::new(1, &Device::Cpu);
     let actor = ParamGroup::new(2, &Device::Cpu);
     let c_enc = Encoder::new(&cfg, shape, critic.vb().pp("encoder")).unwrap();
-    let a_enc = Encoder::with_shared_trunk(&cfg, c_enc.trunk().clone(), actor.vb().pp("encoder")).unwrap();
-    assert!(actor.names().iter().all(|n| n.starts_with("encoder.head.")), "{:?}", actor.names());
-    assert!(critic.names().iter().any(|n| n.starts_with("encoder.trunk.")));
+    let a_enc =
+        Encoder::with_shared_trunk(&cfg, c_enc.trunk().clone(), actor.vb().pp("encoder")).unwrap();
+    assert!(
+        actor.names().iter().all(|n| n.starts_with("encoder.head.")),
+        "{:?}",
+        actor.names()
+    );
+    assert!(critic
+        .names()
+        .iter()
+        .any(|n| n.starts_with("encoder.trunk.")));
     let x = obs(2, shape, DType::F32);
-    let before = a_enc.forward_trunk(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let before = a_enc
+        .forward_trunk(&x)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     // Changing a critic trunk variable changes the actor's trunk output.
     let w = critic.get("encoder.trunk.f.0.bias").unwrap();
     w.set(&(w.ones_like().unwrap() * 0.3).unwrap()).unwrap();
-    let after = a_enc.forward_trunk(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let after = a_enc
+        .forward_trunk(&x)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert_ne!(before, after);
     // The detached view trains the actor head only.
-    let grads = a_enc.forward_detached(&x).unwrap().sum_all().unwrap().backward().unwrap();
+    let grads = a_enc
+        .forward_detached(&x)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
     for (n, v) in critic.named_vars() {
-        assert!(grads.get(v.as_tensor()).is_none(), "{n} got a gradient through the detached view");
+        assert!(
+            grads.get(v.as_tensor()).is_none(),
+            "{n} got a gradient through the detached view"
+        );
     }
-    assert!(actor.vars().iter().any(|v| grads.get(v.as_tensor()).is_some()));
+    assert!(actor
+        .vars()
+        .iter()
+        .any(|v| grads.get(v.as_tensor()).is_some()));
 }
 
 #[test]
@@ -247,14 +393,30 @@ fn parameter_counts_match_the_architecture_by_hand() {
     let p32 = param_count(&EncoderConfig::Pixel(PixelEncoderConfig::default()), shape).unwrap();
     assert_eq!(p32.trunk, (32 * 9 * 9 + 32) + 3 * (32 * 32 * 9 + 32));
     assert_eq!(p32.head, head32);
-    let p64 = param_count(&EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 64, ..Default::default() }), shape).unwrap();
-    assert_eq!(p64.total(), (64 * 81 + 64) + 3 * (64 * 64 * 9 + 64) + 78_400 * 50 + 50 + 100);
+    let p64 = param_count(
+        &EncoderConfig::Pixel(PixelEncoderConfig {
+            num_filters: 64,
+            ..Default::default()
+        }),
+        shape,
+    )
+    .unwrap();
+    assert_eq!(
+        p64.total(),
+        (64 * 81 + 64) + 3 * (64 * 64 * 9 + 64) + 78_400 * 50 + 50 + 100
+    );
     let full = param_count(&EncoderConfig::default(), shape).unwrap();
     let stream = (32 * 30 * 9 + 32) + 2 * (32 * 32 * 9 + 32);
-    assert_eq!(full.trunk, (10 * 3 * 9 + 10) + 2 * stream + 3 * (32 * 32 + 32) + 32);
+    assert_eq!(
+        full.trunk,
+        (10 * 3 * 9 + 10) + 2 * stream + 3 * (32 * 32 + 32) + 32
+    );
     assert_eq!(full.head, head32);
     let concat = param_count(
-        &EncoderConfig::RLatte(RLatteConfig { variant: Variant::Concat, ..Default::default() }),
+        &EncoderConfig::RLatte(RLatteConfig {
+            variant: Variant::Concat,
+            ..Default::default()
+        }),
         shape,
     )
     .unwrap();

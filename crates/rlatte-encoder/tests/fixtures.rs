@@ -11,17 +11,28 @@ use rlatte_nn::SquashedGaussian;
 const TOL: f32 = 1e-4;
 
 fn fixtures() -> BTreeMap<String, serde_json::Value> {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/torch_outputs.json");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/torch_outputs.json"
+    );
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 fn expected(f: &BTreeMap<String, serde_json::Value>, key: &str) -> Vec<f32> {
-    f[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect()
+    f[key]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect()
 }
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -41,7 +52,10 @@ fn encoders_match_pytorch() {
         if let Some(s) = group.get("trunk.sigma") {
             s.set(&s.zeros_like().unwrap()).unwrap();
             let off = common::values(&enc.forward(&x).unwrap());
-            assert!(max_diff(&off, &want) > 1e-3, "{name}: attention barely matters");
+            assert!(
+                max_diff(&off, &want) > 1e-3,
+                "{name}: attention barely matters"
+            );
         }
     }
 }
@@ -52,10 +66,16 @@ fn policy_matches_pytorch() {
     let (mu, raw, eps) = common::policy_inputs();
     let d = SquashedGaussian::from_raw(mu, &raw).unwrap();
     let s = d.sample_with_noise(&eps).unwrap();
-    for (key, t) in [("policy.action", &s.action), ("policy.log_prob", &s.log_prob)] {
+    for (key, t) in [
+        ("policy.action", &s.action),
+        ("policy.log_prob", &s.log_prob),
+    ] {
         let dd = max_diff(&common::values(t), &expected(&f, key));
         assert!(dd < TOL, "{key}: {dd}");
     }
-    let dd = max_diff(&common::values(&d.mode().unwrap()), &expected(&f, "policy.mode"));
+    let dd = max_diff(
+        &common::values(&d.mode().unwrap()),
+        &expected(&f, "policy.mode"),
+    );
     assert!(dd < TOL);
 }

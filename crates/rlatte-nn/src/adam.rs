@@ -40,16 +40,28 @@ impl Default for AdamConfig {
 impl AdamConfig {
     fn validate(&self) -> Result<()> {
         if !(self.lr >= 0.0 && self.lr.is_finite()) {
-            return Err(NnError::config("lr", format!("must be finite and >= 0, got {}", self.lr)));
+            return Err(NnError::config(
+                "lr",
+                format!("must be finite and >= 0, got {}", self.lr),
+            ));
         }
         if !(0.0..1.0).contains(&self.beta1) {
-            return Err(NnError::config("beta1", format!("must be in [0, 1), got {}", self.beta1)));
+            return Err(NnError::config(
+                "beta1",
+                format!("must be in [0, 1), got {}", self.beta1),
+            ));
         }
         if !(0.0..1.0).contains(&self.beta2) {
-            return Err(NnError::config("beta2", format!("must be in [0, 1), got {}", self.beta2)));
+            return Err(NnError::config(
+                "beta2",
+                format!("must be in [0, 1), got {}", self.beta2),
+            ));
         }
         if !(self.eps >= 0.0) {
-            return Err(NnError::config("eps", format!("must be >= 0, got {}", self.eps)));
+            return Err(NnError::config(
+                "eps",
+                format!("must be >= 0, got {}", self.eps),
+            ));
         }
         Ok(())
     }
@@ -89,7 +101,13 @@ impl Adam {
             .map(|(name, var)| {
                 let m = var.zeros_like()?;
                 let v = var.zeros_like()?;
-                Ok(Slot { name, var, m, v, step: 0 })
+                Ok(Slot {
+                    name,
+                    var,
+                    m,
+                    v,
+                    step: 0,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { slots, cfg })
@@ -119,17 +137,41 @@ impl Adam {
     /// `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
     /// `p ← p − (lr / (1−β₁ᵗ)) · m / (√v / √(1−β₂ᵗ) + ε)`.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
-        let AdamConfig { lr, beta1, beta2, eps } = self.cfg;
+        let AdamConfig {
+            lr,
+            beta1,
+            beta2,
+            eps,
+        } = self.cfg;
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
             slot.step += 1;
             let t = slot.step as f64;
-            let m = ((&slot.m * beta1)? + (g * (1.0 - beta1))?)?;
-            let v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let bc1 = 1.0 - beta1.powf(t);
             let bc2 = 1.0 - beta2.powf(t);
+            // Fast path: the fused in-place kernel (same formula) for contiguous
+            // f32 CPU tensors; it declines (Ok(false)) anything else.
+            let fused = crate::kernels::AdamStep {
+                lr: lr as f32,
+                beta1: beta1 as f32,
+                beta2: beta2 as f32,
+                eps: eps as f32,
+                bias_correction1: bc1 as f32,
+                bias_correction2: bc2 as f32,
+            };
+            if crate::kernels::adam_step_tensors(
+                slot.var.as_tensor(),
+                &g.contiguous()?,
+                &slot.m,
+                &slot.v,
+                &fused,
+            )? {
+                continue;
+            }
+            let m = ((&slot.m * beta1)? + (g * (1.0 - beta1))?)?;
+            let v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let denom = ((v.sqrt()? / bc2.sqrt())? + eps)?;
             let update = (m.div(&denom)? * (lr / bc1))?;
             let new = slot.var.as_tensor().sub(&update)?;
@@ -167,9 +209,18 @@ impl Adam {
         let expected: Vec<String> = self
             .slots
             .iter()
-            .flat_map(|s| [format!("{}.m", s.name), format!("{}.v", s.name), format!("{}.step", s.name)])
+            .flat_map(|s| {
+                [
+                    format!("{}.m", s.name),
+                    format!("{}.v", s.name),
+                    format!("{}.step", s.name),
+                ]
+            })
             .collect();
-        check_names(expected.iter().map(String::as_str), state.keys().map(String::as_str))?;
+        check_names(
+            expected.iter().map(String::as_str),
+            state.keys().map(String::as_str),
+        )?;
         let mut new = Vec::with_capacity(self.slots.len());
         for s in &self.slots {
             let m = &state[&format!("{}.m", s.name)];
@@ -184,7 +235,10 @@ impl Adam {
                 }
             }
             let step_t = &state[&format!("{}.step", s.name)];
-            let step = step_t.to_dtype(DType::I64)?.flatten_all()?.to_vec1::<i64>()?;
+            let step = step_t
+                .to_dtype(DType::I64)?
+                .flatten_all()?
+                .to_vec1::<i64>()?;
             let step = match step.as_slice() {
                 [x] if *x >= 0 => *x as u64,
                 _ => {
@@ -197,7 +251,13 @@ impl Adam {
             };
             let dt = s.var.dtype();
             let dev = s.var.device();
-            new.push((m.to_dtype(dt)?.to_device(dev)?, v.to_dtype(dt)?.to_device(dev)?, step));
+            // Fresh copies: the fused kernel updates m and v in place and must
+            // never write into the caller's tensors.
+            new.push((
+                m.to_dtype(dt)?.to_device(dev)?.copy()?,
+                v.to_dtype(dt)?.to_device(dev)?.copy()?,
+                step,
+            ));
         }
         for (slot, (m, v, step)) in self.slots.iter_mut().zip(new) {
             slot.m = m;
@@ -238,7 +298,12 @@ mod tests {
     fn matches_torch_adam_on_a_quadratic() {
         let dev = Device::Cpu;
         let g = group(&dev);
-        let cfg = AdamConfig { lr: 0.05, beta1: 0.5, beta2: 0.9, eps: 1e-8 };
+        let cfg = AdamConfig {
+            lr: 0.05,
+            beta1: 0.5,
+            beta2: 0.9,
+            eps: 1e-8,
+        };
         let mut opt = Adam::new(&g, cfg).unwrap();
         let w = g.get("w").unwrap();
         let target = Tensor::new(&[3.0f64, -1.0, 0.5], &dev).unwrap();
@@ -248,7 +313,12 @@ mod tests {
             for i in 0..3 {
                 grads_seen[i].push(2.0 * (cur[i] - [3.0, -1.0, 0.5][i]));
             }
-            let loss = (w.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+            let loss = (w.as_tensor() - &target)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
             opt.backward_step(&loss).unwrap();
         }
         let got = w.as_tensor().to_vec1::<f64>().unwrap();
@@ -258,7 +328,14 @@ mod tests {
             assert!((got[i] - 1.0).abs() > 0.1);
         }
         // The parameter without gradient was not touched and has step 0.
-        assert_eq!(g.get("unused").unwrap().as_tensor().to_vec1::<f64>().unwrap(), vec![1.0, 1.0]);
+        assert_eq!(
+            g.get("unused")
+                .unwrap()
+                .as_tensor()
+                .to_vec1::<f64>()
+                .unwrap(),
+            vec![1.0, 1.0]
+        );
         let st = opt.state_tensors().unwrap();
         assert_eq!(st["unused.step"].to_scalar::<i64>().unwrap(), 0);
         assert_eq!(st["w.step"].to_scalar::<i64>().unwrap(), 5);
@@ -293,10 +370,12 @@ mod tests {
         let mut opt = Adam::new(&g, AdamConfig::default()).unwrap();
         let w = g.get("w").unwrap();
         for _ in 0..2 {
-            opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+            opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap())
+                .unwrap();
         }
         opt = Adam::new(&g, AdamConfig::default()).unwrap();
-        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap();
         assert_ne!(w.as_tensor().to_vec1::<f64>().unwrap(), a);
     }
 
@@ -304,8 +383,22 @@ mod tests {
     fn bad_config_and_bad_state_are_errors() {
         let dev = Device::Cpu;
         let g = group(&dev);
-        assert!(Adam::new(&g, AdamConfig { beta1: 1.0, ..AdamConfig::default() }).is_err());
-        assert!(Adam::new(&g, AdamConfig { lr: f64::NAN, ..AdamConfig::default() }).is_err());
+        assert!(Adam::new(
+            &g,
+            AdamConfig {
+                beta1: 1.0,
+                ..AdamConfig::default()
+            }
+        )
+        .is_err());
+        assert!(Adam::new(
+            &g,
+            AdamConfig {
+                lr: f64::NAN,
+                ..AdamConfig::default()
+            }
+        )
+        .is_err());
         let mut opt = Adam::new(&g, AdamConfig::default()).unwrap();
         let mut st = opt.state_tensors().unwrap();
         st.remove("w.m");
@@ -313,6 +406,62 @@ mod tests {
         assert!(e.contains("w.m"), "{e}");
         let mut st = opt.state_tensors().unwrap();
         st.insert("w.m".into(), Tensor::zeros(4, DType::F64, &dev).unwrap());
-        assert!(matches!(opt.load_state_tensors(&st), Err(NnError::ParamShape { .. })));
+        assert!(matches!(
+            opt.load_state_tensors(&st),
+            Err(NnError::ParamShape { .. })
+        ));
+    }
+
+    #[test]
+    fn f32_fused_path_matches_the_reference_and_state_is_not_aliased() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::new(0, &dev);
+        crate::init::constant(&g.vb(), &[3], "w", 1.0).unwrap();
+        let cfg = AdamConfig {
+            lr: 0.05,
+            beta1: 0.5,
+            beta2: 0.9,
+            eps: 1e-8,
+        };
+        let mut opt = Adam::new(&g, cfg).unwrap();
+        let w = g.get("w").unwrap();
+        let target = Tensor::new(&[3.0f32, -1.0, 0.5], &dev).unwrap();
+        let mut seen = vec![vec![]; 3];
+        for _ in 0..4 {
+            let cur = w.as_tensor().to_vec1::<f32>().unwrap();
+            for i in 0..3 {
+                seen[i].push(2.0 * (cur[i] as f64 - [3.0, -1.0, 0.5][i]));
+            }
+            let loss = (w.as_tensor() - &target)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        let got = w.as_tensor().to_vec1::<f32>().unwrap();
+        for i in 0..3 {
+            let want = reference(1.0, &seen[i], cfg);
+            assert!(
+                (got[i] as f64 - want).abs() < 1e-5,
+                "{i}: {} vs {want}",
+                got[i]
+            );
+        }
+        // Loading a state and stepping leaves the loaded tensors untouched.
+        let st = opt.state_tensors().unwrap();
+        let m_before = st["w.m"].to_vec1::<f32>().unwrap();
+        let mut opt2 = Adam::new(&g, cfg).unwrap();
+        opt2.load_state_tensors(&st).unwrap();
+        opt2.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap();
+        assert_eq!(st["w.m"].to_vec1::<f32>().unwrap(), m_before);
+        assert_ne!(
+            opt2.state_tensors().unwrap()["w.m"]
+                .to_vec1::<f32>()
+                .unwrap(),
+            m_before
+        );
     }
 }

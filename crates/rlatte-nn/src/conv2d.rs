@@ -71,7 +71,10 @@ impl Conv2d {
     /// Build (or reuse from `vb`) the parameters `weight` and `bias`.
     pub fn new(cfg: &Conv2dConfig, vb: VarBuilder) -> Result<Self> {
         if cfg.in_channels == 0 || cfg.out_channels == 0 {
-            return Err(NnError::config("in_channels/out_channels", "a conv layer needs at least one channel"));
+            return Err(NnError::config(
+                "in_channels/out_channels",
+                "a conv layer needs at least one channel",
+            ));
         }
         if cfg.kernel == 0 {
             return Err(NnError::config("kernel", "kernel size must be at least 1"));
@@ -79,9 +82,20 @@ impl Conv2d {
         if cfg.stride == 0 {
             return Err(NnError::config("stride", "stride must be at least 1"));
         }
-        let weight = init::delta_orthogonal(&vb, cfg.out_channels, cfg.in_channels, cfg.kernel, "weight", cfg.gain)?;
+        let weight = init::delta_orthogonal(
+            &vb,
+            cfg.out_channels,
+            cfg.in_channels,
+            cfg.kernel,
+            "weight",
+            cfg.gain,
+        )?;
         let bias = init::zeros(&vb, &[cfg.out_channels], "bias")?;
-        Ok(Self { weight, bias, cfg: *cfg })
+        Ok(Self {
+            weight,
+            bias,
+            cfg: *cfg,
+        })
     }
 
     /// The configuration.
@@ -127,11 +141,22 @@ mod tests {
     fn matches_candle_conv_with_bias_and_relu() {
         let dev = Device::Cpu;
         let g = ParamGroup::new(0, &dev);
-        let cfg = Conv2dConfig { in_channels: 3, out_channels: 4, stride: 2, ..Conv2dConfig::default() };
+        let cfg = Conv2dConfig {
+            in_channels: 3,
+            out_channels: 4,
+            stride: 2,
+            ..Conv2dConfig::default()
+        };
         let c = Conv2d::new(&cfg, g.vb()).unwrap();
         // Give the kernel and bias arbitrary values so every tap matters.
-        g.get("weight").unwrap().set(&Tensor::randn(0f32, 1.0, (4, 3, 3, 3), &dev).unwrap()).unwrap();
-        g.get("bias").unwrap().set(&Tensor::new(&[0.5f32, -0.5, 0.0, 1.0], &dev).unwrap()).unwrap();
+        g.get("weight")
+            .unwrap()
+            .set(&Tensor::randn(0f32, 1.0, (4, 3, 3, 3), &dev).unwrap())
+            .unwrap();
+        g.get("bias")
+            .unwrap()
+            .set(&Tensor::new(&[0.5f32, -0.5, 0.0, 1.0], &dev).unwrap())
+            .unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 3, 9, 9), &dev).unwrap();
         let y = c.forward(&x).unwrap();
         assert_eq!(y.dims(), &[2, 4, 4, 4]);
@@ -143,7 +168,14 @@ mod tests {
             .unwrap()
             .relu()
             .unwrap();
-        let d = (y - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (y - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-5, "{d}");
     }
 
@@ -151,9 +183,18 @@ mod tests {
     fn bad_configs_are_errors() {
         let g = ParamGroup::new(0, &Device::Cpu);
         for cfg in [
-            Conv2dConfig { in_channels: 0, ..Conv2dConfig::default() },
-            Conv2dConfig { kernel: 0, ..Conv2dConfig::default() },
-            Conv2dConfig { stride: 0, ..Conv2dConfig::default() },
+            Conv2dConfig {
+                in_channels: 0,
+                ..Conv2dConfig::default()
+            },
+            Conv2dConfig {
+                kernel: 0,
+                ..Conv2dConfig::default()
+            },
+            Conv2dConfig {
+                stride: 0,
+                ..Conv2dConfig::default()
+            },
         ] {
             assert!(Conv2d::new(&cfg, g.vb()).is_err());
         }

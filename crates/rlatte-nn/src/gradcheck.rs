@@ -71,7 +71,9 @@ pub fn check_gradients(
             let a = analytic[i];
             let abs = (a - numeric).abs();
             rep.max_abs_err = rep.max_abs_err.max(abs);
-            rep.max_rel_err = rep.max_rel_err.max(abs / 1f64.max(a.abs()).max(numeric.abs()));
+            rep.max_rel_err = rep
+                .max_rel_err
+                .max(abs / 1f64.max(a.abs()).max(numeric.abs()));
             rep.max_abs_grad = rep.max_abs_grad.max(a.abs());
             rep.checked += 1;
         }

@@ -26,9 +26,17 @@ pub const RELU_GAIN: f64 = std::f64::consts::SQRT_2;
 /// signs fixed so that R has a positive diagonal, i.e. what
 /// `torch.nn.init.orthogonal_` computes from the same Gaussian matrix. The
 /// factorisation is modified Gram–Schmidt in f64, which yields R > 0 directly.
-pub fn orthogonal_from_gaussian(rows: usize, cols: usize, gaussian: &[f64], gain: f64) -> Result<Vec<f64>> {
+pub fn orthogonal_from_gaussian(
+    rows: usize,
+    cols: usize,
+    gaussian: &[f64],
+    gain: f64,
+) -> Result<Vec<f64>> {
     if rows == 0 || cols == 0 {
-        return Err(NnError::config("shape", format!("orthogonal init of an empty {rows}x{cols} matrix")));
+        return Err(NnError::config(
+            "shape",
+            format!("orthogonal init of an empty {rows}x{cols} matrix"),
+        ));
     }
     if gaussian.len() != rows * cols {
         return Err(NnError::Shape {
@@ -43,7 +51,13 @@ pub fn orthogonal_from_gaussian(rows: usize, cols: usize, gaussian: &[f64], gain
     let mut vecs: Vec<Vec<f64>> = (0..m)
         .map(|j| {
             (0..n)
-                .map(|i| if tall { gaussian[i * cols + j] } else { gaussian[j * cols + i] })
+                .map(|i| {
+                    if tall {
+                        gaussian[i * cols + j]
+                    } else {
+                        gaussian[j * cols + i]
+                    }
+                })
                 .collect()
         })
         .collect();
@@ -54,7 +68,10 @@ pub fn orthogonal_from_gaussian(rows: usize, cols: usize, gaussian: &[f64], gain
         let qj = &mut done[j];
         let norm = qj.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !(norm > 1e-12) {
-            return Err(NnError::config("gaussian", "rank-deficient matrix in orthogonal init"));
+            return Err(NnError::config(
+                "gaussian",
+                "rank-deficient matrix in orthogonal init",
+            ));
         }
         qj.iter_mut().for_each(|x| *x /= norm);
         let qj: &Vec<f64> = qj;
@@ -74,12 +91,28 @@ pub fn orthogonal_from_gaussian(rows: usize, cols: usize, gaussian: &[f64], gain
 }
 
 /// Get or create the `[rows, cols]` tensor `name` with orthogonal values × `gain`.
-pub fn orthogonal(vb: &VarBuilder, rows: usize, cols: usize, name: &str, gain: f64) -> Result<Tensor> {
+pub fn orthogonal(
+    vb: &VarBuilder,
+    rows: usize,
+    cols: usize,
+    name: &str,
+    gain: f64,
+) -> Result<Tensor> {
     if vb.contains_tensor(name) {
         return Ok(vb.get((rows, cols), name)?);
     }
-    let t = vb.get_with_hints((rows, cols), name, Init::Randn { mean: 0.0, stdev: 1.0 })?;
-    let g: Vec<f64> = t.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?;
+    let t = vb.get_with_hints(
+        (rows, cols),
+        name,
+        Init::Randn {
+            mean: 0.0,
+            stdev: 1.0,
+        },
+    )?;
+    let g: Vec<f64> = t
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_vec1()?;
     let w = orthogonal_from_gaussian(rows, cols, &g, gain)?;
     let w = Tensor::from_vec(w, (rows, cols), t.device())?.to_dtype(t.dtype())?;
     t.slice_set(&w, 0, 0)?;
@@ -89,7 +122,14 @@ pub fn orthogonal(vb: &VarBuilder, rows: usize, cols: usize, name: &str, gain: f
 /// Get or create the conv kernel `name` of shape `[out, in, k, k]` with the
 /// delta-orthogonal init: every tap zero except the centre one, which is an
 /// orthogonal `[out, in]` matrix × `gain` (RAD uses the ReLU gain √2).
-pub fn delta_orthogonal(vb: &VarBuilder, out_c: usize, in_c: usize, k: usize, name: &str, gain: f64) -> Result<Tensor> {
+pub fn delta_orthogonal(
+    vb: &VarBuilder,
+    out_c: usize,
+    in_c: usize,
+    k: usize,
+    name: &str,
+    gain: f64,
+) -> Result<Tensor> {
     let shape = (out_c, in_c, k, k);
     if vb.contains_tensor(name) {
         return Ok(vb.get(shape, name)?);
@@ -97,11 +137,25 @@ pub fn delta_orthogonal(vb: &VarBuilder, out_c: usize, in_c: usize, k: usize, na
     if k == 0 {
         return Err(NnError::config("kernel", "kernel size must be at least 1"));
     }
-    let t = vb.get_with_hints(shape, name, Init::Randn { mean: 0.0, stdev: 1.0 })?;
+    let t = vb.get_with_hints(
+        shape,
+        name,
+        Init::Randn {
+            mean: 0.0,
+            stdev: 1.0,
+        },
+    )?;
     let mid = k / 2;
     // Gaussian entries of the centre tap.
-    let centre = t.narrow(2, mid, 1)?.narrow(3, mid, 1)?.squeeze(D::Minus1)?.squeeze(D::Minus1)?;
-    let g: Vec<f64> = centre.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1()?;
+    let centre = t
+        .narrow(2, mid, 1)?
+        .narrow(3, mid, 1)?
+        .squeeze(D::Minus1)?
+        .squeeze(D::Minus1)?;
+    let g: Vec<f64> = centre
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_vec1()?;
     let q = orthogonal_from_gaussian(out_c, in_c, &g, gain)?;
     let mut full = vec![0.0f64; out_c * in_c * k * k];
     for o in 0..out_c {
@@ -218,7 +272,13 @@ mod tests {
         assert_ne!(a, c);
         assert!(orth_err(&a, 20, 30, 1.0) < 1e-10);
         // The values were written into the group's variable itself.
-        let stored = g1.get("layer.weight").unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let stored = g1
+            .get("layer.weight")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         assert_eq!(stored, a);
         // Asking again returns the existing tensor untouched.
         let again = orthogonal(&g1.vb().pp("layer"), 20, 30, "weight", 5.0).unwrap();

@@ -57,7 +57,10 @@ impl LayerNorm {
             return Err(NnError::config("dim", "LayerNorm over zero features"));
         }
         if !(cfg.eps > 0.0) {
-            return Err(NnError::config("eps", format!("must be positive, got {}", cfg.eps)));
+            return Err(NnError::config(
+                "eps",
+                format!("must be positive, got {}", cfg.eps),
+            ));
         }
         let (weight, bias) = if cfg.affine {
             (
@@ -67,7 +70,11 @@ impl LayerNorm {
         } else {
             (None, None)
         };
-        Ok(Self { weight, bias, cfg: *cfg })
+        Ok(Self {
+            weight,
+            bias,
+            cfg: *cfg,
+        })
     }
 }
 
@@ -75,7 +82,10 @@ impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let last = x.dim(D::Minus1)?;
         if last != self.cfg.dim {
-            candle_core::bail!("LayerNorm over {} features got last dim {last}", self.cfg.dim)
+            candle_core::bail!(
+                "LayerNorm over {} features got last dim {last}",
+                self.cfg.dim
+            )
         }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
@@ -105,9 +115,24 @@ mod tests {
         let w = Tensor::ones(6, DType::F32, &dev).unwrap();
         let b = Tensor::zeros(6, DType::F32, &dev).unwrap();
         let fused = candle_nn::ops::layer_norm(&x, &w, &b, 1e-5).unwrap();
-        let d = (y.clone() - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (y.clone() - fused)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-5, "{d}");
-        let mean = y.mean_keepdim(1).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let mean = y
+            .mean_keepdim(1)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(mean < 1e-5);
     }
 
@@ -118,14 +143,21 @@ mod tests {
         let ln = LayerNorm::new(&LayerNormConfig::new(5), g.vb()).unwrap();
         // Non-trivial affine parameters.
         for (name, var) in g.named_vars() {
-            var.set(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap()).unwrap();
+            var.set(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap())
+                .unwrap();
             assert!(name == "weight" || name == "bias");
         }
         let x = Var::from_tensor(&Tensor::randn(0f64, 2.0, (3, 5), &dev).unwrap()).unwrap();
         let r = Tensor::randn(0f64, 1.0, (3, 5), &dev).unwrap();
         let mut inputs = vec![x.clone()];
         inputs.extend(g.vars());
-        let rep = check_gradients(&inputs, || ln.forward(x.as_tensor())?.mul(&r)?.sum_all(), 1e-6, 100).unwrap();
+        let rep = check_gradients(
+            &inputs,
+            || ln.forward(x.as_tensor())?.mul(&r)?.sum_all(),
+            1e-6,
+            100,
+        )
+        .unwrap();
         assert_eq!(rep.checked, 15 + 5 + 5);
         assert!(rep.max_abs_grad > 0.1);
         assert!(rep.max_rel_err < 1e-6, "{rep:?}");
@@ -136,6 +168,8 @@ mod tests {
         let g = ParamGroup::new(0, &Device::Cpu);
         assert!(LayerNorm::new(&LayerNormConfig::new(0), g.vb()).is_err());
         let ln = LayerNorm::new(&LayerNormConfig::new(4), g.vb()).unwrap();
-        assert!(ln.forward(&Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap()).is_err());
+        assert!(ln
+            .forward(&Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap())
+            .is_err());
     }
 }

@@ -57,7 +57,10 @@ impl Linear {
         if cfg.in_features == 0 || cfg.out_features == 0 {
             return Err(NnError::config(
                 "in_features/out_features",
-                format!("linear layer {} -> {} has a zero size", cfg.in_features, cfg.out_features),
+                format!(
+                    "linear layer {} -> {} has a zero size",
+                    cfg.in_features, cfg.out_features
+                ),
             ));
         }
         let weight = init::orthogonal(&vb, cfg.out_features, cfg.in_features, "weight", cfg.gain)?;
@@ -106,7 +109,10 @@ mod tests {
         let dev = Device::Cpu;
         let g = ParamGroup::with_dtype(0, candle_core::DType::F64, &dev);
         let l = Linear::new(&LinearConfig::new(6, 4), g.vb()).unwrap();
-        g.get("bias").unwrap().set(&Tensor::new(&[1.0f64, 2.0, 3.0, 4.0], &dev).unwrap()).unwrap();
+        g.get("bias")
+            .unwrap()
+            .set(&Tensor::new(&[1.0f64, 2.0, 3.0, 4.0], &dev).unwrap())
+            .unwrap();
         let w = l.weight().to_vec2::<f64>().unwrap();
         for a in 0..4 {
             for b in 0..4 {

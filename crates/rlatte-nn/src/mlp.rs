@@ -46,7 +46,10 @@ impl Mlp {
             return Err(NnError::config("output_dim", "must be at least 1"));
         }
         if cfg.hidden_dims.contains(&0) {
-            return Err(NnError::config("hidden_dims", "hidden layers must have at least one unit"));
+            return Err(NnError::config(
+                "hidden_dims",
+                "hidden layers must have at least one unit",
+            ));
         }
         let mut dims = vec![cfg.input_dim];
         dims.extend_from_slice(&cfg.hidden_dims);
@@ -88,19 +91,51 @@ mod tests {
     #[test]
     fn shapes_names_and_relu_between_layers() {
         let g = ParamGroup::new(0, &Device::Cpu);
-        let cfg = MlpConfig { input_dim: 5, hidden_dims: vec![8, 8], output_dim: 3 };
+        let cfg = MlpConfig {
+            input_dim: 5,
+            hidden_dims: vec![8, 8],
+            output_dim: 3,
+        };
         let mlp = Mlp::new(&cfg, g.vb().pp("pi")).unwrap();
-        assert_eq!(g.names(), vec!["pi.fc0.bias", "pi.fc0.weight", "pi.fc1.bias", "pi.fc1.weight", "pi.fc2.bias", "pi.fc2.weight"]);
+        assert_eq!(
+            g.names(),
+            vec![
+                "pi.fc0.bias",
+                "pi.fc0.weight",
+                "pi.fc1.bias",
+                "pi.fc1.weight",
+                "pi.fc2.bias",
+                "pi.fc2.weight"
+            ]
+        );
         let x = Tensor::randn(0f32, 1.0, (4, 5), &Device::Cpu).unwrap();
         let y = mlp.forward(&x).unwrap();
         assert_eq!(y.dims(), &[4, 3]);
         // By hand: relu between layers, linear at the end (biases are zero).
         let l = mlp.layers();
-        let h = l[1].forward(&l[0].forward(&x).unwrap().relu().unwrap()).unwrap().relu().unwrap();
+        let h = l[1]
+            .forward(&l[0].forward(&x).unwrap().relu().unwrap())
+            .unwrap()
+            .relu()
+            .unwrap();
         let want = l[2].forward(&h).unwrap();
-        let d = (y - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (y - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(d, 0.0);
-        assert!(Mlp::new(&MlpConfig { hidden_dims: vec![0], ..cfg.clone() }, g.vb()).is_err());
+        assert!(Mlp::new(
+            &MlpConfig {
+                hidden_dims: vec![0],
+                ..cfg.clone()
+            },
+            g.vb()
+        )
+        .is_err());
         let _ = DType::F32;
     }
 }

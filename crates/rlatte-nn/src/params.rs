@@ -76,7 +76,14 @@ struct SeededBackend {
 }
 
 impl SeededBackend {
-    fn make(&self, shape: &Shape, name: &str, init: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn make(
+        &self,
+        shape: &Shape,
+        name: &str,
+        init: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let n = shape.elem_count();
         let mut rng = param_rng(self.seed, name);
         let values: Vec<f64> = match init {
@@ -100,11 +107,25 @@ impl SeededBackend {
 }
 
 impl candle_nn::var_builder::SimpleBackend for SeededBackend {
-    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let mut data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("poisoned VarMap lock".into()))?;
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("poisoned VarMap lock".into()))?;
         if let Some(var) = data.get(name) {
             if var.shape() != &s {
-                candle_core::bail!("shape mismatch on {name}: requested {s:?}, stored {:?}", var.shape())
+                candle_core::bail!(
+                    "shape mismatch on {name}: requested {s:?}, stored {:?}",
+                    var.shape()
+                )
             }
             return Ok(var.as_tensor().clone());
         }
@@ -115,8 +136,17 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
         Ok(t)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
-        let data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("poisoned VarMap lock".into()))?;
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("poisoned VarMap lock".into()))?;
         match data.get(name) {
             Some(v) => Ok(v.as_tensor().clone()),
             None => candle_core::bail!("cannot find {name} in ParamGroup"),
@@ -124,7 +154,11 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap.data().lock().map(|d| d.contains_key(name)).unwrap_or(false)
+        self.varmap
+            .data()
+            .lock()
+            .map(|d| d.contains_key(name))
+            .unwrap_or(false)
     }
 }
 
@@ -233,7 +267,10 @@ impl ParamGroup {
     /// Values are converted to the variable's dtype and device.
     pub fn set_from_tensors(&self, tensors: &BTreeMap<String, Tensor>) -> Result<()> {
         let vars = self.named_vars();
-        check_names(vars.iter().map(|(n, _)| n.as_str()), tensors.keys().map(String::as_str))?;
+        check_names(
+            vars.iter().map(|(n, _)| n.as_str()),
+            tensors.keys().map(String::as_str),
+        )?;
         for (name, var) in &vars {
             let t = &tensors[name];
             if t.dims() != var.dims() {
@@ -245,7 +282,9 @@ impl ParamGroup {
             }
         }
         for (name, var) in &vars {
-            let t = tensors[name].to_dtype(var.dtype())?.to_device(var.device())?;
+            let t = tensors[name]
+                .to_dtype(var.dtype())?
+                .to_device(var.device())?;
             var.set(&t)?;
         }
         Ok(())
@@ -352,9 +391,23 @@ mod tests {
         assert_eq!(files.len(), 1);
         let b = ParamGroup::new(2, &Device::Cpu);
         model(&b);
-        assert_ne!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+        assert_ne!(
+            a.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap(),
+            b.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap()
+        );
         b.load(&path).unwrap();
-        assert_eq!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+        assert_eq!(
+            a.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap(),
+            b.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap()
+        );
 
         // Extra parameter in the receiver: the file misses it.
         let c = ParamGroup::new(3, &Device::Cpu);
@@ -368,9 +421,15 @@ mod tests {
         crate::init::zeros(&d.vb().pp("net"), &[4], "bias").unwrap();
         crate::init::constant(&d.vb(), &[1], "alpha", 0.5).unwrap();
         let e = d.load(&path).unwrap_err();
-        assert!(matches!(e, NnError::ParamShape { ref name, .. } if name == "net.weight"), "{e}");
+        assert!(
+            matches!(e, NnError::ParamShape { ref name, .. } if name == "net.weight"),
+            "{e}"
+        );
         // Missing file.
-        assert!(matches!(a.load(dir.path().join("nope")), Err(NnError::Io { .. })));
+        assert!(matches!(
+            a.load(dir.path().join("nope")),
+            Err(NnError::Io { .. })
+        ));
     }
 
     #[test]
@@ -380,9 +439,27 @@ mod tests {
         let b = ParamGroup::new(9, &Device::Cpu);
         model(&b);
         b.copy_from(&a).unwrap();
-        assert_eq!(a.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap(), b.to_tensors().unwrap()["net.weight"].to_vec2::<f32>().unwrap());
+        assert_eq!(
+            a.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap(),
+            b.to_tensors().unwrap()["net.weight"]
+                .to_vec2::<f32>()
+                .unwrap()
+        );
         let shared = a.clone();
-        shared.get("alpha").unwrap().set(&Tensor::new(&[2f32], &Device::Cpu).unwrap()).unwrap();
-        assert_eq!(a.get("alpha").unwrap().as_tensor().to_vec1::<f32>().unwrap(), vec![2.0]);
+        shared
+            .get("alpha")
+            .unwrap()
+            .set(&Tensor::new(&[2f32], &Device::Cpu).unwrap())
+            .unwrap();
+        assert_eq!(
+            a.get("alpha")
+                .unwrap()
+                .as_tensor()
+                .to_vec1::<f32>()
+                .unwrap(),
+            vec![2.0]
+        );
     }
 }

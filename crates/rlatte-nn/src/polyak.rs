@@ -13,7 +13,12 @@ pub fn soft_update(target: &ParamGroup, source: &ParamGroup, tau: f64) -> Result
 
 /// [`soft_update`] restricted to the parameters whose name starts with `prefix`
 /// (on both sides), e.g. `"encoder."` with τ_enc and `"q1."` with τ.
-pub fn soft_update_prefix(target: &ParamGroup, source: &ParamGroup, tau: f64, prefix: &str) -> Result<()> {
+pub fn soft_update_prefix(
+    target: &ParamGroup,
+    source: &ParamGroup,
+    tau: f64,
+    prefix: &str,
+) -> Result<()> {
     soft_update_filtered(target, source, tau, |n| n.starts_with(prefix))
 }
 
@@ -25,11 +30,25 @@ pub fn soft_update_filtered(
     keep: impl Fn(&str) -> bool,
 ) -> Result<()> {
     if !(0.0..=1.0).contains(&tau) {
-        return Err(NnError::config("tau", format!("must be in [0, 1], got {tau}")));
+        return Err(NnError::config(
+            "tau",
+            format!("must be in [0, 1], got {tau}"),
+        ));
     }
-    let t: Vec<_> = target.named_vars().into_iter().filter(|(n, _)| keep(n)).collect();
-    let s: Vec<_> = source.named_vars().into_iter().filter(|(n, _)| keep(n)).collect();
-    check_names(t.iter().map(|(n, _)| n.as_str()), s.iter().map(|(n, _)| n.as_str()))?;
+    let t: Vec<_> = target
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| keep(n))
+        .collect();
+    let s: Vec<_> = source
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| keep(n))
+        .collect();
+    check_names(
+        t.iter().map(|(n, _)| n.as_str()),
+        s.iter().map(|(n, _)| n.as_str()),
+    )?;
     // Both lists are sorted by name and hold the same names: zip pairs them.
     for ((name, tv), (_, sv)) in t.iter().zip(s.iter()) {
         if tv.dims() != sv.dims() {
@@ -41,6 +60,14 @@ pub fn soft_update_filtered(
         }
     }
     for ((_, tv), (_, sv)) in t.iter().zip(s.iter()) {
+        if tv.as_tensor().id() == sv.as_tensor().id() {
+            // The very same variable on both sides: the update is the identity
+            // (and an in-place kernel must not read and write one buffer).
+            continue;
+        }
+        if crate::kernels::polyak_tensors(tv.as_tensor(), &sv.as_tensor().detach(), tau as f32)? {
+            continue;
+        }
         let src = sv.as_tensor().detach().to_dtype(tv.dtype())?;
         let new = ((src * tau)? + (tv.as_tensor().detach() * (1.0 - tau))?)?;
         tv.set(&new)?;
@@ -57,7 +84,10 @@ mod tests {
         let g = ParamGroup::with_dtype(0, DType::F64, &Device::Cpu);
         for (name, v) in vals {
             let t = crate::init::zeros(&g.vb(), &[v.len()], name).unwrap();
-            g.get(name).unwrap().set(&Tensor::new(*v, &Device::Cpu).unwrap()).unwrap();
+            g.get(name)
+                .unwrap()
+                .set(&Tensor::new(*v, &Device::Cpu).unwrap())
+                .unwrap();
             drop(t);
         }
         g
@@ -91,7 +121,10 @@ mod tests {
         let target = group(&[("a", &[0.0]), ("b", &[0.0])]);
         let source = group(&[("a", &[1.0]), ("c", &[1.0])]);
         match soft_update(&target, &source, 0.5) {
-            Err(NnError::NameMismatch { missing, unexpected }) => {
+            Err(NnError::NameMismatch {
+                missing,
+                unexpected,
+            }) => {
                 assert_eq!(missing, vec!["b".to_string()]);
                 assert_eq!(unexpected, vec!["c".to_string()]);
             }
@@ -99,9 +132,30 @@ mod tests {
         }
         assert_eq!(val(&target, "a"), vec![0.0]);
         let source = group(&[("a", &[1.0, 2.0]), ("b", &[1.0])]);
-        assert!(matches!(soft_update(&target, &source, 0.5), Err(NnError::ParamShape { .. })));
+        assert!(matches!(
+            soft_update(&target, &source, 0.5),
+            Err(NnError::ParamShape { .. })
+        ));
         assert_eq!(val(&target, "b"), vec![0.0]);
         let source = group(&[("a", &[1.0]), ("b", &[1.0])]);
         assert!(soft_update(&target, &source, 1.5).is_err());
+    }
+
+    #[test]
+    fn f32_groups_and_self_update() {
+        let dev = Device::Cpu;
+        let mk = |v: f32| {
+            let g = ParamGroup::new(0, &dev);
+            crate::init::constant(&g.vb(), &[5000], "w", v as f64).unwrap();
+            g
+        };
+        let (t, s) = (mk(0.0), mk(2.0));
+        soft_update(&t, &s, 0.05).unwrap();
+        let v = t.get("w").unwrap().as_tensor().to_vec1::<f32>().unwrap();
+        assert!(v.iter().all(|x| (x - 0.1).abs() < 1e-6));
+        // A group updated from itself is unchanged (and does not deadlock).
+        soft_update(&s, &s, 0.5).unwrap();
+        let v = s.get("w").unwrap().as_tensor().to_vec1::<f32>().unwrap();
+        assert!(v.iter().all(|x| *x == 2.0));
     }
 }

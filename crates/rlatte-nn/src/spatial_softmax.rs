@@ -42,15 +42,36 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 4.0, (2, 3, 5, 4), &dev).unwrap();
         let y = spatial_softmax(&x).unwrap();
-        let s = y.sum((2, 3)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let s = y
+            .sum((2, 3))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(s.len(), 6);
         assert!(s.iter().all(|v| (v - 1.0).abs() < 1e-5));
-        let r = candle_nn::ops::softmax(&x.reshape((2, 3, 20)).unwrap(), D::Minus1).unwrap().reshape((2, 3, 5, 4)).unwrap();
-        let d = (y - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let r = candle_nn::ops::softmax(&x.reshape((2, 3, 20)).unwrap(), D::Minus1)
+            .unwrap()
+            .reshape((2, 3, 5, 4))
+            .unwrap();
+        let d = (y - r)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-6);
         // Large inputs do not overflow.
         let big = (x * 1000.0).unwrap();
-        let yb = spatial_softmax(&big).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let yb = spatial_softmax(&big)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert!(yb.iter().all(|v| v.is_finite()));
     }
 
@@ -59,7 +80,13 @@ mod tests {
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f64, 1.5, (2, 2, 3, 3), &dev).unwrap()).unwrap();
         let r = Tensor::randn(0f64, 1.0, (2, 2, 3, 3), &dev).unwrap();
-        let rep = check_gradients(&[x.clone()], || spatial_softmax(x.as_tensor())?.mul(&r)?.sum_all(), 1e-6, 100).unwrap();
+        let rep = check_gradients(
+            &[x.clone()],
+            || spatial_softmax(x.as_tensor())?.mul(&r)?.sum_all(),
+            1e-6,
+            100,
+        )
+        .unwrap();
         assert_eq!(rep.checked, 36);
         assert!(rep.max_abs_grad > 1e-2);
         assert!(rep.max_rel_err < 1e-7, "{rep:?}");

@@ -106,7 +106,9 @@ impl SquashedGaussian {
             .sum_keepdim(D::Minus1)?
             .affine(1.0, -0.5 * (2.0 * std::f64::consts::PI).ln() * a_dim)?;
         // (1 − a²) + 1e−6, in torch's order of operations.
-        let correction = (action.sqr()?.affine(-1.0, 1.0)? + TANH_EPS)?.log()?.sum_keepdim(D::Minus1)?;
+        let correction = (action.sqr()?.affine(-1.0, 1.0)? + TANH_EPS)?
+            .log()?
+            .sum_keepdim(D::Minus1)?;
         let log_prob = (gauss - correction)?;
         Ok(PolicySample {
             action,
@@ -123,7 +125,11 @@ impl SquashedGaussian {
 }
 
 /// An f32 tensor of the given shape with i.i.d. N(0, 1) entries drawn from `rng`.
-pub fn standard_normal<R: Rng + ?Sized>(shape: &[usize], device: &Device, rng: &mut R) -> Result<Tensor> {
+pub fn standard_normal<R: Rng + ?Sized>(
+    shape: &[usize],
+    device: &Device,
+    rng: &mut R,
+) -> Result<Tensor> {
     let n: usize = shape.iter().product();
     let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
     Ok(Tensor::from_vec(v, shape, device)?)
@@ -147,7 +153,9 @@ mod tests {
             &Tensor::new(&[raw], &dev).unwrap(),
         )
         .unwrap();
-        let s = d.sample_with_noise(&Tensor::new(&[eps], &dev).unwrap()).unwrap();
+        let s = d
+            .sample_with_noise(&Tensor::new(&[eps], &dev).unwrap())
+            .unwrap();
         let mut lp = 0.0;
         let mut acts = vec![];
         for i in 0..3 {
@@ -164,7 +172,13 @@ mod tests {
         for i in 0..3 {
             assert!((a[i] - acts[i]).abs() < 1e-12);
         }
-        let m = d.mode().unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let m = d
+            .mode()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         assert!((m[2] - 1.1f64.tanh()).abs() < 1e-12);
     }
 
@@ -172,8 +186,17 @@ mod tests {
     fn log_std_is_bounded() {
         let dev = Device::Cpu;
         let raw = Tensor::new(&[[-100f32, 0.0, 100.0]], &dev).unwrap();
-        let ls = rescale_log_std(&raw).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!((ls[0] - -10.0).abs() < 1e-5 && (ls[1] - -4.0).abs() < 1e-5 && (ls[2] - 2.0).abs() < 1e-5);
+        let ls = rescale_log_std(&raw)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            (ls[0] - -10.0).abs() < 1e-5
+                && (ls[1] - -4.0).abs() < 1e-5
+                && (ls[2] - 2.0).abs() < 1e-5
+        );
     }
 
     #[test]
@@ -184,8 +207,11 @@ mod tests {
         let eps = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
         let r = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
         let f = || {
-            let d = SquashedGaussian::from_raw(mu.as_tensor().clone(), raw.as_tensor()).map_err(candle_core::Error::wrap)?;
-            let s = d.sample_with_noise(&eps).map_err(candle_core::Error::wrap)?;
+            let d = SquashedGaussian::from_raw(mu.as_tensor().clone(), raw.as_tensor())
+                .map_err(candle_core::Error::wrap)?;
+            let s = d
+                .sample_with_noise(&eps)
+                .map_err(candle_core::Error::wrap)?;
             s.log_prob.sum_all()? + s.action.mul(&r)?.sum_all()?
         };
         let rep = check_gradients(&[mu.clone(), raw.clone()], f, 1e-6, 100).unwrap();
@@ -200,12 +226,21 @@ mod tests {
         let out = Tensor::zeros((4, 6), DType::F32, &dev).unwrap();
         let d = SquashedGaussian::from_actor_output(&out).unwrap();
         assert_eq!(d.mu().dims(), &[4, 3]);
-        let s1 = d.sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3)).unwrap();
-        let s2 = d.sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3)).unwrap();
+        let s1 = d
+            .sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3))
+            .unwrap();
+        let s2 = d
+            .sample(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3))
+            .unwrap();
         let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(v(&s1.action), v(&s2.action));
         assert!(v(&s1.action).iter().all(|a| a.abs() < 1.0));
-        assert!(SquashedGaussian::from_actor_output(&Tensor::zeros((4, 5), DType::F32, &dev).unwrap()).is_err());
-        assert!(d.sample_with_noise(&Tensor::zeros((4, 2), DType::F32, &dev).unwrap()).is_err());
+        assert!(SquashedGaussian::from_actor_output(
+            &Tensor::zeros((4, 5), DType::F32, &dev).unwrap()
+        )
+        .is_err());
+        assert!(d
+            .sample_with_noise(&Tensor::zeros((4, 2), DType::F32, &dev).unwrap())
+            .is_err());
     }
 }

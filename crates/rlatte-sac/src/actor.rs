@@ -24,13 +24,24 @@ pub struct Actor {
 
 impl Actor {
     /// Build under `vb` (the actor's group), tying the trunk to `critic`'s.
-    pub fn new(cfg: &SacConfig, critic: &Critic, action_dim: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &SacConfig,
+        critic: &Critic,
+        action_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let encoder = match (&cfg.observation, critic.encoder()) {
-            (ObservationConfig::Pixels(p), ObsEncoder::Pixels(e)) => ObsEncoder::Pixels(
+            (ObservationConfig::Pixels(p), ObsEncoder::Pixels(e)) => ObsEncoder::Pixels(Box::new(
                 Encoder::with_shared_trunk(&p.encoder, e.trunk().clone(), vb.pp("encoder"))?,
-            ),
-            (ObservationConfig::State, ObsEncoder::State { dim }) => ObsEncoder::State { dim: *dim },
-            _ => return Err(SacError::Config("actor and critic observation kinds differ".into())),
+            )),
+            (ObservationConfig::State, ObsEncoder::State { dim }) => {
+                ObsEncoder::State { dim: *dim }
+            }
+            _ => {
+                return Err(SacError::Config(
+                    "actor and critic observation kinds differ".into(),
+                ))
+            }
         };
         let mlp = Mlp::new(
             &MlpConfig {

@@ -188,11 +188,9 @@ impl SacAgent {
         let actor = Actor::new(cfg, &critic, action_dim, actor_params.vb())?;
         let target = Critic::new(cfg, net_obs, action_dim, target_params.vb())?;
         target_params.copy_from(&critic_params)?;
-        alpha_params.vb().get_with_hints(
-            1,
-            "log_alpha",
-            Init::Const(cfg.init_temperature.ln()),
-        )?;
+        alpha_params
+            .vb()
+            .get_with_hints(1, "log_alpha", Init::Const(cfg.init_temperature.ln()))?;
         let log_alpha = alpha_params
             .get("log_alpha")
             .ok_or_else(|| SacError::Config("log_alpha was not created".into()))?;
@@ -327,7 +325,11 @@ impl SacAgent {
                 }
                 Tensor::from_slice(st, (1, d), &self.device)?
             }
-            _ => return Err(SacError::Input("observation kind does not match the agent".into())),
+            _ => {
+                return Err(SacError::Input(
+                    "observation kind does not match the agent".into(),
+                ))
+            }
         };
         let dist = self.actor.dist(&x)?;
         let a = if deterministic {
@@ -378,7 +380,9 @@ impl SacAgent {
             }
         };
         if s.action.len() != b * self.action_dim {
-            return Err(SacError::Input("sampled actions have the wrong length".into()));
+            return Err(SacError::Input(
+                "sampled actions have the wrong length".into(),
+            ));
         }
         Ok(Batch {
             obs,
@@ -395,12 +399,15 @@ impl SacAgent {
     pub fn critic_terms(&self, batch: &Batch, next_noise: &Tensor) -> Result<CriticTerms> {
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
         let trunk_next = self.critic.encoder().trunk(&batch.next_obs)?.detach();
-        let next = self.actor.dist_from_trunk(&trunk_next)?.sample_with_noise(next_noise)?;
+        let next = self
+            .actor
+            .dist_from_trunk(&trunk_next)?
+            .sample_with_noise(next_noise)?;
         let next_action = next.action.detach();
         let (tq1, tq2) = self.target.q(&batch.next_obs, &next_action)?;
         let target_v = (tq1.minimum(&tq2)? - next.log_prob.broadcast_mul(&alpha)?)?;
-        let target = (&batch.reward + (batch.not_terminated.mul(&target_v)? * self.cfg.discount)?)?
-            .detach();
+        let target =
+            (&batch.reward + (batch.not_terminated.mul(&target_v)? * self.cfg.discount)?)?.detach();
         let trunk_obs = self.critic.encoder().trunk(&batch.obs)?;
         let (q1, q2) = self.critic.q_from_trunk(&trunk_obs, &batch.action)?;
         let loss = ((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)?;
@@ -419,9 +426,13 @@ impl SacAgent {
     pub fn actor_terms(&self, trunk_obs: &Tensor, noise: &Tensor) -> Result<ActorTerms> {
         let trunk = trunk_obs.detach();
         let alpha = self.log_alpha.as_tensor().exp()?;
-        let pi = self.actor.dist_from_trunk(&trunk)?.sample_with_noise(noise)?;
+        let pi = self
+            .actor
+            .dist_from_trunk(&trunk)?
+            .sample_with_noise(noise)?;
         let (q1, q2) = self.critic.q_from_trunk(&trunk, &pi.action)?;
-        let actor_loss = (pi.log_prob.broadcast_mul(&alpha.detach())? - q1.minimum(&q2)?)?.mean_all()?;
+        let actor_loss =
+            (pi.log_prob.broadcast_mul(&alpha.detach())? - q1.minimum(&q2)?)?.mean_all()?;
         let gap = pi.log_prob.detach().affine(-1.0, -self.target_entropy)?;
         let alpha_loss = gap.broadcast_mul(&alpha)?.mean_all()?;
         Ok(ActorTerms {
@@ -437,7 +448,11 @@ impl SacAgent {
     }
 
     fn noise(&mut self, batch: usize) -> Result<Tensor> {
-        Ok(standard_normal(&[batch, self.action_dim], &self.device, &mut self.noise_rng)?)
+        Ok(standard_normal(
+            &[batch, self.action_dim],
+            &self.device,
+            &mut self.noise_rng,
+        )?)
     }
 
     /// One SAC update: critic every call, actor and α every
@@ -464,7 +479,7 @@ impl SacAgent {
             entropy: None,
             target_updated: false,
         };
-        if u % self.cfg.actor_update_every == 0 {
+        if u.checked_rem(self.cfg.actor_update_every) == Some(0) {
             let trunk = if self.cfg.actor_reuses_critic_trunk {
                 ct.trunk_obs.detach()
             } else {
@@ -482,7 +497,7 @@ impl SacAgent {
             metrics.alpha_loss = Some(alpha_loss);
             metrics.entropy = Some(-to_f32(&at.log_prob.mean_all()?)?);
         }
-        if u % self.cfg.target_update_every == 0 {
+        if u.checked_rem(self.cfg.target_update_every) == Some(0) {
             self.soft_update_target()?;
             metrics.target_updated = true;
         }
@@ -505,7 +520,9 @@ impl SacAgent {
             .iter()
             .find(|n| !(n.starts_with("encoder.") || n.starts_with("q1.") || n.starts_with("q2.")))
         {
-            return Err(SacError::ParamMismatch(format!("critic parameter `{n}` has no Polyak rate")));
+            return Err(SacError::ParamMismatch(format!(
+                "critic parameter `{n}` has no Polyak rate"
+            )));
         }
         soft_update_prefix(t, c, self.cfg.encoder_tau, "encoder.")?;
         soft_update_filtered(t, c, self.cfg.critic_tau, |n| {
@@ -523,7 +540,11 @@ impl SacAgent {
                 out.insert(format!("{g}/{n}"), t);
             }
         }
-        for (g, opt) in [("critic", &self.critic_opt), ("actor", &self.actor_opt), ("alpha", &self.alpha_opt)] {
+        for (g, opt) in [
+            ("critic", &self.critic_opt),
+            ("actor", &self.actor_opt),
+            ("alpha", &self.alpha_opt),
+        ] {
             for (n, t) in opt.state_tensors()? {
                 out.insert(format!("opt.{g}/{n}"), t);
             }
@@ -551,16 +572,33 @@ impl SacAgent {
 
     /// Restore what [`SacAgent::state_tensors`] and [`SacAgent::meta`] saved
     /// into an agent built with the same configuration.
-    pub fn load_state(&mut self, tensors: &BTreeMap<String, Tensor>, meta: &AgentMeta) -> Result<()> {
+    pub fn load_state(
+        &mut self,
+        tensors: &BTreeMap<String, Tensor>,
+        meta: &AgentMeta,
+    ) -> Result<()> {
         let split = |prefix: &str| -> BTreeMap<String, Tensor> {
             tensors
                 .iter()
                 .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
                 .collect()
         };
-        let known = ["critic/", "actor/", "target/", "alpha/", "opt.critic/", "opt.actor/", "opt.alpha/"];
-        if let Some(k) = tensors.keys().find(|k| !known.iter().any(|p| k.starts_with(p))) {
-            return Err(SacError::ParamMismatch(format!("unexpected tensor `{k}` in agent state")));
+        let known = [
+            "critic/",
+            "actor/",
+            "target/",
+            "alpha/",
+            "opt.critic/",
+            "opt.actor/",
+            "opt.alpha/",
+        ];
+        if let Some(k) = tensors
+            .keys()
+            .find(|k| !known.iter().any(|p| k.starts_with(p)))
+        {
+            return Err(SacError::ParamMismatch(format!(
+                "unexpected tensor `{k}` in agent state"
+            )));
         }
         for (g, group) in self.groups() {
             group.set_from_tensors(&split(&format!("{g}/")))?;

@@ -116,7 +116,12 @@ impl Augmentation {
     }
 
     /// Evaluation-time transform: centre crop for `Crop`, identity otherwise.
-    pub fn apply_eval(&self, src: &[u8], shape: BatchShape, dst: &mut Vec<u8>) -> Result<BatchShape> {
+    pub fn apply_eval(
+        &self,
+        src: &[u8],
+        shape: BatchShape,
+        dst: &mut Vec<u8>,
+    ) -> Result<BatchShape> {
         check_len(src, shape)?;
         match *self {
             Augmentation::None | Augmentation::Shift { .. } => {
@@ -211,7 +216,11 @@ pub fn shift_with_offsets(
 fn shift_row(srow: &[u8], drow: &mut [u8], shift: isize) {
     let w = srow.len() as isize;
     if shift.abs() >= w {
-        let v = if shift > 0 { srow[srow.len() - 1] } else { srow[0] };
+        let v = if shift > 0 {
+            srow[srow.len() - 1]
+        } else {
+            srow[0]
+        };
         drow.fill(v);
     } else if shift >= 0 {
         let s = shift as usize;

@@ -107,7 +107,11 @@ const REPLAY_FILE: &str = "replay.bin";
 /// Write `ckpt` as folder `dir`, atomically: everything goes to a temporary
 /// sibling folder which is renamed to `dir` once complete (an existing `dir`
 /// is replaced).
-pub fn write_checkpoint_dir(ckpt: &Checkpoint<'_>, kind: &CheckpointKind, dir: &Path) -> Result<()> {
+pub fn write_checkpoint_dir(
+    ckpt: &Checkpoint<'_>,
+    kind: &CheckpointKind,
+    dir: &Path,
+) -> Result<()> {
     let name = dir
         .file_name()
         .ok_or_else(|| SacError::Input(format!("checkpoint path {} has no name", dir.display())))?
@@ -137,7 +141,9 @@ pub fn write_checkpoint_dir(ckpt: &Checkpoint<'_>, kind: &CheckpointKind, dir: &
         };
         let text = ron::ser::to_string_pretty(&meta, ron::ser::PrettyConfig::default())
             .map_err(|e| SacError::Input(format!("cannot serialise checkpoint state: {e}")))?;
-        atomic_write(&tmp.join(STATE_FILE), |w| std::io::Write::write_all(w, text.as_bytes()))?;
+        atomic_write(&tmp.join(STATE_FILE), |w| {
+            std::io::Write::write_all(w, text.as_bytes())
+        })?;
         if let Some(r) = ckpt.replay {
             r.save(&tmp.join(REPLAY_FILE))?;
         }
@@ -241,7 +247,9 @@ impl crate::train::CheckpointSink for DirCheckpointSink {
         let dir = self.root.join(&name);
         write_checkpoint_dir(ckpt, kind, &dir)?;
         if !matches!(kind, CheckpointKind::Failure(_)) {
-            atomic_write(&self.root.join("latest"), |w| std::io::Write::write_all(w, name.as_bytes()))?;
+            atomic_write(&self.root.join("latest"), |w| {
+                std::io::Write::write_all(w, name.as_bytes())
+            })?;
         }
         self.written.push(dir);
         Ok(())

@@ -137,9 +137,15 @@ impl SacConfig {
             return bad(format!("discount must be in [0, 1], got {}", self.discount));
         }
         if !(self.init_temperature > 0.0 && self.init_temperature.is_finite()) {
-            return bad(format!("init_temperature must be > 0, got {}", self.init_temperature));
+            return bad(format!(
+                "init_temperature must be > 0, got {}",
+                self.init_temperature
+            ));
         }
-        for (name, tau) in [("critic_tau", self.critic_tau), ("encoder_tau", self.encoder_tau)] {
+        for (name, tau) in [
+            ("critic_tau", self.critic_tau),
+            ("encoder_tau", self.encoder_tau),
+        ] {
             if !(0.0..=1.0).contains(&tau) {
                 return bad(format!("{name} must be in [0, 1], got {tau}"));
             }

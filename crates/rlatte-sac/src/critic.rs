@@ -17,7 +17,7 @@ use crate::error::Result;
 #[derive(Debug, Clone)]
 pub enum ObsEncoder {
     /// Conv trunk and head.
-    Pixels(Encoder),
+    Pixels(Box<Encoder>),
     /// The flattened state is the feature vector.
     State {
         /// State length.
@@ -81,7 +81,7 @@ impl Critic {
     pub fn new(cfg: &SacConfig, obs: ObsDims, action_dim: usize, vb: VarBuilder) -> Result<Self> {
         let encoder = match (&cfg.observation, obs) {
             (ObservationConfig::Pixels(p), ObsDims::Pixels(shape)) => {
-                ObsEncoder::Pixels(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?)
+                ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
             }
             (ObservationConfig::State, ObsDims::State(dim)) => ObsEncoder::State { dim },
             _ => {

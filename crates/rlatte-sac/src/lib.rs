@@ -24,10 +24,17 @@ pub mod train;
 
 pub use agent::{AgentMeta, AgentObsSpec, Batch, ObsRef, SacAgent};
 pub use augment::{Augmentation, BatchShape};
-pub use checkpoint::{Checkpoint, CheckpointKind, CheckpointMeta, DirCheckpointSink, FailureReport, LoadedCheckpoint};
-pub use config::{ObservationConfig, PixelObservationConfig, SacConfig, TargetEntropy, TrainConfig};
+pub use checkpoint::{
+    Checkpoint, CheckpointKind, CheckpointMeta, DirCheckpointSink, FailureReport, LoadedCheckpoint,
+};
+pub use config::{
+    ObservationConfig, PixelObservationConfig, SacConfig, TargetEntropy, TrainConfig,
+};
 pub use error::{Result, SacError};
 pub use metrics::{EpisodeMetrics, EvalMetrics, UpdateMetrics};
 pub use replay::{ReplayBuffer, ReplayConfig, ReplayLayout, SampleBuffers};
 pub use rng::RngState;
-pub use train::{Budget, CheckpointSink, NoopObserver, StepCounter, TrainObserver, TrainSummary, Trainer, TrainerState};
+pub use train::{
+    Budget, CheckpointSink, NoopObserver, StepCounter, TrainObserver, TrainSummary, Trainer,
+    TrainerState,
+};

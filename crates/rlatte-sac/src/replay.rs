@@ -299,7 +299,8 @@ impl ReplayBuffer {
         let ad = self.layout.action_dim;
         self.actions[slot * ad..(slot + 1) * ad].copy_from_slice(action);
         self.rewards[slot] = reward;
-        self.flags[slot] = (terminated as u8) * FLAG_TERMINATED | (truncated as u8) * FLAG_TRUNCATED;
+        self.flags[slot] =
+            ((terminated as u8) * FLAG_TERMINATED) | ((truncated as u8) * FLAG_TRUNCATED);
         self.next_frame[slot] = self.total_frames;
         self.episode_first[slot] = first;
         self.write_frame(next);
@@ -377,7 +378,8 @@ impl ReplayBuffer {
             });
         }
         out.positions.clear();
-        out.positions.extend((0..batch).map(|_| rng.gen_range(0..n)));
+        out.positions
+            .extend((0..batch).map(|_| rng.gen_range(0..n)));
         let positions = std::mem::take(&mut out.positions);
         let r = self.gather_into(&positions, out);
         out.positions = positions;
@@ -546,7 +548,12 @@ impl ReplayBuffer {
         let slots = total_t.min(capacity);
         let frames = total_f.min(frame_capacity);
         let fl = fc * fh * fw;
-        let expected = 8 + 16 * 8 + frames * fl + 4 * frames * sd + 4 * slots * ad + 4 * slots
+        let expected = 8
+            + 16 * 8
+            + frames * fl
+            + 4 * frames * sd
+            + 4 * slots * ad
+            + 4 * slots
             + slots
             + 16 * slots;
         if file_len != expected {
@@ -557,7 +564,8 @@ impl ReplayBuffer {
         let mut buf = Self::allocate(config, layout, frame_capacity as usize);
         let (slots, frames) = (slots as usize, frames as usize);
         let read = |e: std::io::Error| SacError::io(path, e);
-        r.read_exact(&mut buf.frames[..frames * fl as usize]).map_err(read)?;
+        r.read_exact(&mut buf.frames[..frames * fl as usize])
+            .map_err(read)?;
         get_f32s(&mut r, &mut buf.states[..frames * sd as usize]).map_err(read)?;
         get_f32s(&mut r, &mut buf.actions[..slots * ad as usize]).map_err(read)?;
         get_f32s(&mut r, &mut buf.rewards[..slots]).map_err(read)?;

@@ -192,9 +192,15 @@ pub struct Trainer {
     frame: Option<PixelShape>,
 }
 
-fn check_spec(sac: &SacConfig, spec: &EnvSpec) -> Result<(AgentObsSpec, ReplayLayout, Option<PixelShape>)> {
+fn check_spec(
+    sac: &SacConfig,
+    spec: &EnvSpec,
+) -> Result<(AgentObsSpec, ReplayLayout, Option<PixelShape>)> {
     if spec.action_dim() == 0 || spec.action_high.len() != spec.action_dim() {
-        return Err(SacError::Config(format!("env `{}` has a malformed action spec", spec.name)));
+        return Err(SacError::Config(format!(
+            "env `{}` has a malformed action spec",
+            spec.name
+        )));
     }
     for (lo, hi) in spec.action_low.iter().zip(&spec.action_high) {
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
@@ -207,7 +213,10 @@ fn check_spec(sac: &SacConfig, spec: &EnvSpec) -> Result<(AgentObsSpec, ReplayLa
     Ok(match &sac.observation {
         ObservationConfig::Pixels(_) => {
             let f = spec.pixels.ok_or_else(|| {
-                SacError::Config(format!("env `{}` renders no pixels but the agent observes pixels", spec.name))
+                SacError::Config(format!(
+                    "env `{}` renders no pixels but the agent observes pixels",
+                    spec.name
+                ))
             })?;
             if f.channels != FRAME_CHANNELS {
                 return Err(SacError::Config(format!(
@@ -224,7 +233,10 @@ fn check_spec(sac: &SacConfig, spec: &EnvSpec) -> Result<(AgentObsSpec, ReplayLa
         }
         ObservationConfig::State => {
             if spec.state_dim == 0 {
-                return Err(SacError::Config(format!("env `{}` has an empty state", spec.name)));
+                return Err(SacError::Config(format!(
+                    "env `{}` has an empty state",
+                    spec.name
+                )));
             }
             let layout = ReplayLayout {
                 frame: None,
@@ -238,7 +250,12 @@ fn check_spec(sac: &SacConfig, spec: &EnvSpec) -> Result<(AgentObsSpec, ReplayLa
 
 impl Trainer {
     /// A fresh run for an env with `spec`.
-    pub fn new(sac: &SacConfig, train: &TrainConfig, spec: &EnvSpec, device: &Device) -> Result<Self> {
+    pub fn new(
+        sac: &SacConfig,
+        train: &TrainConfig,
+        spec: &EnvSpec,
+        device: &Device,
+    ) -> Result<Self> {
         train.validate()?;
         let (obs_spec, layout, frame) = check_spec(sac, spec)?;
         let obs_spec = match (obs_spec, frame) {
@@ -282,8 +299,12 @@ impl Trainer {
         let mut t = Self::new(&ckpt.meta.sac, &ckpt.meta.train, spec, device)?;
         t.agent.load_state(&ckpt.tensors, &ckpt.meta.agent)?;
         if let Some(r) = ckpt.replay {
-            if r.layout() != t.replay.layout() || r.config().frame_stack != t.train.replay.frame_stack {
-                return Err(SacError::Config("checkpoint replay layout does not match the env".into()));
+            if r.layout() != t.replay.layout()
+                || r.config().frame_stack != t.train.replay.frame_stack
+            {
+                return Err(SacError::Config(
+                    "checkpoint replay layout does not match the env".into(),
+                ));
             }
             t.replay = r;
         }
@@ -366,7 +387,11 @@ impl Trainer {
         let mut stacker = self.stacker();
         let mut returns = Vec::with_capacity(self.train.eval_episodes);
         for ep in 0..self.train.eval_episodes {
-            let mut ts = env.reset(mix(self.train.seed, 3, self.state.evals * 1_000_003 + ep as u64))?;
+            let mut ts = env.reset(mix(
+                self.train.seed,
+                3,
+                self.state.evals * 1_000_003 + ep as u64,
+            ))?;
             if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
                 s.reset(f);
             }
@@ -468,8 +493,13 @@ impl Trainer {
                 self.agent.act(o, false)?
             };
             let ts = env.step(&self.to_env_action(&action))?;
-            self.replay
-                .push(&action, ts.reward as f32, &ts.observation, ts.terminated, ts.truncated)?;
+            self.replay.push(
+                &action,
+                ts.reward as f32,
+                &ts.observation,
+                ts.terminated,
+                ts.truncated,
+            )?;
             if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
                 s.push(f);
             }
@@ -485,13 +515,18 @@ impl Trainer {
                     total_agent_steps: self.state.counter.agent_steps(),
                     total_env_steps: self.state.counter.env_steps(),
                     terminated: ts.terminated,
-                    agent_steps_per_sec: if secs > 0.0 { ep_steps as f64 / secs } else { 0.0 },
+                    agent_steps_per_sec: if secs > 0.0 {
+                        ep_steps as f64 / secs
+                    } else {
+                        0.0
+                    },
                 });
                 obs = None;
                 if let Some(at) = self.state.next_checkpoint_at {
                     if self.state.counter.agent_steps() >= at {
                         let every = self.train.checkpoint_every_agent_steps.unwrap_or(u64::MAX);
-                        self.state.next_checkpoint_at = Some(self.state.counter.agent_steps().saturating_add(every));
+                        self.state.next_checkpoint_at =
+                            Some(self.state.counter.agent_steps().saturating_add(every));
                         self.state.mid_episode = false;
                         let ck = self.checkpoint();
                         sink.save(&ck, &CheckpointKind::Periodic)?;
@@ -503,7 +538,12 @@ impl Trainer {
             }
         }
         let step = self.state.counter.agent_steps();
-        if self.state.next_eval_at.saturating_sub(self.train.eval_every_agent_steps) != step {
+        if self
+            .state
+            .next_eval_at
+            .saturating_sub(self.train.eval_every_agent_steps)
+            != step
+        {
             let m = self.evaluate(eval_env)?;
             observer.on_eval(&m);
             last_eval = Some(m);

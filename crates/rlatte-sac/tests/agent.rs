@@ -12,26 +12,33 @@ use rlatte_encoder::{EncoderConfig, PixelEncoderConfig, RLatteConfig};
 use rlatte_envs::PixelShape;
 use rlatte_nn::squashed_gaussian::standard_normal;
 use rlatte_sac::{
-    AgentObsSpec, Augmentation, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent, SacConfig, SacError,
+    AgentObsSpec, Augmentation, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent,
+    SacConfig, SacError,
 };
 
 const DEV: Device = Device::Cpu;
 
 fn vals(t: &Tensor) -> Vec<f64> {
-    t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1().unwrap()
+    t.flatten_all()
+        .unwrap()
+        .to_dtype(candle_core::DType::F64)
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }
 
 /// A plain-Rust MLP from a parameter map: `prefix.fc{i}.weight [out, in]`, `.bias`.
 fn mlp(params: &BTreeMap<String, Tensor>, prefix: &str, x: &[f64]) -> Vec<f64> {
     let mut h = x.to_vec();
     let mut i = 0;
-    loop {
-        let Some(w) = params.get(&format!("{prefix}.fc{i}.weight")) else { break };
+    while let Some(w) = params.get(&format!("{prefix}.fc{i}.weight")) {
         let b = vals(&params[&format!("{prefix}.fc{i}.bias")]);
         let (out, inp) = w.dims2().unwrap();
         let w = vals(w);
         assert_eq!(inp, h.len());
-        let mut y: Vec<f64> = (0..out).map(|o| b[o] + (0..inp).map(|j| w[o * inp + j] * h[j]).sum::<f64>()).collect();
+        let mut y: Vec<f64> = (0..out)
+            .map(|o| b[o] + (0..inp).map(|j| w[o * inp + j] * h[j]).sum::<f64>())
+            .collect();
         let last = !params.contains_key(&format!("{prefix}.fc{}.weight", i + 1));
         if !last {
             y.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -82,7 +89,9 @@ struct HostBatch {
 
 fn state_batch(b: usize, sd: usize, ad: usize, seed: u64) -> (Batch, HostBatch) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut v = |n: usize, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| rng.gen_range(lo..hi)).collect() };
+    let mut v = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
+        (0..n).map(|_| rng.gen_range(lo..hi)).collect()
+    };
     let obs = v(b * sd, -1.0, 1.0);
     let next = v(b * sd, -1.0, 1.0);
     let action = v(b * ad, -0.9, 0.9);
@@ -97,11 +106,23 @@ fn state_batch(b: usize, sd: usize, ad: usize, seed: u64) -> (Batch, HostBatch) 
         not_terminated: t(&not_term, 1),
     };
     let f = |x: &[f32]| x.iter().map(|&y| y as f64).collect::<Vec<f64>>();
-    (batch, HostBatch { obs: f(&obs), next: f(&next), action: f(&action), reward: f(&reward), not_term: f(&not_term) })
+    (
+        batch,
+        HostBatch {
+            obs: f(&obs),
+            next: f(&next),
+            action: f(&action),
+            reward: f(&reward),
+            not_term: f(&not_term),
+        },
+    )
 }
 
 fn close(a: f64, b: f64, what: &str) {
-    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{what}: candle {a} vs hand {b}");
+    assert!(
+        (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+        "{what}: candle {a} vs hand {b}"
+    );
 }
 
 #[test]
@@ -122,7 +143,10 @@ fn critic_and_actor_losses_match_a_hand_computation() {
     let actor = agent.actor_params().to_tensors().unwrap();
     let alpha = agent.alpha().unwrap() as f64;
     assert!((alpha - 0.1).abs() > 1e-6, "α should have moved");
-    assert_ne!(vals(&critic["q1.fc0.weight"]), vals(&target["q1.fc0.weight"]));
+    assert_ne!(
+        vals(&critic["q1.fc0.weight"]),
+        vals(&target["q1.fc0.weight"])
+    );
 
     let ct = agent.critic_terms(&batch, &noise).unwrap();
     let mut loss = 0.0;
@@ -172,12 +196,19 @@ fn target_entropy_and_the_alpha_step() {
     let after = vals(agent.alpha_params().get("log_alpha").unwrap().as_tensor())[0];
     // First Adam step: Δ = −lr · g / (|g| + ε) = −lr · sign(g).
     close(after - before, -1e-4 * g.signum(), "log α step");
-    close(m.entropy.unwrap() as f64, -vals(&expected.log_prob.mean_all().unwrap())[0], "entropy");
+    close(
+        m.entropy.unwrap() as f64,
+        -vals(&expected.log_prob.mean_all().unwrap())[0],
+        "entropy",
+    );
 }
 
 fn pixel_cfg(encoder: EncoderConfig) -> SacConfig {
     SacConfig {
-        observation: ObservationConfig::Pixels(PixelObservationConfig { encoder, augmentation: Augmentation::None }),
+        observation: ObservationConfig::Pixels(PixelObservationConfig {
+            encoder,
+            augmentation: Augmentation::None,
+        }),
         hidden_dims: vec![8],
         batch_size: 4,
         ..SacConfig::default()
@@ -185,7 +216,12 @@ fn pixel_cfg(encoder: EncoderConfig) -> SacConfig {
 }
 
 fn tiny_pixel() -> EncoderConfig {
-    EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 4, num_layers: 2, feature_dim: 6, tanh: true })
+    EncoderConfig::Pixel(PixelEncoderConfig {
+        num_filters: 4,
+        num_layers: 2,
+        feature_dim: 6,
+        tanh: true,
+    })
 }
 
 fn pixel_batch(b: usize, shape: PixelShape, ad: usize, seed: u64) -> Batch {
@@ -206,14 +242,36 @@ fn pixel_batch(b: usize, shape: PixelShape, ad: usize, seed: u64) -> Batch {
 }
 
 fn trunk_vars(agent: &SacAgent) -> Vec<(String, Var)> {
-    agent.critic_params().named_vars().into_iter().filter(|(n, _)| n.starts_with("encoder.trunk.")).collect()
+    agent
+        .critic_params()
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("encoder.trunk."))
+        .collect()
 }
 
 fn check_tied_trunk(encoder: EncoderConfig) {
-    let shape = PixelShape { channels: 9, height: 24, width: 24 };
-    let agent = SacAgent::new(&pixel_cfg(encoder), AgentObsSpec::Pixels(shape), 2, 1, &DEV).unwrap();
-    assert!(agent.actor_params().names().iter().all(|n| !n.contains("trunk")), "{:?}", agent.actor_params().names());
-    assert!(agent.actor_params().names().iter().any(|n| n.starts_with("encoder.head.")));
+    let shape = PixelShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
+    let agent =
+        SacAgent::new(&pixel_cfg(encoder), AgentObsSpec::Pixels(shape), 2, 1, &DEV).unwrap();
+    assert!(
+        agent
+            .actor_params()
+            .names()
+            .iter()
+            .all(|n| !n.contains("trunk")),
+        "{:?}",
+        agent.actor_params().names()
+    );
+    assert!(agent
+        .actor_params()
+        .names()
+        .iter()
+        .any(|n| n.starts_with("encoder.head.")));
     let trunk = trunk_vars(&agent);
     assert!(!trunk.is_empty());
     // R-LAtte's σ starts at 0, which blocks the attention stream's gradient:
@@ -226,7 +284,9 @@ fn check_tied_trunk(encoder: EncoderConfig) {
     let batch = pixel_batch(4, shape, 2, 0);
     let noise = Tensor::full(0.5f32, (4, 2), &DEV).unwrap();
 
-    let at = agent.actor_terms(&agent.trunk(&batch.obs).unwrap(), &noise).unwrap();
+    let at = agent
+        .actor_terms(&agent.trunk(&batch.obs).unwrap(), &noise)
+        .unwrap();
     let grads = at.actor_loss.backward().unwrap();
     for (n, v) in &trunk {
         let g = grads.get(v.as_tensor());
@@ -234,9 +294,14 @@ fn check_tied_trunk(encoder: EncoderConfig) {
         assert!(zero, "actor loss reached trunk parameter {n}");
     }
     for (n, v) in agent.actor_params().named_vars() {
-        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("actor parameter {n} got no gradient"));
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("actor parameter {n} got no gradient"));
         if n.ends_with("weight") {
-            assert!(vals(g).iter().any(|x| *x != 0.0), "actor parameter {n} has a zero gradient");
+            assert!(
+                vals(g).iter().any(|x| *x != 0.0),
+                "actor parameter {n} has a zero gradient"
+            );
         }
     }
     // The critic loss does reach the trunk.
@@ -244,8 +309,13 @@ fn check_tied_trunk(encoder: EncoderConfig) {
     let grads = ct.loss.backward().unwrap();
     for (n, v) in &trunk {
         if n.ends_with("weight") {
-            let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("critic loss missed trunk {n}"));
-            assert!(vals(g).iter().any(|x| *x != 0.0), "critic loss gave trunk {n} a zero gradient");
+            let g = grads
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("critic loss missed trunk {n}"));
+            assert!(
+                vals(g).iter().any(|x| *x != 0.0),
+                "critic loss gave trunk {n} a zero gradient"
+            );
         }
     }
     // The actor reads the critic's trunk variables (tied, not copied).
@@ -277,36 +347,71 @@ fn tied_trunk_gets_no_gradient_from_the_actor_loss_rlatte_encoder() {
 
 #[test]
 fn polyak_rates_and_update_frequencies() {
-    let shape = PixelShape { channels: 9, height: 24, width: 24 };
-    let mut agent = SacAgent::new(&pixel_cfg(tiny_pixel()), AgentObsSpec::Pixels(shape), 2, 2, &DEV).unwrap();
+    let shape = PixelShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
+    let mut agent = SacAgent::new(
+        &pixel_cfg(tiny_pixel()),
+        AgentObsSpec::Pixels(shape),
+        2,
+        2,
+        &DEV,
+    )
+    .unwrap();
     let t0 = agent.target_params().to_tensors().unwrap();
-    assert_eq!(vals(&t0["q1.fc0.weight"]), vals(&agent.critic_params().to_tensors().unwrap()["q1.fc0.weight"]));
+    assert_eq!(
+        vals(&t0["q1.fc0.weight"]),
+        vals(&agent.critic_params().to_tensors().unwrap()["q1.fc0.weight"])
+    );
     let actor0 = agent.actor_params().to_tensors().unwrap();
     let batch = pixel_batch(4, shape, 2, 3);
     let m0 = agent.update(&batch).unwrap();
     assert!(m0.actor_loss.is_some() && m0.alpha_loss.is_some() && m0.target_updated);
     let c1 = agent.critic_params().to_tensors().unwrap();
     let t1 = agent.target_params().to_tensors().unwrap();
-    for (name, tau) in [("q1.fc0.weight", 0.01), ("q2.fc1.bias", 0.01), ("encoder.trunk.convs.0.weight", 0.05), ("encoder.head.fc.weight", 0.05)] {
+    for (name, tau) in [
+        ("q1.fc0.weight", 0.01),
+        ("q2.fc1.bias", 0.01),
+        ("encoder.trunk.convs.0.weight", 0.05),
+        ("encoder.head.fc.weight", 0.05),
+    ] {
         let (old, new, got) = (vals(&t0[name]), vals(&c1[name]), vals(&t1[name]));
         for i in 0..old.len() {
             let want = (1.0 - tau) * old[i] + tau * new[i];
-            assert!((got[i] - want).abs() < 1e-6, "{name}[{i}]: {} vs {want}", got[i]);
+            assert!(
+                (got[i] - want).abs() < 1e-6,
+                "{name}[{i}]: {} vs {want}",
+                got[i]
+            );
         }
         if name.ends_with("weight") {
             assert_ne!(old, new, "{name} did not train");
         }
     }
-    assert_ne!(vals(&actor0["mlp.fc0.weight"]), vals(&agent.actor_params().to_tensors().unwrap()["mlp.fc0.weight"]));
+    assert_ne!(
+        vals(&actor0["mlp.fc0.weight"]),
+        vals(&agent.actor_params().to_tensors().unwrap()["mlp.fc0.weight"])
+    );
     // Update 1: critic only; actor, α and target untouched.
     let actor1 = agent.actor_params().to_tensors().unwrap();
     let alpha1 = agent.alpha().unwrap();
     let m1 = agent.update(&batch).unwrap();
     assert!(m1.actor_loss.is_none() && m1.alpha_loss.is_none() && !m1.target_updated);
-    assert_eq!(vals(&actor1["mlp.fc0.weight"]), vals(&agent.actor_params().to_tensors().unwrap()["mlp.fc0.weight"]));
+    assert_eq!(
+        vals(&actor1["mlp.fc0.weight"]),
+        vals(&agent.actor_params().to_tensors().unwrap()["mlp.fc0.weight"])
+    );
     assert_eq!(alpha1, agent.alpha().unwrap());
-    assert_eq!(vals(&t1["q1.fc0.weight"]), vals(&agent.target_params().to_tensors().unwrap()["q1.fc0.weight"]));
-    assert_ne!(vals(&c1["q1.fc0.weight"]), vals(&agent.critic_params().to_tensors().unwrap()["q1.fc0.weight"]));
+    assert_eq!(
+        vals(&t1["q1.fc0.weight"]),
+        vals(&agent.target_params().to_tensors().unwrap()["q1.fc0.weight"])
+    );
+    assert_ne!(
+        vals(&c1["q1.fc0.weight"]),
+        vals(&agent.critic_params().to_tensors().unwrap()["q1.fc0.weight"])
+    );
     let m2 = agent.update(&batch).unwrap();
     assert!(m2.actor_loss.is_some() && m2.target_updated);
     assert_eq!(agent.updates(), 3);
@@ -322,7 +427,9 @@ fn non_finite_loss_is_an_error_naming_update_and_quantity() {
     bad.reward = Tensor::from_slice(&[0.0f32, f32::NAN, 0.0, 0.0], (b, 1), &DEV).unwrap();
     let before = agent.critic_params().to_tensors().unwrap();
     match agent.update(&bad) {
-        Err(SacError::NonFinite { update, quantity, .. }) => {
+        Err(SacError::NonFinite {
+            update, quantity, ..
+        }) => {
             assert_eq!(update, 1);
             assert_eq!(quantity, "critic_loss");
         }
@@ -333,12 +440,19 @@ fn non_finite_loss_is_an_error_naming_update_and_quantity() {
         assert_eq!(vals(t), vals(&after[n]), "{n} changed by a failed update");
     }
     let msg = agent.update(&bad).unwrap_err().to_string();
-    assert!(msg.contains("critic_loss") && msg.contains("update 1"), "{msg}");
+    assert!(
+        msg.contains("critic_loss") && msg.contains("update 1"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn agent_state_round_trip_gives_identical_actions_and_losses() {
-    let shape = PixelShape { channels: 9, height: 24, width: 24 };
+    let shape = PixelShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
     let cfg = pixel_cfg(tiny_pixel());
     let mut a = SacAgent::new(&cfg, AgentObsSpec::Pixels(shape), 2, 5, &DEV).unwrap();
     for s in 0..3 {
@@ -348,7 +462,10 @@ fn agent_state_round_trip_gives_identical_actions_and_losses() {
     let meta = a.meta();
     let mut b = SacAgent::new(&cfg, AgentObsSpec::Pixels(shape), 2, 999, &DEV).unwrap();
     let obs: Vec<u8> = (0..shape.len()).map(|i| (i * 13 % 256) as u8).collect();
-    assert_ne!(a.act(ObsRef::Pixels(&obs), true).unwrap(), b.act(ObsRef::Pixels(&obs), true).unwrap());
+    assert_ne!(
+        a.act(ObsRef::Pixels(&obs), true).unwrap(),
+        b.act(ObsRef::Pixels(&obs), true).unwrap()
+    );
     b.load_state(&tensors, &meta).unwrap();
     let mut a = {
         // Rebuild `a` from the same state too, so both start from the snapshot.
@@ -356,16 +473,28 @@ fn agent_state_round_trip_gives_identical_actions_and_losses() {
         c.load_state(&tensors, &meta).unwrap();
         c
     };
-    assert_eq!(a.act(ObsRef::Pixels(&obs), false).unwrap(), b.act(ObsRef::Pixels(&obs), false).unwrap());
-    assert_eq!(a.act(ObsRef::Pixels(&obs), true).unwrap(), b.act(ObsRef::Pixels(&obs), true).unwrap());
+    assert_eq!(
+        a.act(ObsRef::Pixels(&obs), false).unwrap(),
+        b.act(ObsRef::Pixels(&obs), false).unwrap()
+    );
+    assert_eq!(
+        a.act(ObsRef::Pixels(&obs), true).unwrap(),
+        b.act(ObsRef::Pixels(&obs), true).unwrap()
+    );
     let batch = pixel_batch(4, shape, 2, 77);
     for _ in 0..2 {
         assert_eq!(a.update(&batch).unwrap(), b.update(&batch).unwrap());
     }
     // A foreign tensor name is a clear error.
     let mut extra = tensors.clone();
-    extra.insert("bogus/x".into(), Tensor::zeros(1, candle_core::DType::F32, &DEV).unwrap());
-    assert!(matches!(b.load_state(&extra, &meta), Err(SacError::ParamMismatch(_))));
+    extra.insert(
+        "bogus/x".into(),
+        Tensor::zeros(1, candle_core::DType::F32, &DEV).unwrap(),
+    );
+    assert!(matches!(
+        b.load_state(&extra, &meta),
+        Err(SacError::ParamMismatch(_))
+    ));
     let mut missing = tensors;
     missing.remove("critic/q1.fc0.weight");
     assert!(b.load_state(&missing, &meta).is_err());

@@ -15,22 +15,28 @@ fn at(v: &[u8], s: BatchShape, b: usize, c: usize, y: usize, x: usize) -> u8 {
 
 #[test]
 fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
-    let s = BatchShape { batch: 3, channels: 9, height: 100, width: 100 };
+    let s = BatchShape {
+        batch: 3,
+        channels: 9,
+        height: 100,
+        width: 100,
+    };
     let src = image(s);
     let offsets = [(0, 16), (8, 8), (16, 0)];
     let mut dst = Vec::new();
     let o = crop_with_offsets(&src, s, 84, &offsets, &mut dst);
     assert_eq!((o.height, o.width), (84, 84));
-    for b in 0..3 {
+    for (b, &(t, l)) in offsets.iter().enumerate() {
         for c in [0, 4, 8] {
             for (y, x) in [(0, 0), (83, 83), (40, 17)] {
-                let (t, l) = offsets[b];
                 assert_eq!(at(&dst, o, b, c, y, x), at(&src, s, b, c, y + t, x + l));
             }
         }
     }
     let mut eval = Vec::new();
-    Augmentation::Crop { size: 84 }.apply_eval(&src, s, &mut eval).unwrap();
+    Augmentation::Crop { size: 84 }
+        .apply_eval(&src, s, &mut eval)
+        .unwrap();
     let mut centred = Vec::new();
     crop_with_offsets(&src, s, 84, &[(8, 8); 3], &mut centred);
     assert_eq!(eval, centred);
@@ -38,18 +44,27 @@ fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
 
 #[test]
 fn random_crop_is_a_window_shared_by_all_channels() {
-    let s = BatchShape { batch: 16, channels: 3, height: 12, width: 12 };
+    let s = BatchShape {
+        batch: 16,
+        channels: 3,
+        height: 12,
+        width: 12,
+    };
     let src = image(s);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut dst = Vec::new();
-    let o = Augmentation::Crop { size: 8 }.apply_train(&src, s, &mut rng, &mut dst).unwrap();
+    let o = Augmentation::Crop { size: 8 }
+        .apply_train(&src, s, &mut rng, &mut dst)
+        .unwrap();
     let mut seen = std::collections::HashSet::new();
     for b in 0..16 {
         let found: Vec<(usize, usize)> = (0..=4)
             .flat_map(|t| (0..=4).map(move |l| (t, l)))
             .filter(|&(t, l)| {
                 (0..3).all(|c| {
-                    (0..8).all(|y| (0..8).all(|x| at(&dst, o, b, c, y, x) == at(&src, s, b, c, y + t, x + l)))
+                    (0..8).all(|y| {
+                        (0..8).all(|x| at(&dst, o, b, c, y, x) == at(&src, s, b, c, y + t, x + l))
+                    })
                 })
             })
             .collect();
@@ -57,12 +72,19 @@ fn random_crop_is_a_window_shared_by_all_channels() {
         seen.insert(found[0]);
     }
     assert!(seen.len() > 4, "offsets barely vary: {seen:?}");
-    assert!(Augmentation::Crop { size: 13 }.apply_train(&src, s, &mut rng, &mut dst).is_err());
+    assert!(Augmentation::Crop { size: 13 }
+        .apply_train(&src, s, &mut rng, &mut dst)
+        .is_err());
 }
 
 #[test]
 fn shift_matches_replicate_pad_then_crop() {
-    let s = BatchShape { batch: 4, channels: 6, height: 10, width: 11 };
+    let s = BatchShape {
+        batch: 4,
+        channels: 6,
+        height: 10,
+        width: 11,
+    };
     let src = image(s);
     let pad = 4;
     let offsets = [(0, 8), (4, 4), (8, 0), (1, 7)];
@@ -88,7 +110,9 @@ fn shift_matches_replicate_pad_then_crop() {
     assert_eq!(id, src);
     // Random shifts differ from the input for some samples but keep the shape.
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let o = Augmentation::Shift { pad: 4 }.apply_train(&src, s, &mut rng, &mut dst).unwrap();
+    let o = Augmentation::Shift { pad: 4 }
+        .apply_train(&src, s, &mut rng, &mut dst)
+        .unwrap();
     assert_eq!(o, s);
     assert_ne!(dst, src);
 }

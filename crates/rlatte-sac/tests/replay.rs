@@ -91,13 +91,26 @@ fn next_observation_action_reward_and_flags_align() {
     run_episode(&mut buf, 1, 3, false); // truncated at the end
     run_episode(&mut buf, 2, 2, true); // terminated at the end
     let out = gather_all(&buf);
-    let expect = [(1, 1, false, false), (1, 2, false, false), (1, 3, false, true), (2, 1, false, false), (2, 2, true, false)];
+    let expect = [
+        (1, 1, false, false),
+        (1, 2, false, false),
+        (1, 3, false, true),
+        (2, 1, false, false),
+        (2, 2, true, false),
+    ];
     for (i, &(ep, step, term, trunc)) in expect.iter().enumerate() {
-        assert_eq!(out.obs_state[2 * i..2 * i + 2], [ep as f32, (step - 1) as f32]);
+        assert_eq!(
+            out.obs_state[2 * i..2 * i + 2],
+            [ep as f32, (step - 1) as f32]
+        );
         assert_eq!(out.next_state[2 * i..2 * i + 2], [ep as f32, step as f32]);
         assert_eq!(out.action[i], step as f32 / 10.0);
         assert_eq!(out.reward[i], step as f32);
-        assert_eq!(out.not_terminated[i], if term { 0.0 } else { 1.0 }, "row {i}");
+        assert_eq!(
+            out.not_terminated[i],
+            if term { 0.0 } else { 1.0 },
+            "row {i}"
+        );
         assert_eq!(out.truncated[i], if trunc { 1.0 } else { 0.0 }, "row {i}");
     }
 }
@@ -114,10 +127,20 @@ fn bytes_per_transition_at_100x100_is_at_most_35_kb() {
         action_dim: 6,
     };
     // Bytes scale linearly with capacity; 10k keeps the test's allocation small.
-    let buf = ReplayBuffer::new(&ReplayConfig { capacity: 10_000, ..ReplayConfig::default() }, layout).unwrap();
+    let buf = ReplayBuffer::new(
+        &ReplayConfig {
+            capacity: 10_000,
+            ..ReplayConfig::default()
+        },
+        layout,
+    )
+    .unwrap();
     let per = buf.allocated_bytes() as f64 / 10_000.0;
     assert!(per <= 35_000.0, "{per} bytes per transition");
-    assert!(per >= 30_000.0, "{per} bytes per transition: a frame alone is 30 kB");
+    assert!(
+        per >= 30_000.0,
+        "{per} bytes per transition: a frame alone is 30 kB"
+    );
 }
 
 /// Check every valid transition: stacks are consecutive frames of one episode
@@ -128,10 +151,17 @@ fn assert_all_stacks_consistent(buf: &ReplayBuffer) {
         let o = stack_of(&out.obs_pixels, i);
         let n = stack_of(&out.next_pixels, i);
         let ep = o[2].0;
-        assert!(o.iter().chain(n.iter()).all(|f| f.0 == ep), "mixed episodes at {i}: {o:?} {n:?}");
+        assert!(
+            o.iter().chain(n.iter()).all(|f| f.0 == ep),
+            "mixed episodes at {i}: {o:?} {n:?}"
+        );
         let last = o[2].1;
         for (a, f) in o.iter().enumerate() {
-            assert_eq!(f.1, (last as i32 - 2 + a as i32).max(0) as u8, "obs stack {o:?}");
+            assert_eq!(
+                f.1,
+                (last as i32 - 2 + a as i32).max(0) as u8,
+                "obs stack {o:?}"
+            );
         }
         assert_eq!(n[2].1, last + 1);
         assert_eq!(n[0].1, (last as i32 - 1).max(0) as u8);
@@ -149,7 +179,11 @@ fn ring_overwrite_keeps_every_stack_valid() {
             assert!(buf.len() <= 10);
             assert_all_stacks_consistent(&buf);
         }
-        assert!(buf.len() >= 5, "headroom {headroom}: only {} valid", buf.len());
+        assert!(
+            buf.len() >= 5,
+            "headroom {headroom}: only {} valid",
+            buf.len()
+        );
         // The newest transition is always valid: it is the last row.
         let out = gather_all(&buf);
         let last = buf.len() - 1;
@@ -166,15 +200,27 @@ fn ring_overwrite_keeps_every_stack_valid() {
 #[test]
 fn bad_inputs_are_errors() {
     let mut buf = ReplayBuffer::new(&cfg(10, 0.1), layout()).unwrap();
-    assert!(matches!(buf.push(&[0.0], 0.0, &obs(0, 1), false, false), Err(SacError::Input(_))));
+    assert!(matches!(
+        buf.push(&[0.0], 0.0, &obs(0, 1), false, false),
+        Err(SacError::Input(_))
+    ));
     buf.start_episode(&obs(0, 0)).unwrap();
-    assert!(matches!(buf.push(&[0.0, 1.0], 0.0, &obs(0, 1), false, false), Err(SacError::Input(_))));
+    assert!(matches!(
+        buf.push(&[0.0, 1.0], 0.0, &obs(0, 1), false, false),
+        Err(SacError::Input(_))
+    ));
     let mut wrong = obs(0, 1);
     wrong.pixels = Some(vec![0; 3]);
-    assert!(matches!(buf.push(&[0.0], 0.0, &wrong, false, false), Err(SacError::Input(_))));
+    assert!(matches!(
+        buf.push(&[0.0], 0.0, &wrong, false, false),
+        Err(SacError::Input(_))
+    ));
     let mut out = SampleBuffers::default();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    assert!(matches!(buf.sample_into(&mut rng, 4, &mut out), Err(SacError::NotEnoughData { .. })));
+    assert!(matches!(
+        buf.sample_into(&mut rng, 4, &mut out),
+        Err(SacError::NotEnoughData { .. })
+    ));
     buf.push(&[0.0], 0.0, &obs(0, 1), false, true).unwrap();
     // Episode closed by truncation: the next push needs start_episode.
     assert!(buf.push(&[0.0], 0.0, &obs(0, 2), false, false).is_err());
@@ -201,7 +247,12 @@ fn sampling_is_uniform_over_valid_transitions() {
         assert!(out.obs_state.chunks(2).all(|s| s[0] >= 5.0));
     }
     let mean = 200.0 * 128.0 / 50.0;
-    assert!(counts.iter().all(|&c| (c as f64 - mean).abs() < 0.25 * mean), "{counts:?}");
+    assert!(
+        counts
+            .iter()
+            .all(|&c| (c as f64 - mean).abs() < 0.25 * mean),
+        "{counts:?}"
+    );
 }
 
 #[test]
@@ -228,7 +279,10 @@ fn save_load_round_trip_and_bad_files() {
     // The open episode continues after loading.
     loaded.push(&[0.5], 1.0, &obs(9, 1), false, false).unwrap();
     let c = gather_all(&loaded);
-    assert_eq!(stack_of(&c.next_pixels, loaded.len() - 1), vec![(9, 0), (9, 0), (9, 1)]);
+    assert_eq!(
+        stack_of(&c.next_pixels, loaded.len() - 1),
+        vec![(9, 0), (9, 0), (9, 1)]
+    );
 
     // Truncated file.
     let bytes = std::fs::read(&path).unwrap();
@@ -250,6 +304,12 @@ fn save_load_round_trip_and_bad_files() {
     let err = ReplayBuffer::load(&future).unwrap_err();
     assert!(err.to_string().contains("version"), "{err}");
     // No temporary file is left behind.
-    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert!(names.iter().all(|n| !n.to_string_lossy().contains(".tmp")), "{names:?}");
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(
+        names.iter().all(|n| !n.to_string_lossy().contains(".tmp")),
+        "{names:?}"
+    );
 }

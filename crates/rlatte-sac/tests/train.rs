@@ -10,9 +10,9 @@ use common::{random_returns, PointMass};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_sac::checkpoint::read_checkpoint_dir;
 use rlatte_sac::{
-    Augmentation, CheckpointKind, DirCheckpointSink, EpisodeMetrics, EvalMetrics, NoopObserver, ObservationConfig,
-    PixelObservationConfig, ReplayBuffer, ReplayConfig, SacConfig, SacError, TrainConfig, TrainObserver, Trainer,
-    UpdateMetrics,
+    Augmentation, CheckpointKind, DirCheckpointSink, EpisodeMetrics, EvalMetrics, NoopObserver,
+    ObservationConfig, PixelObservationConfig, ReplayBuffer, ReplayConfig, SacConfig, SacError,
+    TrainConfig, TrainObserver, Trainer, UpdateMetrics,
 };
 
 #[derive(Default)]
@@ -38,19 +38,30 @@ const EP: usize = 50;
 
 #[test]
 fn sac_state_learns_the_point_mass() {
-    let threshold = -10.0;
+    let threshold = -6.0;
     let random = random_returns(30, EP);
     let best_random = random.iter().cloned().fold(f64::MIN, f64::max);
-    assert!(best_random < threshold, "random actions reach {best_random}: the task is too easy");
+    assert!(
+        best_random < threshold,
+        "random actions reach {best_random}: the task is too easy"
+    );
 
-    let sac = SacConfig { hidden_dims: vec![64, 64], batch_size: 64, ..SacConfig::state() };
+    let sac = SacConfig {
+        hidden_dims: vec![64, 64],
+        batch_size: 64,
+        ..SacConfig::state()
+    };
     let train = TrainConfig {
         seed: 1,
         total_env_steps: 3000,
         init_steps: 500,
         eval_every_agent_steps: 1000,
         eval_episodes: 5,
-        replay: ReplayConfig { capacity: 10_000, frame_stack: 1, frame_headroom: 0.1 },
+        replay: ReplayConfig {
+            capacity: 10_000,
+            frame_stack: 1,
+            frame_headroom: 0.1,
+        },
         ..TrainConfig::default()
     };
     let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
@@ -58,14 +69,23 @@ fn sac_state_learns_the_point_mass() {
     let dir = tempfile::tempdir().unwrap();
     let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
     let mut rec = Recorder::default();
-    let summary = trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    let summary = trainer
+        .run(&mut env, &mut eval_env, &mut rec, &mut sink)
+        .unwrap();
     assert_eq!(summary.agent_steps, 3000);
     assert_eq!(rec.updates.len(), 2500);
     assert_eq!(rec.episodes.len(), 60);
     let evals: Vec<f64> = rec.evals.iter().map(|e| e.mean_return).collect();
-    assert_eq!(rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(), vec![0, 1000, 2000, 3000]);
+    assert_eq!(
+        rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(),
+        vec![0, 1000, 2000, 3000]
+    );
     let last = *evals.last().unwrap();
-    assert!(last > threshold, "evaluation returns {evals:?} (random best {best_random})");
+    eprintln!("point mass: eval returns {evals:?}, best random {best_random}");
+    assert!(
+        last > threshold,
+        "evaluation returns {evals:?} (random best {best_random})"
+    );
     assert!(rec.updates.iter().all(|u| u.critic_loss.is_finite()));
 }
 
@@ -75,7 +95,11 @@ fn env_spec(env: &PointMass) -> &rlatte_envs::EnvSpec {
 
 #[test]
 fn budget_counts_env_steps() {
-    let sac = SacConfig { hidden_dims: vec![8], batch_size: 8, ..SacConfig::state() };
+    let sac = SacConfig {
+        hidden_dims: vec![8],
+        batch_size: 8,
+        ..SacConfig::state()
+    };
     let train = TrainConfig {
         total_env_steps: 100,
         action_repeat: 8,
@@ -83,7 +107,11 @@ fn budget_counts_env_steps() {
         eval_every_agent_steps: 1000,
         eval_episodes: 1,
         checkpoint_replay: false,
-        replay: ReplayConfig { capacity: 100, frame_stack: 1, frame_headroom: 0.1 },
+        replay: ReplayConfig {
+            capacity: 100,
+            frame_stack: 1,
+            frame_headroom: 0.1,
+        },
         ..TrainConfig::default()
     };
     let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
@@ -91,7 +119,9 @@ fn budget_counts_env_steps() {
     let dir = tempfile::tempdir().unwrap();
     let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
     let mut rec = Recorder::default();
-    let s = trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    let s = trainer
+        .run(&mut env, &mut eval_env, &mut rec, &mut sink)
+        .unwrap();
     assert_eq!((s.agent_steps, s.env_steps), (13, 104));
     assert_eq!(rec.updates.len(), 8);
     assert_eq!(rec.evals.len(), 2); // step 0 and the end
@@ -100,7 +130,12 @@ fn budget_counts_env_steps() {
 fn pixel_setup() -> (SacConfig, TrainConfig) {
     let sac = SacConfig {
         observation: ObservationConfig::Pixels(PixelObservationConfig {
-            encoder: EncoderConfig::Pixel(PixelEncoderConfig { num_filters: 4, num_layers: 2, feature_dim: 8, tanh: true }),
+            encoder: EncoderConfig::Pixel(PixelEncoderConfig {
+                num_filters: 4,
+                num_layers: 2,
+                feature_dim: 8,
+                tanh: true,
+            }),
             augmentation: Augmentation::Crop { size: 12 },
         }),
         hidden_dims: vec![16],
@@ -114,7 +149,10 @@ fn pixel_setup() -> (SacConfig, TrainConfig) {
         eval_every_agent_steps: 100,
         eval_episodes: 2,
         checkpoint_every_agent_steps: Some(50),
-        replay: ReplayConfig { capacity: 1000, ..ReplayConfig::default() },
+        replay: ReplayConfig {
+            capacity: 1000,
+            ..ReplayConfig::default()
+        },
         ..TrainConfig::default()
     };
     (sac, train)
@@ -128,17 +166,41 @@ fn pixel_run_with_crop_writes_checkpoints_with_replay() {
     let dir = tempfile::tempdir().unwrap();
     let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
     let mut rec = Recorder::default();
-    trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+    trainer
+        .run(&mut env, &mut eval_env, &mut rec, &mut sink)
+        .unwrap();
     assert_eq!(rec.updates.len(), 100);
-    assert_eq!(rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(), vec![0, 100, 150]);
-    let names: Vec<String> = sink.written().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
-    assert_eq!(names, vec!["step-0000000050", "step-0000000100", "step-0000000150", "final"]);
-    assert_eq!(DirCheckpointSink::latest(dir.path()).unwrap().unwrap(), dir.path().join("final"));
+    assert_eq!(
+        rec.evals.iter().map(|e| e.agent_steps).collect::<Vec<_>>(),
+        vec![0, 100, 150]
+    );
+    let names: Vec<String> = sink
+        .written()
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        names,
+        vec![
+            "step-0000000050",
+            "step-0000000100",
+            "step-0000000150",
+            "final"
+        ]
+    );
+    assert_eq!(
+        DirCheckpointSink::latest(dir.path()).unwrap().unwrap(),
+        dir.path().join("final")
+    );
     let replay = ReplayBuffer::load(&dir.path().join("final/replay.bin")).unwrap();
     assert_eq!(replay.len(), 150);
     assert_eq!(replay.stacked_shape().unwrap().channels, 9);
     // No temporary folder is left behind.
-    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp")));
+    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .contains("tmp")));
     // A pixel env returning stacked frames is refused with a clear message.
     let mut stacked = PointMass::new(EP, true);
     let spec = {
@@ -159,7 +221,9 @@ fn resume_from_a_checkpoint_continues_the_run_exactly() {
         let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
         let mut sink = DirCheckpointSink::new(dir).unwrap();
         let mut rec = Recorder::default();
-        trainer.run(&mut env, &mut eval_env, &mut rec, &mut sink).unwrap();
+        trainer
+            .run(&mut env, &mut eval_env, &mut rec, &mut sink)
+            .unwrap();
         (trainer, rec)
     };
     let dir_a = tempfile::tempdir().unwrap();
@@ -173,40 +237,59 @@ fn resume_from_a_checkpoint_continues_the_run_exactly() {
     let dir_b = tempfile::tempdir().unwrap();
     let mut sink = DirCheckpointSink::new(dir_b.path()).unwrap();
     let mut rec_b = Recorder::default();
-    resumed.run(&mut env, &mut eval_env, &mut rec_b, &mut sink).unwrap();
+    resumed
+        .run(&mut env, &mut eval_env, &mut rec_b, &mut sink)
+        .unwrap();
 
     // The updates after step 100 and the final evaluation match bit for bit.
-    let tail_a: Vec<_> = rec_a.updates.iter().filter(|u| u.update >= 50).cloned().collect();
+    let tail_a: Vec<_> = rec_a
+        .updates
+        .iter()
+        .filter(|u| u.update >= 50)
+        .cloned()
+        .collect();
     assert_eq!(tail_a.len(), 50);
     assert_eq!(rec_b.updates, tail_a);
     assert_eq!(rec_b.evals.last(), rec_a.evals.last());
-    let (ta, tb) = (full.agent().state_tensors().unwrap(), resumed.agent().state_tensors().unwrap());
+    let (ta, tb) = (
+        full.agent().state_tensors().unwrap(),
+        resumed.agent().state_tensors().unwrap(),
+    );
     assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
     for (k, a) in &ta {
         let b = &tb[k];
-        let d = (a.to_dtype(candle_core::DType::F64).unwrap() - b.to_dtype(candle_core::DType::F64).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
+        let d = (a.to_dtype(candle_core::DType::F64).unwrap()
+            - b.to_dtype(candle_core::DType::F64).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
         assert_eq!(d, 0.0, "{k} differs after resume");
     }
 }
 
 #[test]
 fn nan_reward_stops_the_run_with_a_failure_checkpoint() {
-    let sac = SacConfig { hidden_dims: vec![8], batch_size: 16, ..SacConfig::state() };
+    let sac = SacConfig {
+        hidden_dims: vec![8],
+        batch_size: 16,
+        ..SacConfig::state()
+    };
     let train = TrainConfig {
         total_env_steps: 400,
         init_steps: 100,
         eval_every_agent_steps: 1000,
         eval_episodes: 1,
-        replay: ReplayConfig { capacity: 1000, frame_stack: 1, frame_headroom: 0.1 },
+        replay: ReplayConfig {
+            capacity: 1000,
+            frame_stack: 1,
+            frame_headroom: 0.1,
+        },
         ..TrainConfig::default()
     };
     let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
@@ -214,12 +297,23 @@ fn nan_reward_stops_the_run_with_a_failure_checkpoint() {
     let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
-    let err = trainer.run(&mut env, &mut eval_env, &mut NoopObserver, &mut sink).unwrap_err();
-    let SacError::NonFinite { update, quantity, .. } = err else { panic!("expected NonFinite, got {err}") };
+    let err = trainer
+        .run(&mut env, &mut eval_env, &mut NoopObserver, &mut sink)
+        .unwrap_err();
+    let SacError::NonFinite {
+        update, quantity, ..
+    } = err
+    else {
+        panic!("expected NonFinite, got {err}")
+    };
     assert_eq!(quantity, "critic_loss");
     assert!(update >= 20, "update {update}");
     let failure = sink.written().last().unwrap().clone();
-    assert!(failure.file_name().unwrap().to_string_lossy().starts_with("failure-"));
+    assert!(failure
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .starts_with("failure-"));
     let ckpt = read_checkpoint_dir(&failure, &Device::Cpu).unwrap();
     match &ckpt.meta.kind {
         CheckpointKind::Failure(r) => {

@@ -1,12 +1,78 @@
-//! `rlatte ablate`.
+//! `rlatte ablate`: an R-LAtte variant and the full model on the same seeds
+//! (or every variant with `--all`), through the grid of `grid.rs`.
 
-use anyhow::Result;
+use super::grid::{run_grid, GridOptions, Job};
+use crate::config::{EncoderKind, ABLATIONS};
+use anyhow::{anyhow, bail, Result};
+use rlatte_envs::task::Task;
+use std::path::PathBuf;
 
 /// Arguments of `rlatte ablate`.
 #[derive(Debug, clap::Args)]
-pub struct AblateArgs {}
+pub struct AblateArgs {
+    /// Variant: stack-then-encode, hadamard-before, hadamard-after, add or concat.
+    #[arg(long, required_unless_present = "all")]
+    variant: Option<String>,
+    /// Run every variant.
+    #[arg(long, conflicts_with = "variant")]
+    all: bool,
+    /// Task.
+    #[arg(long, default_value = "cartpole_swingup")]
+    task: String,
+    /// Number of seeds (seeds 1..=N).
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+    /// Runs at once.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Folder of the run folders.
+    #[arg(long, value_name = "DIR", default_value = "runs")]
+    runs_root: PathBuf,
+    /// Budget of every run in env steps [default: the configuration's].
+    #[arg(long)]
+    env_steps: Option<u64>,
+    /// A RON overlay for every run.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
 
 /// Run the command.
-pub fn run(_args: &AblateArgs) -> Result<()> {
-    Err(super::common::not_available(""))
+pub fn run(args: &AblateArgs) -> Result<()> {
+    let task: Task = args.task.parse().map_err(|e| anyhow!("--task: {e}"))?;
+    if args.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let variants: Vec<String> = if args.all {
+        ABLATIONS.iter().map(|a| a.0.to_string()).collect()
+    } else {
+        let v = args.variant.clone().unwrap_or_default();
+        if v == "full" || crate::config::ablation_ron(&v).is_none() {
+            bail!(
+                "--variant: `{v}` is not an ablation; use one of {} (full R-LAtte always runs alongside)",
+                ABLATIONS.iter().map(|a| a.0).collect::<Vec<_>>().join(", ")
+            );
+        }
+        vec![v]
+    };
+    let mut jobs = Vec::new();
+    for seed in 1..=args.seeds {
+        for v in std::iter::once(None).chain(variants.iter().cloned().map(Some)) {
+            jobs.push(Job {
+                task,
+                encoder: EncoderKind::Rlatte,
+                variant: v,
+                seed,
+            });
+        }
+    }
+    run_grid(
+        &jobs,
+        &GridOptions {
+            runs_root: args.runs_root.clone(),
+            jobs: args.jobs,
+            env_steps: args.env_steps,
+            config: args.config.clone(),
+            aug: None,
+        },
+    )
 }

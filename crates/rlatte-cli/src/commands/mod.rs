@@ -3,7 +3,9 @@
 //! `pub fn run(args: &<Name>Args) -> anyhow::Result<()>`, then add one line to
 //! the `commands!` call below.
 
+pub mod agent;
 pub mod common;
+pub mod grid;
 
 macro_rules! commands {
     ($( $(#[$doc:meta])* $variant:ident => $module:ident :: $args:ident ),* $(,)?) => {

@@ -1,12 +1,100 @@
-//! `rlatte sweep`.
+//! `rlatte sweep`: a grid of tasks × encoders × seeds (see `grid.rs`).
 
-use anyhow::Result;
+use super::common::AugKind;
+use super::grid::{parse_seeds, run_grid, GridOptions, Job};
+use crate::config::EncoderKind;
+use anyhow::{anyhow, bail, Result};
+use rlatte_envs::task::Task;
+use std::path::PathBuf;
 
 /// Arguments of `rlatte sweep`.
 #[derive(Debug, clap::Args)]
-pub struct SweepArgs {}
+pub struct SweepArgs {
+    /// Tasks, comma-separated (e.g. cartpole_swingup,walker_walk).
+    #[arg(long, default_value = "cartpole_swingup")]
+    tasks: String,
+    /// Encoders, comma-separated: rlatte, pixel, state, or rlatte-<variant> (e.g. rlatte-concat).
+    #[arg(long, default_value = "rlatte")]
+    encoders: String,
+    /// Seeds: a list and/or inclusive ranges, e.g. 1,2,3 or 1..3.
+    #[arg(long, default_value = "1..3")]
+    seeds: String,
+    /// Runs at once (each is a child `rlatte train`; with more than 1, logs go to <runs-root>/logs/).
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Folder of the run folders.
+    #[arg(long, value_name = "DIR", default_value = "runs")]
+    runs_root: PathBuf,
+    /// Budget of every run in env steps [default: the configuration's].
+    #[arg(long)]
+    env_steps: Option<u64>,
+    /// A RON overlay for every run.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Augmentation of every pixel run.
+    #[arg(long, value_enum)]
+    aug: Option<AugKind>,
+}
+
+/// Parse `rlatte`, `pixel`, `state` or `rlatte-<variant>`.
+pub fn parse_encoder(s: &str) -> Result<(EncoderKind, Option<String>)> {
+    match s {
+        "rlatte" => Ok((EncoderKind::Rlatte, None)),
+        "pixel" => Ok((EncoderKind::Pixel, None)),
+        "state" => Ok((EncoderKind::State, None)),
+        _ => {
+            let v = s.strip_prefix("rlatte-").ok_or_else(|| {
+                anyhow!("unknown encoder `{s}`: use rlatte, pixel, state or rlatte-<variant>")
+            })?;
+            if v != "full" && crate::config::ablation_ron(v).is_none() {
+                bail!("unknown R-LAtte variant `{v}` in `{s}`");
+            }
+            Ok((EncoderKind::Rlatte, Some(v.to_string())))
+        }
+    }
+}
 
 /// Run the command.
-pub fn run(_args: &SweepArgs) -> Result<()> {
-    Err(super::common::not_available(""))
+pub fn run(args: &SweepArgs) -> Result<()> {
+    let tasks = args
+        .tasks
+        .split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse::<Task>().map_err(|e| anyhow!("--tasks: {e}")))
+        .collect::<Result<Vec<_>>>()?;
+    let encoders = args
+        .encoders
+        .split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .map(parse_encoder)
+        .collect::<Result<Vec<_>>>()?;
+    let seeds = parse_seeds(&args.seeds)?;
+    if tasks.is_empty() || encoders.is_empty() {
+        bail!("give at least one task and one encoder");
+    }
+    let mut jobs = Vec::new();
+    for &task in &tasks {
+        for (encoder, variant) in &encoders {
+            for &seed in &seeds {
+                jobs.push(Job {
+                    task,
+                    encoder: *encoder,
+                    variant: variant.clone(),
+                    seed,
+                });
+            }
+        }
+    }
+    run_grid(
+        &jobs,
+        &GridOptions {
+            runs_root: args.runs_root.clone(),
+            jobs: args.jobs,
+            env_steps: args.env_steps,
+            config: args.config.clone(),
+            aug: args.aug,
+        },
+    )
 }

@@ -12,7 +12,11 @@ use crate::run_dir::{self, files, RunDir};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rlatte_sac::checkpoint::read_checkpoint_dir;
-use rlatte_sac::{DirCheckpointSink, EpisodeMetrics, EvalMetrics, TrainObserver, Trainer, UpdateMetrics};
+use rlatte_sac::checkpoint::Checkpoint;
+use rlatte_sac::{
+    CheckpointKind, CheckpointSink, DirCheckpointSink, EpisodeMetrics, EvalMetrics, SacError,
+    TrainObserver, Trainer, UpdateMetrics,
+};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -30,6 +34,34 @@ pub struct TrainArgs {
     /// Resume the run in DIR from its latest checkpoint (only --env-steps may change).
     #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
     pub resume: Option<PathBuf>,
+    /// Stop (with an error) right after this many periodic checkpoints: an
+    /// interruption on purpose, for tests and for training in chunks.
+    #[arg(long, value_name = "N", hide = true)]
+    pub stop_after_checkpoints: Option<u64>,
+}
+
+/// The run folder's checkpoint sink, optionally stopping the run after N periodic checkpoints.
+struct Sink {
+    inner: DirCheckpointSink,
+    stop_after: Option<u64>,
+}
+
+impl CheckpointSink for Sink {
+    fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> rlatte_sac::Result<()> {
+        self.inner.save(ckpt, kind)?;
+        if matches!(kind, CheckpointKind::Periodic) {
+            if let Some(n) = self.stop_after.as_mut() {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    return Err(SacError::Input(format!(
+                        "stopped after a checkpoint at env step {} as asked (--stop-after-checkpoints)",
+                        ckpt.state.counter.env_steps()
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Writes metrics to the run's CSV files, the progress bar and the log.
@@ -147,12 +179,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| default_run_dir(&args.runs_root, &cfg));
-            fresh(&cfg, &dir, &device)
+            fresh(&cfg, &dir, &device, args.stop_after_checkpoints)
         }
     }
 }
 
-fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device) -> Result<()> {
+fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>) -> Result<()> {
     if dir.join(files::CONFIG).exists() {
         bail!(
             "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
@@ -177,7 +209,7 @@ fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device) -> Result<()> {
         cfg.train.total_env_steps,
         run.path().display()
     );
-    drive(cfg, &run, &mut trainer, &mut *env, &mut *eval_env, None)
+    drive(cfg, &run, &mut trainer, &mut *env, &mut *eval_env, None, stop)
 }
 
 fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
@@ -218,7 +250,7 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
         run.path().display(),
         latest.display()
     );
-    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(start))
+    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(start), args.stop_after_checkpoints)
 }
 
 fn drive(
@@ -228,6 +260,7 @@ fn drive(
     env: &mut dyn rlatte_envs::Env,
     eval_env: &mut dyn rlatte_envs::Env,
     resumed_at: Option<u64>,
+    stop_after: Option<u64>,
 ) -> Result<()> {
     // On resume, drop what was logged after the checkpoint: the resumed run
     // logs it again.
@@ -247,7 +280,10 @@ fn drive(
         env_step: start,
         error: None,
     };
-    let mut sink = DirCheckpointSink::new(run.checkpoints())?;
+    let mut sink = Sink {
+        inner: DirCheckpointSink::new(run.checkpoints())?,
+        stop_after,
+    };
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
     let Observer { progress, error, .. } = obs;
     progress.finish();

@@ -18,11 +18,18 @@ pub fn obs_shape() -> ObsShape {
 
 /// `(fixture name, config, seed)` of every encoder in the fixture file.
 pub fn cases() -> Vec<(String, EncoderConfig, u64)> {
-    let mut v = vec![("pixel".to_string(), EncoderConfig::Pixel(PixelEncoderConfig::default()), 100)];
+    let mut v = vec![(
+        "pixel".to_string(),
+        EncoderConfig::Pixel(PixelEncoderConfig::default()),
+        100,
+    )];
     for (i, variant) in Variant::ALL.into_iter().enumerate() {
         v.push((
             format!("rlatte-{variant}"),
-            EncoderConfig::RLatte(RLatteConfig { variant, ..Default::default() }),
+            EncoderConfig::RLatte(RLatteConfig {
+                variant,
+                ..Default::default()
+            }),
             200 + i as u64,
         ));
     }
@@ -41,12 +48,17 @@ pub fn build(cfg: &EncoderConfig, seed: u64) -> (ParamGroup, Encoder) {
         } else if name.ends_with("bias") {
             Some((0..n).map(|c| 0.05 * ((c as f32) * 0.7).sin()).collect())
         } else if name.ends_with("ln.weight") {
-            Some((0..n).map(|c| 1.0 + 0.1 * ((c as f32) * 0.3).cos()).collect())
+            Some(
+                (0..n)
+                    .map(|c| 1.0 + 0.1 * ((c as f32) * 0.3).cos())
+                    .collect(),
+            )
         } else {
             None
         };
         if let Some(vals) = vals {
-            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu).unwrap()).unwrap();
+            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu).unwrap())
+                .unwrap();
         }
     }
     (g, enc)
@@ -57,7 +69,9 @@ pub fn build(cfg: &EncoderConfig, seed: u64) -> (ParamGroup, Encoder) {
 pub fn observation() -> Tensor {
     let s = obs_shape();
     let n = BATCH * s.channels * s.height * s.width;
-    let v: Vec<f32> = (0..n as u64).map(|i| (((i * 1_103_515_245 + 12_345) >> 8) % 256) as f32).collect();
+    let v: Vec<f32> = (0..n as u64)
+        .map(|i| (((i * 1_103_515_245 + 12_345) >> 8) % 256) as f32)
+        .collect();
     Tensor::from_vec(v, (BATCH, s.channels, s.height, s.width), &Device::Cpu).unwrap()
 }
 
@@ -81,5 +95,10 @@ pub fn policy_inputs() -> (Tensor, Tensor, Tensor) {
 
 /// f32 values of a tensor, flattened.
 pub fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
 }

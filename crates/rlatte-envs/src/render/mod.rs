@@ -254,7 +254,9 @@ struct GlParts {
 /// Renders RGB frames of one model from one fixed camera.
 ///
 /// Made once per environment; [`Renderer::render`] makes its context current, so several
-/// renderers (one per environment) can live in one thread.
+/// renderers (one per environment) can live in one thread, and renderers on several threads
+/// take turns (all GL work of the process is serialised by one lock). A renderer is not `Send`:
+/// make it (and the environment holding it) on the thread that renders with it.
 pub struct Renderer {
     /// Everything bound to the GL context, dropped under [`GL_LOCK`] with the context current.
     gl_parts: ManuallyDrop<GlParts>,
@@ -330,6 +332,14 @@ impl Renderer {
 
         let mut scene = MjvScene::new(model, model.ngeom().max(0) as usize + EXTRA_SCENE_GEOMS);
         let mut context = match cfg.mode {
+            VisualMode::Faithful if std::env::var_os("RLATTE_TMP_SMALLBUF").is_some() => {
+                let mut small = model.clone();
+                unsafe {
+                    small.ffi_mut().vis.global.offwidth = cfg.width as i32;
+                    small.ffi_mut().vis.global.offheight = cfg.height as i32;
+                }
+                unsafe { MjrContext::new(&small) }
+            }
             // SAFETY: the GL context was made current just above, on this thread, and stays
             // alive (and is made current again) until the MjrContext is dropped.
             VisualMode::Faithful => unsafe { MjrContext::new(model) },

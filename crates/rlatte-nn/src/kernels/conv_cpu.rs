@@ -131,7 +131,7 @@ pub(crate) fn backward(
             };
             if need.db {
                 for (acc, row) in db.iter_mut().zip(gs.chunks(ohw)) {
-                    *acc += row.iter().sum::<f32>();
+                    *acc += sum_f32(row);
                 }
             }
             let gm = MatRef::row_major(gs, g.c_out, ohw);
@@ -180,4 +180,18 @@ pub(crate) fn backward(
         }
     }
     ConvGrads { dx, dw, db }
+}
+
+/// Sum of a slice with 16 independent partial sums (vectorises; a plain
+/// `iter().sum()` is a serial dependency chain).
+fn sum_f32(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let chunks = v.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a += *x;
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
 }

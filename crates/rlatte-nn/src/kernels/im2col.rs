@@ -144,9 +144,9 @@ pub(crate) fn im2col(g: &ConvGeom, x: &[f32], col: &mut [f32]) {
 }
 
 /// Scatter-add the patch-matrix gradient `col` (`[kdim, oh·ow]`) into the
-/// input gradient `dx` of one sample (`[c_in, h, w]`), which is overwritten.
+/// input gradient `dx` of one sample (`[c_in, h, w]`); `dx` must be zero (or
+/// hold what the result is to be added to) on entry.
 pub(crate) fn col2im(g: &ConvGeom, col: &[f32], dx: &mut [f32]) {
-    dx.fill(0.0);
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
     for ci in 0..g.c_in {
         let plane = &mut dx[ci * g.h * g.w..(ci + 1) * g.h * g.w];

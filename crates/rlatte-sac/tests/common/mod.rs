@@ -1,6 +1,6 @@
 //! A tiny deterministic 1-D point-mass env for the training-loop tests:
 //! state `[x]`, action `a ∈ [−1, 1]` moves `x` by `0.2·a`, reward `−|x|`,
-//! truncated after `max_steps`; optionally renders a 3×16×16 frame with a
+//! truncated after `max_steps`, starting at |x| ∈ [0.8, 1.5); optionally renders a 3×16×16 frame with a
 //! bright column at `x`, and can emit a NaN reward after some steps.
 
 #![allow(dead_code)]
@@ -27,7 +27,11 @@ impl PointMass {
                 action_low: vec![-1.0],
                 action_high: vec![1.0],
                 state_dim: 1,
-                pixels: render.then_some(PixelShape { channels: 3, height: SIDE, width: SIDE }),
+                pixels: render.then_some(PixelShape {
+                    channels: 3,
+                    height: SIDE,
+                    width: SIDE,
+                }),
                 max_episode_steps: max_steps,
                 control_timestep: 0.1,
             },
@@ -41,7 +45,9 @@ impl PointMass {
     fn obs(&self) -> Observation {
         let pixels = self.spec.pixels.map(|p| {
             let mut img = vec![0u8; p.len()];
-            let col = (((self.x + 2.0) / 4.0) * (SIDE as f32 - 1.0)).round().clamp(0.0, SIDE as f32 - 1.0) as usize;
+            let col = (((self.x + 2.0) / 4.0) * (SIDE as f32 - 1.0))
+                .round()
+                .clamp(0.0, SIDE as f32 - 1.0) as usize;
             for c in 0..3 {
                 for y in 0..SIDE {
                     img[(c * SIDE + y) * SIDE + col] = 255;
@@ -50,7 +56,10 @@ impl PointMass {
             }
             img
         });
-        Observation { state: vec![self.x], pixels }
+        Observation {
+            state: vec![self.x],
+            pixels,
+        }
     }
 }
 
@@ -61,17 +70,30 @@ impl Env for PointMass {
 
     fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.x = rng.gen_range(-1.0..1.0);
+        // Start away from the target so that random actions score badly.
+        let side = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+        self.x = side * rng.gen_range(0.8..1.5);
         self.t = 0;
-        Ok(TimeStep { observation: self.obs(), reward: 0.0, terminated: false, truncated: false })
+        Ok(TimeStep {
+            observation: self.obs(),
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+        })
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
         if action.len() != 1 {
-            return Err(EnvError::ActionLength { expected: 1, got: action.len() });
+            return Err(EnvError::ActionLength {
+                expected: 1,
+                got: action.len(),
+            });
         }
         if !action[0].is_finite() {
-            return Err(EnvError::NonFiniteAction { index: 0, value: action[0] });
+            return Err(EnvError::NonFiniteAction {
+                index: 0,
+                value: action[0],
+            });
         }
         if self.t >= self.spec.max_episode_steps {
             return Err(EnvError::NeedsReset("after the episode ended"));

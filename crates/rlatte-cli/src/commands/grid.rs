@@ -1,0 +1,258 @@
+//! A grid of training runs, shared by `sweep` and `ablate`: each job is one
+//! (task, encoder, variant, seed); finished runs are skipped, unfinished ones
+//! resumed from their latest checkpoint, missing ones started. Jobs run as
+//! child `rlatte train` processes, as many at once as asked.
+
+use super::common::AugKind;
+use crate::config::EncoderKind;
+use crate::run_dir::{files, find_runs, run_prefix};
+use anyhow::{bail, Context, Result};
+use rlatte_envs::task::Task;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+/// One run of a grid.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Job {
+    /// Task.
+    pub task: Task,
+    /// Encoder kind.
+    pub encoder: EncoderKind,
+    /// R-LAtte variant (`None` or `full`: the full model).
+    pub variant: Option<String>,
+    /// Seed.
+    pub seed: u64,
+}
+
+impl Job {
+    /// `<encoder>[-<variant>]`, as in run folder names.
+    pub fn label(&self) -> String {
+        match self.variant.as_deref() {
+            None | Some("full") => self.encoder.name().to_string(),
+            Some(v) => format!("rlatte-{v}"),
+        }
+    }
+
+    fn name(&self) -> String {
+        format!("{}__{}__s{}", self.task, self.label(), self.seed)
+    }
+}
+
+/// Options every job of a grid shares.
+#[derive(Debug, Clone, Default)]
+pub struct GridOptions {
+    /// Folder holding the run folders.
+    pub runs_root: PathBuf,
+    /// Runs at once.
+    pub jobs: usize,
+    /// `--env-steps` for every run.
+    pub env_steps: Option<u64>,
+    /// `--config` for every run.
+    pub config: Option<PathBuf>,
+    /// `--aug` for every pixel run.
+    pub aug: Option<AugKind>,
+}
+
+/// What to do with one job.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Plan {
+    /// A finished run exists.
+    Skip(PathBuf),
+    /// An unfinished run with a checkpoint exists.
+    Resume(PathBuf),
+    /// No usable run: start one (in this folder when an empty attempt is reused).
+    Start(Option<PathBuf>),
+}
+
+/// Decide what to do with `job` given the run folders under `root`.
+pub fn plan(root: &Path, job: &Job) -> Plan {
+    let runs = find_runs(root, &run_prefix(job.task.name(), &job.label(), job.seed));
+    if let Some(done) = runs.iter().find(|r| r.join(files::DONE).is_file()) {
+        return Plan::Skip(done.clone());
+    }
+    if let Some(r) = runs
+        .iter()
+        .rev()
+        .find(|r| r.join(files::CHECKPOINTS).join("latest").is_file())
+    {
+        return Plan::Resume(r.clone());
+    }
+    Plan::Start(runs.last().cloned())
+}
+
+fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
+    let exe = std::env::current_exe().context("cannot find the rlatte binary")?;
+    let mut cmd = Command::new(exe);
+    cmd.arg("train");
+    match plan {
+        Plan::Skip(_) => unreachable!("skipped jobs are not run"),
+        Plan::Resume(dir) => {
+            cmd.arg("--resume").arg(dir);
+            if let Some(n) = opts.env_steps {
+                cmd.arg("--env-steps").arg(n.to_string());
+            }
+            return Ok(cmd);
+        }
+        Plan::Start(reuse) => {
+            if let Some(dir) = reuse {
+                // An attempt that died before its first checkpoint: start it again.
+                for f in [files::CONFIG, files::EVAL_CSV, files::TRAIN_CSV, files::GIT_COMMIT] {
+                    let p = dir.join(f);
+                    if p.exists() {
+                        std::fs::remove_file(&p)
+                            .with_context(|| format!("cannot remove {}", p.display()))?;
+                    }
+                }
+                cmd.arg("--run-dir").arg(dir);
+            } else {
+                cmd.arg("--runs-root").arg(&opts.runs_root);
+            }
+        }
+    }
+    cmd.arg("--task").arg(job.task.name());
+    cmd.arg("--encoder").arg(job.encoder.name());
+    if let Some(v) = &job.variant {
+        cmd.arg("--variant").arg(v);
+    }
+    cmd.arg("--seed").arg(job.seed.to_string());
+    if let Some(n) = opts.env_steps {
+        cmd.arg("--env-steps").arg(n.to_string());
+    }
+    if let Some(c) = &opts.config {
+        cmd.arg("--config").arg(c);
+    }
+    if let (Some(a), true) = (opts.aug, job.encoder != EncoderKind::State) {
+        use clap::ValueEnum;
+        let name = a.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default();
+        cmd.arg("--aug").arg(name);
+    }
+    Ok(cmd)
+}
+
+/// Run the grid; an error lists the jobs that failed.
+pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
+    if opts.jobs == 0 {
+        bail!("--jobs must be at least 1");
+    }
+    std::fs::create_dir_all(&opts.runs_root)
+        .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
+    let logs = opts.runs_root.join("logs");
+    let mut queue: Vec<(Job, Plan)> = Vec::new();
+    for job in jobs {
+        let p = plan(&opts.runs_root, job);
+        match &p {
+            Plan::Skip(dir) => tracing::info!("skip   {} (finished: {})", job.name(), dir.display()),
+            Plan::Resume(dir) => tracing::info!("resume {} ({})", job.name(), dir.display()),
+            Plan::Start(_) => tracing::info!("start  {}", job.name()),
+        }
+        if !matches!(p, Plan::Skip(_)) {
+            queue.push((job.clone(), p));
+        }
+    }
+    queue.reverse();
+    let mut running: Vec<(Job, Child)> = Vec::new();
+    let mut failed: Vec<String> = Vec::new();
+    let total = queue.len();
+    while !queue.is_empty() || !running.is_empty() {
+        while running.len() < opts.jobs {
+            let Some((job, p)) = queue.pop() else { break };
+            let mut cmd = command(&job, &p, opts)?;
+            if opts.jobs > 1 {
+                std::fs::create_dir_all(&logs)?;
+                let log = logs.join(format!("{}.log", job.name()));
+                let f = std::fs::File::create(&log)
+                    .with_context(|| format!("cannot create {}", log.display()))?;
+                cmd.stdout(Stdio::null()).stderr(f);
+            }
+            let child = cmd.spawn().context("cannot start `rlatte train`")?;
+            running.push((job, child));
+        }
+        let mut i = 0;
+        while i < running.len() {
+            match running[i].1.try_wait()? {
+                Some(status) => {
+                    let (job, _) = running.swap_remove(i);
+                    if status.success() {
+                        tracing::info!("finished {}", job.name());
+                    } else {
+                        tracing::error!("failed {} ({status})", job.name());
+                        failed.push(job.name());
+                    }
+                }
+                None => i += 1,
+            }
+        }
+        if !running.is_empty() {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    if !failed.is_empty() {
+        bail!(
+            "{} of {total} runs failed: {}{}; rerun the same command to resume them",
+            failed.len(),
+            failed.join(", "),
+            if opts.jobs > 1 {
+                format!(" (logs in {})", logs.display())
+            } else {
+                String::new()
+            }
+        );
+    }
+    tracing::info!("{} runs done, {} skipped", total, jobs.len() - total);
+    Ok(())
+}
+
+/// Parse a comma-separated list of seeds, allowing ranges `a..b` (inclusive).
+pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        if let Some((a, b)) = part.split_once("..") {
+            let a: u64 = a.parse().with_context(|| format!("bad seed range `{part}`"))?;
+            let b: u64 = b.trim_start_matches('=').parse().with_context(|| format!("bad seed range `{part}`"))?;
+            if b < a {
+                bail!("empty seed range `{part}`");
+            }
+            out.extend(a..=b);
+        } else {
+            out.push(part.parse().with_context(|| format!("bad seed `{part}`: use e.g. 1,2,3 or 1..3"))?);
+        }
+    }
+    if out.is_empty() {
+        bail!("no seeds given: use e.g. --seeds 1,2,3");
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_parse_lists_and_ranges() {
+        assert_eq!(parse_seeds("1,2, 5").unwrap(), vec![1, 2, 5]);
+        assert_eq!(parse_seeds("1..3,7").unwrap(), vec![1, 2, 3, 7]);
+        assert!(parse_seeds("x").is_err());
+        assert!(parse_seeds("").is_err());
+    }
+
+    #[test]
+    fn plans_follow_the_run_folders() {
+        let root = tempfile::tempdir().unwrap();
+        let job = Job {
+            task: Task::CartpoleSwingup,
+            encoder: EncoderKind::Rlatte,
+            variant: Some("concat".into()),
+            seed: 2,
+        };
+        assert_eq!(plan(root.path(), &job), Plan::Start(None));
+        let d = root.path().join("cartpole_swingup__rlatte-concat__s2__20260101-000000");
+        std::fs::create_dir_all(d.join("checkpoints")).unwrap();
+        std::fs::write(d.join("config.ron"), "()").unwrap();
+        assert_eq!(plan(root.path(), &job), Plan::Start(Some(d.clone())));
+        std::fs::write(d.join("checkpoints/latest"), "step-1").unwrap();
+        assert_eq!(plan(root.path(), &job), Plan::Resume(d.clone()));
+        std::fs::write(d.join("DONE"), "1").unwrap();
+        assert_eq!(plan(root.path(), &job), Plan::Skip(d));
+    }
+}

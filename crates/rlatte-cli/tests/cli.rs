@@ -1,0 +1,333 @@
+//! End-to-end tests of the `rlatte` binary: every command with a tiny budget
+//! (32×32 fast renders, small networks, a few thousand env steps of cartpole
+//! at action repeat 8), configuration error messages with file, line and
+//! column, resuming an interrupted run from its checkpoint, and `sweep`
+//! skipping finished runs. They need MuJoCo (rpath from .cargo/config.toml).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// A small network and cheap rendering: an episode of cartpole is 125 agent steps.
+const TINY: &str = r#"// tiny test configuration
+(
+    env: (render: (width: 32, height: 32, mode: Fast), image_size: 32),
+    sac: (
+        observation: Pixels((encoder: RLatte((frame_filters: 2, num_filters: 4, num_layers: 1, feature_dim: 8)))),
+        hidden_dims: [16, 16],
+        batch_size: 8,
+    ),
+    train: (
+        init_steps: 20,
+        eval_every_agent_steps: 125,
+        eval_episodes: 1,
+        checkpoint_every_agent_steps: Some(1),
+        replay: (capacity: 2000),
+    ),
+    log: (update_every: 10),
+)
+"#;
+
+fn rlatte(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rlatte"))
+        .args(args)
+        .current_dir(dir)
+        .env("RUST_LOG", "info")
+        .output()
+        .expect("the rlatte binary runs")
+}
+
+fn ok(dir: &Path, args: &[&str]) -> String {
+    let out = rlatte(dir, args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        out.status.success(),
+        "rlatte {args:?} failed:\nstdout: {}\nstderr: {stderr}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    format!("{}{stderr}", String::from_utf8_lossy(&out.stdout))
+}
+
+fn fails(dir: &Path, args: &[&str]) -> String {
+    let out = rlatte(dir, args);
+    assert!(!out.status.success(), "rlatte {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+fn setup() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = dir.path().join("tiny.ron");
+    std::fs::write(&tiny, TINY).unwrap();
+    (dir, tiny)
+}
+
+fn eval_steps(run: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("env_step,mean_return,std_return,episodes"));
+    lines
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            assert_eq!(c.len(), 4, "{l}");
+            let r: f64 = c[1].parse().unwrap();
+            assert!(r.is_finite() && r >= 0.0, "{l}");
+            c[0].parse().unwrap()
+        })
+        .collect()
+}
+
+/// (episode index, env step) of every episode row of train.csv.
+fn episode_rows(run: &Path) -> Vec<(u64, u64)> {
+    let text = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    let mut lines = text.lines();
+    assert!(lines.next().unwrap().starts_with("kind,env_step,episode,episode_return"));
+    lines
+        .filter(|l| l.starts_with("episode,"))
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (c[2].parse().unwrap(), c[1].parse().unwrap())
+        })
+        .collect()
+}
+
+fn runs_in(root: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(root)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("config.ron").is_file())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn train_eval_attention_and_plot_end_to_end() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let log = ok(
+        d,
+        &["train", "--config", tiny.to_str().unwrap(), "--env-steps", "2000", "--seed", "4", "--runs-root", "runs"],
+    );
+    assert!(log.contains("eval  env_step"), "{log}");
+    let runs = runs_in(&d.join("runs"));
+    assert_eq!(runs.len(), 1);
+    let run = &runs[0];
+    let name = run.file_name().unwrap().to_string_lossy().to_string();
+    assert!(name.starts_with("cartpole_swingup__rlatte__s4__"), "{name}");
+    assert_eq!(name.len(), "cartpole_swingup__rlatte__s4__".len() + 15, "{name}");
+    for f in ["config.ron", "git_commit.txt", "eval.csv", "train.csv", "DONE", "checkpoints/latest"] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    let cfg = std::fs::read_to_string(run.join("config.ron")).unwrap();
+    assert!(cfg.contains("seed: 4") && cfg.contains("total_env_steps: 2000"), "{cfg}");
+    assert!(cfg.contains("action_repeat: 8") && cfg.contains("eval_every_agent_steps: 125"), "{cfg}");
+    assert_eq!(eval_steps(run), vec![0, 1000, 2000]);
+    assert_eq!(episode_rows(run), vec![(0, 1000), (1, 2000)]);
+    let updates = std::fs::read_to_string(run.join("train.csv"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.starts_with("update,"))
+        .count();
+    // 250 agent steps, updates from step 20: 230 updates, one row every 10.
+    assert_eq!(updates, 23);
+
+    let run_s = run.to_str().unwrap();
+    let out = ok(d, &["eval", "--run-dir", run_s, "--episodes", "2", "--video", "ep.gif"]);
+    assert!(out.contains("over 2 episodes"), "{out}");
+    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(d.join("ep.gif")).unwrap(),
+    ))
+    .unwrap();
+    let frames = image::AnimationDecoder::into_frames(gif).collect_frames().unwrap();
+    assert_eq!(frames.len(), 125);
+    assert_eq!(frames[0].buffer().dimensions(), (32, 32));
+
+    ok(d, &["attention", "--run-dir", run_s, "--out", "att", "--steps", "3", "--panel", "16"]);
+    for t in 0..3 {
+        let img = image::open(d.join(format!("att/step_{t:03}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (96, 16));
+    }
+    assert!(!d.join("att/step_003.png").exists());
+
+    ok(d, &["plot", "runs", "--out", "fig/curves.png"]);
+    let png = image::open(d.join("fig/curves.png")).unwrap();
+    assert!(png.width() > 100 && png.height() > 100);
+    let svg = std::fs::read_to_string(d.join("fig/curves.svg")).unwrap();
+    assert!(svg.contains("cartpole swingup") && svg.contains("rlatte"));
+}
+
+#[test]
+fn config_errors_name_the_file_line_and_column() {
+    let (dir, _) = setup();
+    let d = dir.path();
+    let cases = [
+        // unknown field
+        ("unknown.ron", "(\n    sac: (\n        batch_sise: 64,\n    ),\n)\n", ":3:9", "batch_sise"),
+        // wrong type
+        ("type.ron", "(\n    train: (seed: \"one\"),\n)\n", ":2:19", "seed"),
+        // impossible values
+        ("zero.ron", "(\n  sac: (batch_size: 0),\n)\n", ":2:9", "sac.batch_size"),
+        ("eval.ron", "(train: (\n  eval_every_agent_steps: 0))", ":2:3", "eval_every_agent_steps"),
+        // syntax
+        ("syntax.ron", "(\n  train: (seed: 1,\n)\n", "syntax.ron:", ""),
+    ];
+    for (file, text, pos, word) in cases {
+        std::fs::write(d.join(file), text).unwrap();
+        let err = fails(d, &["config", "--config", file]);
+        assert!(err.contains(&format!("{file}{pos}")), "{file}: {err}");
+        assert!(err.contains(word), "{file}: {err}");
+        // train fails the same way, before creating anything
+        let err = fails(d, &["train", "--config", file, "--runs-root", "runs"]);
+        assert!(err.contains(&format!("{file}{pos}")), "{file}: {err}");
+    }
+    assert!(!d.join("runs").exists());
+    // a flag that makes an impossible value is named as the flag
+    let err = fails(d, &["config", "--env-steps", "0"]);
+    assert!(err.contains("command line (--env-steps)") && err.contains("total_env_steps"), "{err}");
+    let err = fails(d, &["config", "--task", "walker_run"]);
+    assert!(err.contains("walker_walk") && err.contains("cartpole_swingup"), "{err}");
+    let err = fails(d, &["config", "--variant", "triple"]);
+    assert!(err.contains("concat"), "{err}");
+    // a good overlay composes with task files and flags
+    let out = ok(d, &["config", "--task", "cheetah_run", "--variant", "concat", "--aug", "crop", "--seed", "7"]);
+    assert!(out.contains("task: cheetah_run") && out.contains("variant: Concat"), "{out}");
+    assert!(out.contains("lr: 0.0002") && out.contains("Crop(") && out.contains("seed: 7"), "{out}");
+}
+
+#[test]
+fn interrupted_run_resumes_from_its_checkpoint() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let err = fails(
+        d,
+        &[
+            "train", "--config", tiny.to_str().unwrap(), "--env-steps", "3000", "--run-dir", "run",
+            "--stop-after-checkpoints", "1",
+        ],
+    );
+    assert!(err.contains("stopped after a checkpoint at env step 1000"), "{err}");
+    let run = d.join("run");
+    assert!(!run.join("DONE").exists());
+    assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap(), "step-0000000125");
+    assert_eq!(eval_steps(&run), vec![0]);
+    let log = ok(d, &["train", "--resume", "run"]);
+    assert!(log.contains("at env step 1000"), "{log}");
+    assert!(run.join("DONE").is_file());
+    assert_eq!(eval_steps(&run), vec![0, 1000, 2000, 3000]);
+    assert_eq!(episode_rows(&run), vec![(0, 1000), (1, 2000), (2, 3000)]);
+    // A finished run extends with --env-steps; other flags are refused.
+    let err = fails(d, &["train", "--resume", "run", "--seed", "3"]);
+    assert!(err.contains("only --env-steps"), "{err}");
+}
+
+#[test]
+fn sweep_skips_finished_runs_and_resumes_unfinished_ones() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let t = tiny.to_str().unwrap();
+    // seed 2 is interrupted after its first checkpoint
+    fails(
+        d,
+        &[
+            "train", "--config", t, "--encoder", "state", "--seed", "2", "--env-steps", "2000",
+            "--runs-root", "runs", "--stop-after-checkpoints", "1",
+        ],
+    );
+    let sweep = [
+        "sweep", "--tasks", "cartpole_swingup", "--encoders", "state", "--seeds", "1,2", "--env-steps", "2000",
+        "--config", t, "--runs-root", "runs", "--jobs", "2",
+    ];
+    let log = ok(d, &sweep);
+    assert!(log.contains("start  cartpole_swingup__state__s1"), "{log}");
+    assert!(log.contains("resume cartpole_swingup__state__s2"), "{log}");
+    let runs = runs_in(&d.join("runs"));
+    assert_eq!(runs.len(), 2);
+    for r in &runs {
+        assert!(r.join("DONE").is_file(), "{}", r.display());
+        assert_eq!(eval_steps(r), vec![0, 1000, 2000]);
+    }
+    let log = ok(d, &sweep);
+    assert!(log.contains("skip   cartpole_swingup__state__s1"), "{log}");
+    assert!(log.contains("skip   cartpole_swingup__state__s2"), "{log}");
+    assert_eq!(runs_in(&d.join("runs")), runs);
+}
+
+#[test]
+fn ablate_runs_the_variant_and_full_model_on_the_same_seeds() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    ok(
+        d,
+        &[
+            "ablate", "--variant", "concat", "--seeds", "1", "--env-steps", "1000", "--config",
+            tiny.to_str().unwrap(), "--runs-root", "runs",
+        ],
+    );
+    let names: Vec<String> = runs_in(&d.join("runs"))
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().split("__").take(3).collect::<Vec<_>>().join("__"))
+        .collect();
+    assert_eq!(names, vec!["cartpole_swingup__rlatte-concat__s1", "cartpole_swingup__rlatte__s1"]);
+    for r in runs_in(&d.join("runs")) {
+        assert!(r.join("DONE").is_file());
+        let cfg = std::fs::read_to_string(r.join("config.ron")).unwrap();
+        assert!(cfg.contains("num_filters: 4"), "the tiny network is kept: {cfg}");
+    }
+}
+
+#[test]
+fn rollout_writes_a_trajectory_and_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("actions.jsonl"), "[0.5]\n[-0.5]\n[1.0]\n").unwrap();
+    ok(
+        d,
+        &[
+            "rollout", "--task", "cartpole_swingup", "--seed", "3", "--steps", "3", "--out", "t.jsonl", "--actions",
+            "actions.jsonl", "--frames", "frames", "--size", "24",
+        ],
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(d.join("t.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4);
+    assert_eq!(lines[0]["task"], "cartpole_swingup");
+    assert_eq!(lines[0]["seed"], 3);
+    assert_eq!(lines[2]["action"][0], -0.5);
+    for t in 0..3 {
+        let img = image::open(d.join(format!("frames/frame_{t:04}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (24, 24));
+    }
+    let err = fails(d, &["rollout", "--steps", "5", "--actions", "actions.jsonl", "--out", "u.jsonl"]);
+    assert!(err.contains("3 actions given for 5 steps"), "{err}");
+}
+
+#[test]
+fn params_lists_every_encoder_and_help_works_everywhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = ok(d, &["params"]);
+    let count = |name: &str| -> (u64, u64) {
+        let l = out
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(name))
+            .unwrap_or_else(|| panic!("{name} missing: {out}"));
+        let c: Vec<u64> = l.split_whitespace().skip(1).map(|x| x.parse().unwrap()).collect();
+        (c[0], c[1])
+    };
+    for v in ["pixel", "rlatte", "rlatte-stack-then-encode", "rlatte-hadamard-before", "rlatte-hadamard-after", "rlatte-add"] {
+        count(v);
+    }
+    // concat's head takes twice the features.
+    let (_, head) = count("rlatte");
+    let (_, concat_head) = count("rlatte-concat");
+    assert_eq!(concat_head - 150, 2 * (head - 150));
+    for cmd in ["train", "eval", "ablate", "sweep", "plot", "attention", "rollout", "params", "config"] {
+        let out = ok(d, &[cmd, "--help"]);
+        assert!(out.contains("Usage: rlatte"), "{cmd}: {out}");
+    }
+    let err = fails(d, &["eval", "--run-dir", "nowhere"]);
+    assert!(err.contains("not a run folder"), "{err}");
+}
