@@ -218,8 +218,11 @@ fn fma_loop_avx2(seed: f32) -> f32 {
     out.iter().sum()
 }
 
-/// The widest FMA loop this CPU runs, its name and FLOPs per call.
-fn fma_kernel() -> Option<(&'static str, fn(f32) -> f32, f64)> {
+/// An FMA loop: its instruction set, the function, and its FLOPs per call.
+type FmaKernel = (&'static str, fn(f32) -> f32, f64);
+
+/// The widest FMA loop this CPU runs.
+fn fma_kernel() -> Option<FmaKernel> {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") {

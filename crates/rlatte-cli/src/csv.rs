@@ -13,13 +13,14 @@ pub trait CsvRow {
     const HEADER: &'static [&'static str];
     /// The cells of this row, in header order (empty string for "not applicable").
     fn cells(&self) -> Vec<String>;
-    /// The env step of the row.
-    fn env_step(&self) -> u64;
     /// Whether a row read back from the file (`cells` in header order) was
     /// logged before a checkpoint taken at env step `at` (rows from `at` on are
     /// logged again by the resumed run).
     fn keep_on_resume(cells: &[&str], at: u64) -> bool {
-        let col = Self::HEADER.iter().position(|h| *h == "env_step").unwrap_or(0);
+        let col = Self::HEADER
+            .iter()
+            .position(|h| *h == "env_step")
+            .unwrap_or(0);
         cells
             .get(col)
             .and_then(|c| c.parse::<u64>().ok())
@@ -49,9 +50,6 @@ impl CsvRow for EvalRow {
             format!("{}", self.std_return),
             self.episodes.to_string(),
         ]
-    }
-    fn env_step(&self) -> u64 {
-        self.env_step
     }
 }
 
@@ -143,9 +141,6 @@ impl CsvRow for TrainRow {
             opt(self.entropy),
             format!("{:.3}", self.wall_s),
         ]
-    }
-    fn env_step(&self) -> u64 {
-        self.env_step
     }
     /// Episodes that ended at the checkpoint's step were logged before it.
     fn keep_on_resume(cells: &[&str], at: u64) -> bool {
@@ -272,7 +267,10 @@ mod tests {
         let w = CsvWriter::<EvalRow>::open(&p, Some(300)).unwrap();
         drop(w);
         let rows = read_eval(&p).unwrap();
-        assert_eq!(rows.iter().map(|r| r.env_step).collect::<Vec<_>>(), vec![100, 200]);
+        assert_eq!(
+            rows.iter().map(|r| r.env_step).collect::<Vec<_>>(),
+            vec![100, 200]
+        );
         assert_eq!(rows[1].mean_return, 100.0);
     }
 

@@ -92,7 +92,11 @@ pub fn build_with(cfg: &ExperimentConfig, render: bool) -> Result<Box<dyn Env>> 
     let env = ActionRepeat::new(dmc(cfg, render)?, cfg.train.action_repeat as usize)?;
     let pixels = render || matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
     let crop = matches!(cfg.augmentation(), rlatte_sac::Augmentation::Crop { .. });
-    let (w, h, size) = (cfg.env.render.width, cfg.env.render.height, cfg.env.image_size);
+    let (w, h, size) = (
+        cfg.env.render.width,
+        cfg.env.render.height,
+        cfg.env.image_size,
+    );
     if pixels && !crop && (w != size || h != size) {
         Ok(Box::new(Resize::new(env, size)?))
     } else {

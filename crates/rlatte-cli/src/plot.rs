@@ -22,8 +22,6 @@ pub struct Curve {
     pub task: String,
     /// Encoder or variant label (one line each).
     pub label: String,
-    /// Seed of the run.
-    pub seed: u64,
     /// Its evaluations.
     pub rows: Vec<EvalRow>,
 }
@@ -193,7 +191,10 @@ where
                 .x_label_formatter(&x_fmt)
                 .y_label_formatter(&y_fmt);
         } else {
-            mesh.disable_x_mesh().disable_y_mesh().x_labels(0).y_labels(0);
+            mesh.disable_x_mesh()
+                .disable_y_mesh()
+                .x_labels(0)
+                .y_labels(0);
         }
         mesh.draw().map_err(err)?;
         for (label, pts) in lines {
@@ -214,9 +215,9 @@ where
                 ))
                 .map_err(err)?;
             if text {
-                series
-                    .label(label.as_str())
-                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+                series.label(label.as_str()).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2))
+                });
             }
         }
         if text {
@@ -249,7 +250,11 @@ pub fn plot(curves: &[Curve], out: &Path) -> Result<(PathBuf, PathBuf)> {
         std::fs::create_dir_all(parent)?;
     }
     let text = font_loaded();
-    draw_panels(BitMapBackend::new(&png, size).into_drawing_area(), &data, text)?;
+    draw_panels(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        &data,
+        text,
+    )?;
     draw_panels(SVGBackend::new(&svg, size).into_drawing_area(), &data, true)?;
     Ok((png, svg))
 }
@@ -273,28 +278,50 @@ mod tests {
             Curve {
                 task: "t".into(),
                 label: "rlatte".into(),
-                seed: 1,
                 rows: vec![row(10, 1.0), row(20, 3.0)],
             },
             Curve {
                 task: "t".into(),
                 label: "rlatte".into(),
-                seed: 2,
                 rows: vec![row(10, 3.0), row(20, 3.0)],
             },
         ];
         let agg = aggregate(&curves);
         let pts = &agg["t"]["rlatte"];
-        assert_eq!(pts[0], Point { x: 10, mean: 2.0, std: 1.0, n: 2 });
-        assert_eq!(pts[1], Point { x: 20, mean: 3.0, std: 0.0, n: 2 });
+        assert_eq!(
+            pts[0],
+            Point {
+                x: 10,
+                mean: 2.0,
+                std: 1.0,
+                n: 2
+            }
+        );
+        assert_eq!(
+            pts[1],
+            Point {
+                x: 20,
+                mean: 3.0,
+                std: 0.0,
+                n: 2
+            }
+        );
     }
 
     #[test]
     fn png_and_svg_are_written() {
         let dir = tempfile::tempdir().unwrap();
         let curves = vec![
-            Curve { task: "a".into(), label: "x".into(), seed: 1, rows: vec![row(0, 1.0), row(5, 2.0)] },
-            Curve { task: "b".into(), label: "y".into(), seed: 1, rows: vec![row(0, 0.0), row(5, 4.0)] },
+            Curve {
+                task: "a".into(),
+                label: "x".into(),
+                rows: vec![row(0, 1.0), row(5, 2.0)],
+            },
+            Curve {
+                task: "b".into(),
+                label: "y".into(),
+                rows: vec![row(0, 0.0), row(5, 4.0)],
+            },
         ];
         let (png, svg) = plot(&curves, &dir.path().join("c.png")).unwrap();
         let img = image::open(&png).unwrap();

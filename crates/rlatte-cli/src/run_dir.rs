@@ -131,11 +131,6 @@ impl RunDir {
         self.root.join(files::CHECKPOINTS)
     }
 
-    /// True when the run reached its budget.
-    pub fn is_finished(&self) -> bool {
-        self.file(files::DONE).is_file()
-    }
-
     /// Mark the run finished at `env_step`.
     pub fn mark_finished(&self, env_step: u64) -> Result<()> {
         std::fs::write(self.file(files::DONE), format!("{env_step}\n"))

@@ -63,7 +63,10 @@ fn setup() -> (tempfile::TempDir, PathBuf) {
 fn eval_steps(run: &Path) -> Vec<u64> {
     let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     let mut lines = text.lines();
-    assert_eq!(lines.next(), Some("env_step,mean_return,std_return,episodes"));
+    assert_eq!(
+        lines.next(),
+        Some("env_step,mean_return,std_return,episodes")
+    );
     lines
         .map(|l| {
             let c: Vec<&str> = l.split(',').collect();
@@ -79,7 +82,10 @@ fn eval_steps(run: &Path) -> Vec<u64> {
 fn episode_rows(run: &Path) -> Vec<(u64, u64)> {
     let text = std::fs::read_to_string(run.join("train.csv")).unwrap();
     let mut lines = text.lines();
-    assert!(lines.next().unwrap().starts_with("kind,env_step,episode,episode_return"));
+    assert!(lines
+        .next()
+        .unwrap()
+        .starts_with("kind,env_step,episode,episode_return"));
     lines
         .filter(|l| l.starts_with("episode,"))
         .map(|l| {
@@ -106,7 +112,17 @@ fn train_eval_attention_and_plot_end_to_end() {
     let d = dir.path();
     let log = ok(
         d,
-        &["train", "--config", tiny.to_str().unwrap(), "--env-steps", "2000", "--seed", "4", "--runs-root", "runs"],
+        &[
+            "train",
+            "--config",
+            tiny.to_str().unwrap(),
+            "--env-steps",
+            "2000",
+            "--seed",
+            "4",
+            "--runs-root",
+            "runs",
+        ],
     );
     assert!(log.contains("eval  env_step"), "{log}");
     let runs = runs_in(&d.join("runs"));
@@ -114,13 +130,30 @@ fn train_eval_attention_and_plot_end_to_end() {
     let run = &runs[0];
     let name = run.file_name().unwrap().to_string_lossy().to_string();
     assert!(name.starts_with("cartpole_swingup__rlatte__s4__"), "{name}");
-    assert_eq!(name.len(), "cartpole_swingup__rlatte__s4__".len() + 15, "{name}");
-    for f in ["config.ron", "git_commit.txt", "eval.csv", "train.csv", "DONE", "checkpoints/latest"] {
+    assert_eq!(
+        name.len(),
+        "cartpole_swingup__rlatte__s4__".len() + 15,
+        "{name}"
+    );
+    for f in [
+        "config.ron",
+        "git_commit.txt",
+        "eval.csv",
+        "train.csv",
+        "DONE",
+        "checkpoints/latest",
+    ] {
         assert!(run.join(f).is_file(), "missing {f}");
     }
     let cfg = std::fs::read_to_string(run.join("config.ron")).unwrap();
-    assert!(cfg.contains("seed: 4") && cfg.contains("total_env_steps: 2000"), "{cfg}");
-    assert!(cfg.contains("action_repeat: 8") && cfg.contains("eval_every_agent_steps: 125"), "{cfg}");
+    assert!(
+        cfg.contains("seed: 4") && cfg.contains("total_env_steps: 2000"),
+        "{cfg}"
+    );
+    assert!(
+        cfg.contains("action_repeat: 8") && cfg.contains("eval_every_agent_steps: 125"),
+        "{cfg}"
+    );
     assert_eq!(eval_steps(run), vec![0, 1000, 2000]);
     assert_eq!(episode_rows(run), vec![(0, 1000), (1, 2000)]);
     let updates = std::fs::read_to_string(run.join("train.csv"))
@@ -132,17 +165,43 @@ fn train_eval_attention_and_plot_end_to_end() {
     assert_eq!(updates, 23);
 
     let run_s = run.to_str().unwrap();
-    let out = ok(d, &["eval", "--run-dir", run_s, "--episodes", "2", "--video", "ep.gif"]);
+    let out = ok(
+        d,
+        &[
+            "eval",
+            "--run-dir",
+            run_s,
+            "--episodes",
+            "2",
+            "--video",
+            "ep.gif",
+        ],
+    );
     assert!(out.contains("over 2 episodes"), "{out}");
     let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
         std::fs::File::open(d.join("ep.gif")).unwrap(),
     ))
     .unwrap();
-    let frames = image::AnimationDecoder::into_frames(gif).collect_frames().unwrap();
+    let frames = image::AnimationDecoder::into_frames(gif)
+        .collect_frames()
+        .unwrap();
     assert_eq!(frames.len(), 125);
     assert_eq!(frames[0].buffer().dimensions(), (32, 32));
 
-    ok(d, &["attention", "--run-dir", run_s, "--out", "att", "--steps", "3", "--panel", "16"]);
+    ok(
+        d,
+        &[
+            "attention",
+            "--run-dir",
+            run_s,
+            "--out",
+            "att",
+            "--steps",
+            "3",
+            "--panel",
+            "16",
+        ],
+    );
     for t in 0..3 {
         let img = image::open(d.join(format!("att/step_{t:03}.png"))).unwrap();
         assert_eq!((img.width(), img.height()), (96, 16));
@@ -162,14 +221,39 @@ fn config_errors_name_the_file_line_and_column() {
     let d = dir.path();
     let cases = [
         // unknown field
-        ("unknown.ron", "(\n    sac: (\n        batch_sise: 64,\n    ),\n)\n", ":3:9", "batch_sise"),
+        (
+            "unknown.ron",
+            "(\n    sac: (\n        batch_sise: 64,\n    ),\n)\n",
+            ":3:9",
+            "batch_sise",
+        ),
         // wrong type
-        ("type.ron", "(\n    train: (seed: \"one\"),\n)\n", ":2:19", "seed"),
+        (
+            "type.ron",
+            "(\n    train: (seed: \"one\"),\n)\n",
+            ":2:19",
+            "`train.seed`: Expected integer",
+        ),
         // impossible values
-        ("zero.ron", "(\n  sac: (batch_size: 0),\n)\n", ":2:9", "sac.batch_size"),
-        ("eval.ron", "(train: (\n  eval_every_agent_steps: 0))", ":2:3", "eval_every_agent_steps"),
+        (
+            "zero.ron",
+            "(\n  sac: (batch_size: 0),\n)\n",
+            ":2:9",
+            "sac.batch_size",
+        ),
+        (
+            "eval.ron",
+            "(train: (\n  eval_every_agent_steps: 0))",
+            ":2:3",
+            "eval_every_agent_steps",
+        ),
         // syntax
-        ("syntax.ron", "(\n  train: (seed: 1,\n)\n", "syntax.ron:", ""),
+        (
+            "syntax.ron",
+            "(\n  train: (seed: 1,\n)\n",
+            ":4:1",
+            "end of RON",
+        ),
     ];
     for (file, text, pos, word) in cases {
         std::fs::write(d.join(file), text).unwrap();
@@ -183,15 +267,40 @@ fn config_errors_name_the_file_line_and_column() {
     assert!(!d.join("runs").exists());
     // a flag that makes an impossible value is named as the flag
     let err = fails(d, &["config", "--env-steps", "0"]);
-    assert!(err.contains("command line (--env-steps)") && err.contains("total_env_steps"), "{err}");
+    assert!(
+        err.contains("command line (--env-steps)") && err.contains("total_env_steps"),
+        "{err}"
+    );
     let err = fails(d, &["config", "--task", "walker_run"]);
-    assert!(err.contains("walker_walk") && err.contains("cartpole_swingup"), "{err}");
+    assert!(
+        err.contains("walker_walk") && err.contains("cartpole_swingup"),
+        "{err}"
+    );
     let err = fails(d, &["config", "--variant", "triple"]);
     assert!(err.contains("concat"), "{err}");
     // a good overlay composes with task files and flags
-    let out = ok(d, &["config", "--task", "cheetah_run", "--variant", "concat", "--aug", "crop", "--seed", "7"]);
-    assert!(out.contains("task: cheetah_run") && out.contains("variant: Concat"), "{out}");
-    assert!(out.contains("lr: 0.0002") && out.contains("Crop(") && out.contains("seed: 7"), "{out}");
+    let out = ok(
+        d,
+        &[
+            "config",
+            "--task",
+            "cheetah_run",
+            "--variant",
+            "concat",
+            "--aug",
+            "crop",
+            "--seed",
+            "7",
+        ],
+    );
+    assert!(
+        out.contains("task: cheetah_run") && out.contains("variant: Concat"),
+        "{out}"
+    );
+    assert!(
+        out.contains("lr: 0.0002") && out.contains("Crop(") && out.contains("seed: 7"),
+        "{out}"
+    );
 }
 
 #[test]
@@ -201,14 +310,27 @@ fn interrupted_run_resumes_from_its_checkpoint() {
     let err = fails(
         d,
         &[
-            "train", "--config", tiny.to_str().unwrap(), "--env-steps", "3000", "--run-dir", "run",
-            "--stop-after-checkpoints", "1",
+            "train",
+            "--config",
+            tiny.to_str().unwrap(),
+            "--env-steps",
+            "3000",
+            "--run-dir",
+            "run",
+            "--stop-after-checkpoints",
+            "1",
         ],
     );
-    assert!(err.contains("stopped after a checkpoint at env step 1000"), "{err}");
+    assert!(
+        err.contains("stopped after a checkpoint at env step 1000"),
+        "{err}"
+    );
     let run = d.join("run");
     assert!(!run.join("DONE").exists());
-    assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap(), "step-0000000125");
+    assert_eq!(
+        std::fs::read_to_string(run.join("checkpoints/latest")).unwrap(),
+        "step-0000000125"
+    );
     assert_eq!(eval_steps(&run), vec![0]);
     let log = ok(d, &["train", "--resume", "run"]);
     assert!(log.contains("at env step 1000"), "{log}");
@@ -229,13 +351,37 @@ fn sweep_skips_finished_runs_and_resumes_unfinished_ones() {
     fails(
         d,
         &[
-            "train", "--config", t, "--encoder", "state", "--seed", "2", "--env-steps", "2000",
-            "--runs-root", "runs", "--stop-after-checkpoints", "1",
+            "train",
+            "--config",
+            t,
+            "--encoder",
+            "state",
+            "--seed",
+            "2",
+            "--env-steps",
+            "2000",
+            "--runs-root",
+            "runs",
+            "--stop-after-checkpoints",
+            "1",
         ],
     );
     let sweep = [
-        "sweep", "--tasks", "cartpole_swingup", "--encoders", "state", "--seeds", "1,2", "--env-steps", "2000",
-        "--config", t, "--runs-root", "runs", "--jobs", "2",
+        "sweep",
+        "--tasks",
+        "cartpole_swingup",
+        "--encoders",
+        "state",
+        "--seeds",
+        "1,2",
+        "--env-steps",
+        "2000",
+        "--config",
+        t,
+        "--runs-root",
+        "runs",
+        "--jobs",
+        "2",
     ];
     let log = ok(d, &sweep);
     assert!(log.contains("start  cartpole_swingup__state__s1"), "{log}");
@@ -259,19 +405,45 @@ fn ablate_runs_the_variant_and_full_model_on_the_same_seeds() {
     ok(
         d,
         &[
-            "ablate", "--variant", "concat", "--seeds", "1", "--env-steps", "1000", "--config",
-            tiny.to_str().unwrap(), "--runs-root", "runs",
+            "ablate",
+            "--variant",
+            "concat",
+            "--seeds",
+            "1",
+            "--env-steps",
+            "1000",
+            "--config",
+            tiny.to_str().unwrap(),
+            "--runs-root",
+            "runs",
         ],
     );
     let names: Vec<String> = runs_in(&d.join("runs"))
         .iter()
-        .map(|p| p.file_name().unwrap().to_string_lossy().split("__").take(3).collect::<Vec<_>>().join("__"))
+        .map(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .split("__")
+                .take(3)
+                .collect::<Vec<_>>()
+                .join("__")
+        })
         .collect();
-    assert_eq!(names, vec!["cartpole_swingup__rlatte-concat__s1", "cartpole_swingup__rlatte__s1"]);
+    assert_eq!(
+        names,
+        vec![
+            "cartpole_swingup__rlatte-concat__s1",
+            "cartpole_swingup__rlatte__s1"
+        ]
+    );
     for r in runs_in(&d.join("runs")) {
         assert!(r.join("DONE").is_file());
         let cfg = std::fs::read_to_string(r.join("config.ron")).unwrap();
-        assert!(cfg.contains("num_filters: 4"), "the tiny network is kept: {cfg}");
+        assert!(
+            cfg.contains("num_filters: 4"),
+            "the tiny network is kept: {cfg}"
+        );
     }
 }
 
@@ -283,8 +455,21 @@ fn rollout_writes_a_trajectory_and_frames() {
     ok(
         d,
         &[
-            "rollout", "--task", "cartpole_swingup", "--seed", "3", "--steps", "3", "--out", "t.jsonl", "--actions",
-            "actions.jsonl", "--frames", "frames", "--size", "24",
+            "rollout",
+            "--task",
+            "cartpole_swingup",
+            "--seed",
+            "3",
+            "--steps",
+            "3",
+            "--out",
+            "t.jsonl",
+            "--actions",
+            "actions.jsonl",
+            "--frames",
+            "frames",
+            "--size",
+            "24",
         ],
     );
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(d.join("t.jsonl"))
@@ -300,7 +485,18 @@ fn rollout_writes_a_trajectory_and_frames() {
         let img = image::open(d.join(format!("frames/frame_{t:04}.png"))).unwrap();
         assert_eq!((img.width(), img.height()), (24, 24));
     }
-    let err = fails(d, &["rollout", "--steps", "5", "--actions", "actions.jsonl", "--out", "u.jsonl"]);
+    let err = fails(
+        d,
+        &[
+            "rollout",
+            "--steps",
+            "5",
+            "--actions",
+            "actions.jsonl",
+            "--out",
+            "u.jsonl",
+        ],
+    );
     assert!(err.contains("3 actions given for 5 steps"), "{err}");
 }
 
@@ -314,17 +510,38 @@ fn params_lists_every_encoder_and_help_works_everywhere() {
             .lines()
             .find(|l| l.split_whitespace().next() == Some(name))
             .unwrap_or_else(|| panic!("{name} missing: {out}"));
-        let c: Vec<u64> = l.split_whitespace().skip(1).map(|x| x.parse().unwrap()).collect();
+        let c: Vec<u64> = l
+            .split_whitespace()
+            .skip(1)
+            .map(|x| x.parse().unwrap())
+            .collect();
         (c[0], c[1])
     };
-    for v in ["pixel", "rlatte", "rlatte-stack-then-encode", "rlatte-hadamard-before", "rlatte-hadamard-after", "rlatte-add"] {
+    for v in [
+        "pixel",
+        "rlatte",
+        "rlatte-stack-then-encode",
+        "rlatte-hadamard-before",
+        "rlatte-hadamard-after",
+        "rlatte-add",
+    ] {
         count(v);
     }
     // concat's head takes twice the features.
     let (_, head) = count("rlatte");
     let (_, concat_head) = count("rlatte-concat");
     assert_eq!(concat_head - 150, 2 * (head - 150));
-    for cmd in ["train", "eval", "ablate", "sweep", "plot", "attention", "rollout", "params", "config"] {
+    for cmd in [
+        "train",
+        "eval",
+        "ablate",
+        "sweep",
+        "plot",
+        "attention",
+        "rollout",
+        "params",
+        "config",
+    ] {
         let out = ok(d, &[cmd, "--help"]);
         assert!(out.contains("Usage: rlatte"), "{cmd}: {out}");
     }

@@ -198,7 +198,10 @@ impl RLatteTrunk {
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
         nonzero("feature_dim", cfg.feature_dim)?;
-        if obs.channels == 0 || obs.channels % FRAME_CHANNELS != 0 {
+        // `%` rather than `is_multiple_of`, which needs Rust 1.87 (MSRV is 1.85).
+        #[allow(clippy::manual_is_multiple_of)]
+        let not_rgb_frames = obs.channels == 0 || obs.channels % FRAME_CHANNELS != 0;
+        if not_rgb_frames {
             return Err(EncoderError::config(
                 "obs_shape.channels",
                 format!(
@@ -355,7 +358,7 @@ pub enum EncoderTrunk {
     /// The SAC-AE / RAD conv stack.
     Pixel(PixelTrunk),
     /// The R-LAtte trunk.
-    RLatte(RLatteTrunk),
+    RLatte(Box<RLatteTrunk>),
 }
 
 impl EncoderTrunk {
@@ -363,7 +366,9 @@ impl EncoderTrunk {
     pub fn new(cfg: &EncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
         Ok(match cfg {
             EncoderConfig::Pixel(c) => EncoderTrunk::Pixel(PixelTrunk::new(c, obs, vb)?),
-            EncoderConfig::RLatte(c) => EncoderTrunk::RLatte(RLatteTrunk::new(c, obs, vb)?),
+            EncoderConfig::RLatte(c) => {
+                EncoderTrunk::RLatte(Box::new(RLatteTrunk::new(c, obs, vb)?))
+            }
         })
     }
 

@@ -256,7 +256,7 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
                 })
                 .collect::<Vec<_>>()
         };
-        if let Some(_) = g.get("trunk.sigma") {
+        if g.get("trunk.sigma").is_some() {
             for (n, gn) in grad_norms(&g) {
                 let attention_only = ["trunk.q.", "trunk.v.", "trunk.h.", "trunk.g."]
                     .iter()

@@ -5,6 +5,7 @@
 //! checks live in tests/render_osmesa.rs.
 #![cfg(feature = "mujoco")]
 
+mod common;
 mod render_common;
 
 use render_common::*;

@@ -2,6 +2,7 @@
 //! the variable, so it is the only test of this binary).
 #![cfg(feature = "mujoco")]
 
+mod common;
 mod render_common;
 
 use render_common::load_model;

@@ -2,6 +2,7 @@
 //! the frames of every DMC task against dm_control's EGL renders, and the EGL refusal.
 #![cfg(feature = "mujoco")]
 
+mod common;
 mod render_common;
 
 use render_common::*;

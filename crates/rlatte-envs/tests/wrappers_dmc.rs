@@ -2,12 +2,15 @@
 //! and the crop / resize ops on its frames.
 #![cfg(feature = "mujoco")]
 
+mod common;
+
 use rlatte_envs::render::{GlBackend, RenderConfig};
 use rlatte_envs::wrappers::image_ops::{area_resize, center_crop};
 use rlatte_envs::wrappers::{ActionRepeat, FrameStack};
 use rlatte_envs::{DmcConfig, DmcEnv, Env, Task};
 
 fn rendering_env(task: Task) -> DmcEnv {
+    common::init();
     let render = RenderConfig {
         width: 100,
         height: 100,

@@ -57,7 +57,7 @@ impl AdamConfig {
                 format!("must be in [0, 1), got {}", self.beta2),
             ));
         }
-        if !(self.eps >= 0.0) {
+        if self.eps.is_nan() || self.eps < 0.0 {
             return Err(NnError::config(
                 "eps",
                 format!("must be >= 0, got {}", self.eps),

@@ -67,7 +67,7 @@ pub fn orthogonal_from_gaussian(
         let (done, rest) = vecs.split_at_mut(j + 1);
         let qj = &mut done[j];
         let norm = qj.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if !(norm > 1e-12) {
+        if norm.is_nan() || norm <= 1e-12 {
             return Err(NnError::config(
                 "gaussian",
                 "rank-deficient matrix in orthogonal init",

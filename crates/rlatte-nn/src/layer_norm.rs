@@ -56,7 +56,7 @@ impl LayerNorm {
         if cfg.dim == 0 {
             return Err(NnError::config("dim", "LayerNorm over zero features"));
         }
-        if !(cfg.eps > 0.0) {
+        if cfg.eps.is_nan() || cfg.eps <= 0.0 {
             return Err(NnError::config(
                 "eps",
                 format!("must be positive, got {}", cfg.eps),

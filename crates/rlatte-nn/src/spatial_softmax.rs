@@ -81,7 +81,7 @@ mod tests {
         let x = Var::from_tensor(&Tensor::randn(0f64, 1.5, (2, 2, 3, 3), &dev).unwrap()).unwrap();
         let r = Tensor::randn(0f64, 1.0, (2, 2, 3, 3), &dev).unwrap();
         let rep = check_gradients(
-            &[x.clone()],
+            std::slice::from_ref(&x),
             || spatial_softmax(x.as_tensor())?.mul(&r)?.sum_all(),
             1e-6,
             100,

@@ -12,7 +12,7 @@ use rlatte_encoder::Encoder;
 use rlatte_nn::{Mlp, MlpConfig, SquashedGaussian};
 
 use crate::config::{ObservationConfig, SacConfig};
-use crate::critic::{Critic, ObsEncoder};
+use crate::critic::{Critic, ObsDims, ObsEncoder};
 use crate::error::{Result, SacError};
 
 /// The policy network.
@@ -43,6 +43,38 @@ impl Actor {
                 ))
             }
         };
+        Self::with_encoder(cfg, encoder, action_dim, vb)
+    }
+
+    /// An actor that owns its whole encoder (trunk under `encoder.trunk.*`,
+    /// head under `encoder.head.*`, MLP under `mlp.*`), for behaviour cloning:
+    /// [`Actor::dist`] then trains trunk, head and MLP together.
+    pub fn standalone(
+        cfg: &SacConfig,
+        obs: ObsDims,
+        action_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let encoder = match (&cfg.observation, obs) {
+            (ObservationConfig::Pixels(p), ObsDims::Pixels(shape)) => {
+                ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
+            }
+            (ObservationConfig::State, ObsDims::State(dim)) => ObsEncoder::State { dim },
+            _ => {
+                return Err(SacError::Config(
+                    "observation config and observation dims disagree (pixels vs state)".into(),
+                ))
+            }
+        };
+        Self::with_encoder(cfg, encoder, action_dim, vb)
+    }
+
+    fn with_encoder(
+        cfg: &SacConfig,
+        encoder: ObsEncoder,
+        action_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let mlp = Mlp::new(
             &MlpConfig {
                 input_dim: encoder.feature_dim(),

@@ -438,6 +438,53 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// The valid positions, oldest first (what [`ReplayBuffer::gather_into`] accepts).
+    pub fn positions(&self) -> std::ops::Range<usize> {
+        0..self.len()
+    }
+
+    fn slot_of(&self, position: usize) -> Result<usize> {
+        if position >= self.len() {
+            return Err(SacError::Input(format!(
+                "position {position} out of range: buffer holds {} valid transitions",
+                self.len()
+            )));
+        }
+        let t = self.valid_start + position as u64;
+        Ok((t % self.config.capacity as u64) as usize)
+    }
+
+    /// An id of the episode the transition at `position` belongs to: equal
+    /// ids mean the same episode, and ids grow with time.
+    pub fn episode_id(&self, position: usize) -> Result<u64> {
+        Ok(self.episode_first[self.slot_of(position)?])
+    }
+
+    /// The action stored at `position`.
+    pub fn action(&self, position: usize) -> Result<&[f32]> {
+        let slot = self.slot_of(position)?;
+        let ad = self.layout.action_dim;
+        Ok(&self.actions[slot * ad..(slot + 1) * ad])
+    }
+
+    /// Copy the stacked pixel observation (`k·C × H × W`, oldest frame first)
+    /// of the transition at `position` into `dst` (length `stacked_shape().len()`).
+    pub fn obs_stack_into(&self, position: usize, dst: &mut [u8]) -> Result<()> {
+        let slot = self.slot_of(position)?;
+        let need = self
+            .stacked_shape()
+            .map(|s| s.len())
+            .ok_or_else(|| SacError::Input("this replay stores no pixels".into()))?;
+        if dst.len() != need {
+            return Err(SacError::Input(format!(
+                "destination has {} bytes, a stack needs {need}",
+                dst.len()
+            )));
+        }
+        self.gather_stack(self.next_frame[slot] - 1, self.episode_first[slot], dst);
+        Ok(())
+    }
+
     /// Save the buffer to `path` atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
         let slots = (self.total_transitions.min(self.config.capacity as u64)) as usize;

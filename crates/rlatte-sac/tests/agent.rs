@@ -499,3 +499,49 @@ fn agent_state_round_trip_gives_identical_actions_and_losses() {
     missing.remove("critic/q1.fc0.weight");
     assert!(b.load_state(&missing, &meta).is_err());
 }
+
+#[test]
+fn standalone_actor_trains_its_own_trunk() {
+    use rlatte_sac::actor::Actor;
+    use rlatte_sac::critic::ObsDims;
+    let group = rlatte_nn::ParamGroup::new(0, &DEV);
+    let shape = rlatte_encoder::ObsShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
+    let actor = Actor::standalone(
+        &pixel_cfg(tiny_pixel()),
+        ObsDims::Pixels(shape),
+        2,
+        group.vb(),
+    )
+    .unwrap();
+    let names = group.names();
+    assert!(
+        names.iter().any(|n| n.starts_with("encoder.trunk.")),
+        "{names:?}"
+    );
+    let batch = pixel_batch(
+        2,
+        PixelShape {
+            channels: 9,
+            height: 24,
+            width: 24,
+        },
+        2,
+        1,
+    );
+    let dist = actor.dist(&batch.obs).unwrap();
+    let loss =
+        (dist.mu().sqr().unwrap().sum_all().unwrap() + dist.log_std().sum_all().unwrap()).unwrap();
+    let grads = loss.backward().unwrap();
+    for (n, v) in group.named_vars() {
+        if n.ends_with("weight") {
+            let g = grads
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("{n} got no gradient"));
+            assert!(vals(g).iter().any(|x| *x != 0.0), "{n} has a zero gradient");
+        }
+    }
+}

@@ -313,3 +313,26 @@ fn save_load_round_trip_and_bad_files() {
         "{names:?}"
     );
 }
+
+#[test]
+fn per_position_reader_matches_gather() {
+    let mut buf = ReplayBuffer::new(&cfg(8, 0.5), layout()).unwrap();
+    for ep in 0..5u8 {
+        run_episode(&mut buf, ep, 3, false);
+    }
+    let out = gather_all(&buf);
+    assert_eq!(buf.positions(), 0..buf.len());
+    let mut stack = vec![0u8; buf.stacked_shape().unwrap().len()];
+    for p in buf.positions() {
+        buf.obs_stack_into(p, &mut stack).unwrap();
+        assert_eq!(stack, out.obs_pixels[p * 6..(p + 1) * 6]);
+        assert_eq!(buf.action(p).unwrap(), &out.action[p..p + 1]);
+        let same_episode = out.obs_state[2 * p] == out.obs_state[2 * buf.positions().start];
+        assert_eq!(
+            buf.episode_id(p).unwrap() == buf.episode_id(0).unwrap(),
+            same_episode
+        );
+    }
+    assert!(buf.episode_id(buf.len()).is_err());
+    assert!(buf.obs_stack_into(0, &mut [0u8; 5]).is_err());
+}

@@ -42,8 +42,12 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
     let state_path = ckpt.join("state.ron");
     let text = std::fs::read_to_string(&state_path)
         .with_context(|| format!("cannot read {}", state_path.display()))?;
-    let meta: CheckpointMeta = ron::from_str(&text)
-        .with_context(|| format!("{} is not a checkpoint state of this version", state_path.display()))?;
+    let meta: CheckpointMeta = ron::from_str(&text).with_context(|| {
+        format!(
+            "{} is not a checkpoint state of this version",
+            state_path.display()
+        )
+    })?;
     let tensors = rlatte_nn::params::load_tensors(&ckpt.join("agent.safetensors"), device)?;
     let env = envs::build_with(&cfg, render)?;
     let spec = env.spec().clone();
@@ -60,7 +64,13 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
         }
         ObservationConfig::State => AgentObsSpec::State(spec.state_dim),
     };
-    let mut agent = SacAgent::new(&meta.sac, obs_spec, spec.action_dim(), meta.train.seed, device)?;
+    let mut agent = SacAgent::new(
+        &meta.sac,
+        obs_spec,
+        spec.action_dim(),
+        meta.train.seed,
+        device,
+    )?;
     agent
         .load_state(&tensors, &meta.agent)
         .with_context(|| format!("cannot load {}", ckpt.display()))?;
@@ -130,7 +140,10 @@ impl LoadedAgent {
     ) -> Result<f64> {
         let spec = env.spec().clone();
         let mut ts = env.reset(seed)?;
-        let mut stacker = spec.pixels.filter(|_| self.pixels()).map(|f| Stacker::new(self.frame_stack, f.len()));
+        let mut stacker = spec
+            .pixels
+            .filter(|_| self.pixels())
+            .map(|f| Stacker::new(self.frame_stack, f.len()));
         if let (Some(s), Some(px)) = (stacker.as_mut(), ts.observation.pixels.as_deref()) {
             s.reset(px);
         }

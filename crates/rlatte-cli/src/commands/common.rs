@@ -52,19 +52,23 @@ impl ExperimentFlags {
             ..Request::default()
         };
         if let Some(t) = &self.task {
-            let task: Task = t
-                .parse()
-                .map_err(|e| anyhow!("--task: {e}"))?;
+            let task: Task = t.parse().map_err(|e| anyhow!("--task: {e}"))?;
             req.flags.set("--task", "env.task", task.name().into());
         }
         req.encoder = self.encoder;
-        if self.encoder == Some(EncoderKind::State) && (self.variant.is_some() || self.aug.is_some()) {
+        if self.encoder == Some(EncoderKind::State)
+            && (self.variant.is_some() || self.aug.is_some())
+        {
             return Err(anyhow!(
                 "--encoder state has no image encoder: drop --variant and --aug"
             ));
         }
-        if self.variant.as_deref().is_some_and(|v| v != "full") && self.encoder == Some(EncoderKind::Pixel) {
-            return Err(anyhow!("--variant is an R-LAtte variant: use --encoder rlatte (the default)"));
+        if self.variant.as_deref().is_some_and(|v| v != "full")
+            && self.encoder == Some(EncoderKind::Pixel)
+        {
+            return Err(anyhow!(
+                "--variant is an R-LAtte variant: use --encoder rlatte (the default)"
+            ));
         }
         if let Some(v) = &self.variant {
             if v != "full" {
@@ -93,7 +97,8 @@ impl ExperimentFlags {
             req.flags.set("--seed", "train.seed", s.to_string());
         }
         if let Some(s) = self.env_steps {
-            req.flags.set("--env-steps", "train.total_env_steps", s.to_string());
+            req.flags
+                .set("--env-steps", "train.total_env_steps", s.to_string());
         }
         Ok(req)
     }
@@ -103,11 +108,6 @@ impl ExperimentFlags {
         let req = self.request()?;
         Ok(config::compose(&req)?.0)
     }
-}
-
-/// The error of a command whose building blocks have not landed yet.
-pub fn not_available(what: &str) -> anyhow::Error {
-    anyhow!("not available yet: {what}")
 }
 
 /// A channels-first RGB frame (`[3, H, W]` u8) as an image.

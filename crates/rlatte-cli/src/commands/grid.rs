@@ -97,7 +97,12 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         Plan::Start(reuse) => {
             if let Some(dir) = reuse {
                 // An attempt that died before its first checkpoint: start it again.
-                for f in [files::CONFIG, files::EVAL_CSV, files::TRAIN_CSV, files::GIT_COMMIT] {
+                for f in [
+                    files::CONFIG,
+                    files::EVAL_CSV,
+                    files::TRAIN_CSV,
+                    files::GIT_COMMIT,
+                ] {
                     let p = dir.join(f);
                     if p.exists() {
                         std::fs::remove_file(&p)
@@ -124,7 +129,10 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     }
     if let (Some(a), true) = (opts.aug, job.encoder != EncoderKind::State) {
         use clap::ValueEnum;
-        let name = a.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default();
+        let name = a
+            .to_possible_value()
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default();
         cmd.arg("--aug").arg(name);
     }
     Ok(cmd)
@@ -142,7 +150,9 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     for job in jobs {
         let p = plan(&opts.runs_root, job);
         match &p {
-            Plan::Skip(dir) => tracing::info!("skip   {} (finished: {})", job.name(), dir.display()),
+            Plan::Skip(dir) => {
+                tracing::info!("skip   {} (finished: {})", job.name(), dir.display())
+            }
             Plan::Resume(dir) => tracing::info!("resume {} ({})", job.name(), dir.display()),
             Plan::Start(_) => tracing::info!("start  {}", job.name()),
         }
@@ -208,14 +218,22 @@ pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
     let mut out = Vec::new();
     for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         if let Some((a, b)) = part.split_once("..") {
-            let a: u64 = a.parse().with_context(|| format!("bad seed range `{part}`"))?;
-            let b: u64 = b.trim_start_matches('=').parse().with_context(|| format!("bad seed range `{part}`"))?;
+            let a: u64 = a
+                .parse()
+                .with_context(|| format!("bad seed range `{part}`"))?;
+            let b: u64 = b
+                .trim_start_matches('=')
+                .parse()
+                .with_context(|| format!("bad seed range `{part}`"))?;
             if b < a {
                 bail!("empty seed range `{part}`");
             }
             out.extend(a..=b);
         } else {
-            out.push(part.parse().with_context(|| format!("bad seed `{part}`: use e.g. 1,2,3 or 1..3"))?);
+            out.push(
+                part.parse()
+                    .with_context(|| format!("bad seed `{part}`: use e.g. 1,2,3 or 1..3"))?,
+            );
         }
     }
     if out.is_empty() {
@@ -246,7 +264,9 @@ mod tests {
             seed: 2,
         };
         assert_eq!(plan(root.path(), &job), Plan::Start(None));
-        let d = root.path().join("cartpole_swingup__rlatte-concat__s2__20260101-000000");
+        let d = root
+            .path()
+            .join("cartpole_swingup__rlatte-concat__s2__20260101-000000");
         std::fs::create_dir_all(d.join("checkpoints")).unwrap();
         std::fs::write(d.join("config.ron"), "()").unwrap();
         assert_eq!(plan(root.path(), &job), Plan::Start(Some(d.clone())));

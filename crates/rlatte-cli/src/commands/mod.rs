@@ -47,9 +47,8 @@ commands! {
     Params => params::ParamsArgs,
     /// Print the resolved configuration for the given flags, without running anything.
     Config => config::ConfigArgs,
-    // Behaviour cloning (issue 6) adds its two commands here:
-    // /// Collect a replay dataset with a trained agent.
-    // Collect => collect::CollectArgs,
-    // /// Behaviour cloning from a collected dataset.
-    // Bc => bc::BcArgs,
+    /// Collect a replay dataset with a trained agent (state or pixel expert, pixels rendered).
+    Collect => collect::CollectArgs,
+    /// Behaviour cloning from a collected dataset (the paper's Figure 4).
+    Bc => bc::BcArgs,
 }

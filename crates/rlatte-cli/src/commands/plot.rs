@@ -47,7 +47,6 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         curves.push(Curve {
             task: cfg.env.task.name().to_string(),
             label: cfg.label(),
-            seed: cfg.train.seed,
             rows,
         });
     }

@@ -112,7 +112,7 @@ impl TrainObserver for Observer {
         let agent_step = self.init_steps + m.update / self.updates_per_step.max(1);
         let env_step = agent_step * self.action_repeat;
         self.progress.update(env_step, Some(m.update + 1));
-        if m.update % self.update_every != 0 {
+        if !m.update.is_multiple_of(self.update_every) {
             return;
         }
         let row = TrainRow {

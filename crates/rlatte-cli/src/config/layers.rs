@@ -83,22 +83,22 @@ pub struct Layers {
 pub struct Emitted {
     /// RON text of the merged document.
     pub text: String,
-    /// `(line, col, origin)` of every emitted token, in text order (1-based).
-    spans: Vec<(usize, usize, Origin)>,
+    /// `(line, col, origin, dotted field path)` of every emitted token, in text order (1-based).
+    spans: Vec<(usize, usize, Origin, String)>,
 }
 
 impl Emitted {
     /// The origin of the token at or before a 1-based position of [`Emitted::text`].
-    pub fn origin_at(&self, line: usize, col: usize) -> Option<&Origin> {
+    pub fn origin_at(&self, line: usize, col: usize) -> Option<(&Origin, &str)> {
         let mut best = None;
-        for (l, c, o) in &self.spans {
+        for (l, c, o, p) in &self.spans {
             if (*l, *c) <= (line, col) {
-                best = Some(o);
+                best = Some((o, p.as_str()));
             } else {
                 break;
             }
         }
-        best.or_else(|| self.spans.first().map(|s| &s.2))
+        best.or_else(|| self.spans.first().map(|s| (&s.2, s.3.as_str())))
     }
 }
 
@@ -413,7 +413,10 @@ impl Layers {
         let mut tokens = tokenize(src, &file)?;
         let mut extensions = Vec::new();
         while tokens.len() >= 3 && tokens[0].text == "#" && tokens[1].text == "!" {
-            let close = tokens.iter().position(|t| t.text == "]").unwrap_or(tokens.len() - 1);
+            let close = tokens
+                .iter()
+                .position(|t| t.text == "]")
+                .unwrap_or(tokens.len() - 1);
             extensions.push(
                 tokens[..=close]
                     .iter()
@@ -515,6 +518,7 @@ impl Layers {
             spans: Vec::new(),
             line: 1,
             col: 1,
+            path: Vec::new(),
         };
         for e in &self.extensions {
             out.raw(e);
@@ -532,18 +536,23 @@ impl Layers {
     pub fn deserialize<T: serde::de::DeserializeOwned>(&self) -> Result<T, LocatedError> {
         let emitted = self.emit();
         ron::from_str::<T>(&emitted.text).map_err(|e| {
-            let origin = emitted
+            let (origin, path) = emitted
                 .origin_at(e.position.line, e.position.col)
-                .cloned()
-                .unwrap_or(Origin {
-                    file: Arc::from("<merged configuration>"),
-                    line: e.position.line,
-                    col: e.position.col,
-                });
-            LocatedError {
-                origin,
-                message: e.code.to_string(),
-            }
+                .map(|(o, p)| (o.clone(), p.to_string()))
+                .unwrap_or((
+                    Origin {
+                        file: Arc::from("<merged configuration>"),
+                        line: e.position.line,
+                        col: e.position.col,
+                    },
+                    String::new(),
+                ));
+            let message = if path.is_empty() {
+                e.code.to_string()
+            } else {
+                format!("`{path}`: {}", e.code)
+            };
+            LocatedError { origin, message }
         })
     }
 }
@@ -589,9 +598,10 @@ fn merge(base: &mut Node, over: Node) {
 
 struct Emitter {
     text: String,
-    spans: Vec<(usize, usize, Origin)>,
+    spans: Vec<(usize, usize, Origin, String)>,
     line: usize,
     col: usize,
+    path: Vec<String>,
 }
 
 impl Emitter {
@@ -610,7 +620,8 @@ impl Emitter {
         if space {
             self.raw(" ");
         }
-        self.spans.push((self.line, self.col, t.origin.clone()));
+        self.spans
+            .push((self.line, self.col, t.origin.clone(), self.path.join(".")));
         self.raw(&t.text);
     }
 
@@ -625,14 +636,17 @@ impl Emitter {
                 if let Some(n) = &s.name {
                     self.token(n, false);
                 }
-                self.spans.push((self.line, self.col, s.open.clone()));
+                self.spans
+                    .push((self.line, self.col, s.open.clone(), self.path.join(".")));
                 self.raw(if s.newtype { "((" } else { "(" });
                 self.newline();
                 for (k, v) in &s.fields {
                     self.raw(&"    ".repeat(indent + 1));
+                    self.path.push(k.text.clone());
                     self.token(k, false);
                     self.raw(": ");
                     self.node(v, indent + 1);
+                    self.path.pop();
                     self.raw(",");
                     self.newline();
                 }
@@ -691,7 +705,10 @@ mod tests {
                 opt: Some(3)
             }
         );
-        assert_eq!(l.origin_of("inner.kind").unwrap().to_string(), "over.ron:1:10");
+        assert_eq!(
+            l.origin_of("inner.kind").unwrap().to_string(),
+            "over.ron:1:10"
+        );
         assert_eq!(l.leaf_text("inner.kind").as_deref(), Some("Two"));
     }
 
@@ -724,11 +741,23 @@ mod tests {
     fn newtype_variants_merge_field_by_field() {
         let mut l = Layers::parse("Pixels((size: 3, kind: One))", "b").unwrap();
         l.overlay(Layers::parse("(kind: Two)", "o").unwrap());
-        assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::Pixels(Px { size: 3, kind: Kind::Two }));
+        assert_eq!(
+            l.deserialize::<Obs>().unwrap(),
+            Obs::Pixels(Px {
+                size: 3,
+                kind: Kind::Two
+            })
+        );
         l.overlay(Layers::parse("State", "o2").unwrap());
         assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::State);
         l.overlay(Layers::parse("Pixels((size: 5, kind: One))", "o3").unwrap());
-        assert_eq!(l.deserialize::<Obs>().unwrap(), Obs::Pixels(Px { size: 5, kind: Kind::One }));
+        assert_eq!(
+            l.deserialize::<Obs>().unwrap(),
+            Obs::Pixels(Px {
+                size: 5,
+                kind: Kind::One
+            })
+        );
     }
 
     #[test]
@@ -749,8 +778,13 @@ mod tests {
         let mut l = Layers::parse(BASE, "base.ron").unwrap();
         l.overlay(Layers::parse("(inner: (a: \"three\"))", "over.ron").unwrap());
         let e = l.deserialize::<Outer>().unwrap_err();
-        assert_eq!((e.origin.file.as_ref(), e.origin.line), ("over.ron", 1), "{e}");
+        assert_eq!(
+            (e.origin.file.as_ref(), e.origin.line),
+            ("over.ron", 1),
+            "{e}"
+        );
         assert_eq!(e.origin.col, 13, "{e}");
+        assert!(e.message.starts_with("`inner.a`"), "{e}");
     }
 
     #[test]

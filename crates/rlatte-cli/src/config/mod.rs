@@ -8,9 +8,9 @@ pub mod layers;
 
 use anyhow::Result;
 use layers::{Layers, LocatedError};
+use rlatte_encoder::{EncoderConfig, Variant};
 use rlatte_envs::render::RenderConfig;
 use rlatte_envs::task::Task;
-use rlatte_encoder::{EncoderConfig, Variant};
 use rlatte_sac::config::{ObservationConfig, SacConfig, TrainConfig};
 use rlatte_sac::Augmentation;
 use serde::{Deserialize, Serialize};
@@ -165,34 +165,134 @@ impl ExperimentConfig {
     pub fn validate(&self) -> Vec<Invalid> {
         let mut v = Vec::new();
         let t = &self.train;
-        check(&mut v, t.total_env_steps > 0, "train.total_env_steps", "must be at least 1");
-        check(&mut v, t.action_repeat > 0, "train.action_repeat", "must be at least 1");
-        check(&mut v, t.eval_every_agent_steps > 0, "train.eval_every_agent_steps", "must be at least 1 (evaluation frequency in agent steps)");
-        check(&mut v, t.eval_episodes > 0, "train.eval_episodes", "must be at least 1");
-        check(&mut v, t.updates_per_step > 0, "train.updates_per_step", "must be at least 1");
-        check(&mut v, t.checkpoint_every_agent_steps != Some(0), "train.checkpoint_every_agent_steps", "must be at least 1, or None");
-        check(&mut v, t.replay.capacity > 0, "train.replay.capacity", "must be at least 1");
-        check(&mut v, t.replay.frame_stack > 0, "train.replay.frame_stack", "must be at least 1");
-        check(&mut v, self.sac.batch_size > 0, "sac.batch_size", "must be at least 1");
-        check(&mut v, (0.0..=1.0).contains(&self.sac.discount), "sac.discount", "must be in [0, 1]");
-        check(&mut v, self.sac.init_temperature > 0.0, "sac.init_temperature", "must be above 0");
-        check(&mut v, (0.0..=1.0).contains(&self.sac.critic_tau), "sac.critic_tau", "must be in [0, 1]");
-        check(&mut v, (0.0..=1.0).contains(&self.sac.encoder_tau), "sac.encoder_tau", "must be in [0, 1]");
-        check(&mut v, self.sac.actor_update_every > 0, "sac.actor_update_every", "must be at least 1");
-        check(&mut v, self.sac.target_update_every > 0, "sac.target_update_every", "must be at least 1");
-        check(&mut v, !self.sac.hidden_dims.contains(&0), "sac.hidden_dims", "must not contain 0");
+        check(
+            &mut v,
+            t.total_env_steps > 0,
+            "train.total_env_steps",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            t.action_repeat > 0,
+            "train.action_repeat",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            t.eval_every_agent_steps > 0,
+            "train.eval_every_agent_steps",
+            "must be at least 1 (evaluation frequency in agent steps)",
+        );
+        check(
+            &mut v,
+            t.eval_episodes > 0,
+            "train.eval_episodes",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            t.updates_per_step > 0,
+            "train.updates_per_step",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            t.checkpoint_every_agent_steps != Some(0),
+            "train.checkpoint_every_agent_steps",
+            "must be at least 1, or None",
+        );
+        check(
+            &mut v,
+            t.replay.capacity > 0,
+            "train.replay.capacity",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            t.replay.frame_stack > 0,
+            "train.replay.frame_stack",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            self.sac.batch_size > 0,
+            "sac.batch_size",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            (0.0..=1.0).contains(&self.sac.discount),
+            "sac.discount",
+            "must be in [0, 1]",
+        );
+        check(
+            &mut v,
+            self.sac.init_temperature > 0.0,
+            "sac.init_temperature",
+            "must be above 0",
+        );
+        check(
+            &mut v,
+            (0.0..=1.0).contains(&self.sac.critic_tau),
+            "sac.critic_tau",
+            "must be in [0, 1]",
+        );
+        check(
+            &mut v,
+            (0.0..=1.0).contains(&self.sac.encoder_tau),
+            "sac.encoder_tau",
+            "must be in [0, 1]",
+        );
+        check(
+            &mut v,
+            self.sac.actor_update_every > 0,
+            "sac.actor_update_every",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            self.sac.target_update_every > 0,
+            "sac.target_update_every",
+            "must be at least 1",
+        );
+        check(
+            &mut v,
+            !self.sac.hidden_dims.contains(&0),
+            "sac.hidden_dims",
+            "must not contain 0",
+        );
         for (path, lr) in [
             ("sac.critic_optimizer", self.sac.critic_optimizer.lr),
             ("sac.actor_optimizer", self.sac.actor_optimizer.lr),
             ("sac.alpha_optimizer", self.sac.alpha_optimizer.lr),
         ] {
-            check(&mut v, lr > 0.0 && lr.is_finite(), path, format!("lr must be above 0, got {lr}"));
+            check(
+                &mut v,
+                lr > 0.0 && lr.is_finite(),
+                path,
+                format!("lr must be above 0, got {lr}"),
+            );
         }
-        check(&mut v, self.log.update_every > 0, "log.update_every", "must be at least 1");
+        check(
+            &mut v,
+            self.log.update_every > 0,
+            "log.update_every",
+            "must be at least 1",
+        );
         if let ObservationConfig::Pixels(px) = &self.sac.observation {
             let (w, h) = (self.env.render.width, self.env.render.height);
-            check(&mut v, w > 0 && h > 0, "env.render", "width and height must be at least 1");
-            check(&mut v, self.env.image_size > 0, "env.image_size", "must be at least 1");
+            check(
+                &mut v,
+                w > 0 && h > 0,
+                "env.render",
+                "width and height must be at least 1",
+            );
+            check(
+                &mut v,
+                self.env.image_size > 0,
+                "env.image_size",
+                "must be at least 1",
+            );
             check(
                 &mut v,
                 self.env.image_size <= w.min(h),
@@ -204,7 +304,10 @@ impl ExperimentConfig {
                     &mut v,
                     size == self.env.image_size,
                     "sac.observation.augmentation",
-                    format!("crop size {size} must equal env.image_size {}", self.env.image_size),
+                    format!(
+                        "crop size {size} must equal env.image_size {}",
+                        self.env.image_size
+                    ),
                 ),
                 Augmentation::Shift { pad } => check(
                     &mut v,
@@ -224,7 +327,10 @@ impl ExperimentConfig {
         if v.is_empty() {
             return Ok(());
         }
-        let lines: Vec<String> = v.iter().map(|i| format!("`{}` {}", i.path, i.message)).collect();
+        let lines: Vec<String> = v
+            .iter()
+            .map(|i| format!("`{}` {}", i.path, i.message))
+            .collect();
         anyhow::bail!("invalid configuration:\n{}", lines.join("\n"))
     }
 
@@ -363,7 +469,9 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     if let Some(u) = &user {
         sized.overlay(u.clone());
     }
-    let image_size = sized.leaf_text("env.image_size").unwrap_or_else(|| "84".into());
+    let image_size = sized
+        .leaf_text("env.image_size")
+        .unwrap_or_else(|| "84".into());
     let flag_layers = req
         .flags
         .items
@@ -419,7 +527,11 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
             EncoderKind::Rlatte | EncoderKind::Pixel => {
                 layers.name_at("sac.observation").as_deref() == Some("Pixels")
                     && layers.name_at("sac.observation.encoder").as_deref()
-                        == Some(if kind == EncoderKind::Pixel { "Pixel" } else { "RLatte" })
+                        == Some(if kind == EncoderKind::Pixel {
+                            "Pixel"
+                        } else {
+                            "RLatte"
+                        })
             }
         };
         if !same {
@@ -518,13 +630,22 @@ mod tests {
             compose(&req).unwrap().0
         };
         let c = get(Task::CartpoleSwingup);
-        assert_eq!((c.train.action_repeat, c.train.eval_every_agent_steps), (8, 2500));
+        assert_eq!(
+            (c.train.action_repeat, c.train.eval_every_agent_steps),
+            (8, 2500)
+        );
         let w = get(Task::WalkerWalk);
-        assert_eq!((w.train.action_repeat, w.train.eval_every_agent_steps), (2, 1000));
+        assert_eq!(
+            (w.train.action_repeat, w.train.eval_every_agent_steps),
+            (2, 1000)
+        );
         assert_eq!(get(Task::FingerSpin).train.action_repeat, 2);
         let h = get(Task::CheetahRun);
         assert_eq!(h.train.action_repeat, 4);
-        assert_eq!((h.sac.critic_optimizer.lr, h.sac.actor_optimizer.lr), (2e-4, 2e-4));
+        assert_eq!(
+            (h.sac.critic_optimizer.lr, h.sac.actor_optimizer.lr),
+            (2e-4, 2e-4)
+        );
         assert_eq!(c.sac.critic_optimizer.lr, 1e-3);
         assert_eq!(get(Task::ReacherEasy).train.action_repeat, 4);
         // The default run: R-LAtte, no augmentation, Table 1's SAC constants.

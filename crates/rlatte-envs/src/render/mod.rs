@@ -331,26 +331,24 @@ impl Renderer {
         }
 
         let mut scene = MjvScene::new(model, model.ngeom().max(0) as usize + EXTRA_SCENE_GEOMS);
-        let mut context = match cfg.mode {
-            VisualMode::Faithful if std::env::var_os("RLATTE_TMP_SMALLBUF").is_some() => {
-                let mut small = model.clone();
-                unsafe {
-                    small.ffi_mut().vis.global.offwidth = cfg.width as i32;
-                    small.ffi_mut().vis.global.offheight = cfg.height as i32;
-                }
-                unsafe { MjrContext::new(&small) }
+        // MuJoCo's context is made from a copy of the model whose offscreen buffer is exactly
+        // the frame size (the model's own 640x480 costs clears and resolves of pixels never
+        // read; the frame is byte-identical, see tests/render_egl.rs), and, in fast mode, has
+        // no multisampling.
+        let mut context_model = model.clone();
+        // SAFETY: only visual settings of the copy change; counts and layout stay the same.
+        unsafe {
+            let vis = &mut context_model.ffi_mut().vis;
+            vis.global.offwidth = cfg.width as i32;
+            vis.global.offheight = cfg.height as i32;
+            if cfg.mode == VisualMode::Fast {
+                vis.quality.offsamples = 0;
             }
-            // SAFETY: the GL context was made current just above, on this thread, and stays
-            // alive (and is made current again) until the MjrContext is dropped.
-            VisualMode::Faithful => unsafe { MjrContext::new(model) },
-            VisualMode::Fast => {
-                let mut single_sample = model.clone();
-                // SAFETY: only the offscreen sample count changes; the layout stays the same.
-                unsafe { single_sample.ffi_mut().vis.quality.offsamples = 0 };
-                // SAFETY: as above.
-                unsafe { MjrContext::new(&single_sample) }
-            }
-        };
+        }
+        // SAFETY: the GL context was made current just above, on this thread, and stays alive
+        // (and is made current again) until the MjrContext is dropped.
+        let mut context = unsafe { MjrContext::new(&context_model) };
+        drop(context_model);
         context.offscreen();
         if cfg.mode == VisualMode::Fast {
             // SAFETY: writes two entries of the scene's render-flag array.

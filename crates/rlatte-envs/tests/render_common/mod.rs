@@ -1,5 +1,7 @@
 //! Helpers shared by the render test binaries: loading a DMC model, reading the dm_control
-//! reference fixtures, comparing frames.
+//! reference fixtures, comparing frames. Every helper that touches MuJoCo first runs
+//! `common::init()` (tests/common/mod.rs: MuJoCo logs to the console, not to a file); each test
+//! binary that uses this module declares `mod common;` too.
 #![allow(dead_code)]
 
 use std::path::PathBuf;
@@ -15,6 +17,7 @@ pub fn models_dir() -> PathBuf {
 
 /// Loads `<domain>.xml` and makes its data.
 pub fn load_model(domain: &str) -> (Box<MjModel>, MjData<Box<MjModel>>) {
+    crate::common::init();
     let path = models_dir().join(format!("{domain}.xml"));
     let model = MjModel::from_xml(&path).unwrap_or_else(|e| panic!("load {}: {e}", path.display()));
     let data = MjData::new(Box::new(model.clone()));
@@ -177,6 +180,7 @@ pub fn apply_model_values(model: &mut MjModel, values: &[(String, usize, Vec<f64
 
 /// Builds model and data in the reference state (model values, qpos, qvel, mj_forward).
 pub fn reference_physics(domain: &str, r: &Reference) -> (Box<MjModel>, MjData<Box<MjModel>>) {
+    crate::common::init();
     let path = models_dir().join(format!("{domain}.xml"));
     let mut model = MjModel::from_xml(&path).unwrap();
     apply_model_values(&mut model, &r.model);

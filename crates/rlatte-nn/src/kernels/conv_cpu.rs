@@ -4,11 +4,41 @@
 //! and bias gradients. A 1×1 stride-1 unpadded convolution skips im2col (the
 //! input already is the patch matrix).
 
+use std::cell::RefCell;
+
 use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::im2col::{col2im, im2col, ConvGeom};
 use super::sgemm::{sgemm, MatRef};
+
+thread_local! {
+    /// Scratch buffers of this thread (im2col patches, masked gradients),
+    /// kept between calls so the large buffers are neither re-allocated nor
+    /// re-zeroed for every layer and batch.
+    static SCRATCH: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A scratch buffer of `len` elements from this thread's pool. Its contents
+/// are arbitrary: callers overwrite every element before reading it.
+fn take_scratch(len: usize) -> Vec<f32> {
+    let mut v = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
+    v.truncate(len);
+    v.resize(len, 0.0);
+    v
+}
+
+/// Return a buffer from [`take_scratch`] to this thread's pool.
+fn put_scratch(v: Vec<f32>) {
+    if v.capacity() > 0 {
+        SCRATCH.with(|s| {
+            let mut s = s.borrow_mut();
+            if s.len() < 4 {
+                s.push(v);
+            }
+        });
+    }
+}
 
 /// Gradients produced by [`backward`]; `None` where not requested.
 pub(crate) struct ConvGrads {
@@ -58,7 +88,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
             let mut col = if g.is_pointwise() {
                 Vec::new()
             } else {
-                vec![0.0f32; kdim * ohw]
+                take_scratch(kdim * ohw)
             };
             for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
                 let rhs = if g.is_pointwise() {
@@ -76,6 +106,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
                     }
                 }
             }
+            put_scratch(col);
         });
     y
 }
@@ -103,17 +134,17 @@ pub(crate) fn backward(
         let mut dw = vec![0.0f32; dw_len];
         let mut db = vec![0.0f32; db_len];
         let mut gbuf = if relu {
-            vec![0.0f32; out_len]
+            take_scratch(out_len)
         } else {
             Vec::new()
         };
         let mut col = if need.dw && !g.is_pointwise() {
-            vec![0.0f32; kdim * ohw]
+            take_scratch(kdim * ohw)
         } else {
             Vec::new()
         };
         let mut dcol = if need.dx && !g.is_pointwise() {
-            vec![0.0f32; kdim * ohw]
+            take_scratch(kdim * ohw)
         } else {
             Vec::new()
         };
@@ -154,6 +185,9 @@ pub(crate) fn backward(
                 }
             }
         }
+        put_scratch(gbuf);
+        put_scratch(col);
+        put_scratch(dcol);
         (dw, db)
     };
 

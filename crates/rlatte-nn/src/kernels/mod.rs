@@ -19,6 +19,8 @@ mod im2col;
 mod optim;
 mod sgemm;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use candle_core::{DType, Result, Tensor};
 
 use conv_op::FastConv2d;
@@ -69,8 +71,26 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Resu
     }
 }
 
+/// Process-wide switch of the fast conv path (on by default).
+static FAST_PATH: AtomicBool = AtomicBool::new(true);
+
+/// Turn the fast CPU conv path on or off for the whole process (it is on by
+/// default). Off, [`conv2d`] always runs [`reference_conv2d`]: for A/B
+/// comparisons of learning and speed. Affects every thread.
+pub fn set_fast_path_enabled(enabled: bool) {
+    FAST_PATH.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the fast CPU conv path is switched on (see [`set_fast_path_enabled`]).
+pub fn fast_path_enabled() -> bool {
+    FAST_PATH.load(Ordering::Relaxed)
+}
+
 /// Whether [`conv2d`] takes the fast path for these operands, and its geometry.
 fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Option<ConvGeom> {
+    if !fast_path_enabled() {
+        return None;
+    }
     let cpu = x.device().is_cpu() && w.device().is_cpu() && b.is_none_or(|b| b.device().is_cpu());
     let f32s = x.dtype() == DType::F32
         && w.dtype() == DType::F32

@@ -1,0 +1,407 @@
+//! `rlatte bc`: offline behaviour cloning from a dataset written by
+//! `rlatte collect` (the paper's Figure 4 and Appendix A).
+//!
+//! One invocation runs one architecture: every learning rate (the search list
+//! with `--lr-search`, else `--lr`) × every seed, each on a fresh rlatte-sac
+//! actor, all on the same validation split. Each run writes
+//! `<out>/lr<lr>_seed<seed>/bc.csv` with `epoch,lr,seed,train_nll,val_nll,val_mse,env_return`
+//! (epoch 0 = before training; `env_return` only at checkpoints), and
+//! `<out>/summary.json` names the selected learning rate. The environment
+//! return of the cloned policy needs the expert's run folder (from the
+//! dataset's sidecar `<data>.json`, or `--env-run-dir`) to rebuild its task.
+
+use crate::commands::agent::Stacker;
+use crate::commands::collect::sidecar_path;
+use crate::config::{load_run_config, ExperimentConfig};
+use crate::envs;
+use crate::run_dir::{files, RunDir};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
+use rlatte_bc::{
+    run_study, Augmentation, BcArchitecture, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
+    ClonedPolicy, EpochMetrics, ObsShape, RunId,
+};
+use rlatte_envs::wrappers::ActionRepeat;
+use rlatte_envs::Env;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Encoder choices of `rlatte bc`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BcEncoderKind {
+    /// The R-LAtte attention encoder.
+    Rlatte,
+    /// RAD's (SAC-AE) pixel encoder.
+    Pixel,
+}
+
+/// Augmentation choices of `rlatte bc`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BcAugKind {
+    /// Centre crop to the encoder input everywhere.
+    None,
+    /// RAD random crop in training, centre crop in evaluation.
+    Crop,
+}
+
+/// Flags of `rlatte bc`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BcArgs {
+    /// Dataset written by `rlatte collect`.
+    #[arg(long, value_name = "FILE")]
+    pub data: PathBuf,
+    /// Encoder of the cloned actor.
+    #[arg(long, value_enum, default_value = "rlatte")]
+    pub encoder: BcEncoderKind,
+    /// Conv filters (32, or 64 for RAD's wide variant).
+    #[arg(long, default_value_t = 32)]
+    pub filters: usize,
+    /// Augmentation of training batches.
+    #[arg(long, value_enum, default_value = "none")]
+    pub aug: BcAugKind,
+    /// Learning rate without a search [default: 3e-4].
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Try every learning rate of {1e-3, 3e-4, 3e-3}.
+    #[arg(long)]
+    pub lr_search: bool,
+    /// Number of seeds (0, 1, ...).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Passes over the training split.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Minibatch size [default: 128].
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Side of the encoder input (frames are cropped to it) [default: 84].
+    #[arg(long, default_value_t = 84)]
+    pub input_size: usize,
+    /// Episodes per environment evaluation of the cloned policy (0: no environment evaluation).
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: usize,
+    /// Evaluate the environment return every this many epochs (and after the last).
+    #[arg(long)]
+    pub eval_every: Option<usize>,
+    /// Expert run folder whose task and action repeat the evaluation uses
+    /// [default: the `run_dir` of `<data>.json`].
+    #[arg(long, value_name = "DIR")]
+    pub env_run_dir: Option<PathBuf>,
+    /// Output folder [default: runs/bc/<data file stem>/<encoder>-<filters>-<aug>].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+impl BcArgs {
+    fn config(&self) -> Result<BcConfig> {
+        let architecture = match self.encoder {
+            BcEncoderKind::Rlatte => BcArchitecture::RLatte {
+                num_filters: self.filters,
+            },
+            BcEncoderKind::Pixel => BcArchitecture::Pixel {
+                num_filters: self.filters,
+            },
+        };
+        let d = BcConfig::default();
+        let cfg = BcConfig {
+            architecture,
+            augmentation: match self.aug {
+                BcAugKind::None => Augmentation::None,
+                BcAugKind::Crop => Augmentation::Crop,
+            },
+            lr: self.lr.unwrap_or(d.lr),
+            epochs: self.epochs.unwrap_or(d.epochs),
+            batch_size: self.batch_size.unwrap_or(d.batch_size),
+            seeds: (0..self.seeds).collect(),
+            eval_episodes: self.eval_episodes,
+            eval_every_epochs: self.eval_every.unwrap_or(d.eval_every_epochs),
+            ..d
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// Writes one bc.csv per run and evaluates the cloned policy in the environment.
+struct CliObserver {
+    out: PathBuf,
+    csv: Option<std::io::BufWriter<std::fs::File>>,
+    env: Option<EnvEval>,
+    error: Option<anyhow::Error>,
+}
+
+/// The task the expert ran on, built lazily.
+struct EnvEval {
+    cfg: ExperimentConfig,
+    env: Option<Box<dyn Env>>,
+}
+
+impl EnvEval {
+    fn mean_return(&mut self, policy: &ClonedPolicy<'_>, episodes: usize) -> Result<f64> {
+        if self.env.is_none() {
+            let env = ActionRepeat::new(
+                envs::dmc(&self.cfg, true)?,
+                self.cfg.train.action_repeat as usize,
+            )?;
+            self.env = Some(Box::new(env));
+        }
+        let env = self.env.as_mut().expect("built above");
+        let spec = env.spec().clone();
+        let frame = spec
+            .pixels
+            .context("the evaluation task renders no pixels")?;
+        let shape = policy.obs_shape();
+        if frame.channels == 0
+            || shape.channels % frame.channels != 0
+            || (frame.height, frame.width) != (shape.height, shape.width)
+        {
+            bail!(
+                "the evaluation task renders {}x{}x{} frames but the dataset stacks [{}, {}, {}]",
+                frame.channels,
+                frame.height,
+                frame.width,
+                shape.channels,
+                shape.height,
+                shape.width
+            );
+        }
+        let k = shape.channels / frame.channels;
+        let mut total = 0.0;
+        for ep in 0..episodes {
+            let mut ts = env.reset(2_000_000 + ep as u64)?;
+            let mut stack = Stacker::new(k, frame.len());
+            stack.reset(
+                ts.observation
+                    .pixels
+                    .as_deref()
+                    .context("no pixels after reset")?,
+            );
+            let mut t = 0;
+            loop {
+                let a = policy.act(&stack.data)?;
+                let a: Vec<f32> = a
+                    .iter()
+                    .zip(spec.action_low.iter().zip(&spec.action_high))
+                    .map(|(x, (lo, hi))| lo + 0.5 * (x.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
+                    .collect();
+                ts = env.step(&a)?;
+                total += ts.reward;
+                t += 1;
+                stack.push(
+                    ts.observation
+                        .pixels
+                        .as_deref()
+                        .context("no pixels after step")?,
+                );
+                if ts.is_last() || t > spec.max_episode_steps.max(1) {
+                    break;
+                }
+            }
+        }
+        Ok(total / episodes.max(1) as f64)
+    }
+}
+
+fn run_folder(out: &Path, run: RunId) -> PathBuf {
+    out.join(format!("lr{:e}_seed{}", run.lr, run.seed))
+}
+
+impl BcObserver for CliObserver {
+    fn on_run_start(&mut self, run: RunId) {
+        let dir = run_folder(&self.out, run);
+        let opened = std::fs::create_dir_all(&dir)
+            .and_then(|_| std::fs::File::create(dir.join("bc.csv")))
+            .map(std::io::BufWriter::new)
+            .and_then(|mut w| {
+                writeln!(w, "epoch,lr,seed,train_nll,val_nll,val_mse,env_return")?;
+                Ok(w)
+            });
+        match opened {
+            Ok(w) => self.csv = Some(w),
+            Err(e) => {
+                self.csv = None;
+                self.error.get_or_insert(anyhow::anyhow!(
+                    "cannot write {}/bc.csv: {e}",
+                    dir.display()
+                ));
+            }
+        }
+        tracing::info!("run lr {:e} seed {} -> {}", run.lr, run.seed, dir.display());
+    }
+
+    fn on_epoch(&mut self, run: RunId, m: &EpochMetrics) {
+        let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
+        if let Some(w) = self.csv.as_mut() {
+            let row = writeln!(
+                w,
+                "{},{},{},{},{},{},{}",
+                m.epoch,
+                run.lr,
+                run.seed,
+                opt(m.train_nll),
+                m.val_nll,
+                m.val_mse,
+                opt(m.env_return)
+            )
+            .and_then(|_| w.flush());
+            if let Err(e) = row {
+                self.error
+                    .get_or_insert(anyhow::anyhow!("cannot write bc.csv: {e}"));
+            }
+        }
+        tracing::info!(
+            "lr {:e} seed {} epoch {}: train_nll {} val_nll {:.4} val_mse {:.5}{}",
+            run.lr,
+            run.seed,
+            m.epoch,
+            m.train_nll
+                .map(|x| format!("{x:.4}"))
+                .unwrap_or_else(|| "-".into()),
+            m.val_nll,
+            m.val_mse,
+            m.env_return
+                .map(|r| format!(" env_return {r:.1}"))
+                .unwrap_or_default()
+        );
+    }
+
+    fn evaluate_return(
+        &mut self,
+        _run: RunId,
+        _epoch: usize,
+        policy: &ClonedPolicy<'_>,
+        episodes: usize,
+    ) -> rlatte_bc::Result<Option<f64>> {
+        match (&mut self.env, episodes) {
+            (Some(env), n) if n > 0 => env
+                .mean_return(policy, n)
+                .map(Some)
+                .map_err(|e| BcError::External(format!("environment evaluation failed: {e:#}"))),
+            _ => Ok(None),
+        }
+    }
+}
+
+/// The expert's run configuration, for the environment evaluation.
+fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
+    if args.eval_episodes == 0 {
+        return Ok(None);
+    }
+    let dir = match &args.env_run_dir {
+        Some(d) => d.clone(),
+        None => {
+            let side = sidecar_path(&args.data);
+            let text = std::fs::read_to_string(&side).with_context(|| {
+                format!(
+                    "cannot read {} to find the expert's task; pass --env-run-dir DIR or --eval-episodes 0",
+                    side.display()
+                )
+            })?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not JSON", side.display()))?;
+            PathBuf::from(
+                v["run_dir"]
+                    .as_str()
+                    .with_context(|| format!("{} has no run_dir", side.display()))?,
+            )
+        }
+    };
+    let run = RunDir::open(&dir)?;
+    Ok(Some(load_run_config(&run.file(files::CONFIG))?))
+}
+
+/// Run `rlatte bc`.
+pub fn run(args: &BcArgs) -> Result<()> {
+    let cfg = args.config()?;
+    let data = ReplayDataset::load(&args.data)
+        .with_context(|| format!("cannot use {} as a dataset", args.data.display()))?;
+    let shape = data.obs_shape();
+    let input = ObsShape {
+        channels: shape.channels,
+        height: args.input_size,
+        width: args.input_size,
+    };
+    let env = env_config(args)?.map(|cfg| EnvEval { cfg, env: None });
+    let out = match &args.out {
+        Some(o) => o.clone(),
+        None => {
+            let stem = args
+                .data
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "data".into());
+            PathBuf::from("runs/bc").join(stem).join(format!(
+                "{}-{}",
+                cfg.architecture.label(),
+                cfg.augmentation.label()
+            ))
+        }
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let lrs = if args.lr_search {
+        cfg.lr_search.clone()
+    } else {
+        vec![cfg.lr]
+    };
+    tracing::info!(
+        "behaviour cloning {} ({} aug) on {}: {} transitions in {} episodes of {:?}, input {}x{}, lrs {:?}, seeds {:?}, {} epochs",
+        cfg.architecture.label(),
+        cfg.augmentation.label(),
+        args.data.display(),
+        data.len(),
+        data.num_episodes(),
+        shape,
+        input.height,
+        input.width,
+        lrs,
+        cfg.seeds,
+        cfg.epochs
+    );
+    let device = Device::Cpu;
+    let action_dim = data.action_dim();
+    let mut params = 0usize;
+    let mut build = |seed: u64| -> rlatte_bc::Result<Box<dyn BcPolicy>> {
+        let p = SacBcPolicy::for_architecture(cfg.architecture, input, action_dim, seed, &device)?;
+        params = p.num_params();
+        Ok(Box::new(p))
+    };
+    let mut observer = CliObserver {
+        out: out.clone(),
+        csv: None,
+        env,
+        error: None,
+    };
+    let report = run_study(&cfg, &lrs, &data, &mut build, &mut observer)?;
+    if let Some(e) = observer.error.take() {
+        return Err(e);
+    }
+    let mut finals: BTreeMap<String, Vec<(u64, f64, f64)>> = BTreeMap::new();
+    for r in &report.runs {
+        finals.entry(format!("{:e}", r.run.lr)).or_default().push((
+            r.run.seed,
+            r.final_val_nll(),
+            r.final_val_mse(),
+        ));
+    }
+    let summary = serde_json::json!({
+        "data": args.data,
+        "architecture": cfg.architecture.label(),
+        "augmentation": cfg.augmentation.label(),
+        "params": params,
+        "transitions": data.len(),
+        "episodes": data.num_episodes(),
+        "epochs": cfg.epochs,
+        "best_lr": report.best_lr,
+        "final_seed_val_nll_val_mse": finals,
+        "config": format!("{cfg:?}"),
+    });
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )
+    .with_context(|| format!("cannot write {}/summary.json", out.display()))?;
+    tracing::info!("best lr {:e}; results in {}", report.best_lr, out.display());
+    Ok(())
+}

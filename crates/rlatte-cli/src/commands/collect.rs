@@ -1,0 +1,234 @@
+//! `rlatte collect`: roll out a trained agent and store its transitions, with
+//! rendered pixels, in rlatte-sac's replay format — the behaviour-cloning
+//! dataset of the paper's Appendix A.
+//!
+//! The expert may observe state (SAC:State, the practical default: cheap to
+//! train) while the task renders pixels for the dataset, or pixels (it then
+//! sees its own observation pipeline: area-resized to `env.image_size`, or
+//! the raw render with crop augmentation). The dataset always stores the raw
+//! render (`env.render`, 100×100 by default) so behaviour cloning can crop it
+//! (RAD) or centre-crop it to the encoder input. Frames are stacked oldest
+//! first, as in training. The file is written atomically; a JSON sidecar
+//! (`<out>.json`) records where the data came from and the expert's returns.
+
+use crate::commands::agent::{self, Stacker};
+use crate::envs;
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use rlatte_envs::wrappers::{image_ops, ActionRepeat};
+use rlatte_envs::{Env, Observation, PixelShape};
+use rlatte_sac::{ObsRef, ObservationConfig, ReplayBuffer, ReplayConfig, ReplayLayout};
+use std::path::PathBuf;
+
+/// Flags of `rlatte collect`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CollectArgs {
+    /// Run folder of the trained expert (its latest checkpoint is used).
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: PathBuf,
+    /// Transitions (agent steps) to store [paper: 100000].
+    #[arg(long, default_value_t = 100_000)]
+    pub transitions: usize,
+    /// Replay file to write.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Seed of the first episode (episode i uses seed + i).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Act with sampled actions instead of the deterministic tanh(μ).
+    #[arg(long)]
+    pub stochastic: bool,
+}
+
+/// What the sidecar JSON records.
+#[derive(Debug, serde::Serialize)]
+struct CollectMeta {
+    run_dir: PathBuf,
+    checkpoint: PathBuf,
+    expert_env_steps: u64,
+    expert_observation: &'static str,
+    task: String,
+    action_repeat: u64,
+    frame: (usize, usize, usize),
+    frame_stack: usize,
+    transitions: usize,
+    complete_episodes: usize,
+    mean_return: f64,
+    returns: Vec<f64>,
+    stochastic: bool,
+}
+
+/// Run `rlatte collect`.
+pub fn run(args: &CollectArgs) -> Result<()> {
+    if args.transitions == 0 {
+        bail!("--transitions must be at least 1");
+    }
+    let device = Device::Cpu;
+    let (mut loaded, _) = agent::load(&args.run_dir, &device, true)?;
+    let cfg = loaded.cfg.clone();
+    // The dataset's env: task (rendering) and action repeat, no resize.
+    let mut env = ActionRepeat::new(envs::dmc(&cfg, true)?, cfg.train.action_repeat as usize)?;
+    let spec = env.spec().clone();
+    let frame = spec
+        .pixels
+        .context("the task renders no pixels; check env.render in the run's config")?;
+    let pixel_expert = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
+    let agent_size = cfg.stored_size();
+    let k = loaded.frame_stack;
+    let agent_frame = PixelShape {
+        channels: frame.channels,
+        height: agent_size,
+        width: agent_size,
+    };
+    let to_agent = |px: &[u8]| -> Result<Vec<u8>> {
+        if agent_size == frame.height && agent_size == frame.width {
+            Ok(px.to_vec())
+        } else {
+            Ok(image_ops::area_resize(
+                px,
+                frame.channels,
+                frame.height,
+                frame.width,
+                agent_size,
+                agent_size,
+            )?)
+        }
+    };
+
+    let replay_cfg = ReplayConfig {
+        capacity: args.transitions,
+        frame_stack: k,
+        frame_headroom: 0.1,
+    };
+    let layout = ReplayLayout {
+        frame: Some(frame),
+        state_dim: spec.state_dim,
+        action_dim: spec.action_dim(),
+    };
+    let mut replay = ReplayBuffer::new(&replay_cfg, layout)?;
+    let mut returns = Vec::new();
+    let mut stored = 0usize;
+    let mut episode = 0u64;
+    tracing::info!(
+        "collecting {} transitions of {} with the {} expert at {} env steps ({})",
+        args.transitions,
+        cfg.env.task,
+        if pixel_expert { "pixel" } else { "state" },
+        loaded.env_steps,
+        loaded.checkpoint.display()
+    );
+    while stored < args.transitions {
+        let mut ts = env.reset(args.seed + episode)?;
+        let first = ts
+            .observation
+            .pixels
+            .clone()
+            .context("reset returned no pixels")?;
+        replay.start_episode(&Observation {
+            state: ts.observation.state.clone(),
+            pixels: Some(first.clone()),
+        })?;
+        let mut stacker = Stacker::new(k, agent_frame.len());
+        if pixel_expert {
+            stacker.reset(&to_agent(&first)?);
+        }
+        let mut ret = 0.0;
+        loop {
+            let obs = if pixel_expert {
+                ObsRef::Pixels(&stacker.data)
+            } else {
+                ObsRef::State(&ts.observation.state)
+            };
+            let action: Vec<f32> = loaded
+                .agent
+                .act(obs, !args.stochastic)?
+                .iter()
+                .map(|a| a.clamp(-1.0, 1.0))
+                .collect();
+            let env_action: Vec<f32> = action
+                .iter()
+                .zip(spec.action_low.iter().zip(&spec.action_high))
+                .map(|(x, (lo, hi))| lo + 0.5 * (x + 1.0) * (hi - lo))
+                .collect();
+            ts = env.step(&env_action)?;
+            ret += ts.reward;
+            let px = ts
+                .observation
+                .pixels
+                .clone()
+                .context("step returned no pixels")?;
+            if pixel_expert {
+                stacker.push(&to_agent(&px)?);
+            }
+            replay.push(
+                &action,
+                ts.reward as f32,
+                &Observation {
+                    state: ts.observation.state.clone(),
+                    pixels: Some(px),
+                },
+                ts.terminated,
+                ts.truncated,
+            )?;
+            stored += 1;
+            if ts.is_last() {
+                returns.push(ret);
+                tracing::info!(
+                    "episode {episode}: return {ret:.1} ({stored}/{} transitions)",
+                    args.transitions
+                );
+                break;
+            }
+            if stored == args.transitions {
+                tracing::info!("episode {episode} cut at {stored} transitions (return so far {ret:.1}, not counted)");
+                break;
+            }
+        }
+        episode += 1;
+    }
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    replay.save(&args.out)?;
+    let mean_return = if returns.is_empty() {
+        f64::NAN
+    } else {
+        returns.iter().sum::<f64>() / returns.len() as f64
+    };
+    let meta = CollectMeta {
+        run_dir: args.run_dir.clone(),
+        checkpoint: loaded.checkpoint.clone(),
+        expert_env_steps: loaded.env_steps,
+        expert_observation: if pixel_expert { "pixels" } else { "state" },
+        task: cfg.env.task.to_string(),
+        action_repeat: cfg.train.action_repeat,
+        frame: (frame.channels, frame.height, frame.width),
+        frame_stack: k,
+        transitions: stored,
+        complete_episodes: returns.len(),
+        mean_return,
+        returns,
+        stochastic: args.stochastic,
+    };
+    let sidecar = sidecar_path(&args.out);
+    let tmp = sidecar.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&meta)?)
+        .and_then(|_| std::fs::rename(&tmp, &sidecar))
+        .with_context(|| format!("cannot write {}", sidecar.display()))?;
+    tracing::info!(
+        "wrote {} ({} transitions, {} complete episodes, mean return {:.1}) and {}",
+        args.out.display(),
+        stored,
+        meta.complete_episodes,
+        mean_return,
+        sidecar.display()
+    );
+    Ok(())
+}
+
+/// `<out>.json`: where the dataset came from.
+pub fn sidecar_path(out: &std::path::Path) -> PathBuf {
+    let mut s = out.as_os_str().to_owned();
+    s.push(".json");
+    PathBuf::from(s)
+}

@@ -1,0 +1,146 @@
+//! The fast conv path must not change learning: a small pixel-encoder-like
+//! network (4 convs as in the `pixel` trunk, then a linear layer) trained for a
+//! few Adam steps from the same initial weights gives the same losses with the
+//! fast kernels and with candle's reference ops, within float tolerance.
+//!
+//! Own test binary: it flips the process-wide `set_fast_path_enabled` switch.
+
+use candle_core::{Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rlatte_nn::kernels::{
+    adam_step_tensors, conv2d, fast_path_enabled, set_fast_path_enabled, uses_fast_path, AdamStep,
+    ConvParams,
+};
+
+struct Net {
+    convs: Vec<(Var, Var, ConvParams)>,
+    fc: Var,
+}
+
+fn init(rng: &mut ChaCha8Rng) -> Vec<Vec<f32>> {
+    // conv 9→8 s2, 3 × conv 8→8 s1 (stride/ReLU as in the pixel trunk), fc 8·3·3 → 4
+    let shapes = [(8usize, 9usize), (8, 8), (8, 8), (8, 8)];
+    let mut out = vec![];
+    for (co, ci) in shapes {
+        let scale = (2.0 / (ci * 9) as f32).sqrt();
+        out.push(
+            (0..co * ci * 9)
+                .map(|_| rng.gen_range(-1.0f32..1.0) * scale)
+                .collect(),
+        );
+        out.push((0..co).map(|_| rng.gen_range(-0.1f32..0.1)).collect());
+    }
+    out.push(
+        (0..4 * 8 * 9)
+            .map(|_| rng.gen_range(-0.1f32..0.1))
+            .collect(),
+    );
+    out
+}
+
+fn build(params: &[Vec<f32>], dev: &Device) -> Net {
+    let mut convs = vec![];
+    let chans = [(8usize, 9usize), (8, 8), (8, 8), (8, 8)];
+    for (i, (co, ci)) in chans.iter().enumerate() {
+        let w = Var::from_vec(params[2 * i].clone(), (*co, *ci, 3, 3), dev).unwrap();
+        let b = Var::from_vec(params[2 * i + 1].clone(), *co, dev).unwrap();
+        let p = ConvParams {
+            stride: if i == 0 { 2 } else { 1 },
+            padding: 0,
+            relu: true,
+            input_grad: i > 0,
+        };
+        convs.push((w, b, p));
+    }
+    let fc = Var::from_vec(params[8].clone(), (4, 8 * 9), dev).unwrap();
+    Net { convs, fc }
+}
+
+/// Losses of `steps` Adam steps on a fixed batch, regressing to fixed targets.
+fn train(params: &[Vec<f32>], obs: &Tensor, target: &Tensor, steps: usize) -> Vec<f32> {
+    let dev = Device::Cpu;
+    let net = build(params, &dev);
+    let mut vars: Vec<&Var> = net.convs.iter().flat_map(|(w, b, _)| [w, b]).collect();
+    vars.push(&net.fc);
+    let moments: Vec<(Tensor, Tensor)> = vars
+        .iter()
+        .map(|v| (v.zeros_like().unwrap(), v.zeros_like().unwrap()))
+        .collect();
+    let mut losses = vec![];
+    for t in 1..=steps {
+        let mut h = (obs / 255.0).unwrap();
+        for (w, b, p) in &net.convs {
+            h = conv2d(&h, w.as_tensor(), Some(b.as_tensor()), *p).unwrap();
+        }
+        let z = h
+            .flatten_from(1)
+            .unwrap()
+            .matmul(&net.fc.as_tensor().t().unwrap())
+            .unwrap();
+        let loss = (z - target).unwrap().sqr().unwrap().mean_all().unwrap();
+        losses.push(loss.to_scalar::<f32>().unwrap());
+        let grads = loss.backward().unwrap();
+        let hp = AdamStep {
+            lr: 1e-2,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            bias_correction1: 1.0 - 0.9f32.powi(t as i32),
+            bias_correction2: 1.0 - 0.999f32.powi(t as i32),
+        };
+        for (v, (m, s)) in vars.iter().zip(&moments) {
+            let g = grads
+                .get(v.as_tensor())
+                .expect("every parameter gets a gradient");
+            assert!(adam_step_tensors(v.as_tensor(), &g.contiguous().unwrap(), m, s, &hp).unwrap());
+        }
+    }
+    losses
+}
+
+#[test]
+fn fast_path_leaves_the_first_updates_unchanged() {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let params = init(&mut rng);
+    let batch = 5;
+    let obs: Vec<f32> = (0..batch * 9 * 19 * 19)
+        .map(|_| rng.gen_range(0u8..=255) as f32)
+        .collect();
+    let obs = Tensor::from_vec(obs, (batch, 9, 19, 19), &dev).unwrap();
+    let target = Tensor::from_vec(
+        (0..batch * 4)
+            .map(|_| rng.gen_range(-1.0f32..1.0))
+            .collect::<Vec<_>>(),
+        (batch, 4),
+        &dev,
+    )
+    .unwrap();
+    let w0 = Tensor::from_vec(params[0].clone(), (8, 9, 3, 3), &dev).unwrap();
+    let p0 = ConvParams {
+        stride: 2,
+        padding: 0,
+        relu: true,
+        input_grad: false,
+    };
+
+    assert!(fast_path_enabled());
+    assert!(uses_fast_path(&obs, &w0, None, p0));
+    let fast = train(&params, &obs, &target, 5);
+    set_fast_path_enabled(false);
+    assert!(!uses_fast_path(&obs, &w0, None, p0));
+    let reference = train(&params, &obs, &target, 5);
+    set_fast_path_enabled(true);
+
+    assert!(
+        fast[4] < fast[0],
+        "training did not reduce the loss: {fast:?}"
+    );
+    for (i, (a, b)) in fast.iter().zip(&reference).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "step {i}: fast {a} vs reference {b}"
+        );
+    }
+}
