@@ -201,7 +201,7 @@ impl BcConfig {
 
     /// Whether the environment return is evaluated after `epoch` (1-based).
     pub fn is_checkpoint(&self, epoch: usize) -> bool {
-        epoch == self.epochs || (self.eval_every_epochs > 0 && epoch % self.eval_every_epochs == 0)
+        epoch == self.epochs || epoch.checked_rem(self.eval_every_epochs) == Some(0)
     }
 
     /// Check every value; the error names the field.

@@ -125,8 +125,8 @@ mod tests {
         // and the tensor version agrees with the reference at a few points
         let pts: Vec<f32> = (0..9).map(|i| -0.8 + 0.2 * i as f32).collect();
         let lp = squashed_gaussian_log_prob(
-            &t(&vec![mu as f32; 9], (9, 1)),
-            &t(&vec![ls as f32; 9], (9, 1)),
+            &t(&[mu as f32; 9], (9, 1)),
+            &t(&[ls as f32; 9], (9, 1)),
             &t(&pts, (9, 1)),
         )
         .unwrap()

@@ -29,6 +29,9 @@ const STACK: ObsShape = ObsShape {
     width: 20,
 };
 
+/// Expected (stacked observation, action) of every stored transition.
+type Expected = Vec<(Vec<u8>, Vec<f32>)>;
+
 fn random_frame(rng: &mut ChaCha8Rng) -> Vec<u8> {
     let mut f = vec![0u8; FRAME.len()];
     let plane = FRAME.height * FRAME.width;
@@ -44,7 +47,7 @@ fn random_frame(rng: &mut ChaCha8Rng) -> Vec<u8> {
 /// Episodes of random frames; the action of each step is the synthetic expert
 /// applied to the stacked observation (oldest frame first, the first frame
 /// repeated at the start). Returns the buffer and the expected (stack, action) list.
-fn build(episodes: usize, len: usize, seed: u64) -> (ReplayBuffer, Vec<(Vec<u8>, Vec<f32>)>) {
+fn build(episodes: usize, len: usize, seed: u64) -> (ReplayBuffer, Expected) {
     let cfg = ReplayConfig {
         capacity: episodes * len,
         frame_stack: 3,
@@ -82,11 +85,7 @@ fn build(episodes: usize, len: usize, seed: u64) -> (ReplayBuffer, Vec<(Vec<u8>,
     (buf, expected)
 }
 
-fn saved(
-    dir: &Path,
-    episodes: usize,
-    len: usize,
-) -> (std::path::PathBuf, Vec<(Vec<u8>, Vec<f32>)>) {
+fn saved(dir: &Path, episodes: usize, len: usize) -> (std::path::PathBuf, Expected) {
     let (buf, expected) = build(episodes, len, 5);
     let path = dir.join("data.replay");
     buf.save(&path).unwrap();

@@ -111,9 +111,9 @@ fn cfg(aug: Augmentation) -> BcConfig {
         augmentation: aug,
         lr: 3e-3,
         batch_size: 16,
-        epochs: 24,
+        epochs: 20,
         seeds: vec![0],
-        eval_every_epochs: 8,
+        eval_every_epochs: 10,
         eval_episodes: 2,
         ..BcConfig::default()
     }
@@ -203,15 +203,15 @@ fn check_learns(aug: Augmentation, input: ObsShape) {
         start.val_mse
     );
     assert!(start.val_mse > 5.0 * end.val_mse);
-    // Checkpoints at 8, 16, 24 with the configured episodes, and their return improved.
-    assert_eq!(rec.checkpoints, [8, 16, 24]);
-    assert_eq!(rec.episodes_asked, [2, 2, 2]);
+    // Checkpoints at 10 and 20 with the configured episodes, and their return improved.
+    assert_eq!(rec.checkpoints, [10, 20]);
+    assert_eq!(rec.episodes_asked, [2, 2]);
     let returns: Vec<f64> = report.history.iter().filter_map(|m| m.env_return).collect();
-    assert_eq!(returns.len(), 3);
+    assert_eq!(returns.len(), 2);
     assert!(
-        returns[2] > -0.05,
+        returns[1] > -0.05,
         "distance to expert on fresh data {}",
-        -returns[2]
+        -returns[1]
     );
 }
 

@@ -337,9 +337,21 @@ fn interrupted_run_resumes_from_its_checkpoint() {
     assert!(run.join("DONE").is_file());
     assert_eq!(eval_steps(&run), vec![0, 1000, 2000, 3000]);
     assert_eq!(episode_rows(&run), vec![(0, 1000), (1, 2000), (2, 3000)]);
-    // A finished run extends with --env-steps; other flags are refused.
+    // A finished run only extends with a larger --env-steps; other flags are refused.
     let err = fails(d, &["train", "--resume", "run", "--seed", "3"]);
     assert!(err.contains("only --env-steps"), "{err}");
+    let err = fails(d, &["train", "--resume", "run"]);
+    assert!(err.contains("already reached 3000 env steps"), "{err}");
+    ok(d, &["train", "--resume", "run", "--env-steps", "4000"]);
+    assert!(run.join("DONE").is_file());
+    assert_eq!(eval_steps(&run), vec![0, 1000, 2000, 3000, 4000]);
+    assert_eq!(
+        episode_rows(&run),
+        vec![(0, 1000), (1, 2000), (2, 3000), (3, 4000)]
+    );
+    assert!(std::fs::read_to_string(run.join("config.ron"))
+        .unwrap()
+        .contains("total_env_steps: 4000"));
 }
 
 #[test]
@@ -547,4 +559,60 @@ fn params_lists_every_encoder_and_help_works_everywhere() {
     }
     let err = fails(d, &["eval", "--run-dir", "nowhere"]);
     assert!(err.contains("not a run folder"), "{err}");
+}
+
+#[test]
+fn pixel_encoder_with_crop_stores_the_render_and_crops_to_the_image_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(
+        d.join("crop.ron"),
+        "(\n    env: (render: (width: 40, height: 40, mode: Fast), image_size: 32),\n    sac: (\n        observation: Pixels((encoder: Pixel((num_filters: 4, num_layers: 2, feature_dim: 8)))),\n        hidden_dims: [16, 16],\n        batch_size: 8,\n    ),\n    train: (init_steps: 20, eval_every_agent_steps: 125, eval_episodes: 1, replay: (capacity: 2000)),\n)\n",
+    )
+    .unwrap();
+    ok(
+        d,
+        &[
+            "train",
+            "--config",
+            "crop.ron",
+            "--encoder",
+            "pixel",
+            "--aug",
+            "crop",
+            "--env-steps",
+            "1000",
+            "--run-dir",
+            "run",
+        ],
+    );
+    let cfg = std::fs::read_to_string(d.join("run/config.ron")).unwrap();
+    assert!(
+        cfg.contains("Pixel((") && cfg.contains("num_filters: 4") && cfg.contains("size: 32"),
+        "{cfg}"
+    );
+    assert_eq!(eval_steps(&d.join("run")), vec![0, 1000]);
+    ok(
+        d,
+        &[
+            "eval",
+            "--run-dir",
+            "run",
+            "--episodes",
+            "1",
+            "--video",
+            "v.gif",
+        ],
+    );
+    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(d.join("v.gif")).unwrap(),
+    ))
+    .unwrap();
+    let frames = image::AnimationDecoder::into_frames(gif)
+        .collect_frames()
+        .unwrap();
+    // The agent stores (and the video shows) the 40x40 render; it sees 32x32 crops.
+    assert_eq!(frames[0].buffer().dimensions(), (40, 40));
+    let err = fails(d, &["attention", "--run-dir", "run", "--out", "att"]);
+    assert!(err.contains("not an R-LAtte run"), "{err}");
 }

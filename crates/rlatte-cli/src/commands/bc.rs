@@ -405,3 +405,63 @@ pub fn run(args: &BcArgs) -> Result<()> {
     tracing::info!("best lr {:e}; results in {}", report.best_lr, out.display());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: BcArgs,
+    }
+
+    fn parse(flags: &[&str]) -> BcArgs {
+        let mut argv = vec!["bc", "--data", "d.replay"];
+        argv.extend_from_slice(flags);
+        Cli::try_parse_from(argv).unwrap().args
+    }
+
+    #[test]
+    fn flags_map_to_the_figure4_configs() {
+        let c = parse(&[]).config().unwrap();
+        assert_eq!(c.architecture, BcArchitecture::RLatte { num_filters: 32 });
+        assert_eq!(c.augmentation, Augmentation::None);
+        assert_eq!(
+            (c.lr, c.batch_size, c.seeds.clone()),
+            (3e-4, 128, vec![0, 1, 2])
+        );
+        let c = parse(&[
+            "--encoder",
+            "pixel",
+            "--filters",
+            "64",
+            "--aug",
+            "crop",
+            "--seeds",
+            "1",
+            "--epochs",
+            "3",
+            "--lr",
+            "1e-3",
+        ])
+        .config()
+        .unwrap();
+        assert_eq!(c.architecture, BcArchitecture::Pixel { num_filters: 64 });
+        assert_eq!(c.augmentation, Augmentation::Crop);
+        assert_eq!((c.lr, c.epochs, c.seeds.clone()), (1e-3, 3, vec![0]));
+        assert!(parse(&["--filters", "0"]).config().is_err());
+        assert!(parse(&["--seeds", "0"]).config().is_err());
+    }
+
+    #[test]
+    fn sidecar_and_run_folders() {
+        assert_eq!(
+            sidecar_path(Path::new("data/w.replay")),
+            PathBuf::from("data/w.replay.json")
+        );
+        let f = run_folder(Path::new("out"), RunId { lr: 3e-4, seed: 2 });
+        assert_eq!(f, PathBuf::from("out/lr3e-4_seed2"));
+    }
+}

@@ -3,7 +3,7 @@
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
 //! child `rlatte train` processes, as many at once as asked.
 
-use super::common::AugKind;
+use super::common::{AugKind, ExperimentFlags};
 use crate::config::EncoderKind;
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
@@ -26,16 +26,26 @@ pub struct Job {
 }
 
 impl Job {
-    /// `<encoder>[-<variant>]`, as in run folder names.
-    pub fn label(&self) -> String {
-        match self.variant.as_deref() {
-            None | Some("full") => self.encoder.name().to_string(),
-            Some(v) => format!("rlatte-{v}"),
+    /// The flags `rlatte train` gets for this job.
+    fn flags(&self, opts: &GridOptions) -> ExperimentFlags {
+        ExperimentFlags {
+            task: Some(self.task.name().to_string()),
+            encoder: Some(self.encoder),
+            variant: self.variant.clone(),
+            aug: opts.aug.filter(|_| self.encoder != EncoderKind::State),
+            seed: Some(self.seed),
+            env_steps: opts.env_steps,
+            config: opts.config.clone(),
         }
     }
 
-    fn name(&self) -> String {
-        format!("{}__{}__s{}", self.task, self.label(), self.seed)
+    /// The run label of this job's resolved configuration (as in its folder name).
+    fn label(&self, opts: &GridOptions) -> Result<String> {
+        let cfg = self
+            .flags(opts)
+            .resolve()
+            .with_context(|| format!("configuration of {} seed {}", self.task, self.seed))?;
+        Ok(cfg.label())
     }
 }
 
@@ -65,9 +75,9 @@ pub enum Plan {
     Start(Option<PathBuf>),
 }
 
-/// Decide what to do with `job` given the run folders under `root`.
-pub fn plan(root: &Path, job: &Job) -> Plan {
-    let runs = find_runs(root, &run_prefix(job.task.name(), &job.label(), job.seed));
+/// Decide what to do with the job labelled `label` given the run folders under `root`.
+pub fn plan(root: &Path, job: &Job, label: &str) -> Plan {
+    let runs = find_runs(root, &run_prefix(job.task.name(), label, job.seed));
     if let Some(done) = runs.iter().find(|r| r.join(files::DONE).is_file()) {
         return Plan::Skip(done.clone());
     }
@@ -115,19 +125,20 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
             }
         }
     }
+    let f = job.flags(opts);
     cmd.arg("--task").arg(job.task.name());
     cmd.arg("--encoder").arg(job.encoder.name());
-    if let Some(v) = &job.variant {
+    if let Some(v) = &f.variant {
         cmd.arg("--variant").arg(v);
     }
     cmd.arg("--seed").arg(job.seed.to_string());
-    if let Some(n) = opts.env_steps {
+    if let Some(n) = f.env_steps {
         cmd.arg("--env-steps").arg(n.to_string());
     }
-    if let Some(c) = &opts.config {
+    if let Some(c) = &f.config {
         cmd.arg("--config").arg(c);
     }
-    if let (Some(a), true) = (opts.aug, job.encoder != EncoderKind::State) {
+    if let Some(a) = f.aug {
         use clap::ValueEnum;
         let name = a
             .to_possible_value()
@@ -146,48 +157,51 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     std::fs::create_dir_all(&opts.runs_root)
         .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
     let logs = opts.runs_root.join("logs");
-    let mut queue: Vec<(Job, Plan)> = Vec::new();
+    // Resolve every configuration first: a bad one fails before anything runs.
+    let mut queue: Vec<(String, Job, Plan)> = Vec::new();
     for job in jobs {
-        let p = plan(&opts.runs_root, job);
+        let label = job.label(opts)?;
+        let name = format!("{}__{label}__s{}", job.task, job.seed);
+        let p = plan(&opts.runs_root, job, &label);
         match &p {
-            Plan::Skip(dir) => {
-                tracing::info!("skip   {} (finished: {})", job.name(), dir.display())
-            }
-            Plan::Resume(dir) => tracing::info!("resume {} ({})", job.name(), dir.display()),
-            Plan::Start(_) => tracing::info!("start  {}", job.name()),
+            Plan::Skip(dir) => tracing::info!("skip   {name} (finished: {})", dir.display()),
+            Plan::Resume(dir) => tracing::info!("resume {name} ({})", dir.display()),
+            Plan::Start(_) => tracing::info!("start  {name}"),
         }
         if !matches!(p, Plan::Skip(_)) {
-            queue.push((job.clone(), p));
+            queue.push((name, job.clone(), p));
         }
     }
     queue.reverse();
-    let mut running: Vec<(Job, Child)> = Vec::new();
+    let mut running: Vec<(String, Child)> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
     let total = queue.len();
     while !queue.is_empty() || !running.is_empty() {
         while running.len() < opts.jobs {
-            let Some((job, p)) = queue.pop() else { break };
+            let Some((name, job, p)) = queue.pop() else {
+                break;
+            };
             let mut cmd = command(&job, &p, opts)?;
             if opts.jobs > 1 {
                 std::fs::create_dir_all(&logs)?;
-                let log = logs.join(format!("{}.log", job.name()));
+                let log = logs.join(format!("{name}.log"));
                 let f = std::fs::File::create(&log)
                     .with_context(|| format!("cannot create {}", log.display()))?;
                 cmd.stdout(Stdio::null()).stderr(f);
             }
             let child = cmd.spawn().context("cannot start `rlatte train`")?;
-            running.push((job, child));
+            running.push((name, child));
         }
         let mut i = 0;
         while i < running.len() {
             match running[i].1.try_wait()? {
                 Some(status) => {
-                    let (job, _) = running.swap_remove(i);
+                    let (name, _) = running.swap_remove(i);
                     if status.success() {
-                        tracing::info!("finished {}", job.name());
+                        tracing::info!("finished {name}");
                     } else {
-                        tracing::error!("failed {} ({status})", job.name());
-                        failed.push(job.name());
+                        tracing::error!("failed {name} ({status})");
+                        failed.push(name);
                     }
                 }
                 None => i += 1,
@@ -263,16 +277,26 @@ mod tests {
             variant: Some("concat".into()),
             seed: 2,
         };
-        assert_eq!(plan(root.path(), &job), Plan::Start(None));
+        let label = job.label(&GridOptions::default()).unwrap();
+        assert_eq!(label, "rlatte-concat");
+        assert_eq!(plan(root.path(), &job, &label), Plan::Start(None));
         let d = root
             .path()
             .join("cartpole_swingup__rlatte-concat__s2__20260101-000000");
         std::fs::create_dir_all(d.join("checkpoints")).unwrap();
         std::fs::write(d.join("config.ron"), "()").unwrap();
-        assert_eq!(plan(root.path(), &job), Plan::Start(Some(d.clone())));
+        assert_eq!(
+            plan(root.path(), &job, &label),
+            Plan::Start(Some(d.clone()))
+        );
         std::fs::write(d.join("checkpoints/latest"), "step-1").unwrap();
-        assert_eq!(plan(root.path(), &job), Plan::Resume(d.clone()));
+        assert_eq!(plan(root.path(), &job, &label), Plan::Resume(d.clone()));
         std::fs::write(d.join("DONE"), "1").unwrap();
-        assert_eq!(plan(root.path(), &job), Plan::Skip(d));
+        assert_eq!(plan(root.path(), &job, &label), Plan::Skip(d));
+        let crop = GridOptions {
+            aug: Some(AugKind::Crop),
+            ..GridOptions::default()
+        };
+        assert_eq!(job.label(&crop).unwrap(), "rlatte-concat-crop");
     }
 }

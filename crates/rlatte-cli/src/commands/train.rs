@@ -40,15 +40,43 @@ pub struct TrainArgs {
     pub stop_after_checkpoints: Option<u64>,
 }
 
-/// The run folder's checkpoint sink, optionally stopping the run after N periodic checkpoints.
+/// The run folder's checkpoint sink: keeps only the newest periodic
+/// checkpoint (each holds the agent, its optimisers and the replay: up to
+/// gigabytes), and optionally stops the run after N periodic checkpoints.
 struct Sink {
     inner: DirCheckpointSink,
+    root: PathBuf,
     stop_after: Option<u64>,
+}
+
+impl Sink {
+    /// Remove every `step-*` folder but `keep`.
+    fn prune(&self, keep: &Path) {
+        let Ok(entries) = std::fs::read_dir(&self.root) else { return };
+        for e in entries.flatten() {
+            let p = e.path();
+            let periodic = e.file_name().to_string_lossy().starts_with("step-");
+            if periodic && p.is_dir() && p != keep {
+                if let Err(err) = std::fs::remove_dir_all(&p) {
+                    tracing::warn!("cannot remove old checkpoint {}: {err}", p.display());
+                }
+            }
+        }
+    }
 }
 
 impl CheckpointSink for Sink {
     fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> rlatte_sac::Result<()> {
         self.inner.save(ckpt, kind)?;
+        if let (CheckpointKind::Periodic, Some(newest)) = (kind, self.inner.written().last()) {
+            let newest = newest.clone();
+            self.prune(&newest);
+        }
+        if matches!(kind, CheckpointKind::Final) {
+            // `latest` names `final` now; the periodic ones are superseded.
+            let fin = self.root.join("final");
+            self.prune(&fin);
+        }
         if matches!(kind, CheckpointKind::Periodic) {
             if let Some(n) = self.stop_after.as_mut() {
                 *n = n.saturating_sub(1);
@@ -112,7 +140,8 @@ impl TrainObserver for Observer {
         let agent_step = self.init_steps + m.update / self.updates_per_step.max(1);
         let env_step = agent_step * self.action_repeat;
         self.progress.update(env_step, Some(m.update + 1));
-        if !m.update.is_multiple_of(self.update_every) {
+        #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87; MSRV is 1.85
+        if m.update % self.update_every != 0 {
             return;
         }
         let row = TrainRow {
@@ -232,14 +261,24 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
             dir.display()
         )
     })?;
+    let ckpt = read_checkpoint_dir(&latest, device)
+        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    let start = ckpt.meta.trainer.counter.env_steps();
+    let budget = f.env_steps.unwrap_or(cfg.train.total_env_steps);
+    if start >= budget {
+        bail!(
+            "{} already reached {start} env steps (budget {budget}); pass a larger --env-steps to extend it",
+            dir.display()
+        );
+    }
     if let Some(steps) = f.env_steps {
         cfg.train.total_env_steps = steps;
         cfg.validate_or_bail()?;
         std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)?;
     }
-    let ckpt = read_checkpoint_dir(&latest, device)
-        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
-    let start = ckpt.meta.trainer.counter.env_steps();
+    if run.file(files::DONE).exists() {
+        std::fs::remove_file(run.file(files::DONE))?;
+    }
     let mut env = envs::build(&cfg)?;
     let mut eval_env = envs::build(&cfg)?;
     let mut trainer = Trainer::resume(ckpt, env.spec(), device)
@@ -282,6 +321,7 @@ fn drive(
     };
     let mut sink = Sink {
         inner: DirCheckpointSink::new(run.checkpoints())?,
+        root: run.checkpoints(),
         stop_after,
     };
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);

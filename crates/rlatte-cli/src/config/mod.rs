@@ -372,11 +372,17 @@ impl ExperimentConfig {
         }
     }
 
-    /// `<encoder>[-<variant>]`, as in run folder names (`rlatte`, `rlatte-concat`, `pixel`, `state`).
+    /// `<encoder>[-<variant>][-crop|-shift]`, as in run folder names and plot
+    /// legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`, `state`).
     pub fn label(&self) -> String {
-        match self.variant() {
+        let base = match self.variant() {
             Some(Variant::Full) | None => self.encoder_kind().name().to_string(),
             Some(v) => format!("rlatte-{v}"),
+        };
+        match self.augmentation() {
+            Augmentation::None => base,
+            Augmentation::Crop { .. } => format!("{base}-crop"),
+            Augmentation::Shift { .. } => format!("{base}-shift"),
         }
     }
 
