@@ -187,6 +187,15 @@ impl TrainObserver for Observer {
     }
 }
 
+/// Where a resumed run starts.
+#[derive(Debug, Clone, Copy)]
+struct Resumed {
+    /// Env steps at the checkpoint.
+    env_step: u64,
+    /// The evaluation at that step was done before the checkpoint.
+    eval_done: bool,
+}
+
 /// The default run folder of a configuration.
 pub fn default_run_dir(root: &Path, cfg: &ExperimentConfig) -> PathBuf {
     root.join(run_dir::run_name(
@@ -264,6 +273,9 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
     let ckpt = read_checkpoint_dir(&latest, device)
         .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
     let start = ckpt.meta.trainer.counter.env_steps();
+    // The final checkpoint follows the last evaluation, a periodic one precedes
+    // the evaluation at its step: keep that row only when it was done.
+    let eval_done = ckpt.meta.trainer.next_eval_at > ckpt.meta.trainer.counter.agent_steps();
     let budget = f.env_steps.unwrap_or(cfg.train.total_env_steps);
     if start >= budget {
         bail!(
@@ -289,7 +301,8 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
         run.path().display(),
         latest.display()
     );
-    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(start), args.stop_after_checkpoints)
+    let resumed = Resumed { env_step: start, eval_done };
+    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(resumed), args.stop_after_checkpoints)
 }
 
 fn drive(
@@ -298,14 +311,15 @@ fn drive(
     trainer: &mut Trainer,
     env: &mut dyn rlatte_envs::Env,
     eval_env: &mut dyn rlatte_envs::Env,
-    resumed_at: Option<u64>,
+    resumed: Option<Resumed>,
     stop_after: Option<u64>,
 ) -> Result<()> {
     // On resume, drop what was logged after the checkpoint: the resumed run
     // logs it again.
-    let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), resumed_at)?;
-    let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed_at)?;
-    let start = resumed_at.unwrap_or(0);
+    let eval_keep = resumed.map(|r| r.env_step + u64::from(r.eval_done));
+    let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), eval_keep)?;
+    let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed.map(|r| r.env_step))?;
+    let start = resumed.map_or(0, |r| r.env_step);
     let updates = trainer.agent().updates();
     let mut obs = Observer {
         eval,
