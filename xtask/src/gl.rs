@@ -7,8 +7,15 @@ use std::process::Command;
 use crate::error::{Result, SetupError};
 use crate::fetch::tail;
 
-/// The Debian packages headless rendering needs.
-pub const GL_PACKAGES: [&str; 4] = ["libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libosmesa6"];
+/// The Debian packages headless rendering needs, plus the DejaVu font the
+/// plot and attention pictures use for their labels.
+pub const GL_PACKAGES: [&str; 5] = [
+    "libegl1",
+    "libegl-mesa0",
+    "libgl1-mesa-dri",
+    "libosmesa6",
+    "fonts-dejavu-core",
+];
 
 /// Queries and installs system packages.
 pub trait SystemPackages {
@@ -149,7 +156,11 @@ mod tests {
         let out = "libegl1:amd64 ii \nlibegl-mesa0 rc \nlibosmesa6 ii \n";
         assert_eq!(
             missing_from_dpkg(&GL_PACKAGES, out),
-            vec!["libegl-mesa0".to_string(), "libgl1-mesa-dri".to_string()]
+            vec![
+                "libegl-mesa0".to_string(),
+                "libgl1-mesa-dri".to_string(),
+                "fonts-dejavu-core".to_string()
+            ]
         );
         assert!(missing_from_dpkg(&["libosmesa6"], out).is_empty());
     }
