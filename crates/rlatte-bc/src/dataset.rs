@@ -70,6 +70,13 @@ pub trait BcDataset {
             .iter()
             .try_for_each(|&i| self.append(i, obs, actions))
     }
+
+    /// Append only the actions of `indices` (override when reading
+    /// observations is expensive; used to validate every action).
+    fn append_actions(&self, indices: &[usize], actions: &mut Vec<f32>) -> Result<()> {
+        let mut obs = Vec::new();
+        self.append_batch(indices, &mut obs, actions)
+    }
 }
 
 /// Indices of the training and validation transitions, both sorted.
@@ -134,13 +141,12 @@ fn held_out_count(n: usize, fraction: f64) -> usize {
 
 /// Check every action of `data` is finite and within [-1, 1].
 pub fn check_actions(data: &dyn BcDataset) -> Result<()> {
-    let (mut obs, mut act) = (Vec::new(), Vec::new());
+    let mut act = Vec::new();
     let all: Vec<usize> = (0..data.len()).collect();
     let dim = data.action_dim();
     for chunk in all.chunks(256) {
-        obs.clear();
         act.clear();
-        data.append_batch(chunk, &mut obs, &mut act)?;
+        data.append_actions(chunk, &mut act)?;
         if let Some(k) = act.iter().position(|a| !(a.is_finite() && a.abs() <= 1.0)) {
             return Err(BcError::ActionRange {
                 index: chunk[k / dim],

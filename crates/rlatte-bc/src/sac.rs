@@ -160,6 +160,7 @@ pub struct ReplayDataset {
     buffer: ReplayBuffer,
     shape: ObsShape,
     episodes: Vec<usize>,
+    actions: Vec<f32>,
     scratch: Mutex<SampleBuffers>,
 }
 
@@ -189,11 +190,13 @@ impl ReplayDataset {
         };
         let n = buffer.len();
         let mut episodes = Vec::with_capacity(n);
+        let mut actions = Vec::with_capacity(n * buffer.layout().action_dim);
         let mut out = SampleBuffers::default();
         let mut episode = 0usize;
         let positions: Vec<usize> = (0..n).collect();
         for chunk in positions.chunks(256) {
             buffer.gather_into(chunk, &mut out)?;
+            actions.extend_from_slice(&out.action);
             for i in 0..chunk.len() {
                 episodes.push(episode);
                 if out.truncated[i] > 0.5 || out.not_terminated[i] < 0.5 {
@@ -205,6 +208,7 @@ impl ReplayDataset {
             buffer,
             shape,
             episodes,
+            actions,
             scratch: Mutex::new(SampleBuffers::default()),
         })
     }
@@ -239,6 +243,17 @@ impl BcDataset for ReplayDataset {
 
     fn append(&self, index: usize, obs: &mut Vec<u8>, actions: &mut Vec<f32>) -> Result<()> {
         self.append_batch(&[index], obs, actions)
+    }
+
+    fn append_actions(&self, indices: &[usize], actions: &mut Vec<f32>) -> Result<()> {
+        let dim = self.buffer.layout().action_dim;
+        for &i in indices {
+            let row = self.actions.get(i * dim..(i + 1) * dim).ok_or_else(|| {
+                BcError::Dataset(format!("transition {i} out of range (len {})", self.len()))
+            })?;
+            actions.extend_from_slice(row);
+        }
+        Ok(())
     }
 
     fn append_batch(

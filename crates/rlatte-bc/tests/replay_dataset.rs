@@ -130,6 +130,13 @@ fn replay_file_round_trip() {
     act.clear();
     data.append_batch(&[7, 2], &mut obs, &mut act).unwrap();
     assert_eq!(obs, [expected[7].0.clone(), expected[2].0.clone()].concat());
+    let mut only = Vec::new();
+    data.append_actions(&[7, 2], &mut only).unwrap();
+    assert_eq!(
+        only,
+        [expected[7].1.clone(), expected[2].1.clone()].concat()
+    );
+    assert!(data.append_actions(&[15], &mut only).is_err());
 }
 
 #[test]
