@@ -22,6 +22,9 @@
 //! MUJOCO_GL=osmesa cargo bench -p rlatte-benches --bench envs -- render
 //! ```
 
+// `criterion_group!` generates an undocumented `pub fn`.
+#![allow(missing_docs)]
+
 use std::time::Duration;
 
 use criterion::measurement::{Measurement, ValueFormatter};
