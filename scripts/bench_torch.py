@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PyTorch fp32 reference timings for docs/benchmarks-kernels.md (run by hand, never by CI).
+"""PyTorch fp32 reference timings for docs/benchmarks.md (run by hand, never by CI).
 
 Times, on the CPU with 2 threads by default:
   * conv forward and forward+backward of every conv shape of the `pixel` and

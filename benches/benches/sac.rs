@@ -4,7 +4,7 @@
 //! action at batch 1, for the R-LAtte and the pixel encoder, 84×84, 3 frames.
 //!
 //! Run: `cargo bench -p rlatte-benches --bench sac`; compare side by side with
-//! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks-kernels.md).
+//! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks.md).
 
 // `criterion_group!` generates an undocumented `pub fn`.
 #![allow(missing_docs)]
