@@ -81,6 +81,13 @@ impl Augmentation {
 
 /// Adam's moment coefficients and ε; the learning rate lives in [`BcConfig`].
 /// No weight decay (plain Adam).
+///
+/// Not `rlatte_nn::AdamConfig`, on purpose: that type carries `lr`, which here
+/// is set per run by [`BcConfig::lr`] or [`BcConfig::lr_search`]. Nested in
+/// [`BcConfig`], its `adam.lr` would either be a field silently overridden at
+/// run time or, replacing `lr`, would take rlatte-nn's torch default (1e-3,
+/// not the paper's 3e-4) whenever a config file gives `adam` partially, since
+/// serde fills a nested struct's missing fields from that struct's `Default`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AdamConfig {

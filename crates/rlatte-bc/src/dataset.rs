@@ -1,9 +1,11 @@
 //! What behaviour cloning reads: the [`BcDataset`] trait over stacked u8
 //! frames and actions, the validation [`Split`], and [`InMemoryDataset`], a
 //! plain vector-backed dataset (synthetic tests, small experiments).
+//! Observation shapes are rlatte-encoder's [`ObsShape`]; [`obs_len`] gives
+//! their size in bytes.
 //!
-//! rlatte-sac's replay buffer is adapted to [`BcDataset`] by the caller (the
-//! CLI); this crate only depends on the trait.
+//! rlatte-sac's saved replay buffer is adapted to [`BcDataset`] in
+//! [`crate::sac::ReplayDataset`].
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -12,27 +14,13 @@ use rand_chacha::ChaCha8Rng;
 use crate::config::ValidationSplit;
 use crate::error::{BcError, Result};
 
-/// Shape of one stacked observation, channels-first: `[3k, height, width]`, u8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ObsShape {
-    /// Channels (3 per RGB frame × stacked frames).
-    pub channels: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Width in pixels.
-    pub width: usize,
-}
+/// Shape of one stacked observation, channels-first `[3k, height, width]`, u8:
+/// rlatte-encoder's type, shared with the encoder the policy is built on.
+pub use rlatte_encoder::ObsShape;
 
-impl ObsShape {
-    /// Bytes of one observation.
-    pub fn len(&self) -> usize {
-        self.channels * self.height * self.width
-    }
-
-    /// True when the shape holds no pixel.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
+/// Bytes of one u8 observation of `shape` (`channels · height · width`).
+pub fn obs_len(shape: ObsShape) -> usize {
+    shape.channels * shape.height * shape.width
 }
 
 /// A read-only set of (stacked frames, action) pairs grouped in episodes.
@@ -54,7 +42,7 @@ pub trait BcDataset {
     /// Episode of transition `index` (any id; transitions of one episode share it).
     fn episode(&self, index: usize) -> usize;
 
-    /// Append the observation (`obs_shape().len()` bytes) and the action
+    /// Append the observation ([`obs_len`]`(obs_shape())` bytes) and the action
     /// (`action_dim()` values) of transition `index` to the two buffers.
     fn append(&self, index: usize, obs: &mut Vec<u8>, actions: &mut Vec<f32>) -> Result<()>;
 
@@ -170,7 +158,7 @@ pub struct InMemoryDataset {
 impl InMemoryDataset {
     /// An empty dataset for observations of `shape` and actions of `action_dim` values.
     pub fn new(shape: ObsShape, action_dim: usize) -> Result<Self> {
-        if shape.is_empty() || action_dim == 0 {
+        if obs_len(shape) == 0 || action_dim == 0 {
             return Err(BcError::Dataset(format!(
                 "observation shape {shape:?} and action_dim {action_dim} must be non-empty"
             )));
@@ -186,12 +174,12 @@ impl InMemoryDataset {
 
     /// Add one transition; lengths must match the shape and action dimension.
     pub fn push(&mut self, obs: &[u8], action: &[f32], episode: usize) -> Result<()> {
-        if obs.len() != self.shape.len() {
+        if obs.len() != obs_len(self.shape) {
             return Err(BcError::Dataset(format!(
                 "observation has {} bytes, the dataset's shape {:?} needs {}",
                 obs.len(),
                 self.shape,
-                self.shape.len()
+                obs_len(self.shape)
             )));
         }
         if action.len() != self.action_dim {
@@ -231,7 +219,7 @@ impl BcDataset for InMemoryDataset {
                 self.len()
             )));
         }
-        let o = self.shape.len();
+        let o = obs_len(self.shape);
         obs.extend_from_slice(&self.obs[index * o..(index + 1) * o]);
         let a = self.action_dim;
         actions.extend_from_slice(&self.actions[index * a..(index + 1) * a]);

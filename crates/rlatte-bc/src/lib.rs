@@ -2,10 +2,11 @@
 //! encoders (the paper's Figure 4 and Appendix A).
 //!
 //! - [`config`]: [`BcConfig`], the architecture, augmentation, Adam, lr search, split and seeds.
-//! - [`dataset`]: the [`BcDataset`] trait, the validation [`Split`], [`InMemoryDataset`].
+//! - [`dataset`]: the [`BcDataset`] trait, the validation [`Split`], [`InMemoryDataset`];
+//!   [`ObsShape`] is rlatte-encoder's, re-exported.
 //! - [`loss`]: −log π(a|s) of RAD's squashed Gaussian at dataset actions, action MSE.
 //! - [`policy`]: the [`BcPolicy`] trait the cloned actor implements, [`ClonedPolicy`].
-//! - [`preprocess`]: shape checks, random and centre crops.
+//! - [`preprocess`]: shape checks; random and centre crops through rlatte-sac's augmentation.
 //! - [`trainer`]: one run, a whole study, the [`BcObserver`] callbacks.
 //! - [`sac`]: rlatte-sac's actor as a [`BcPolicy`] ([`sac::SacBcPolicy`]) and a saved replay file as a dataset ([`sac::ReplayDataset`]).
 //! - [`synthetic`]: a dataset with a known expert, for tests and smoke runs.
@@ -23,7 +24,7 @@ pub mod synthetic;
 pub mod trainer;
 
 pub use config::{AdamConfig, Augmentation, BcArchitecture, BcConfig, ValidationSplit};
-pub use dataset::{BcDataset, InMemoryDataset, ObsShape, Split};
+pub use dataset::{obs_len, BcDataset, InMemoryDataset, ObsShape, Split};
 pub use error::{BcError, Result};
 pub use policy::{BcPolicy, ClonedPolicy, GaussianHead};
 pub use trainer::{

@@ -4,9 +4,9 @@
 
 use candle_core::{Device, Tensor, Var};
 
-use crate::dataset::ObsShape;
+use crate::dataset::{obs_len, ObsShape};
 use crate::error::{BcError, Result};
-use crate::preprocess::{centre_offset, check_shapes, crop_batch};
+use crate::preprocess::{centre_crop, check_shapes};
 
 /// Pre-tanh Gaussian of the policy for a batch: both `[B, A]`.
 #[derive(Debug, Clone)]
@@ -62,23 +62,17 @@ impl<'a> ClonedPolicy<'a> {
 
     /// Deterministic action tanh(μ) for one stacked observation (u8, `obs_shape()`).
     pub fn act(&self, obs: &[u8]) -> Result<Vec<f32>> {
-        if obs.len() != self.obs_shape.len() {
+        if obs.len() != obs_len(self.obs_shape) {
             return Err(BcError::Dataset(format!(
                 "observation has {} bytes, the policy takes {:?} = {} bytes",
                 obs.len(),
                 self.obs_shape,
-                self.obs_shape.len()
+                obs_len(self.obs_shape)
             )));
         }
         let input = self.policy.input_shape();
-        let mut cropped = Vec::with_capacity(input.len());
-        crop_batch(
-            obs,
-            self.obs_shape,
-            input,
-            &[centre_offset(self.obs_shape, input)],
-            &mut cropped,
-        )?;
+        let mut cropped = Vec::with_capacity(obs_len(input));
+        centre_crop(obs, self.obs_shape, input, &mut cropped)?;
         let t = Tensor::from_vec(
             cropped,
             (1, input.channels, input.height, input.width),

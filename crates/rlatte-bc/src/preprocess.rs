@@ -1,16 +1,27 @@
-//! Bringing dataset frames to the encoder input: the shape check, RAD's random
-//! crop (one offset per sample, training) and the centre crop (validation and
-//! environment evaluation), on u8 batches `[B, C, H, W]`.
+//! Bringing dataset frames to the encoder input, on u8 batches `[B, C, H, W]`:
+//! the behaviour-cloning shape check ([`check_shapes`]) and the two crops,
+//! which are rlatte-sac's augmentation (`rlatte_sac::augment`):
+//! [`random_crop`] is RAD's random crop (`Augmentation::Crop { size }` →
+//! `apply_train`, one offset per sample drawn from the caller's RNG, training)
+//! and [`centre_crop`] its centre crop (`apply_eval`, validation and the
+//! environment evaluation). Frames already at the encoder size pass through
+//! unchanged (rlatte-sac's `Augmentation::None`).
+//!
+//! rlatte-sac crops square `size`×`size` windows, so an encoder input smaller
+//! than the dataset frames must be square ([`check_shapes`] says so); the
+//! frames themselves may be any height × width.
 
 use rand::Rng;
+use rlatte_sac::augment::{Augmentation as SacAugmentation, BatchShape};
 
 use crate::config::Augmentation;
-use crate::dataset::ObsShape;
+use crate::dataset::{obs_len, ObsShape};
 use crate::error::{BcError, Result};
 
 /// Check that dataset observations of shape `data` can feed an encoder taking
 /// `input` with augmentation `aug`: same channels, frames at least as large,
-/// and strictly larger frames when random crop is asked for.
+/// a square input when frames must be cropped, and strictly larger frames
+/// when random crop is asked for.
 pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Result<()> {
     let err = |hint| BcError::ObservationShape {
         data_channels: data.channels,
@@ -31,7 +42,14 @@ pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Resul
             "frames smaller than the encoder input: collect at a larger render size",
         ));
     }
-    if aug == Augmentation::Crop && (data.height == input.height && data.width == input.width) {
+    let same_size = data.height == input.height && data.width == input.width;
+    if !same_size && input.height != input.width {
+        return Err(err(
+            "frames larger than the encoder input are cropped to a square (rlatte-sac's \
+             crop): use a square encoder input",
+        ));
+    }
+    if aug == Augmentation::Crop && same_size {
         return Err(err(
             "random crop needs frames larger than the encoder input (RAD: 100 → 84); \
              collect at a larger render size or use augmentation none",
@@ -40,60 +58,51 @@ pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Resul
     Ok(())
 }
 
-/// Top-left corner of the centre crop of `input` out of `data`.
-pub fn centre_offset(data: ObsShape, input: ObsShape) -> (usize, usize) {
-    (
-        (data.height - input.height) / 2,
-        (data.width - input.width) / 2,
-    )
+/// The rlatte-sac augmentation taking a batch of `src` (observations of shape
+/// `data`, concatenated) to `input`, and the batch's shape.
+fn sac_crop(src: &[u8], data: ObsShape, input: ObsShape) -> Result<(SacAugmentation, BatchShape)> {
+    check_shapes(data, input, Augmentation::None)?;
+    let obs = obs_len(data);
+    if obs == 0 || !src.len().is_multiple_of(obs) {
+        return Err(BcError::Dataset(format!(
+            "batch holds {} bytes, not a whole number of {obs}-byte observations of {data:?}",
+            src.len()
+        )));
+    }
+    let shape = BatchShape {
+        batch: src.len() / obs,
+        channels: data.channels,
+        height: data.height,
+        width: data.width,
+    };
+    let aug = if data.height == input.height && data.width == input.width {
+        SacAugmentation::None
+    } else {
+        SacAugmentation::Crop { size: input.height }
+    };
+    Ok((aug, shape))
 }
 
-/// A uniformly random top-left corner (inclusive range, as RAD's `random_crop`).
-pub fn random_offset<R: Rng + ?Sized>(
-    data: ObsShape,
-    input: ObsShape,
-    rng: &mut R,
-) -> (usize, usize) {
-    (
-        rng.gen_range(0..=data.height - input.height),
-        rng.gen_range(0..=data.width - input.width),
-    )
-}
-
-/// Crop each observation of `src` (`offsets.len()` observations of shape
-/// `data`, concatenated) at its own offset to shape `input`, appending to `dst`.
-/// Shapes must have passed [`check_shapes`]; offsets must keep the crop inside.
-pub fn crop_batch(
+/// RAD's random crop of every observation of `src` (observations of shape
+/// `data`, concatenated) to `input`, one uniformly random offset per
+/// observation from `rng`, written to `dst` (its contents are replaced).
+pub fn random_crop<R: Rng>(
     src: &[u8],
     data: ObsShape,
     input: ObsShape,
-    offsets: &[(usize, usize)],
+    rng: &mut R,
     dst: &mut Vec<u8>,
 ) -> Result<()> {
-    if src.len() != offsets.len() * data.len() {
-        return Err(BcError::Dataset(format!(
-            "batch holds {} bytes, expected {} observations of {} bytes",
-            src.len(),
-            offsets.len(),
-            data.len()
-        )));
-    }
-    dst.reserve(offsets.len() * input.len());
-    for (obs, &(top, left)) in src.chunks_exact(data.len()).zip(offsets) {
-        if top + input.height > data.height || left + input.width > data.width {
-            return Err(BcError::Dataset(format!(
-                "crop offset ({top}, {left}) leaves the {}×{} frame",
-                data.height, data.width
-            )));
-        }
-        for c in 0..data.channels {
-            let plane = &obs[c * data.height * data.width..(c + 1) * data.height * data.width];
-            for y in top..top + input.height {
-                let row = y * data.width;
-                dst.extend_from_slice(&plane[row + left..row + left + input.width]);
-            }
-        }
-    }
+    let (aug, shape) = sac_crop(src, data, input)?;
+    aug.apply_train(src, shape, rng, dst)?;
+    Ok(())
+}
+
+/// The centre crop of every observation of `src` (observations of shape
+/// `data`, concatenated) to `input`, written to `dst` (its contents are replaced).
+pub fn centre_crop(src: &[u8], data: ObsShape, input: ObsShape, dst: &mut Vec<u8>) -> Result<()> {
+    let (aug, shape) = sac_crop(src, data, input)?;
+    aug.apply_eval(src, shape, dst)?;
     Ok(())
 }
 
@@ -110,37 +119,62 @@ mod tests {
     const I: ObsShape = ObsShape {
         channels: 2,
         height: 2,
-        width: 3,
+        width: 2,
     };
 
-    #[test]
-    fn crops_pick_the_right_pixels() {
-        // pixel value = 100·c + 10·y + x
-        let src: Vec<u8> = (0..2)
+    /// One observation of shape `D` with pixel value = 100·c + 10·y + x.
+    fn coded() -> Vec<u8> {
+        (0..2)
             .flat_map(|c| {
                 (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as u8))
             })
+            .collect()
+    }
+
+    /// Top-left corner of a crop of `coded()`, after checking every pixel of it.
+    fn corner(crop: &[u8]) -> (usize, usize) {
+        let (top, left) = ((crop[0] / 10) as usize, (crop[0] % 10) as usize);
+        let want: Vec<u8> = (0..2)
+            .flat_map(|c| {
+                (top..top + 2)
+                    .flat_map(move |y| (left..left + 2).map(move |x| (100 * c + 10 * y + x) as u8))
+            })
             .collect();
-        let mut dst = Vec::new();
-        crop_batch(&src, D, I, &[centre_offset(D, I)], &mut dst).unwrap();
-        assert_eq!(centre_offset(D, I), (1, 1));
-        assert_eq!(dst, [11, 12, 13, 21, 22, 23, 111, 112, 113, 121, 122, 123]);
+        assert_eq!(crop, want, "crop at ({top}, {left})");
+        (top, left)
+    }
+
+    #[test]
+    fn crops_pick_the_right_pixels() {
+        let src = coded();
+        let mut dst = vec![7; 3];
+        centre_crop(&src, D, I, &mut dst).unwrap();
+        assert_eq!(dst, [11, 12, 21, 22, 111, 112, 121, 122]);
+        // Same size: the frames pass through.
+        centre_crop(&src, D, D, &mut dst).unwrap();
+        assert_eq!(dst, src);
+        // Every sample of a batch gets a whole window of its own frame.
         let two: Vec<u8> = src.iter().chain(src.iter()).copied().collect();
-        dst.clear();
-        crop_batch(&two, D, I, &[(0, 0), (2, 2)], &mut dst).unwrap();
-        assert_eq!(&dst[..3], &[0, 1, 2]);
-        assert_eq!(&dst[12..15], &[22, 23, 24]);
-        assert!(crop_batch(&src, D, I, &[(3, 0)], &mut dst).is_err());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        random_crop(&two, D, I, &mut rng, &mut dst).unwrap();
+        assert_eq!(dst.len(), 2 * obs_len(I));
+        for crop in dst.chunks(obs_len(I)) {
+            corner(crop);
+        }
+        // A batch that is not whole observations is an error, not a panic.
+        assert!(centre_crop(&src[1..], D, I, &mut dst).is_err());
+        assert!(random_crop(&two[..30], D, I, &mut rng, &mut dst).is_err());
     }
 
     #[test]
     fn random_offsets_cover_the_range() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let mut seen = std::collections::BTreeSet::new();
-        for _ in 0..500 {
-            seen.insert(random_offset(D, I, &mut rng));
-        }
-        assert_eq!(seen.len(), 3 * 3);
+        let batch: Vec<u8> = (0..500).flat_map(|_| coded()).collect();
+        let mut dst = Vec::new();
+        random_crop(&batch, D, I, &mut rng, &mut dst).unwrap();
+        let seen: std::collections::BTreeSet<(usize, usize)> =
+            dst.chunks(obs_len(I)).map(corner).collect();
+        assert_eq!(seen.len(), 3 * 4);
     }
 
     #[test]
@@ -151,6 +185,11 @@ mod tests {
         assert!(e.to_string().contains("smaller"), "{e}");
         let e = check_shapes(D, D, Augmentation::Crop).unwrap_err();
         assert!(e.to_string().contains("random crop"), "{e}");
+        let e = check_shapes(D, ObsShape { width: 3, ..I }, Augmentation::None).unwrap_err();
+        assert!(e.to_string().contains("square"), "{e}");
+        let mut dst = Vec::new();
+        let e = centre_crop(&coded(), D, ObsShape { width: 3, ..I }, &mut dst).unwrap_err();
+        assert!(matches!(e, BcError::ObservationShape { .. }), "{e}");
         check_shapes(D, D, Augmentation::None).unwrap();
         check_shapes(D, I, Augmentation::Crop).unwrap();
     }

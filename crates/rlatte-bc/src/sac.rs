@@ -70,14 +70,9 @@ impl SacBcPolicy {
             hidden_dims,
             ..SacConfig::default()
         };
-        let shape = rlatte_encoder::ObsShape {
-            channels: input.channels,
-            height: input.height,
-            width: input.width,
-        };
         let trunk_group = ParamGroup::new(seed, device);
         let actor_group = ParamGroup::new(seed.wrapping_add(0x9E37_79B9), device);
-        let critic = Critic::new(&cfg, ObsDims::Pixels(shape), action_dim, trunk_group.vb())?;
+        let critic = Critic::new(&cfg, ObsDims::Pixels(input), action_dim, trunk_group.vb())?;
         let actor = Actor::new(&cfg, &critic, action_dim, actor_group.vb())?;
         let mut vars: Vec<Var> = trunk_group
             .named_vars()

@@ -6,7 +6,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{InMemoryDataset, ObsShape};
+use crate::dataset::{obs_len, InMemoryDataset, ObsShape};
 use crate::error::{BcError, Result};
 
 /// Size and seed of a synthetic dataset.
@@ -52,7 +52,7 @@ pub fn synthetic_dataset(spec: SyntheticSpec) -> Result<InMemoryDataset> {
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let mut data = InMemoryDataset::new(spec.shape, SYNTHETIC_ACTION_DIM)?;
     let plane = spec.shape.height * spec.shape.width;
-    let mut obs = vec![0u8; spec.shape.len()];
+    let mut obs = vec![0u8; obs_len(spec.shape)];
     for episode in 0..spec.episodes {
         for _ in 0..spec.episode_len {
             for c in 0..spec.shape.channels {

@@ -17,7 +17,7 @@ use crate::dataset::{check_actions, BcDataset, Split};
 use crate::error::{BcError, Result};
 use crate::loss::{action_squared_error, bc_nll, squashed_gaussian_log_prob};
 use crate::policy::{BcPolicy, ClonedPolicy};
-use crate::preprocess::{centre_offset, check_shapes, crop_batch, random_offset};
+use crate::preprocess::{centre_crop, check_shapes, random_crop};
 
 /// Which run of a study a callback is about.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -130,7 +130,6 @@ struct Batcher<'d> {
     raw: Vec<u8>,
     cropped: Vec<u8>,
     actions: Vec<f32>,
-    offsets: Vec<(usize, usize)>,
 }
 
 impl<'d> Batcher<'d> {
@@ -140,7 +139,6 @@ impl<'d> Batcher<'d> {
             raw: Vec::new(),
             cropped: Vec::new(),
             actions: Vec::new(),
-            offsets: Vec::new(),
         }
     }
 
@@ -154,27 +152,12 @@ impl<'d> Batcher<'d> {
         let (data_shape, input) = (self.data.obs_shape(), policy.input_shape());
         self.raw.clear();
         self.actions.clear();
-        self.cropped.clear();
-        self.offsets.clear();
         self.data
             .append_batch(indices, &mut self.raw, &mut self.actions)?;
         match rng {
-            Some(rng) => self.offsets.extend(
-                indices
-                    .iter()
-                    .map(|_| random_offset(data_shape, input, rng)),
-            ),
-            None => self
-                .offsets
-                .extend(indices.iter().map(|_| centre_offset(data_shape, input))),
+            Some(rng) => random_crop(&self.raw, data_shape, input, rng, &mut self.cropped)?,
+            None => centre_crop(&self.raw, data_shape, input, &mut self.cropped)?,
         }
-        crop_batch(
-            &self.raw,
-            data_shape,
-            input,
-            &self.offsets,
-            &mut self.cropped,
-        )?;
         let dev = policy.device();
         let b = indices.len();
         let obs = Tensor::from_slice(
