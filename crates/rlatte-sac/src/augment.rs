@@ -104,13 +104,13 @@ impl Augmentation {
                         )
                     })
                     .collect();
-                Ok(crop_with_offsets(src, shape, size, &offsets, dst))
+                crop_with_offsets(src, shape, size, &offsets, dst)
             }
             Augmentation::Shift { pad } => {
                 let offsets: Vec<(usize, usize)> = (0..shape.batch)
                     .map(|_| (rng.gen_range(0..=2 * pad), rng.gen_range(0..=2 * pad)))
                     .collect();
-                Ok(shift_with_offsets(src, shape, pad, &offsets, dst))
+                shift_with_offsets(src, shape, pad, &offsets, dst)
             }
         }
     }
@@ -133,7 +133,7 @@ impl Augmentation {
                 self.output_hw(shape.height, shape.width)?;
                 let off = ((shape.height - size) / 2, (shape.width - size) / 2);
                 let offsets = vec![off; shape.batch];
-                Ok(crop_with_offsets(src, shape, size, &offsets, dst))
+                crop_with_offsets(src, shape, size, &offsets, dst)
             }
         }
     }
@@ -151,14 +151,50 @@ fn check_len(src: &[u8], shape: BatchShape) -> Result<()> {
     Ok(())
 }
 
-/// Crop `size`×`size` windows at per-sample `(top, left)` offsets.
+/// One offset per sample, each within `0..=max_y` × `0..=max_x`.
+fn check_offsets(
+    shape: BatchShape,
+    offsets: &[(usize, usize)],
+    max_y: usize,
+    max_x: usize,
+) -> Result<()> {
+    if offsets.len() != shape.batch {
+        return Err(SacError::Input(format!(
+            "{} offsets for a batch of {}",
+            offsets.len(),
+            shape.batch
+        )));
+    }
+    if let Some((i, o)) = offsets
+        .iter()
+        .enumerate()
+        .find(|(_, &(y, x))| y > max_y || x > max_x)
+    {
+        return Err(SacError::Input(format!(
+            "offset {o:?} of sample {i} leaves the image (at most ({max_y}, {max_x}))"
+        )));
+    }
+    Ok(())
+}
+
+/// Crop `size`×`size` windows at per-sample `(top, left)` offsets. A window
+/// larger than the image, an offset that leaves it, or a wrong number of
+/// bytes or offsets is an error.
 pub fn crop_with_offsets(
     src: &[u8],
     shape: BatchShape,
     size: usize,
     offsets: &[(usize, usize)],
     dst: &mut Vec<u8>,
-) -> BatchShape {
+) -> Result<BatchShape> {
+    check_len(src, shape)?;
+    if size == 0 || size > shape.height || size > shape.width {
+        return Err(SacError::Input(format!(
+            "crop size {size} does not fit {}×{} images",
+            shape.height, shape.width
+        )));
+    }
+    check_offsets(shape, offsets, shape.height - size, shape.width - size)?;
     let out = BatchShape {
         height: size,
         width: size,
@@ -179,19 +215,25 @@ pub fn crop_with_offsets(
                 }
             }
         });
-    out
+    Ok(out)
 }
 
 /// Shift each sample by per-sample offsets `(dy, dx)` in `0..=2·pad` of the
 /// replicate-padded image (output pixel `(y, x)` reads input
-/// `(clamp(y + dy − pad), clamp(x + dx − pad))`).
+/// `(clamp(y + dy − pad), clamp(x + dx − pad))`). An offset beyond `2·pad`
+/// or a wrong number of bytes or offsets is an error.
 pub fn shift_with_offsets(
     src: &[u8],
     shape: BatchShape,
     pad: usize,
     offsets: &[(usize, usize)],
     dst: &mut Vec<u8>,
-) -> BatchShape {
+) -> Result<BatchShape> {
+    check_len(src, shape)?;
+    check_offsets(shape, offsets, 2 * pad, 2 * pad)?;
+    if shape.height == 0 || shape.width == 0 {
+        return Err(SacError::Input("shift of an empty image".into()));
+    }
     dst.resize(shape.len(), 0);
     let (h, w) = (shape.height, shape.width);
     dst.par_chunks_mut(shape.sample_len())
@@ -209,7 +251,7 @@ pub fn shift_with_offsets(
                 }
             }
         });
-    shape
+    Ok(shape)
 }
 
 /// `drow[x] = srow[clamp(x + shift, 0, w − 1)]`, with straight copies.

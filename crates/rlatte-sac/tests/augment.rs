@@ -24,7 +24,7 @@ fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
     let src = image(s);
     let offsets = [(0, 16), (8, 8), (16, 0)];
     let mut dst = Vec::new();
-    let o = crop_with_offsets(&src, s, 84, &offsets, &mut dst);
+    let o = crop_with_offsets(&src, s, 84, &offsets, &mut dst).unwrap();
     assert_eq!((o.height, o.width), (84, 84));
     for (b, &(t, l)) in offsets.iter().enumerate() {
         for c in [0, 4, 8] {
@@ -38,7 +38,7 @@ fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
         .apply_eval(&src, s, &mut eval)
         .unwrap();
     let mut centred = Vec::new();
-    crop_with_offsets(&src, s, 84, &[(8, 8); 3], &mut centred);
+    crop_with_offsets(&src, s, 84, &[(8, 8); 3], &mut centred).unwrap();
     assert_eq!(eval, centred);
 }
 
@@ -89,7 +89,7 @@ fn shift_matches_replicate_pad_then_crop() {
     let pad = 4;
     let offsets = [(0, 8), (4, 4), (8, 0), (1, 7)];
     let mut dst = Vec::new();
-    shift_with_offsets(&src, s, pad, &offsets, &mut dst);
+    shift_with_offsets(&src, s, pad, &offsets, &mut dst).unwrap();
     for (b, &(dy, dx)) in offsets.iter().enumerate() {
         for c in 0..s.channels {
             for y in 0..s.height {
@@ -106,7 +106,7 @@ fn shift_matches_replicate_pad_then_crop() {
     }
     // The centre offset is the identity.
     let mut id = Vec::new();
-    shift_with_offsets(&src, s, pad, &[(4, 4); 4], &mut id);
+    shift_with_offsets(&src, s, pad, &[(4, 4); 4], &mut id).unwrap();
     assert_eq!(id, src);
     // Random shifts differ from the input for some samples but keep the shape.
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -115,4 +115,29 @@ fn shift_matches_replicate_pad_then_crop() {
         .unwrap();
     assert_eq!(o, s);
     assert_ne!(dst, src);
+}
+
+#[test]
+fn bad_offsets_sizes_and_lengths_are_errors_not_panics() {
+    let s = BatchShape {
+        batch: 2,
+        channels: 3,
+        height: 10,
+        width: 10,
+    };
+    let src = image(s);
+    let mut dst = Vec::new();
+    let err = crop_with_offsets(&src, s, 8, &[(0, 0), (3, 0)], &mut dst).unwrap_err();
+    assert!(err.to_string().contains("leaves the image"), "{err}");
+    let err = crop_with_offsets(&src, s, 11, &[(0, 0), (0, 0)], &mut dst).unwrap_err();
+    assert!(err.to_string().contains("does not fit"), "{err}");
+    let err = crop_with_offsets(&src, s, 8, &[(0, 0)], &mut dst).unwrap_err();
+    assert!(
+        err.to_string().contains("1 offsets for a batch of 2"),
+        "{err}"
+    );
+    let err = crop_with_offsets(&src[1..], s, 8, &[(0, 0), (0, 0)], &mut dst).unwrap_err();
+    assert!(err.to_string().contains("bytes"), "{err}");
+    let err = shift_with_offsets(&src, s, 2, &[(0, 0), (0, 5)], &mut dst).unwrap_err();
+    assert!(err.to_string().contains("leaves the image"), "{err}");
 }
