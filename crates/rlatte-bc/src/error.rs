@@ -69,6 +69,9 @@ pub enum BcError {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// rlatte-nn failed (the optimiser).
+    #[error(transparent)]
+    Nn(#[from] rlatte_nn::NnError),
 }
 
 /// Result alias of this crate.

@@ -7,10 +7,10 @@
 //! observer, which the caller (the CLI) turns into CSV rows and progress lines.
 
 use candle_core::Tensor;
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rlatte_nn::{Adam, AdamConfig};
 
 use crate::config::{Augmentation, BcConfig};
 use crate::dataset::{check_actions, BcDataset, Split};
@@ -218,14 +218,21 @@ pub fn train_run(
             "both the training and the validation split must be non-empty".into(),
         ));
     }
-    let mut opt = AdamW::new(
-        policy.trainable_vars(),
-        ParamsAdamW {
+    // rlatte-nn's Adam (torch's update, no weight decay); it names its state
+    // per parameter, which BC never saves, so positions serve as names.
+    let named = policy
+        .trainable_vars()
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| (format!("param{i:04}"), v))
+        .collect();
+    let mut opt = Adam::from_named_vars(
+        named,
+        AdamConfig {
             lr: run.lr,
             beta1: cfg.adam.beta1,
             beta2: cfg.adam.beta2,
             eps: cfg.adam.eps,
-            weight_decay: 0.0,
         },
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ run.lr.to_bits().rotate_left(17));
