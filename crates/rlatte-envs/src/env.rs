@@ -51,6 +51,15 @@ impl EnvSpec {
     pub fn action_dim(&self) -> usize {
         self.action_low.len()
     }
+
+    /// Map an agent's action in [−1, 1]ᵈ (values outside are clamped) to the
+    /// spec's bounds, affinely per dimension: −1 → low, 1 → high.
+    pub fn action_from_unit(&self, unit: &[f32]) -> Vec<f32> {
+        unit.iter()
+            .zip(self.action_low.iter().zip(&self.action_high))
+            .map(|(&x, (&lo, &hi))| lo + 0.5 * (x.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
+            .collect()
+    }
 }
 
 /// One observation: the flattened state and, when the environment renders, pixels.
@@ -99,4 +108,25 @@ pub trait Env {
     /// off, `observation.pixels` is `None` and nothing is drawn. Environments
     /// that never render ignore it.
     fn set_render(&mut self, _on: bool) {}
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unit_actions_map_affinely_onto_the_bounds_and_clamp() {
+        let spec = EnvSpec {
+            name: "t".into(),
+            action_low: vec![-1.0, 0.0],
+            action_high: vec![1.0, 4.0],
+            state_dim: 1,
+            pixels: None,
+            max_episode_steps: 1,
+            control_timestep: 0.01,
+        };
+        assert_eq!(spec.action_from_unit(&[0.5, -1.0]), vec![0.5, 0.0]);
+        assert_eq!(spec.action_from_unit(&[0.0, 0.5]), vec![0.0, 3.0]);
+        assert_eq!(spec.action_from_unit(&[-3.0, 2.0]), vec![-1.0, 4.0]);
+    }
 }

@@ -358,10 +358,7 @@ impl Trainer {
     }
 
     fn to_env_action(&self, a: &[f32]) -> Vec<f32> {
-        a.iter()
-            .zip(self.spec.action_low.iter().zip(&self.spec.action_high))
-            .map(|(&x, (&lo, &hi))| lo + 0.5 * (x.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
-            .collect()
+        self.spec.action_from_unit(a)
     }
 
     fn frame_of<'o>(&self, obs: &'o Observation) -> Result<Option<&'o [u8]>> {

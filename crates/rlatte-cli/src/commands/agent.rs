@@ -161,11 +161,7 @@ impl LoadedAgent {
             };
             let a = self.agent.act(obs, true)?;
             // The agent acts in [-1, 1]; map to the env's bounds.
-            let a: Vec<f32> = a
-                .iter()
-                .zip(spec.action_low.iter().zip(&spec.action_high))
-                .map(|(x, (lo, hi))| lo + 0.5 * (x.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
-                .collect();
+            let a = spec.action_from_unit(&a);
             ts = env.step(&a)?;
             ret += ts.reward;
             t += 1;

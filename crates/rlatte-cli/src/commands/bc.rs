@@ -181,11 +181,7 @@ impl EnvEval {
             let mut t = 0;
             loop {
                 let a = policy.act(&stack.data)?;
-                let a: Vec<f32> = a
-                    .iter()
-                    .zip(spec.action_low.iter().zip(&spec.action_high))
-                    .map(|(x, (lo, hi))| lo + 0.5 * (x.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
-                    .collect();
+                let a = spec.action_from_unit(&a);
                 ts = env.step(&a)?;
                 total += ts.reward;
                 t += 1;

@@ -145,11 +145,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 .iter()
                 .map(|a| a.clamp(-1.0, 1.0))
                 .collect();
-            let env_action: Vec<f32> = action
-                .iter()
-                .zip(spec.action_low.iter().zip(&spec.action_high))
-                .map(|(x, (lo, hi))| lo + 0.5 * (x + 1.0) * (hi - lo))
-                .collect();
+            let env_action = spec.action_from_unit(&action);
             ts = env.step(&env_action)?;
             ret += ts.reward;
             let px = ts
