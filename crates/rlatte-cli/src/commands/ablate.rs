@@ -5,7 +5,6 @@ use super::grid::{run_grid, GridOptions, Job};
 use crate::config::{EncoderKind, ABLATIONS};
 use anyhow::{anyhow, bail, Result};
 use rlatte_envs::task::Task;
-use std::path::PathBuf;
 
 /// Arguments of `rlatte ablate`.
 #[derive(Debug, clap::Args)]
@@ -22,18 +21,9 @@ pub struct AblateArgs {
     /// Number of seeds (seeds 1..=N).
     #[arg(long, default_value_t = 3)]
     seeds: u64,
-    /// Runs at once.
-    #[arg(long, default_value_t = 1)]
-    jobs: usize,
-    /// Folder of the run folders.
-    #[arg(long, value_name = "DIR", default_value = "runs")]
-    runs_root: PathBuf,
-    /// Budget of every run in env steps [default: the configuration's].
-    #[arg(long)]
-    env_steps: Option<u64>,
-    /// A RON overlay for every run.
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
+    /// Options shared by every run of the grid.
+    #[command(flatten)]
+    grid: GridOptions,
 }
 
 /// Run the command.
@@ -67,12 +57,6 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     }
     run_grid(
         &jobs,
-        &GridOptions {
-            runs_root: args.runs_root.clone(),
-            jobs: args.jobs,
-            env_steps: args.env_steps,
-            config: args.config.clone(),
-            aug: None,
-        },
+        &args.grid,
     )
 }

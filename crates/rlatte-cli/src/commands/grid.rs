@@ -49,18 +49,23 @@ impl Job {
     }
 }
 
-/// Options every job of a grid shares.
-#[derive(Debug, Clone, Default)]
+/// Options every job of a grid shares; `sweep` and `ablate` take them as flags.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct GridOptions {
-    /// Folder holding the run folders.
+    /// Folder of the run folders.
+    #[arg(long, value_name = "DIR", default_value = "runs")]
     pub runs_root: PathBuf,
-    /// Runs at once.
+    /// Runs at once (each is a child `rlatte train`; with more than 1, logs go to <runs-root>/logs/).
+    #[arg(long, default_value_t = 1)]
     pub jobs: usize,
-    /// `--env-steps` for every run.
+    /// Budget of every run in env steps [default: the configuration's].
+    #[arg(long)]
     pub env_steps: Option<u64>,
-    /// `--config` for every run.
+    /// A RON overlay for every run.
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// `--aug` for every pixel run.
+    /// `--aug` for every pixel run (a flag of `sweep` only, set by it).
+    #[arg(skip)]
     pub aug: Option<AugKind>,
 }
 

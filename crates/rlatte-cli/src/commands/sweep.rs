@@ -5,7 +5,6 @@ use super::grid::{parse_seeds, run_grid, GridOptions, Job};
 use crate::config::EncoderKind;
 use anyhow::{anyhow, bail, Result};
 use rlatte_envs::task::Task;
-use std::path::PathBuf;
 
 /// Arguments of `rlatte sweep`.
 #[derive(Debug, clap::Args)]
@@ -19,18 +18,9 @@ pub struct SweepArgs {
     /// Seeds: a list and/or inclusive ranges, e.g. 1,2,3 or 1..3.
     #[arg(long, default_value = "1..3")]
     seeds: String,
-    /// Runs at once (each is a child `rlatte train`; with more than 1, logs go to <runs-root>/logs/).
-    #[arg(long, default_value_t = 1)]
-    jobs: usize,
-    /// Folder of the run folders.
-    #[arg(long, value_name = "DIR", default_value = "runs")]
-    runs_root: PathBuf,
-    /// Budget of every run in env steps [default: the configuration's].
-    #[arg(long)]
-    env_steps: Option<u64>,
-    /// A RON overlay for every run.
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
+    /// Options shared by every run of the grid.
+    #[command(flatten)]
+    grid: GridOptions,
     /// Augmentation of every pixel run.
     #[arg(long, value_enum)]
     aug: Option<AugKind>,
@@ -90,11 +80,8 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     run_grid(
         &jobs,
         &GridOptions {
-            runs_root: args.runs_root.clone(),
-            jobs: args.jobs,
-            env_steps: args.env_steps,
-            config: args.config.clone(),
             aug: args.aug,
+            ..args.grid.clone()
         },
     )
 }
