@@ -18,7 +18,9 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use rlatte_nn::kernels::{conv2d, conv2d_flops, reference_conv2d, ConvParams};
+use rlatte_nn::kernels::{
+    conv2d, conv2d_flops, reference_conv2d, set_direct_kernels_enabled, ConvParams,
+};
 
 type ConvFn = fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>;
 
@@ -138,14 +140,21 @@ fn bench_convs(c: &mut Criterion) {
             input_grad: s.input_grad,
         };
         let (x, w, b) = tensors(s);
-        let impls: [(&str, ConvFn); 2] = [("ours", conv2d), ("candle", reference_conv2d)];
+        // ours with the direct AVX-512 kernels (where they apply), ours with
+        // im2col + sgemm only, and candle's own conv2d
+        let impls: [(&str, ConvFn, bool); 3] = [
+            ("ours", conv2d, true),
+            ("ours_im2col", conv2d, false),
+            ("candle", reference_conv2d, true),
+        ];
 
         let mut g = c.benchmark_group(format!("conv_fwd/{}", s.name));
         g.sample_size(10)
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(3));
         g.throughput(Throughput::Elements(flops as u64));
-        for (name, f) in impls {
+        for (name, f, direct) in impls {
+            set_direct_kernels_enabled(direct);
             // the forward alone: the input is a plain tensor, nothing is recorded
             let xt = x.as_tensor().detach();
             let wt = w.as_tensor().detach();
@@ -162,7 +171,8 @@ fn bench_convs(c: &mut Criterion) {
             .measurement_time(Duration::from_secs(4));
         let passes = if s.input_grad { 3.0 } else { 2.0 };
         g.throughput(Throughput::Elements((passes * flops) as u64));
-        for (name, f) in impls {
+        for (name, f, direct) in impls {
+            set_direct_kernels_enabled(direct);
             g.bench_function(name, |bch| {
                 bch.iter(|| {
                     let y = f(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), p).unwrap();
@@ -171,6 +181,7 @@ fn bench_convs(c: &mut Criterion) {
             });
         }
         g.finish();
+        set_direct_kernels_enabled(true);
     }
 }
 

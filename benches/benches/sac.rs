@@ -16,6 +16,7 @@ use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_envs::PixelShape;
+use rlatte_nn::kernels::set_direct_kernels_enabled;
 use rlatte_sac::{
     AgentObsSpec, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent, SacConfig,
 };
@@ -87,9 +88,16 @@ fn bench_update(c: &mut Criterion) {
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(20));
     let b = batch();
-    for (name, enc) in encoders() {
+    // `<enc>_b128`: every fast kernel; `<enc>_b128_im2col`: the direct
+    // AVX-512 conv kernels switched off (im2col + sgemm for every conv), for
+    // an A/B in one run.
+    let variants = encoders()
+        .into_iter()
+        .flat_map(|(name, enc)| [(name, enc.clone(), true, ""), (name, enc, false, "_im2col")]);
+    for (name, enc, direct, suffix) in variants {
+        set_direct_kernels_enabled(direct);
         let mut a = agent(enc);
-        g.bench_function(format!("{name}_b{BATCH}"), |bch| {
+        g.bench_function(format!("{name}_b{BATCH}{suffix}"), |bch| {
             // two updates per iteration (one with, one without the actor step),
             // reported per update
             bch.iter_custom(|iters| {
@@ -103,6 +111,7 @@ fn bench_update(c: &mut Criterion) {
         });
     }
     g.finish();
+    set_direct_kernels_enabled(true);
 }
 
 fn bench_act(c: &mut Criterion) {

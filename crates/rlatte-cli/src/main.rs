@@ -10,6 +10,7 @@ mod config;
 mod csv;
 mod envs;
 mod plot;
+mod plot_bc;
 mod progress;
 mod run_dir;
 

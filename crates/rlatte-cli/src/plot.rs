@@ -1,5 +1,6 @@
-//! Learning-curve figures: one panel per task, one line per encoder or variant,
-//! mean ± standard deviation across seeds, x in env steps; PNG and SVG.
+//! Figures: the learning curves (one panel per task, one line per encoder or
+//! variant, mean ± standard deviation across seeds, x in env steps) and the
+//! shared panel drawing that `plot_bc` uses for Figure 4; PNG and SVG.
 //!
 //! Text in the PNG uses plotters' pure-Rust `ab_glyph` backend with a TrueType
 //! font loaded at run time (`RLATTE_FONT`, else DejaVu Sans or Liberation Sans
@@ -8,7 +9,7 @@
 //! SVG always has text (the viewer renders it).
 
 use crate::csv::EvalRow;
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::collections::BTreeMap;
@@ -39,6 +40,19 @@ pub struct Point {
     pub n: usize,
 }
 
+/// Mean and population standard deviation of `v` at `x` (`v` not empty).
+pub fn point(x: u64, v: &[f64]) -> Point {
+    let n = v.len();
+    let mean = v.iter().sum::<f64>() / n as f64;
+    let var = v.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / n as f64;
+    Point {
+        x,
+        mean,
+        std: var.sqrt(),
+        n,
+    }
+}
+
 /// Group curves by task, then label, and aggregate seeds step by step.
 pub fn aggregate(curves: &[Curve]) -> BTreeMap<String, BTreeMap<String, Vec<Point>>> {
     let mut raw: BTreeMap<String, BTreeMap<String, BTreeMap<u64, Vec<f64>>>> = BTreeMap::new();
@@ -57,20 +71,7 @@ pub fn aggregate(curves: &[Curve]) -> BTreeMap<String, BTreeMap<String, Vec<Poin
             let labels = labels
                 .into_iter()
                 .map(|(label, steps)| {
-                    let pts = steps
-                        .into_iter()
-                        .map(|(x, v)| {
-                            let n = v.len();
-                            let mean = v.iter().sum::<f64>() / n as f64;
-                            let var = v.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / n as f64;
-                            Point {
-                                x,
-                                mean,
-                                std: var.sqrt(),
-                                n,
-                            }
-                        })
-                        .collect();
+                    let pts = steps.into_iter().map(|(x, v)| point(x, &v)).collect();
                     (label, pts)
                 })
                 .collect();
@@ -126,9 +127,43 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// Where a panel's legend goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LegendCorner {
+    /// Lower right (rising curves: returns).
+    LowerRight,
+    /// Upper right (falling curves: losses).
+    UpperRight,
+}
+
+/// One panel of a figure: its title, axis names and lines (label, points).
+#[derive(Debug, Clone)]
+pub struct Panel {
+    /// Caption above the panel.
+    pub title: String,
+    /// Name of the x axis.
+    pub x_desc: String,
+    /// Name of the y axis.
+    pub y_desc: String,
+    /// Where the legend goes.
+    pub legend: LegendCorner,
+    /// One line per label, in legend order.
+    pub lines: Vec<(String, Vec<Point>)>,
+}
+
+/// Decimals for y tick labels so that ticks over `span` stay distinct.
+fn y_decimals(span: f64) -> usize {
+    if !(span.is_finite() && span > 0.0) {
+        return 2;
+    }
+    // About 10 ticks over the span: one significant digit of span / 10.
+    let step = span / 10.0;
+    (-step.log10().floor()).clamp(0.0, 6.0) as usize
+}
+
 fn draw_panels<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
-    data: &BTreeMap<String, BTreeMap<String, Vec<Point>>>,
+    panels_data: &[Panel],
     text: bool,
 ) -> Result<()>
 where
@@ -136,25 +171,39 @@ where
 {
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("drawing failed: {e:?}");
     root.fill(&WHITE).map_err(err)?;
-    let n = data.len();
+    let n = panels_data.len();
     let cols = n.clamp(1, 3);
     let rows = n.div_ceil(cols);
     let panels = root.split_evenly((rows, cols));
-    // One colour per label across all panels.
-    let mut labels: Vec<&String> = data.values().flat_map(|m| m.keys()).collect();
-    labels.sort();
-    labels.dedup();
-    for (panel, (task, lines)) in panels.iter().zip(data) {
+    // One colour per label across all panels, in order of first appearance.
+    let mut labels: Vec<&String> = Vec::new();
+    for p in panels_data {
+        for (l, _) in &p.lines {
+            if !labels.contains(&l) {
+                labels.push(l);
+            }
+        }
+    }
+    for (area, panel) in panels.iter().zip(panels_data) {
+        // Points with a non-finite mean (a diverged run) are not drawn.
+        let finite = |pts: &[Point]| -> Vec<Point> {
+            pts.iter()
+                .copied()
+                .filter(|p| p.mean.is_finite() && p.std.is_finite())
+                .collect()
+        };
+        let lines: Vec<(&String, Vec<Point>)> =
+            panel.lines.iter().map(|(l, p)| (l, finite(p))).collect();
         let x_max = lines
-            .values()
-            .flatten()
+            .iter()
+            .flat_map(|(_, p)| p)
             .map(|p| p.x)
             .max()
             .unwrap_or(1)
             .max(1) as f64;
         let (mut y_min, mut y_max) = lines
-            .values()
-            .flatten()
+            .iter()
+            .flat_map(|(_, p)| p)
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
                 (lo.min(p.mean - p.std), hi.max(p.mean + p.std))
             });
@@ -165,12 +214,12 @@ where
             y_max = y_min + 1.0;
         }
         let pad = 0.05 * (y_max - y_min);
-        let mut b = ChartBuilder::on(panel);
+        let mut b = ChartBuilder::on(area);
         b.margin(12);
         if text {
-            b.caption(task.replace('_', " "), ("sans-serif", 20))
+            b.caption(panel.title.as_str(), ("sans-serif", 20))
                 .x_label_area_size(36)
-                .y_label_area_size(52);
+                .y_label_area_size(60);
         }
         let mut chart = b
             .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))
@@ -182,11 +231,12 @@ where
                 format!("{x:.0}")
             }
         };
-        let y_fmt = |y: &f64| format!("{y:.0}");
+        let decimals = y_decimals(y_max - y_min);
+        let y_fmt = |y: &f64| format!("{y:.decimals$}");
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("env steps")
-                .y_desc("return")
+            mesh.x_desc(panel.x_desc.as_str())
+                .y_desc(panel.y_desc.as_str())
                 .x_labels(6)
                 .x_label_formatter(&x_fmt)
                 .y_label_formatter(&y_fmt);
@@ -197,8 +247,8 @@ where
                 .y_labels(0);
         }
         mesh.draw().map_err(err)?;
-        for (label, pts) in lines {
-            let idx = labels.iter().position(|l| *l == label).unwrap_or(0);
+        for (label, pts) in &lines {
+            let idx = labels.iter().position(|l| l == label).unwrap_or(0);
             let color = COLORS[idx % COLORS.len()];
             let band: Vec<(f64, f64)> = pts
                 .iter()
@@ -225,7 +275,10 @@ where
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
-                .position(SeriesLabelPosition::LowerRight)
+                .position(match panel.legend {
+                    LegendCorner::LowerRight => SeriesLabelPosition::LowerRight,
+                    LegendCorner::UpperRight => SeriesLabelPosition::UpperRight,
+                })
                 .label_font(("sans-serif", 14))
                 .draw()
                 .map_err(err)?;
@@ -235,28 +288,53 @@ where
     Ok(())
 }
 
+/// Draw panels (up to three per row) into `<out stem>.png` and
+/// `<out stem>.svg`; returns both paths.
+pub fn draw_figure(panels: &[Panel], out: &Path) -> Result<(PathBuf, PathBuf)> {
+    if panels.is_empty() {
+        bail!("nothing to plot");
+    }
+    let cols = panels.len().clamp(1, 3) as u32;
+    let rows = panels.len().div_ceil(cols as usize) as u32;
+    let size = (460 * cols, 360 * rows);
+    let png = out.with_extension("png");
+    let svg = out.with_extension("svg");
+    if let Some(parent) = png.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    let text = font_loaded();
+    draw_panels(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        panels,
+        text,
+    )
+    .with_context(|| format!("cannot draw {}", png.display()))?;
+    draw_panels(
+        SVGBackend::new(&svg, size).into_drawing_area(),
+        panels,
+        true,
+    )
+    .with_context(|| format!("cannot draw {}", svg.display()))?;
+    Ok((png, svg))
+}
+
 /// Draw the curves into `<out stem>.png` and `<out stem>.svg`; returns both paths.
 pub fn plot(curves: &[Curve], out: &Path) -> Result<(PathBuf, PathBuf)> {
     if curves.is_empty() {
         bail!("no evaluations to plot: the run folders have empty eval.csv files");
     }
-    let data = aggregate(curves);
-    let cols = data.len().clamp(1, 3) as u32;
-    let rows = data.len().div_ceil(cols as usize) as u32;
-    let size = (460 * cols, 360 * rows);
-    let png = out.with_extension("png");
-    let svg = out.with_extension("svg");
-    if let Some(parent) = png.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)?;
-    }
-    let text = font_loaded();
-    draw_panels(
-        BitMapBackend::new(&png, size).into_drawing_area(),
-        &data,
-        text,
-    )?;
-    draw_panels(SVGBackend::new(&svg, size).into_drawing_area(), &data, true)?;
-    Ok((png, svg))
+    let panels: Vec<Panel> = aggregate(curves)
+        .into_iter()
+        .map(|(task, lines)| Panel {
+            title: task.replace('_', " "),
+            x_desc: "env steps".into(),
+            y_desc: "return".into(),
+            legend: LegendCorner::LowerRight,
+            lines: lines.into_iter().collect(),
+        })
+        .collect();
+    draw_figure(&panels, out)
 }
 
 #[cfg(test)]

@@ -1,5 +1,6 @@
-//! RAD's initialisation: orthogonal matrices (modified Gram–Schmidt on a seeded
-//! Gaussian matrix, sign-corrected like `torch.nn.init.orthogonal_`),
+//! RAD's initialisation: orthogonal matrices (blocked, vectorised modified
+//! Gram–Schmidt on a seeded Gaussian matrix, sign-corrected like
+//! `torch.nn.init.orthogonal_`),
 //! delta-orthogonal conv kernels (centre tap orthogonal × gain, other taps zero)
 //! and zero biases.
 //!
@@ -26,6 +27,16 @@ pub const RELU_GAIN: f64 = std::f64::consts::SQRT_2;
 /// signs fixed so that R has a positive diagonal, i.e. what
 /// `torch.nn.init.orthogonal_` computes from the same Gaussian matrix. The
 /// factorisation is modified Gram–Schmidt in f64, which yields R > 0 directly.
+/// It is blocked: panels of columns are orthonormalised by vectorised MGS and
+/// their projections applied to the later columns with matrix products (the
+/// same MGS coefficients, reached in a different order, so the result equals
+/// plain MGS up to rounding). Work is split across rayon's threads at fixed
+/// column boundaries, so the result does not depend on the number of threads;
+/// it may differ in the last bits between CPUs with different vector units,
+/// whose matrix-product kernels round differently.
+///
+/// Bad input (an empty shape, a length other than `rows * cols`, a
+/// rank-deficient or non-finite matrix) is an error.
 pub fn orthogonal_from_gaussian(
     rows: usize,
     cols: usize,
@@ -45,49 +56,295 @@ pub fn orthogonal_from_gaussian(
             got: vec![gaussian.len()],
         });
     }
-    // Tall orientation: m vectors of length n, n >= m.
+    // Tall orientation: m vectors of length n, n >= m, stored one after the
+    // other. Wide: the vectors are the rows, already contiguous.
     let tall = rows >= cols;
     let (n, m) = if tall { (rows, cols) } else { (cols, rows) };
-    let mut vecs: Vec<Vec<f64>> = (0..m)
-        .map(|j| {
-            (0..n)
-                .map(|i| {
-                    if tall {
-                        gaussian[i * cols + j]
-                    } else {
-                        gaussian[j * cols + i]
-                    }
-                })
-                .collect()
-        })
-        .collect();
-    // Right-looking modified Gram–Schmidt: normalise q_j, then remove it from
-    // every later vector (in parallel).
-    for j in 0..m {
-        let (done, rest) = vecs.split_at_mut(j + 1);
-        let qj = &mut done[j];
-        let norm = qj.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if norm.is_nan() || norm <= 1e-12 {
-            return Err(NnError::config(
-                "gaussian",
-                "rank-deficient matrix in orthogonal init",
-            ));
-        }
-        qj.iter_mut().for_each(|x| *x /= norm);
-        let qj: &Vec<f64> = qj;
-        rest.par_iter_mut().for_each(|v| {
-            let r: f64 = v.iter().zip(qj.iter()).map(|(a, b)| a * b).sum();
-            v.iter_mut().zip(qj.iter()).for_each(|(a, b)| *a -= r * b);
-        });
-    }
+    let mut vecs = if tall {
+        transpose(gaussian, rows, cols)
+    } else {
+        gaussian.to_vec()
+    };
+    mgs_in_place(&mut vecs, n, m, &PANELS)?;
+    vecs.iter_mut().for_each(|x| *x *= gain);
+    Ok(if tall {
+        transpose(&vecs, cols, rows)
+    } else {
+        vecs
+    })
+}
+
+/// The `cols × rows` transpose of the row-major `rows × cols` matrix `a`,
+/// in tiles so both sides stay in cache.
+fn transpose(a: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    const TILE: usize = 32;
     let mut out = vec![0.0; rows * cols];
-    for (j, q) in vecs.iter().enumerate() {
-        for (i, &x) in q.iter().enumerate() {
-            let idx = if tall { i * cols + j } else { j * cols + i };
-            out[idx] = gain * x;
+    for i0 in (0..rows).step_by(TILE) {
+        for j0 in (0..cols).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(rows) {
+                for j in j0..(j0 + TILE).min(cols) {
+                    out[j * rows + i] = a[i * cols + j];
+                }
+            }
         }
     }
-    Ok(out)
+    out
+}
+
+/// Panel widths of the blocked factorisation, outermost first: a panel of 64
+/// columns is factorised (itself in panels of 8, each by plain MGS) and then
+/// swept over all later columns at once with two matrix products.
+const PANELS: [usize; 2] = [64, 8];
+
+/// Later columns per rayon task when a panel is swept over them. Fixed, so
+/// the split (hence every bit of the result) does not depend on the number
+/// of threads.
+const SWEEP_CHUNK: usize = 128;
+
+/// The smallest sweep (in multiply–adds) worth splitting across threads.
+const PAR_MIN_WORK: usize = 1 << 20;
+
+/// Independent accumulators of [`dot_body`]: enough to fill the vector units and
+/// hide the add latency. The summation order is fixed by the code (lane `l`
+/// sums elements `l, l + LANES, …`, then a fixed pairwise tree), so every
+/// instruction set gives the same bits.
+const LANES: usize = 32;
+
+/// `Σ aᵢ bᵢ` over equal-length slices, in the order described at [`LANES`].
+#[inline(always)]
+fn dot_body(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; LANES];
+    let ca = a.chunks_exact(LANES);
+    let cb = b.chunks_exact(LANES);
+    let (ta, tb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    for (l, (x, y)) in ta.iter().zip(tb).enumerate() {
+        acc[l] += x * y;
+    }
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for l in 0..width {
+            acc[l] += acc[l + width];
+        }
+    }
+    acc[0]
+}
+
+/// Remove the (already normalised) columns of `panel` (each `n` long) from
+/// `v` one after the other, `v ← v − (q_j·v) q_j` in column order: modified
+/// Gram–Schmidt.
+#[inline(always)]
+fn project_out_body(panel: &[f64], n: usize, v: &mut [f64]) {
+    for q in panel.chunks_exact(n) {
+        let r = dot_body(q, v);
+        for (x, y) in v.iter_mut().zip(q) {
+            *x -= r * y;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn project_out_avx512(panel: &[f64], n: usize, v: &mut [f64]) {
+    project_out_body(panel, n, v)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn project_out_avx2(panel: &[f64], n: usize, v: &mut [f64]) {
+    project_out_body(panel, n, v)
+}
+
+/// [`project_out_body`] compiled for the widest vector unit this CPU has
+/// (the arithmetic, hence the result, is the same for all of them).
+fn project_out(panel: &[f64], n: usize, v: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { project_out_avx512(panel, n, v) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { project_out_avx2(panel, n, v) };
+        }
+    }
+    project_out_body(panel, n, v)
+}
+
+/// A read-only matrix operand: element `(r, c)` is `data[r * rs + c * cs]`.
+struct Strided<'a> {
+    data: &'a [f64],
+    rs: usize,
+    cs: usize,
+}
+
+/// `dst ← dst − lhs·rhs` (`subtract`) or `dst ← lhs·rhs`, all `f64`, with
+/// `dst` of `rows × cols` at strides (`dst_rs`, `dst_cs`) and `lhs` of
+/// `rows × inner`, `rhs` of `inner × cols`.
+#[allow(clippy::too_many_arguments)]
+fn gemm_f64(
+    dst: &mut [f64],
+    dst_rs: usize,
+    dst_cs: usize,
+    rows: usize,
+    cols: usize,
+    inner: usize,
+    lhs: Strided<'_>,
+    rhs: Strided<'_>,
+    subtract: bool,
+) {
+    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
+    assert!(
+        rows > 0 && cols > 0 && inner > 0,
+        "orthogonal init: empty product"
+    );
+    assert!(last(dst_rs, dst_cs, rows, cols) < dst.len());
+    assert!(last(lhs.rs, lhs.cs, rows, inner) < lhs.data.len());
+    assert!(last(rhs.rs, rhs.cs, inner, cols) < rhs.data.len());
+    // SAFETY: every element the product reads or writes lies inside its
+    // slice (the last index of each operand was checked just above); `dst`
+    // is a unique borrow, so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            rows,
+            cols,
+            inner,
+            dst.as_mut_ptr(),
+            dst_cs as isize,
+            dst_rs as isize,
+            subtract,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            if subtract { -1.0 } else { 1.0 },
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Apply the MGS projections of the `b` orthonormalised columns `panel` to
+/// the `p` columns `rest` (each `n` long), with matrix products: `W = QᵀV`,
+/// then `S = (I + L)⁻¹ W` with `L` the strictly lower part of `QᵀQ` (`gram`,
+/// `b × b` row-major) — the coefficients MGS's sequential projections produce
+/// — and `V ← V − Q S`. In exact arithmetic this is MGS; in floating point it
+/// differs by rounding only.
+fn sweep(panel: &[f64], n: usize, b: usize, gram: &[f64], rest: &mut [f64]) {
+    let p = rest.len() / n;
+    let mut w = vec![0.0; b * p];
+    gemm_f64(
+        &mut w,
+        p,
+        1,
+        b,
+        p,
+        n,
+        Strided {
+            data: panel,
+            rs: n,
+            cs: 1,
+        },
+        Strided {
+            data: rest,
+            rs: 1,
+            cs: n,
+        },
+        false,
+    );
+    // Forward substitution, one row of S (all p columns) at a time.
+    for i in 1..b {
+        let (done, cur) = w.split_at_mut(i * p);
+        for (k, row) in done.chunks_exact(p).enumerate() {
+            let g = gram[i * b + k];
+            for (c, r) in cur[..p].iter_mut().zip(row) {
+                *c -= g * r;
+            }
+        }
+    }
+    gemm_f64(
+        rest,
+        1,
+        n,
+        n,
+        p,
+        b,
+        Strided {
+            data: panel,
+            rs: 1,
+            cs: n,
+        },
+        Strided {
+            data: &w,
+            rs: p,
+            cs: 1,
+        },
+        true,
+    );
+}
+
+/// Orthonormalise the `m` columns (each `n` long, stored one after the other
+/// in `cols`) in place by modified Gram–Schmidt, blocked by `panels` (see
+/// [`PANELS`]): each panel is orthonormalised (recursively with the next
+/// width, plain MGS at the last level), then its projections are applied to
+/// all later columns by [`sweep`], split by column across rayon's threads.
+fn mgs_in_place(cols: &mut [f64], n: usize, m: usize, panels: &[usize]) -> Result<()> {
+    let width = panels.first().copied().unwrap_or(1);
+    let mut j0 = 0;
+    while j0 < m {
+        let j1 = (j0 + width).min(m);
+        let b = j1 - j0;
+        let (done, rest) = cols.split_at_mut(j1 * n);
+        let panel = &mut done[j0 * n..];
+        if panels.len() > 1 && b > panels[1] {
+            mgs_in_place(panel, n, b, &panels[1..])?;
+        } else {
+            for j in 0..b {
+                let (prev, cur) = panel.split_at_mut(j * n);
+                let qj = &mut cur[..n];
+                project_out(prev, n, qj);
+                let norm = dot_body(qj, qj).sqrt();
+                if !norm.is_finite() || norm <= 1e-12 {
+                    return Err(NnError::config(
+                        "gaussian",
+                        "rank-deficient matrix in orthogonal init",
+                    ));
+                }
+                qj.iter_mut().for_each(|x| *x /= norm);
+            }
+        }
+        let panel: &[f64] = panel;
+        let later = m - j1;
+        if later > 0 {
+            let mut gram = vec![0.0; b * b];
+            for i in 0..b {
+                for k in 0..i {
+                    gram[i * b + k] =
+                        dot_body(&panel[i * n..(i + 1) * n], &panel[k * n..(k + 1) * n]);
+                }
+            }
+            if later * n * b >= PAR_MIN_WORK && rayon::current_num_threads() > 1 {
+                rest.par_chunks_mut(SWEEP_CHUNK * n)
+                    .for_each(|chunk| sweep(panel, n, b, &gram, chunk));
+            } else {
+                rest.chunks_mut(SWEEP_CHUNK * n)
+                    .for_each(|chunk| sweep(panel, n, b, &gram, chunk));
+            }
+        }
+        j0 = j1;
+    }
+    Ok(())
 }
 
 /// Get or create the `[rows, cols]` tensor `name` with orthogonal values × `gain`.

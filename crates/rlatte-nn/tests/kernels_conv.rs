@@ -360,6 +360,9 @@ fn finite_differences_match_fast_gradients() {
         (1u64, false, 1usize, 1usize),
         (2, true, 2, 0),
         (3, true, 1, 1),
+        // stride 1, no padding: the direct AVX-512 kernels where available
+        (4, true, 1, 0),
+        (5, false, 1, 0),
     ] {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (bn, ci, hw, co, k) = (2usize, 2usize, 5usize, 3usize, 3usize);

@@ -75,6 +75,10 @@ fn split(batch: usize) -> (usize, Parallelism) {
 
 /// `relu?(conv(x, w) + b)` for a whole batch; returns `[batch, c_out, oh, ow]`.
 pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if super::direct::supports(g) {
+        return super::direct::forward(g, x, w, b, relu);
+    }
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
     let mut y = vec![0.0f32; g.batch * out_len];
     if y.is_empty() {
@@ -122,6 +126,10 @@ pub(crate) fn backward(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
+    #[cfg(target_arch = "x86_64")]
+    if super::direct::supports(g) {
+        return super::direct::backward(g, x, w, y, dy, relu, need);
+    }
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
     let (per, par) = split(g.batch);
     let wt = MatRef::row_major(w, g.c_out, kdim).t();
@@ -218,7 +226,7 @@ pub(crate) fn backward(
 
 /// Sum of a slice with 16 independent partial sums (vectorises; a plain
 /// `iter().sum()` is a serial dependency chain).
-fn sum_f32(v: &[f32]) -> f32 {
+pub(crate) fn sum_f32(v: &[f32]) -> f32 {
     let mut acc = [0.0f32; 16];
     let chunks = v.chunks_exact(16);
     let rest = chunks.remainder();

@@ -9,12 +9,17 @@
 //! `cuda` build keeps working. [`adam_step`] and [`polyak`] are fused
 //! optimiser passes over raw f32 buffers.
 //!
+//! Stride-1 unpadded convolutions (every 3×3 and 1×1 layer after the first)
+//! run the direct AVX-512 kernels of `direct` instead when the CPU has
+//! AVX-512F: no im2col, no col2im.
+//!
 //! The sgemm comes from the `gemm` crate with its `x86-v4` feature: AVX-512
 //! micro-kernels chosen at run time when the CPU has them, AVX2/FMA or
 //! portable code otherwise. Nothing here needs `target-cpu=native`.
 
 mod conv_cpu;
 mod conv_op;
+mod direct;
 mod im2col;
 mod optim;
 mod sgemm;
@@ -24,6 +29,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use candle_core::{DType, Result, Tensor};
 
 use conv_op::FastConv2d;
+pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
 

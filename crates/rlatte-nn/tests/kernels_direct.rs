@@ -1,0 +1,216 @@
+//! Correctness guard for the direct AVX-512 kernels (stride 1, no padding):
+//! forward output and every gradient against candle's own conv2d on random
+//! shapes (odd channel counts, batch 1 and odd batches, 1×1 (sgemm path) to
+//! 5×5 kernels,
+//! widths unlike heights), against the im2col path on the encoder's full-size
+//! shapes, and "on this CPU they really run".
+//!
+//! One test function per concern, all in one binary that toggles the
+//! process-wide switch only inside `direct_matches_im2col_path` (tests in
+//! this binary run one at a time, see `LOCK`).
+
+use std::sync::Mutex;
+
+use candle_core::{Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rlatte_nn::kernels::{
+    conv2d, direct_kernels_active, reference_conv2d, set_direct_kernels_enabled, ConvParams,
+};
+
+const RTOL: f32 = 1e-4;
+
+/// Serialises the tests: one of them flips the process-wide switch.
+static LOCK: Mutex<()> = Mutex::new(());
+
+#[derive(Debug, Clone, Copy)]
+struct Case {
+    batch: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    k: usize,
+    relu: bool,
+    bias: bool,
+    input_grad: bool,
+}
+
+type Conv = fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>;
+
+/// `max |a - b| / max |b|`.
+fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a.len(), b.len(), "shapes differ");
+    let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-20);
+    a.iter()
+        .zip(&b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+        / scale
+}
+
+/// (y, dx, dw, db) of `sum(conv(x) ⊙ r)` from fixed random data.
+fn run(c: &Case, seed: u64, f: Conv) -> Vec<Option<Tensor>> {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut randn =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
+    let (oh, ow) = (c.h - c.k + 1, c.w - c.k + 1);
+    let x = Var::from_vec(
+        randn(c.batch * c.c_in * c.h * c.w),
+        (c.batch, c.c_in, c.h, c.w),
+        &dev,
+    )
+    .unwrap();
+    let w = Var::from_vec(
+        randn(c.c_out * c.c_in * c.k * c.k),
+        (c.c_out, c.c_in, c.k, c.k),
+        &dev,
+    )
+    .unwrap();
+    let b = Var::from_vec(randn(c.c_out), c.c_out, &dev).unwrap();
+    let r = Tensor::from_vec(
+        randn(c.batch * c.c_out * oh * ow),
+        (c.batch, c.c_out, oh, ow),
+        &dev,
+    )
+    .unwrap();
+    let p = ConvParams {
+        stride: 1,
+        padding: 0,
+        relu: c.relu,
+        input_grad: c.input_grad,
+    };
+    let y = f(
+        x.as_tensor(),
+        w.as_tensor(),
+        c.bias.then_some(b.as_tensor()),
+        p,
+    )
+    .unwrap();
+    let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    vec![
+        Some(y),
+        g.get(x.as_tensor()).cloned(),
+        g.get(w.as_tensor()).cloned(),
+        g.get(b.as_tensor()).cloned(),
+    ]
+}
+
+fn compare(c: &Case, seed: u64, fast: Conv, reference: Conv) {
+    let a = run(c, seed, fast);
+    let b = run(c, seed, reference);
+    for (i, name) in ["y", "dx", "dw", "db"].iter().enumerate() {
+        match (&a[i], &b[i]) {
+            (Some(x), Some(y)) => {
+                assert_eq!(x.dims(), y.dims(), "{c:?}: {name} shape");
+                let e = rel_err(x, y);
+                assert!(e <= RTOL, "{c:?}: {name} rel err {e}");
+            }
+            (None, None) => {}
+            (x, y) => panic!(
+                "{c:?}: {name} presence differs: {} vs {}",
+                x.is_some(),
+                y.is_some()
+            ),
+        }
+    }
+    assert_eq!(a[1].is_some(), c.input_grad, "{c:?}: dx presence");
+    assert_eq!(a[3].is_some(), c.bias, "{c:?}: db presence");
+}
+
+#[test]
+fn direct_kernels_run_where_the_cpu_has_avx512() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(
+        direct_kernels_active(),
+        std::arch::is_x86_feature_detected!("avx512f")
+    );
+    #[cfg(not(target_arch = "x86_64"))]
+    assert!(!direct_kernels_active());
+}
+
+#[test]
+fn random_stride1_unpadded_shapes_match_candle() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for i in 0..50 {
+        let k = [1usize, 1, 2, 3, 3, 3, 5][rng.gen_range(0..7)];
+        let c = Case {
+            batch: [1usize, 1, 2, 3, 5, 9, 17][rng.gen_range(0..7)],
+            c_in: [1usize, 3, 5, 10, 17, 30, 32][rng.gen_range(0..7)],
+            h: rng.gen_range(k..=23),
+            w: rng.gen_range(k..=40),
+            c_out: [1usize, 2, 7, 8, 9, 16, 30, 33][rng.gen_range(0..8)],
+            k,
+            relu: rng.gen_bool(0.5),
+            bias: rng.gen_bool(0.7),
+            input_grad: rng.gen_bool(0.7),
+        };
+        compare(&c, 100 + i, conv2d, reference_conv2d);
+    }
+}
+
+#[test]
+fn direct_matches_im2col_path_on_encoder_shapes() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    fn im2col_path(
+        x: &Tensor,
+        w: &Tensor,
+        b: Option<&Tensor>,
+        p: ConvParams,
+    ) -> candle_core::Result<Tensor> {
+        set_direct_kernels_enabled(false);
+        let y = conv2d(x, w, b, p);
+        set_direct_kernels_enabled(true);
+        y
+    }
+    // The backward of `im2col_path`'s op runs after the switch is back on,
+    // so compare forward+backward of direct against candle as well.
+    let shapes = [
+        (3, 30, 41, 32, 3), // R-LAtte f1 / g1
+        (2, 32, 39, 32, 3), // 32→32 3×3
+        (1, 32, 35, 32, 1), // q, v, h 1×1 (the sgemm path: direct declines K = 1)
+        (1, 32, 35, 32, 3), // batch 1: positions split across threads
+        (1, 32, 37, 32, 3), // acting
+        (2, 32, 41, 64, 3), // the wide RAD encoder of the BC study
+    ];
+    for (i, &(batch, c_in, hw, c_out, k)) in shapes.iter().enumerate() {
+        let c = Case {
+            batch,
+            c_in,
+            h: hw,
+            w: hw,
+            c_out,
+            k,
+            relu: k == 3,
+            bias: true,
+            input_grad: true,
+        };
+        // forward of the two fast paths
+        let dev = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(i as u64);
+        let xv: Vec<f32> = (0..batch * c_in * hw * hw)
+            .map(|_| rng.gen_range(-1.0f32..1.0))
+            .collect();
+        let wv: Vec<f32> = (0..c_out * c_in * k * k)
+            .map(|_| rng.gen_range(-0.2f32..0.2))
+            .collect();
+        let x = Tensor::from_vec(xv, (batch, c_in, hw, hw), &dev).unwrap();
+        let w = Tensor::from_vec(wv, (c_out, c_in, k, k), &dev).unwrap();
+        let b = Tensor::ones(c_out, candle_core::DType::F32, &dev).unwrap();
+        let p = ConvParams {
+            stride: 1,
+            padding: 0,
+            relu: c.relu,
+            input_grad: true,
+        };
+        let direct = conv2d(&x, &w, Some(&b), p).unwrap();
+        let other = im2col_path(&x, &w, Some(&b), p).unwrap();
+        let e = rel_err(&direct, &other);
+        assert!(e <= RTOL, "{c:?}: direct vs im2col forward rel err {e}");
+        compare(&c, 1000 + i as u64, conv2d, reference_conv2d);
+    }
+}
