@@ -11,7 +11,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use rlatte_nn::{spatial_softmax, Conv2d, Conv2dConfig};
+use rlatte_nn::{softmax_product, spatial_softmax, Conv2d, Conv2dConfig};
 
 use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
 use crate::error::{EncoderError, Result};
@@ -288,7 +288,55 @@ impl RLatteTrunk {
         Ok(y.reshape((b, self.frames * fc, h2, w2))?)
     }
 
-    /// Every intermediate map for the observations `obs`.
+    /// The final map `x` alone, for training and acting: the same value as
+    /// [`RLatteTrunk::forward_maps`]`.x`, with the attention computed by the
+    /// fused [`softmax_product`] op (one pass forward and backward instead of
+    /// one per elementwise op) and without keeping the attention mask.
+    pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        check_obs(obs, self.obs)?;
+        let x = scale_obs(obs, self.p.weight())?;
+        let stacked = self.encode_frames(&x)?;
+        let mut x_f = stacked.clone();
+        for c in &self.f {
+            x_f = c.forward(&x_f)?;
+        }
+        let mut x_g = stacked;
+        for c in &self.g {
+            x_g = c.forward(&x_g)?;
+        }
+        let v = match &self.v {
+            Some(v) => Some(v.forward(&x_f)?),
+            None => None,
+        };
+        let attended = match self.variant {
+            Variant::HadamardBefore => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), None)?,
+            Variant::HadamardAfter => softmax_product(&self.q.forward(&x_g)?, None, v.as_ref())?,
+            _ => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), v.as_ref())?,
+        };
+        let x_hat_f = self.h.forward(&attended)?;
+        self.combine(&x_f, &x_hat_f)
+    }
+
+    /// `x` from `x_f` and `x̂_f` as the variant combines them.
+    fn combine(&self, x_f: &Tensor, x_hat_f: &Tensor) -> Result<Tensor> {
+        Ok(match (self.variant, &self.sigma) {
+            (Variant::Add, _) => (x_f + x_hat_f)?,
+            (Variant::Concat, _) => Tensor::cat(&[x_f, x_hat_f], 1)?,
+            (_, Some(s)) => {
+                let c = s.dim(0)?;
+                (x_f + x_hat_f.broadcast_mul(&s.reshape((1, c, 1, 1))?)?)?
+            }
+            (_, None) => {
+                return Err(EncoderError::config(
+                    "variant",
+                    "variant with σ built without σ",
+                ))
+            }
+        })
+    }
+
+    /// Every intermediate map for the observations `obs` (composed from
+    /// candle's ops, so the attention mask `A` is at hand for the pictures).
     pub fn forward_maps(&self, obs: &Tensor) -> Result<AttentionMaps> {
         check_obs(obs, self.obs)?;
         let x = scale_obs(obs, self.p.weight())?;
@@ -324,20 +372,7 @@ impl RLatteTrunk {
             }
         };
         let x_hat_f = self.h.forward(&attended)?;
-        let x = match (self.variant, &self.sigma) {
-            (Variant::Add, _) => (&x_f + &x_hat_f)?,
-            (Variant::Concat, _) => Tensor::cat(&[&x_f, &x_hat_f], 1)?,
-            (_, Some(s)) => {
-                let c = s.dim(0)?;
-                (&x_f + x_hat_f.broadcast_mul(&s.reshape((1, c, 1, 1))?)?)?
-            }
-            (_, None) => {
-                return Err(EncoderError::config(
-                    "variant",
-                    "variant with σ built without σ",
-                ))
-            }
-        };
+        let x = self.combine(&x_f, &x_hat_f)?;
         Ok(AttentionMaps {
             x_f,
             x_g,
@@ -397,7 +432,7 @@ impl EncoderTrunk {
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
         match self {
             EncoderTrunk::Pixel(t) => t.forward_map(obs),
-            EncoderTrunk::RLatte(t) => Ok(t.forward_maps(obs)?.x),
+            EncoderTrunk::RLatte(t) => t.forward_map(obs),
         }
     }
 

@@ -423,3 +423,92 @@ fn parameter_counts_match_the_architecture_by_hand() {
     assert_eq!(concat.trunk, full.trunk - 32);
     assert_eq!(concat.head, 78_400 * 50 + 50 + 100);
 }
+
+/// The training forward (`forward_trunk`, fused attention op) and the
+/// picture forward (`forward_maps`, composed candle ops) give the same `x`
+/// for every variant with attention switched on (σ = 0.5), and the same
+/// parameter gradients.
+#[test]
+fn fused_training_forward_matches_the_composed_maps() {
+    let shape = ObsShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
+    let x = obs(2, shape, DType::F32);
+    for variant in [
+        Variant::Full,
+        Variant::StackThenEncode,
+        Variant::HadamardBefore,
+        Variant::HadamardAfter,
+        Variant::Add,
+        Variant::Concat,
+    ] {
+        let cfg = EncoderConfig::RLatte(RLatteConfig {
+            variant,
+            ..Default::default()
+        });
+        let g = ParamGroup::new(11, &Device::Cpu);
+        let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+        if !matches!(variant, Variant::Add | Variant::Concat) {
+            set_sigma(&g, 0.5);
+        }
+        let fused = enc.forward_trunk(&x).unwrap();
+        let composed = enc.forward_maps(&x).unwrap().x.flatten_from(1).unwrap();
+        let scale = composed
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let d = (&fused - &composed)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        let d = d.to_scalar::<f32>().unwrap();
+        assert!(d <= 1e-5 * scale.max(1.0), "{variant}: {d} (scale {scale})");
+        // gradients of every parameter through both forwards
+        let r = Tensor::randn(0f32, 1.0, fused.shape(), &Device::Cpu).unwrap();
+        let gf = (&fused * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gc = (&composed * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (name, var) in g.named_vars() {
+            let a = gf.get(var.as_tensor());
+            let b = gc.get(var.as_tensor());
+            match (a, b) {
+                (Some(a), Some(b)) => {
+                    let s = b
+                        .abs()
+                        .unwrap()
+                        .max_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap();
+                    let e = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+                    let e = e.to_scalar::<f32>().unwrap();
+                    // (an absolute floor: softmax is shift invariant, so
+                    // e.g. q's bias in hadamard-after has a zero gradient,
+                    // ~1e-8 of rounding noise on both paths)
+                    assert!(
+                        e <= 1e-4 * s.max(1e-3),
+                        "{variant}: gradient of {name}: {e} vs {s}"
+                    );
+                }
+                (None, None) => {}
+                _ => panic!("{variant}: gradient of {name} on one path only"),
+            }
+        }
+    }
+}

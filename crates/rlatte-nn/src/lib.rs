@@ -23,6 +23,7 @@ pub mod linear;
 pub mod mlp;
 pub mod params;
 pub mod polyak;
+pub mod spatial_attention;
 pub mod spatial_softmax;
 pub mod squashed_gaussian;
 
@@ -34,5 +35,6 @@ pub use linear::{Linear, LinearConfig};
 pub use mlp::{Mlp, MlpConfig};
 pub use params::ParamGroup;
 pub use polyak::{soft_update, soft_update_filtered, soft_update_prefix};
+pub use spatial_attention::{reference_softmax_product, softmax_product};
 pub use spatial_softmax::{spatial_softmax, SpatialSoftmax};
 pub use squashed_gaussian::{PolicySample, SquashedGaussian};
