@@ -31,6 +31,7 @@ struct Case {
     w: usize,
     c_out: usize,
     k: usize,
+    stride: usize,
     relu: bool,
     bias: bool,
     input_grad: bool,
@@ -56,7 +57,7 @@ fn run(c: &Case, seed: u64, f: Conv) -> Vec<Option<Tensor>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut randn =
         |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
-    let (oh, ow) = (c.h - c.k + 1, c.w - c.k + 1);
+    let (oh, ow) = ((c.h - c.k) / c.stride + 1, (c.w - c.k) / c.stride + 1);
     let x = Var::from_vec(
         randn(c.batch * c.c_in * c.h * c.w),
         (c.batch, c.c_in, c.h, c.w),
@@ -77,7 +78,7 @@ fn run(c: &Case, seed: u64, f: Conv) -> Vec<Option<Tensor>> {
     )
     .unwrap();
     let p = ConvParams {
-        stride: 1,
+        stride: c.stride,
         padding: 0,
         relu: c.relu,
         input_grad: c.input_grad,
@@ -145,11 +146,58 @@ fn random_stride1_unpadded_shapes_match_candle() {
             w: rng.gen_range(k..=40),
             c_out: [1usize, 2, 7, 8, 9, 16, 30, 33][rng.gen_range(0..8)],
             k,
+            stride: 1,
             relu: rng.gen_bool(0.5),
             bias: rng.gen_bool(0.7),
             input_grad: rng.gen_bool(0.7),
         };
         compare(&c, 100 + i, conv2d, reference_conv2d);
+    }
+}
+
+/// Stride 2 (the first layers): the forward on the parity phases, and the
+/// weight and bias gradients when no input gradient is needed (with one, the
+/// backward is the im2col path's). candle's reference gets dx's width wrong
+/// unless H and W leave the same remainder mod 2, hence W = H + 2j.
+#[test]
+fn random_stride2_unpadded_shapes_match_candle() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for i in 0..40 {
+        let k = [2usize, 3, 3, 5][rng.gen_range(0..4)];
+        let h = rng.gen_range(k..=30);
+        let c = Case {
+            batch: [1usize, 1, 2, 3, 7][rng.gen_range(0..5)],
+            c_in: [1usize, 3, 9, 10][rng.gen_range(0..4)],
+            h,
+            w: h + 2 * rng.gen_range(0..=3usize),
+            c_out: [1usize, 5, 10, 16, 32][rng.gen_range(0..5)],
+            k,
+            stride: 2,
+            relu: rng.gen_bool(0.6),
+            bias: rng.gen_bool(0.7),
+            input_grad: rng.gen_bool(0.3),
+        };
+        compare(&c, 500 + i, conv2d, reference_conv2d);
+    }
+    // the encoders' first layers at full size (small batch)
+    for (i, &(batch, c_in, c_out)) in [(2usize, 9usize, 32usize), (6, 3, 10), (1, 9, 32)]
+        .iter()
+        .enumerate()
+    {
+        let c = Case {
+            batch,
+            c_in,
+            h: 84,
+            w: 84,
+            c_out,
+            k: 3,
+            stride: 2,
+            relu: true,
+            bias: true,
+            input_grad: false,
+        };
+        compare(&c, 900 + i as u64, conv2d, reference_conv2d);
     }
 }
 
@@ -185,6 +233,7 @@ fn direct_matches_im2col_path_on_encoder_shapes() {
             w: hw,
             c_out,
             k,
+            stride: 1,
             relu: k == 3,
             bias: true,
             input_grad: true,

@@ -128,8 +128,35 @@ pub(crate) fn backward(
 ) -> ConvGrads {
     #[cfg(target_arch = "x86_64")]
     if super::direct::supports(g) {
-        return super::direct::backward(g, x, w, y, dy, relu, need);
+        if g.stride == 1 || !need.dx {
+            return super::direct::backward(g, x, w, y, dy, relu, need);
+        }
+        // stride 2 with an input gradient: the weight and bias gradients
+        // from the direct kernels (the same values as without one), the input
+        // gradient from im2col + col2im
+        let weights_only = GradMask { dx: false, ..need };
+        let mut grads = super::direct::backward(g, x, w, y, dy, relu, weights_only);
+        let dx_only = GradMask {
+            dx: true,
+            dw: false,
+            db: false,
+        };
+        grads.dx = im2col_backward(g, x, w, y, dy, relu, dx_only).dx;
+        return grads;
     }
+    im2col_backward(g, x, w, y, dy, relu, need)
+}
+
+/// [`backward`] with im2col + sgemm + col2im (any geometry).
+fn im2col_backward(
+    g: &ConvGeom,
+    x: &[f32],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
     let (per, par) = split(g.batch);
     let wt = MatRef::row_major(w, g.c_out, kdim).t();

@@ -1,5 +1,9 @@
-//! Direct ("implicit GEMM") AVX-512 convolution for stride-1, unpadded
-//! convolutions: every 3×3 and 1×1 layer after the first in our encoders.
+//! Direct ("implicit GEMM") AVX-512 convolution for unpadded convolutions of
+//! stride 1 and 2: every K×K layer (K > 1) of our encoders. Stride 2 (the
+//! first layers) runs as stride 1 on the input split into its four
+//! (row, column) parity phases; its backward gives the weight and bias
+//! gradients only (the first layer needs no input gradient; when one is
+//! asked for, `conv_cpu` adds it from the im2col path).
 //!
 //! No im2col and no col2im. The trick: index each output position by its
 //! *input*-row-major address `p = oy·W + ox` ("wide" positions). Then the tap
@@ -51,12 +55,12 @@ pub fn direct_kernels_active() -> bool {
     ENABLED.load(Ordering::Relaxed) && available()
 }
 
-/// Whether the direct kernels run for `g`: a K×K kernel with K > 1, stride
-/// 1, no padding, switched on, and AVX-512F. A 1×1 convolution is already a
-/// plain GEMM on the NCHW sample, which the sgemm path runs faster (measured
-/// side by side in `benches/benches/kernels.rs`).
+/// Whether the direct forward runs for `g`: a K×K kernel with K > 1, stride
+/// 1 or 2, no padding, switched on, and AVX-512F. A 1×1 convolution is
+/// already a plain GEMM on the NCHW sample, which the sgemm path runs faster
+/// (measured side by side in `benches/benches/kernels.rs`).
 pub(crate) fn supports(g: &super::im2col::ConvGeom) -> bool {
-    g.k > 1 && g.stride == 1 && g.pad == 0 && direct_kernels_active()
+    g.k > 1 && (g.stride == 1 || g.stride == 2) && g.pad == 0 && direct_kernels_active()
 }
 
 /// Whether this CPU has AVX-512F (checked once).
@@ -109,34 +113,102 @@ mod imp {
         }
     }
 
-    /// Derived sizes of one stride-1 unpadded convolution.
+    /// Derived sizes of one unpadded convolution of stride 1 or 2.
+    ///
+    /// Stride 2 runs on the input split into its four (row, column) parity
+    /// phases, each `⌈H/2⌉ × ⌈W/2⌉`: tap (ky, kx) of output (oy, ox) reads
+    /// phase (ky mod 2, kx mod 2) at (oy + ky/2, ox + kx/2), so in the
+    /// phases the stride-2 convolution is a stride-1 one again.
     #[derive(Clone, Copy)]
     struct Wide {
-        /// Input positions per channel (H·W).
+        /// Row stride of the (phase) input and of the wide positions.
+        row: usize,
+        /// Positions per (phase) input channel.
         hw: usize,
-        /// Computed wide positions: (OH−1)·W + OW.
+        /// Computed wide positions: (OH−1)·row + OW.
         p: usize,
         /// Taps per input channel (K·K).
         taps: usize,
-        /// Front pad of the gradient buffer: (K−1)·W + (K−1).
+        /// Front pad of the gradient buffer: (K−1)·W + (K−1) (stride 1; the
+        /// input gradient reads before the first position), 0 for stride 2.
         pad: usize,
+        /// Parity phases per input channel: 1 (stride 1) or 4 (stride 2).
+        phases: usize,
     }
 
     impl Wide {
         fn new(g: &ConvGeom) -> Self {
-            Self {
-                hw: g.h * g.w,
-                p: (g.oh - 1) * g.w + g.ow,
-                taps: g.k * g.k,
-                pad: (g.k - 1) * g.w + (g.k - 1),
+            if g.stride == 2 {
+                let (h2, w2) = (g.h.div_ceil(2), g.w.div_ceil(2));
+                Self {
+                    row: w2,
+                    hw: h2 * w2,
+                    p: (g.oh - 1) * w2 + g.ow,
+                    taps: g.k * g.k,
+                    pad: 0,
+                    phases: 4,
+                }
+            } else {
+                Self {
+                    row: g.w,
+                    hw: g.h * g.w,
+                    p: (g.oh - 1) * g.w + g.ow,
+                    taps: g.k * g.k,
+                    pad: (g.k - 1) * g.w + (g.k - 1),
+                    phases: 1,
+                }
             }
         }
 
-        /// Offsets of the taps in the input, row-major over (ky, kx).
-        fn tap_offsets(&self, g: &ConvGeom) -> Vec<usize> {
-            (0..g.k)
-                .flat_map(|ky| (0..g.k).map(move |kx| ky * g.w + kx))
-                .collect()
+        /// Element offset of input entry k = c·T + t (channel c, tap t =
+        /// ky·K + kx) from the start of a sample's (phase-split) input.
+        fn entries(&self, g: &ConvGeom) -> Vec<usize> {
+            let mut e = Vec::with_capacity(g.c_in * self.taps);
+            for c in 0..g.c_in {
+                for ky in 0..g.k {
+                    for kx in 0..g.k {
+                        e.push(if self.phases == 4 {
+                            let phase = (ky % 2) * 2 + kx % 2;
+                            (c * 4 + phase) * self.hw + (ky / 2) * self.row + kx / 2
+                        } else {
+                            c * self.hw + ky * self.row + kx
+                        });
+                    }
+                }
+            }
+            e
+        }
+
+        /// Elements of one sample's (phase-split) input.
+        fn in_len(&self, g: &ConvGeom) -> usize {
+            g.c_in * self.phases * self.hw
+        }
+
+        /// Splits one stride-2 input sample `[C, H, W]` into its parity
+        /// phases `[C][4][⌈H/2⌉·⌈W/2⌉]` (zero where H or W is odd).
+        fn split_phases(&self, g: &ConvGeom, x: &[f32], out: &mut [f32]) {
+            let (h2, w2) = (self.hw / self.row, self.row);
+            for c in 0..g.c_in {
+                let xc = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+                for ry in 0..2 {
+                    for rx in 0..2 {
+                        let dst = &mut out[(c * 4 + ry * 2 + rx) * self.hw..][..self.hw];
+                        for i in 0..h2 {
+                            let y = 2 * i + ry;
+                            let drow = &mut dst[i * w2..(i + 1) * w2];
+                            if y >= g.h {
+                                drow.fill(0.0);
+                                continue;
+                            }
+                            let srow = &xc[y * g.w..(y + 1) * g.w];
+                            for (j, d) in drow.iter_mut().enumerate() {
+                                let x = 2 * j + rx;
+                                *d = if x < g.w { srow[x] } else { 0.0 };
+                            }
+                        }
+                    }
+                }
+            }
         }
 
         /// Length of one channel of the padded gradient buffer.
@@ -159,13 +231,10 @@ mod imp {
 
     /// The operands of one run of [`tap_tile`] over all positions.
     struct TapConv<'a> {
-        /// Input channels, `cstride` apart.
+        /// The input; entry k reads `inp[entries[k] + p]`.
         inp: *const f32,
-        cstride: usize,
-        c_in: usize,
-        /// Tap offsets added to the position.
-        taps: &'a [usize],
-        /// Weights `[c_in][taps][j_total]`.
+        entries: &'a [usize],
+        /// Weights `[entries][j_total]`.
         wt: &'a [f32],
         j_total: usize,
         /// Per-output-channel bias, or empty.
@@ -177,7 +246,7 @@ mod imp {
         positions: usize,
     }
 
-    /// `out[j, p] = relu?(bias[j] + Σ_c Σ_t wt[c][t][j] · inp[c, p + taps[t]])`
+    /// `out[j, p] = relu?(bias[j] + Σ_k wt[k][j] · inp[entries[k] + p])`
     /// for `j ∈ [j0, j0 + NJ)`, `p ∈ [p0, p0 + 48)` (masked at `positions`).
     ///
     /// # Safety
@@ -193,24 +262,21 @@ mod imp {
                 *row = [b; NU];
             }
         }
-        let wt = op.wt.as_ptr();
-        let ntaps = op.taps.len();
-        for c in 0..op.c_in {
-            let xc = op.inp.add(c * op.cstride + p0);
-            for (t, &off) in op.taps.iter().enumerate() {
-                let xs = xc.add(off);
-                let mut xv = [_mm512_setzero_ps(); NU];
+        let x0 = op.inp.add(p0);
+        let mut wp = op.wt.as_ptr().add(j0);
+        for &e in op.entries {
+            let xs = x0.add(e);
+            let mut xv = [_mm512_setzero_ps(); NU];
+            for u in 0..NU {
+                xv[u] = _mm512_maskz_loadu_ps(masks[u], xs.add(16 * u));
+            }
+            for (j, row) in acc.iter_mut().enumerate() {
+                let wb = _mm512_set1_ps(*wp.add(j));
                 for u in 0..NU {
-                    xv[u] = _mm512_maskz_loadu_ps(masks[u], xs.add(16 * u));
-                }
-                let wp = wt.add((c * ntaps + t) * op.j_total + j0);
-                for (j, row) in acc.iter_mut().enumerate() {
-                    let wb = _mm512_set1_ps(*wp.add(j));
-                    for u in 0..NU {
-                        row[u] = _mm512_fmadd_ps(xv[u], wb, row[u]);
-                    }
+                    row[u] = _mm512_fmadd_ps(xv[u], wb, row[u]);
                 }
             }
+            wp = wp.add(op.j_total);
         }
         let zero = _mm512_setzero_ps();
         for (j, row) in acc.iter().enumerate() {
@@ -251,14 +317,18 @@ mod imp {
     /// # Safety
     /// As [`tap_tile`].
     unsafe fn tap_conv(op: &TapConv<'_>, tiles: std::ops::Range<usize>) {
-        for pt in tiles {
-            let p0 = pt * 16 * NU;
-            let mut j0 = 0;
-            while j0 < op.j_total {
-                let nj = NO.min(op.j_total - j0);
-                tap_tile_dyn(op, j0, nj, p0);
-                j0 += nj;
+        // Output-channel blocks outside, positions inside: one block's
+        // weights (C_in·T·8 floats, 9 KB for 32 channels 3×3) stay in L1
+        // while the input rows stream past, and consecutive position tiles
+        // share most of their input rows. (Positions outside made every
+        // tile re-read all C_in·T·C_out weights: more than L1 holds.)
+        let mut j0 = 0;
+        while j0 < op.j_total {
+            let nj = NO.min(op.j_total - j0);
+            for pt in tiles.clone() {
+                tap_tile_dyn(op, j0, nj, pt * 16 * NU);
             }
+            j0 += nj;
         }
     }
 
@@ -299,7 +369,7 @@ mod imp {
     /// returns `[batch, c_out, oh, ow]`.
     pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
         let wide = Wide::new(g);
-        let taps = wide.tap_offsets(g);
+        let entries = wide.entries(g);
         let wt = transpose_forward(g, w);
         let (in_len, out_len) = (g.in_len(), g.out_len());
         let mut y = vec![0.0f32; g.batch * out_len];
@@ -310,9 +380,7 @@ mod imp {
         let run = |x_b: &[f32], out: *mut f32, tiles: std::ops::Range<usize>| {
             let op = TapConv {
                 inp: x_b.as_ptr(),
-                cstride: wide.hw,
-                c_in: g.c_in,
-                taps: &taps,
+                entries: &entries,
                 wt: &wt,
                 j_total: g.c_out,
                 bias: b,
@@ -322,7 +390,8 @@ mod imp {
                 positions: wide.p,
             };
             // SAFETY: AVX-512F was checked by `supports`; reads stay below
-            // `p + tap ≤ H·W − 1` in each channel (masked beyond `wide.p`),
+            // `entry + p ≤` the end of each (phase) channel (masked beyond
+            // `wide.p`; `x_b` is phase-split for stride 2),
             // writes stay in `[0, wide.p)` of each of the `c_out` rows of
             // the `c_out · wide.p` scratch `out` points to.
             unsafe { tap_conv(&op, tiles) }
@@ -333,10 +402,12 @@ mod imp {
             let out = SendPtr(scratch.as_mut_ptr());
             let chunks = rayon::current_num_threads() * 2;
             let per = ntiles.div_ceil(chunks).max(1);
+            let phased = phase_input(g, &wide, x);
+            let xs = phased.as_deref().unwrap_or(x);
             (0..ntiles.div_ceil(per)).into_par_iter().for_each(|i| {
-                run(x, out.get(), i * per..((i + 1) * per).min(ntiles));
+                run(xs, out.get(), i * per..((i + 1) * per).min(ntiles));
             });
-            compact_rows(g, &scratch, wide.p, &mut y);
+            compact_rows(g, &wide, &scratch, &mut y);
             return y;
         }
         let per = samples_per_task(g.batch);
@@ -344,23 +415,39 @@ mod imp {
             .zip(x.par_chunks(per * in_len))
             .for_each(|(ys, xs)| {
                 let mut scratch = vec![0.0f32; g.c_out * wide.p];
+                let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
                 for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
+                    let x_b = if wide.phases == 4 {
+                        wide.split_phases(g, x_b, &mut phases);
+                        &phases[..]
+                    } else {
+                        x_b
+                    };
                     run(x_b, scratch.as_mut_ptr(), 0..ntiles);
-                    compact_rows(g, &scratch, wide.p, y_b);
+                    compact_rows(g, &wide, &scratch, y_b);
                 }
             });
         y
     }
 
-    /// Copies the valid positions of wide rows (`stride` apart) into the
-    /// compact `[c, oh, ow]` output of one sample.
-    fn compact_rows(g: &ConvGeom, wide: &[f32], stride: usize, y: &mut [f32]) {
+    /// Copies the valid positions of the wide rows (`wide.p` per channel)
+    /// into the compact `[c, oh, ow]` output of one sample.
+    fn compact_rows(g: &ConvGeom, wide: &Wide, src: &[f32], y: &mut [f32]) {
         for (o, yo) in y.chunks_mut(g.oh * g.ow).enumerate() {
-            let src = &wide[o * stride..];
+            let src = &src[o * wide.p..];
             for (oy, row) in yo.chunks_mut(g.ow).enumerate() {
-                row.copy_from_slice(&src[oy * g.w..oy * g.w + g.ow]);
+                row.copy_from_slice(&src[oy * wide.row..oy * wide.row + g.ow]);
             }
         }
+    }
+
+    /// The phase-split copy of a one-sample stride-2 input, `None` for stride 1.
+    fn phase_input(g: &ConvGeom, wide: &Wide, x: &[f32]) -> Option<Vec<f32>> {
+        (wide.phases == 4).then(|| {
+            let mut out = vec![0.0f32; wide.in_len(g)];
+            wide.split_phases(g, x, &mut out);
+            out
+        })
     }
 
     fn samples_per_task(batch: usize) -> usize {
@@ -388,7 +475,7 @@ mod imp {
             dst[..wide.pad].fill(0.0);
             let mut sum = 0.0f32;
             for oy in 0..g.oh {
-                let row = &mut dst[wide.pad + oy * g.w..wide.pad + (oy + 1) * g.w];
+                let row = &mut dst[wide.pad + oy * wide.row..wide.pad + (oy + 1) * wide.row];
                 let src = &dy[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
                 if relu {
                     let ys = &y[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
@@ -401,7 +488,7 @@ mod imp {
                 row[g.ow..].fill(0.0);
                 sum += super::super::conv_cpu::sum_f32(&row[..g.ow]);
             }
-            dst[wide.pad + g.oh * g.w..].fill(0.0);
+            dst[wide.pad + g.oh * wide.row..].fill(0.0);
             if let Some(db) = db.as_deref_mut() {
                 db[o] += sum;
             }
@@ -414,10 +501,9 @@ mod imp {
         gbuf: &'a [f32],
         gstride: usize,
         pad: usize,
-        /// The input sample, channels `hw` apart.
+        /// The (phase-split) input sample; entry m reads `x[entries[m] + p]`.
         x: &'a [f32],
-        hw: usize,
-        taps: &'a [usize],
+        entries: &'a [usize],
         positions: usize,
         /// `dw[o][c·T + t]` partial sums, `m_total = c_in·T` per row.
         m_total: usize,
@@ -435,13 +521,9 @@ mod imp {
         o0: usize,
         m0: usize,
     ) {
-        let ntaps = op.taps.len();
         let gp: [*const f32; NJ] =
             std::array::from_fn(|j| op.gbuf.as_ptr().add((o0 + j) * op.gstride + op.pad));
-        let xp: [*const f32; NM] = std::array::from_fn(|i| {
-            let m = m0 + i;
-            op.x.as_ptr().add((m / ntaps) * op.hw + op.taps[m % ntaps])
-        });
+        let xp: [*const f32; NM] = std::array::from_fn(|i| op.x.as_ptr().add(op.entries[m0 + i]));
         let mut acc = [[_mm512_setzero_ps(); NM]; NJ];
         let mut p = 0;
         while p < op.positions {
@@ -513,9 +595,19 @@ mod imp {
         need: GradMask,
     ) -> ConvGrads {
         let wide = Wide::new(g);
-        let taps = wide.tap_offsets(g);
-        // input-gradient taps: PAD − tap, paired with the reversed weights
-        let dx_taps: Vec<usize> = taps.iter().rev().map(|&t| wide.pad - t).collect();
+        let entries = wide.entries(g);
+        // input-gradient entries (stride 1 only: `conv_cpu::backward` never
+        // asks the direct kernels for a stride-2 input gradient):
+        // channel o of G at PAD − tap, paired with the reversed weights
+        let gs = wide.gstride();
+        let dx_entries: Vec<usize> = if need.dx {
+            let taps = &entries[..wide.taps];
+            (0..g.c_out)
+                .flat_map(|o| taps.iter().rev().map(move |&t| o * gs + wide.pad - t))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let wdt = if need.dx {
             transpose_backward(g, w)
         } else {
@@ -525,7 +617,6 @@ mod imp {
         let m_total = g.c_in * wide.taps;
         let dw_len = if need.dw { g.c_out * m_total } else { 0 };
         let db_len = if need.db { g.c_out } else { 0 };
-        let gs = wide.gstride();
         let per = samples_per_task(g.batch);
         let dx_tiles = position_tiles(wide.hw);
 
@@ -534,6 +625,14 @@ mod imp {
             let mut dw = vec![0.0f32; dw_len];
             let mut db = vec![0.0f32; db_len];
             let mut gbuf = vec![0.0f32; g.c_out * gs];
+            let mut phases = vec![
+                0.0f32;
+                if wide.phases == 4 && need.dw {
+                    wide.in_len(g)
+                } else {
+                    0
+                }
+            ];
             let mut dx_iter = dx_chunk.map(|d| d.chunks_mut(in_len));
             for s in first..first + n {
                 let dy_b = &dy[s * out_len..(s + 1) * out_len];
@@ -548,13 +647,19 @@ mod imp {
                     need.db.then_some(db.as_mut_slice()),
                 );
                 if need.dw {
+                    let x_b = &x[s * in_len..(s + 1) * in_len];
+                    let x_b = if wide.phases == 4 {
+                        wide.split_phases(g, x_b, &mut phases);
+                        &phases[..]
+                    } else {
+                        x_b
+                    };
                     let op = DwConv {
                         gbuf: &gbuf,
                         gstride: gs,
                         pad: wide.pad,
-                        x: &x[s * in_len..(s + 1) * in_len],
-                        hw: wide.hw,
-                        taps: &taps,
+                        x: x_b,
+                        entries: &entries,
                         positions: wide.p,
                         m_total,
                     };
@@ -566,7 +671,8 @@ mod imp {
                             let nm = DW_NM.min(m_total - m0);
                             // SAFETY: AVX-512F checked by `supports`; reads of
                             // G stay in `[PAD, PAD + P)` of each channel and
-                            // reads of x below `P + tap ≤ H·W` (masked beyond).
+                            // reads of x below `entry + P ≤` the end of each
+                            // (phase) channel (masked beyond).
                             unsafe { dw_tile_dyn(&op, &mut dw, o0, nj, m0, nm) };
                             m0 += nm;
                         }
@@ -576,9 +682,7 @@ mod imp {
                 if let Some(dx_b) = dx_iter.as_mut().and_then(|it| it.next()) {
                     let op = TapConv {
                         inp: gbuf.as_ptr(),
-                        cstride: gs,
-                        c_in: g.c_out,
-                        taps: &dx_taps,
+                        entries: &dx_entries,
                         wt: &wdt,
                         j_total: g.c_in,
                         bias: &[],
