@@ -372,10 +372,14 @@ mod imp {
         let entries = wide.entries(g);
         let wt = transpose_forward(g, w);
         let (in_len, out_len) = (g.in_len(), g.out_len());
-        let mut y = vec![0.0f32; g.batch * out_len];
-        if y.is_empty() {
-            return y;
+        let n = g.batch * out_len;
+        if n == 0 {
+            return Vec::new();
         }
+        // Every element of `y` is written exactly once below (through
+        // `compact_rows`), so it is not zero-filled first.
+        let mut y: Vec<f32> = Vec::with_capacity(n);
+        let yp = SendPtr(y.as_mut_ptr());
         let ntiles = position_tiles(wide.p);
         let run = |x_b: &[f32], out: *mut f32, tiles: std::ops::Range<usize>| {
             let op = TapConv {
@@ -407,36 +411,48 @@ mod imp {
             (0..ntiles.div_ceil(per)).into_par_iter().for_each(|i| {
                 run(xs, out.get(), i * per..((i + 1) * per).min(ntiles));
             });
-            compact_rows(g, &wide, &scratch, &mut y);
+            // SAFETY: `y` has capacity `n = out_len`; this writes all of it.
+            unsafe {
+                compact_rows(g, &wide, &scratch, yp.get());
+                y.set_len(n);
+            }
             return y;
         }
         let per = samples_per_task(g.batch);
-        y.par_chunks_mut(per * out_len)
-            .zip(x.par_chunks(per * in_len))
-            .for_each(|(ys, xs)| {
-                let mut scratch = vec![0.0f32; g.c_out * wide.p];
-                let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
-                for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
-                    let x_b = if wide.phases == 4 {
-                        wide.split_phases(g, x_b, &mut phases);
-                        &phases[..]
-                    } else {
-                        x_b
-                    };
-                    run(x_b, scratch.as_mut_ptr(), 0..ntiles);
-                    compact_rows(g, &wide, &scratch, y_b);
-                }
-            });
+        (0..g.batch.div_ceil(per)).into_par_iter().for_each(|task| {
+            let mut scratch = vec![0.0f32; g.c_out * wide.p];
+            let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
+            for s in task * per..((task + 1) * per).min(g.batch) {
+                let x_b = &x[s * in_len..(s + 1) * in_len];
+                let x_b = if wide.phases == 4 {
+                    wide.split_phases(g, x_b, &mut phases);
+                    &phases[..]
+                } else {
+                    x_b
+                };
+                run(x_b, scratch.as_mut_ptr(), 0..ntiles);
+                // SAFETY: sample `s` owns `[s·out_len, (s+1)·out_len)` of `y`'s
+                // capacity; no other task writes there.
+                unsafe { compact_rows(g, &wide, &scratch, yp.get().add(s * out_len)) };
+            }
+        });
+        // SAFETY: every sample's range was written above.
+        unsafe { y.set_len(n) };
         y
     }
 
     /// Copies the valid positions of the wide rows (`wide.p` per channel)
-    /// into the compact `[c, oh, ow]` output of one sample.
-    fn compact_rows(g: &ConvGeom, wide: &Wide, src: &[f32], y: &mut [f32]) {
-        for (o, yo) in y.chunks_mut(g.oh * g.ow).enumerate() {
+    /// into the compact `[c_out, oh, ow]` output of one sample at `y`.
+    ///
+    /// # Safety
+    /// `y` must be valid for `c_out·oh·ow` writes (initialised or not).
+    unsafe fn compact_rows(g: &ConvGeom, wide: &Wide, src: &[f32], y: *mut f32) {
+        for o in 0..g.c_out {
             let src = &src[o * wide.p..];
-            for (oy, row) in yo.chunks_mut(g.ow).enumerate() {
-                row.copy_from_slice(&src[oy * wide.row..oy * wide.row + g.ow]);
+            for oy in 0..g.oh {
+                let from = &src[oy * wide.row..oy * wide.row + g.ow];
+                let to = y.add((o * g.oh + oy) * g.ow);
+                std::ptr::copy_nonoverlapping(from.as_ptr(), to, g.ow);
             }
         }
     }
@@ -620,7 +636,11 @@ mod imp {
         let per = samples_per_task(g.batch);
         let dx_tiles = position_tiles(wide.hw);
 
-        let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+        // Every element of dx is written once by the input-gradient tiles
+        // (all H·W positions of every channel), so it is not zero-filled.
+        let mut dx: Option<Vec<f32>> = need.dx.then(|| Vec::with_capacity(g.batch * in_len));
+        let dxp = dx.as_mut().map(|d| SendPtr(d.as_mut_ptr()));
+        let work = |first: usize| -> (Vec<f32>, Vec<f32>) {
             let n = per.min(g.batch - first);
             let mut dw = vec![0.0f32; dw_len];
             let mut db = vec![0.0f32; db_len];
@@ -633,7 +653,6 @@ mod imp {
                     0
                 }
             ];
-            let mut dx_iter = dx_chunk.map(|d| d.chunks_mut(in_len));
             for s in first..first + n {
                 let dy_b = &dy[s * out_len..(s + 1) * out_len];
                 let y_b = &y[s * out_len..(s + 1) * out_len];
@@ -679,7 +698,7 @@ mod imp {
                         o0 += nj;
                     }
                 }
-                if let Some(dx_b) = dx_iter.as_mut().and_then(|it| it.next()) {
+                if let Some(dxp) = dxp {
                     let op = TapConv {
                         inp: gbuf.as_ptr(),
                         entries: &dx_entries,
@@ -687,7 +706,9 @@ mod imp {
                         j_total: g.c_in,
                         bias: &[],
                         relu: false,
-                        out: SendPtr(dx_b.as_mut_ptr()),
+                        // SAFETY (of the offset): sample `s` owns
+                        // `[s·in_len, (s+1)·in_len)` of dx's capacity.
+                        out: SendPtr(unsafe { dxp.get().add(s * in_len) }),
                         ostride: wide.hw,
                         positions: wide.hw,
                     };
@@ -700,18 +721,14 @@ mod imp {
             (dw, db)
         };
 
-        let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
-        let partials: Vec<(Vec<f32>, Vec<f32>)> = match dx.as_mut() {
-            Some(dx) if !dx.is_empty() => dx
-                .par_chunks_mut(per * in_len)
-                .enumerate()
-                .map(|(i, d)| work(i * per, Some(d)))
-                .collect(),
-            _ => (0..g.batch.div_ceil(per))
-                .into_par_iter()
-                .map(|i| work(i * per, None))
-                .collect(),
-        };
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..g.batch.div_ceil(per))
+            .into_par_iter()
+            .map(|i| work(i * per))
+            .collect();
+        if let Some(dx) = dx.as_mut() {
+            // SAFETY: every sample's dx range was written by `work`.
+            unsafe { dx.set_len(g.batch * in_len) };
+        }
         let mut dw = need.dw.then(|| vec![0.0f32; dw_len]);
         let mut db = need.db.then(|| vec![0.0f32; db_len]);
         for (pw, pb) in &partials {
