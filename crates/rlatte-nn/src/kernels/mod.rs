@@ -17,6 +17,8 @@
 //! micro-kernels chosen at run time when the CPU has them, AVX2/FMA or
 //! portable code otherwise. Nothing here needs `target-cpu=native`.
 
+#[cfg(target_arch = "x86_64")]
+mod amx;
 mod conv_cpu;
 mod conv_op;
 mod direct;
