@@ -19,7 +19,8 @@ use std::time::{Duration, Instant};
 use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rlatte_nn::kernels::{
-    conv2d, conv2d_flops, reference_conv2d, set_direct_kernels_enabled, ConvParams,
+    conv2d, conv2d_flops, reference_conv2d, set_conv_precision, set_direct_kernels_enabled,
+    ConvParams, ConvPrecision,
 };
 
 type ConvFn = fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>;
@@ -142,10 +143,11 @@ fn bench_convs(c: &mut Criterion) {
         let (x, w, b) = tensors(s);
         // ours with the direct AVX-512 kernels (where they apply), ours with
         // im2col + sgemm only, and candle's own conv2d
-        let impls: [(&str, ConvFn, bool); 3] = [
-            ("ours", conv2d, true),
-            ("ours_im2col", conv2d, false),
-            ("candle", reference_conv2d, true),
+        let impls: [(&str, ConvFn, bool, ConvPrecision); 4] = [
+            ("ours", conv2d, true, ConvPrecision::F32),
+            ("ours_im2col", conv2d, false, ConvPrecision::F32),
+            ("ours_bf16", conv2d, true, ConvPrecision::Bf16),
+            ("candle", reference_conv2d, true, ConvPrecision::F32),
         ];
 
         let mut g = c.benchmark_group(format!("conv_fwd/{}", s.name));
@@ -153,8 +155,9 @@ fn bench_convs(c: &mut Criterion) {
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(3));
         g.throughput(Throughput::Elements(flops as u64));
-        for (name, f, direct) in impls {
+        for (name, f, direct, precision) in impls {
             set_direct_kernels_enabled(direct);
+            set_conv_precision(precision);
             // the forward alone: the input is a plain tensor, nothing is recorded
             let xt = x.as_tensor().detach();
             let wt = w.as_tensor().detach();
@@ -171,8 +174,9 @@ fn bench_convs(c: &mut Criterion) {
             .measurement_time(Duration::from_secs(4));
         let passes = if s.input_grad { 3.0 } else { 2.0 };
         g.throughput(Throughput::Elements((passes * flops) as u64));
-        for (name, f, direct) in impls {
+        for (name, f, direct, precision) in impls {
             set_direct_kernels_enabled(direct);
+            set_conv_precision(precision);
             g.bench_function(name, |bch| {
                 bch.iter(|| {
                     let y = f(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), p).unwrap();
@@ -182,6 +186,7 @@ fn bench_convs(c: &mut Criterion) {
         }
         g.finish();
         set_direct_kernels_enabled(true);
+        set_conv_precision(ConvPrecision::F32);
     }
 }
 

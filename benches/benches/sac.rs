@@ -16,7 +16,7 @@ use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_envs::PixelShape;
-use rlatte_nn::kernels::set_direct_kernels_enabled;
+use rlatte_nn::kernels::{set_conv_precision, set_direct_kernels_enabled, ConvPrecision};
 use rlatte_sac::{
     AgentObsSpec, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent, SacConfig,
 };
@@ -88,14 +88,19 @@ fn bench_update(c: &mut Criterion) {
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(20));
     let b = batch();
-    // `<enc>_b128`: every fast kernel; `<enc>_b128_im2col`: the direct
-    // AVX-512 conv kernels switched off (im2col + sgemm for every conv), for
-    // an A/B in one run.
-    let variants = encoders()
-        .into_iter()
-        .flat_map(|(name, enc)| [(name, enc.clone(), true, ""), (name, enc, false, "_im2col")]);
-    for (name, enc, direct, suffix) in variants {
+    // `<enc>_b128`: every fast fp32 kernel; `<enc>_b128_im2col`: the direct
+    // AVX-512 conv kernels switched off (im2col + sgemm for every conv);
+    // `<enc>_b128_bf16`: the experimental bf16 AMX convs. A/B in one run.
+    let variants = encoders().into_iter().flat_map(|(name, enc)| {
+        [
+            (name, enc, true, ConvPrecision::F32, ""),
+            (name, enc, false, ConvPrecision::F32, "_im2col"),
+            (name, enc, true, ConvPrecision::Bf16, "_bf16"),
+        ]
+    });
+    for (name, enc, direct, precision, suffix) in variants {
         set_direct_kernels_enabled(direct);
+        set_conv_precision(precision);
         let mut a = agent(enc);
         g.bench_function(format!("{name}_b{BATCH}{suffix}"), |bch| {
             // two updates per iteration (one with, one without the actor step),
@@ -112,6 +117,7 @@ fn bench_update(c: &mut Criterion) {
     }
     g.finish();
     set_direct_kernels_enabled(true);
+    set_conv_precision(ConvPrecision::F32);
 }
 
 fn bench_act(c: &mut Criterion) {

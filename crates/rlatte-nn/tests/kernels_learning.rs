@@ -3,15 +3,23 @@
 //! few Adam steps from the same initial weights gives the same losses with the
 //! fast kernels and with candle's reference ops, within float tolerance.
 //!
-//! Own test binary: it flips the process-wide `set_fast_path_enabled` switch.
+//! The experimental bf16 convolutions (`ConvPrecision::Bf16`) are checked on
+//! the same network: the loss still falls, and stays close to fp32's.
+//!
+//! Own test binary: it flips the process-wide `set_fast_path_enabled` and
+//! `set_conv_precision` switches; `LOCK` runs its tests one at a time.
 
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::sync::Mutex;
+
 use rlatte_nn::kernels::{
-    adam_step_tensors, conv2d, fast_path_enabled, set_fast_path_enabled, uses_fast_path, AdamStep,
-    ConvParams,
+    adam_step_tensors, bf16_convs_available, conv2d, fast_path_enabled, set_conv_precision,
+    set_fast_path_enabled, uses_fast_path, AdamStep, ConvParams, ConvPrecision,
 };
+
+static LOCK: Mutex<()> = Mutex::new(());
 
 struct Net {
     convs: Vec<(Var, Var, ConvParams)>,
@@ -99,8 +107,62 @@ fn train(params: &[Vec<f32>], obs: &Tensor, target: &Tensor, steps: usize) -> Ve
     losses
 }
 
+/// Fixed random weights, observations (0..=255) and regression targets.
+fn problem() -> (Vec<Vec<f32>>, Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let params = init(&mut rng);
+    let batch = 5;
+    let obs: Vec<f32> = (0..batch * 9 * 19 * 19)
+        .map(|_| rng.gen_range(0u8..=255) as f32)
+        .collect();
+    let obs = Tensor::from_vec(obs, (batch, 9, 19, 19), &dev).unwrap();
+    let target = Tensor::from_vec(
+        (0..batch * 4)
+            .map(|_| rng.gen_range(-1.0f32..1.0))
+            .collect::<Vec<_>>(),
+        (batch, 4),
+        &dev,
+    )
+    .unwrap();
+    (params, obs, target)
+}
+
+#[test]
+fn bf16_convs_still_learn_and_stay_close_to_fp32() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let (params, obs, target) = problem();
+    let fp32 = train(&params, &obs, &target, 30);
+    set_conv_precision(ConvPrecision::Bf16);
+    let bf16 = train(&params, &obs, &target, 30);
+    set_conv_precision(ConvPrecision::F32);
+    assert!(bf16[29] < 0.5 * bf16[0], "bf16 training stalled: {bf16:?}");
+    // the first steps follow fp32 closely; later the two trajectories may
+    // part (Adam at lr 1e-2 on a tiny net amplifies rounding), but bf16 must
+    // end about as low as fp32
+    for (i, (a, b)) in bf16.iter().zip(&fp32).take(5).enumerate() {
+        assert!(
+            (a - b).abs() <= 0.02 * b.abs().max(1e-2),
+            "step {i}: bf16 {a} vs fp32 {b}"
+        );
+    }
+    assert!(
+        bf16[29] <= 1.5 * fp32[29] + 1e-3,
+        "bf16 ends at {} against fp32's {}: {bf16:?} vs {fp32:?}",
+        bf16[29],
+        fp32[29]
+    );
+    if bf16_convs_available() {
+        // the bf16 kernels really ran: the losses are not fp32's bit for bit
+        assert!(bf16.iter().zip(&fp32).any(|(a, b)| a != b), "{bf16:?}");
+    } else {
+        assert_eq!(bf16, fp32, "without AMX, Bf16 must run the fp32 kernels");
+    }
+}
+
 #[test]
 fn fast_path_leaves_the_first_updates_unchanged() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     let params = init(&mut rng);

@@ -41,7 +41,6 @@
 //! it ends.
 
 // Nothing outside the tests calls these kernels yet: the lead wires them in.
-#![cfg_attr(not(test), allow(dead_code))]
 
 use std::arch::asm;
 use std::sync::OnceLock;

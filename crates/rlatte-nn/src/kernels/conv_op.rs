@@ -3,8 +3,9 @@
 
 use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Storage, Tensor};
 
-use super::conv_cpu::{backward, forward, GradMask};
+use super::conv_cpu::{backward, forward, ConvGrads, GradMask};
 use super::im2col::ConvGeom;
+use super::ConvPrecision;
 
 /// The custom op: geometry fixed at construction, ReLU optionally fused.
 #[derive(Debug, Clone, Copy)]
@@ -12,6 +13,38 @@ pub(crate) struct FastConv2d {
     pub geom: ConvGeom,
     pub relu: bool,
     pub input_grad: bool,
+    /// Fixed when the op is built, so forward and backward agree.
+    pub precision: ConvPrecision,
+}
+
+impl FastConv2d {
+    /// Whether this op runs the bf16 AMX kernels.
+    fn bf16(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.precision == ConvPrecision::Bf16 && super::amx::supports(&self.geom)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    fn forward(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if self.bf16() {
+            return super::amx::forward(&self.geom, x, w, b, self.relu);
+        }
+        forward(&self.geom, x, w, b, self.relu)
+    }
+
+    fn backward(&self, x: &[f32], w: &[f32], y: &[f32], dy: &[f32], need: GradMask) -> ConvGrads {
+        #[cfg(target_arch = "x86_64")]
+        if self.bf16() {
+            return super::amx::backward(&self.geom, x, w, y, dy, self.relu, need);
+        }
+        backward(&self.geom, x, w, y, dy, self.relu, need)
+    }
 }
 
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -58,7 +91,7 @@ impl CustomOp3 for FastConv2d {
                 "fast conv2d: operand sizes do not match the geometry".into(),
             ));
         }
-        let y = forward(g, x, w, b, self.relu);
+        let y = self.forward(x, w, b);
         Ok((
             CpuStorage::F32(y),
             Shape::from((g.batch, g.c_out, g.oh, g.ow)),
@@ -93,7 +126,7 @@ impl CustomOp3 for FastConv2d {
                                 "fast conv2d: gradient size does not match the output".into(),
                             ));
                         }
-                        Ok(backward(g, xs, ws, ys, dys, self.relu, need))
+                        Ok(self.backward(xs, ws, ys, dys, need))
                     })
                 })
             })

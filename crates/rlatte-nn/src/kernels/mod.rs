@@ -62,6 +62,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Resu
                 geom,
                 relu: p.relu,
                 input_grad: p.input_grad,
+                precision: conv_precision(),
             };
             let x = if p.input_grad {
                 x.contiguous()?
@@ -76,6 +77,53 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Resu
             x.apply_op3(&w, &b, op)
         }
         None => reference_conv2d(x, w, b, p),
+    }
+}
+
+/// Arithmetic of the fast CPU convolutions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ConvPrecision {
+    /// fp32 everywhere (the default).
+    #[default]
+    F32,
+    /// Experimental: inputs, weights and output gradients rounded to bf16
+    /// (round to nearest even), products accumulated in fp32, on the AMX
+    /// tile unit, for the stride-1 unpadded convolutions; bias, ReLU and
+    /// everything outside the convolutions stay fp32. Other convolutions, and
+    /// CPUs without AMX-BF16 (or a kernel that refuses the tile state), run
+    /// fp32. Not shown yet to leave learning unaffected (docs/benchmarks.md).
+    Bf16,
+}
+
+/// Process-wide precision of the fast conv path (fp32 unless changed).
+static PRECISION: AtomicBool = AtomicBool::new(false);
+
+/// Set the precision of every fast conv built from now on, process-wide
+/// ([`ConvPrecision::F32`] by default). An op keeps the precision it was
+/// built with for its backward.
+pub fn set_conv_precision(precision: ConvPrecision) {
+    PRECISION.store(precision == ConvPrecision::Bf16, Ordering::Relaxed);
+}
+
+/// The precision set by [`set_conv_precision`].
+pub fn conv_precision() -> ConvPrecision {
+    if PRECISION.load(Ordering::Relaxed) {
+        ConvPrecision::Bf16
+    } else {
+        ConvPrecision::F32
+    }
+}
+
+/// Whether [`ConvPrecision::Bf16`] really runs bf16 on this CPU (AMX-BF16
+/// present and the tile state granted by the kernel).
+pub fn bf16_convs_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        amx::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
