@@ -17,6 +17,15 @@ pub enum AugKind {
     Shift,
 }
 
+/// Convolution arithmetic on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PrecisionKind {
+    /// fp32 everywhere.
+    F32,
+    /// Experimental: bf16 AMX convolutions, fp32 accumulation.
+    Bf16,
+}
+
 /// Flags that choose and override an experiment's configuration.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ExperimentFlags {
@@ -39,6 +48,9 @@ pub struct ExperimentFlags {
     /// Training budget in env steps [default: 500000].
     #[arg(long)]
     pub env_steps: Option<u64>,
+    /// Convolution arithmetic [default: f32]; bf16 is experimental (AMX).
+    #[arg(long, value_enum)]
+    pub conv_precision: Option<PrecisionKind>,
     /// A RON file overlaid on the base and task configuration (any subset of fields).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -95,6 +107,14 @@ impl ExperimentFlags {
         }
         if let Some(s) = self.seed {
             req.flags.set("--seed", "train.seed", s.to_string());
+        }
+        if let Some(p) = self.conv_precision {
+            let v = match p {
+                PrecisionKind::F32 => "F32",
+                PrecisionKind::Bf16 => "Bf16",
+            };
+            req.flags
+                .set("--conv-precision", "compute.conv_precision", v.to_string());
         }
         if let Some(s) = self.env_steps {
             req.flags

@@ -35,6 +35,8 @@ impl Job {
             aug: opts.aug.filter(|_| self.encoder != EncoderKind::State),
             seed: Some(self.seed),
             env_steps: opts.env_steps,
+            // set through the --config overlay (`compute: (conv_precision: Bf16)`)
+            conv_precision: None,
             config: opts.config.clone(),
         }
     }

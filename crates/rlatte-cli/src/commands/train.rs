@@ -233,6 +233,7 @@ fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>)
     // Everything that can be checked is checked before the run folder exists.
     let mut env = envs::build(cfg)?;
     let mut eval_env = envs::build(cfg)?;
+    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
     let mut trainer = Trainer::new(&cfg.sac, &cfg.train, env.spec(), device)
         .context("the configuration does not fit the environment")?;
     let run = RunDir::create(dir)?;
@@ -257,6 +258,7 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
         || f.variant.is_some()
         || f.aug.is_some()
         || f.seed.is_some()
+        || f.conv_precision.is_some()
         || f.config.is_some()
     {
         bail!("a resumed run keeps its config.ron; only --env-steps may be given with --resume");
@@ -293,6 +295,7 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
     }
     let mut env = envs::build(&cfg)?;
     let mut eval_env = envs::build(&cfg)?;
+    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
     let mut trainer = Trainer::resume(ckpt, env.spec(), device)
         .context("the checkpoint does not fit the environment")?;
     trainer.set_total_env_steps(cfg.train.total_env_steps);

@@ -126,6 +126,15 @@ impl Default for LogSection {
     }
 }
 
+/// How the numbers are computed (not what is computed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ComputeSection {
+    /// Arithmetic of the convolutions: `F32` (default) or the experimental
+    /// `Bf16` (AMX; see `rlatte_nn::kernels::ConvPrecision`).
+    pub conv_precision: rlatte_nn::kernels::ConvPrecision,
+}
+
 /// Everything one run needs; written to the run folder as `config.ron`.
 ///
 /// Each section is the owning crate's own type: the CLI only composes them.
@@ -140,6 +149,10 @@ pub struct ExperimentConfig {
     pub train: TrainConfig,
     /// Logging.
     pub log: LogSection,
+    /// Arithmetic choices (absent in run folders written before it existed:
+    /// then fp32).
+    #[serde(default)]
+    pub compute: ComputeSection,
 }
 
 /// An impossible value: the dotted path of the field and what is wrong.
@@ -676,5 +689,27 @@ mod tests {
         std::fs::write(&p, "(train: (seed: 5))").unwrap();
         req.flags.set("--seed", "train.seed", "9".into());
         assert_eq!(compose(&req).unwrap().0.train.seed, 9);
+    }
+
+    #[test]
+    fn conv_precision_defaults_to_f32_and_old_run_configs_still_load() {
+        use rlatte_nn::kernels::ConvPrecision;
+        let c = compose(&Request::default()).unwrap().0;
+        assert_eq!(c.compute.conv_precision, ConvPrecision::F32);
+        let mut req = Request::default();
+        req.flags
+            .set("--conv-precision", "compute.conv_precision", "Bf16".into());
+        let b = compose(&req).unwrap().0;
+        assert_eq!(b.compute.conv_precision, ConvPrecision::Bf16);
+        // a config.ron written before `compute` existed
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("config.ron");
+        let text = c.to_ron().unwrap();
+        let start = text.find("compute:").expect("compute section written");
+        let end = start + text[start..].find(')').unwrap() + 2;
+        std::fs::write(&p, format!("{}{}", &text[..start], &text[end..])).unwrap();
+        let old = load_run_config(&p).unwrap();
+        assert_eq!(old.compute.conv_precision, ConvPrecision::F32);
+        assert_eq!(old.sac, c.sac);
     }
 }
