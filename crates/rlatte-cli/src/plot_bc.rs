@@ -512,17 +512,32 @@ pub fn plot_bc(studies: &[BcStudy], out: &Path) -> Result<BcFigure> {
     let mut panels = Vec::new();
     let mut missing = Vec::new();
     for m in BcMetric::FIGURE {
+        // The untrained actor's NLL (epoch 0) is orders of magnitude above
+        // the rest and would flatten every curve: the NLL panel starts at
+        // epoch 1 (the table and the CSV keep every epoch).
+        let first_epoch = if m == BcMetric::ValNll { 1 } else { 0 };
         let lines: Vec<(String, Vec<Point>)> = studies
             .iter()
-            .map(|s| (s.label.clone(), s.curve(m)))
-            .filter(|(_, p)| !p.is_empty())
+            .map(|s| {
+                let pts = s
+                    .curve(m)
+                    .into_iter()
+                    .filter(|p| p.x >= first_epoch)
+                    .collect();
+                (s.label.clone(), pts)
+            })
+            .filter(|(_, p): &(String, Vec<Point>)| !p.is_empty())
             .collect();
         if lines.is_empty() {
             missing.push(m);
             continue;
         }
         panels.push(Panel {
-            title: m.title().to_string(),
+            title: if first_epoch > 0 {
+                format!("{} (from epoch {first_epoch})", m.title())
+            } else {
+                m.title().to_string()
+            },
             x_desc: "epoch".into(),
             y_desc: m.title().to_string(),
             legend: m.legend(),
