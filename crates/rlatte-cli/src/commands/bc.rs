@@ -67,9 +67,12 @@ pub struct BcArgs {
     /// Try every learning rate of {1e-3, 3e-4, 3e-3}.
     #[arg(long)]
     pub lr_search: bool,
-    /// Number of seeds (0, 1, ...).
+    /// Number of seeds (first-seed, first-seed + 1, ...).
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// The first seed (to add seeds to an earlier study in the same --out).
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
     /// Passes over the training split.
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -114,7 +117,7 @@ impl BcArgs {
             lr: self.lr.unwrap_or(d.lr),
             epochs: self.epochs.unwrap_or(d.epochs),
             batch_size: self.batch_size.unwrap_or(d.batch_size),
-            seeds: (0..self.seeds).collect(),
+            seeds: (self.first_seed..self.first_seed + self.seeds).collect(),
             eval_episodes: self.eval_episodes,
             eval_every_epochs: self.eval_every.unwrap_or(d.eval_every_epochs),
             ..d
@@ -449,6 +452,8 @@ mod tests {
         assert_eq!((c.lr, c.epochs, c.seeds.clone()), (1e-3, 3, vec![0]));
         assert!(parse(&["--filters", "0"]).config().is_err());
         assert!(parse(&["--seeds", "0"]).config().is_err());
+        let later = parse(&["--seeds", "2", "--first-seed", "1"]).config().unwrap();
+        assert_eq!(later.seeds, vec![1, 2]);
     }
 
     #[test]
