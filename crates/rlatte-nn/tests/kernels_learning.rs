@@ -164,21 +164,7 @@ fn bf16_convs_still_learn_and_stay_close_to_fp32() {
 fn fast_path_leaves_the_first_updates_unchanged() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let dev = Device::Cpu;
-    let mut rng = ChaCha8Rng::seed_from_u64(42);
-    let params = init(&mut rng);
-    let batch = 5;
-    let obs: Vec<f32> = (0..batch * 9 * 19 * 19)
-        .map(|_| rng.gen_range(0u8..=255) as f32)
-        .collect();
-    let obs = Tensor::from_vec(obs, (batch, 9, 19, 19), &dev).unwrap();
-    let target = Tensor::from_vec(
-        (0..batch * 4)
-            .map(|_| rng.gen_range(-1.0f32..1.0))
-            .collect::<Vec<_>>(),
-        (batch, 4),
-        &dev,
-    )
-    .unwrap();
+    let (params, obs, target) = problem();
     let w0 = Tensor::from_vec(params[0].clone(), (8, 9, 3, 3), &dev).unwrap();
     let p0 = ConvParams {
         stride: 2,

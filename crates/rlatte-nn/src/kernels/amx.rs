@@ -811,17 +811,8 @@ pub(crate) fn backward(
     };
 
     let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
-    let partials: Vec<(Aligned<f32>, Vec<f32>)> = match dx.as_mut() {
-        Some(dx) if !dx.is_empty() => dx
-            .par_chunks_mut(per * in_len)
-            .enumerate()
-            .map(|(i, c)| work(i * per, Some(c)))
-            .collect(),
-        _ => (0..g.batch.div_ceil(per))
-            .into_par_iter()
-            .map(|i| work(i * per, None))
-            .collect(),
-    };
+    let partials: Vec<(Aligned<f32>, Vec<f32>)> =
+        super::conv_cpu::per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
     let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);
     let mut db = need.db.then(|| vec![0.0f32; g.c_out]);
     for (acc, pb) in &partials {

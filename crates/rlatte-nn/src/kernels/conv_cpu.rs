@@ -227,20 +227,45 @@ fn im2col_backward(
     };
 
     let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = match dx.as_mut() {
+    let partials = per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
+    let (dw, db) = sum_partials(&partials, need, dw_len, db_len);
+    ConvGrads { dx, dw, db }
+}
+
+/// Runs `work(first sample, its rows of dx)` for every task of `per`
+/// samples, in parallel, and collects the results in task order. `dx` (when
+/// given) holds `in_len` values per sample.
+pub(crate) fn per_task<R: Send>(
+    batch: usize,
+    per: usize,
+    in_len: usize,
+    dx: Option<&mut [f32]>,
+    work: impl Fn(usize, Option<&mut [f32]>) -> R + Sync + Send,
+) -> Vec<R> {
+    match dx {
         Some(dx) if !dx.is_empty() => dx
             .par_chunks_mut(per * in_len)
             .enumerate()
             .map(|(i, d)| work(i * per, Some(d)))
             .collect(),
-        _ => (0..g.batch.div_ceil(per))
+        _ => (0..batch.div_ceil(per))
             .into_par_iter()
             .map(|i| work(i * per, None))
             .collect(),
-    };
+    }
+}
+
+/// The weight and bias gradients: the per-task partial sums `(dw, db)` added
+/// up (`None` where not requested).
+pub(crate) fn sum_partials(
+    partials: &[(Vec<f32>, Vec<f32>)],
+    need: GradMask,
+    dw_len: usize,
+    db_len: usize,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
     let mut dw = need.dw.then(|| vec![0.0f32; dw_len]);
     let mut db = need.db.then(|| vec![0.0f32; db_len]);
-    for (pw, pb) in &partials {
+    for (pw, pb) in partials {
         if let Some(dw) = dw.as_mut() {
             dw.iter_mut().zip(pw).for_each(|(a, b)| *a += b);
         }
@@ -248,7 +273,7 @@ fn im2col_backward(
             db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
         }
     }
-    ConvGrads { dx, dw, db }
+    (dw, db)
 }
 
 /// Sum of a slice with 16 independent partial sums (vectorises; a plain

@@ -729,16 +729,7 @@ mod imp {
             // SAFETY: every sample's dx range was written by `work`.
             unsafe { dx.set_len(g.batch * in_len) };
         }
-        let mut dw = need.dw.then(|| vec![0.0f32; dw_len]);
-        let mut db = need.db.then(|| vec![0.0f32; db_len]);
-        for (pw, pb) in &partials {
-            if let Some(dw) = dw.as_mut() {
-                dw.iter_mut().zip(pw).for_each(|(a, b)| *a += b);
-            }
-            if let Some(db) = db.as_mut() {
-                db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
-            }
-        }
+        let (dw, db) = super::super::conv_cpu::sum_partials(&partials, need, dw_len, db_len);
         ConvGrads { dx, dw, db }
     }
 }
