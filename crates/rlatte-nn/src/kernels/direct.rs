@@ -365,8 +365,8 @@ mod imp {
         wt
     }
 
-    /// `relu?(conv(x, w) + b)` for a whole batch (stride 1, no padding);
-    /// returns `[batch, c_out, oh, ow]`.
+    /// `relu?(conv(x, w) + b)` for a whole batch (stride 1 or 2, no
+    /// padding); returns `[batch, c_out, oh, ow]`.
     pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
         let wide = Wide::new(g);
         let entries = wide.entries(g);
@@ -598,8 +598,9 @@ mod imp {
         }
     }
 
-    /// Gradients of `relu?(conv(x, w) + b)` (stride 1, no padding) given its
-    /// output `y` and output gradient `dy`.
+    /// Gradients of `relu?(conv(x, w) + b)` (no padding; stride 1, or
+    /// stride 2 without the input gradient) given its output `y` and output
+    /// gradient `dy`.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward(
         g: &ConvGeom,
