@@ -13,7 +13,7 @@ Prints one line per workload: name, median ms, GFLOP/s (analytic, multiply-add =
 
 Needs torch (CPU is enough), e.g. in a venv:  python3 -m venv /tmp/torchvenv &&
 /tmp/torchvenv/bin/pip install torch   then
-/tmp/torchvenv/bin/python scripts/bench_torch.py --threads 2 [--sac] [--only conv_fwd/pixel_l2]
+/tmp/torchvenv/bin/python scripts/bench_torch.py --threads 2 [--sac [--bf16]] [--only conv_fwd/pixel_l2]
 """
 
 import argparse
@@ -236,20 +236,30 @@ class Agent:
         self.step += 1
 
 
-def bench_sac(only):
+def bench_sac(only, bf16=False):
+    import contextlib
+
     act_dim = 6
+    # --bf16: bf16 autocast and channels-last tensors (oneDNN runs the convs on AMX)
+    cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     for enc in ["pixel", "rlatte"]:
         torch.manual_seed(0)
         agent = Agent(enc, act_dim)
         obs = torch.randint(0, 256, (B, 9, 84, 84), dtype=torch.uint8).float()
         next_obs = torch.randint(0, 256, (B, 9, 84, 84), dtype=torch.uint8).float()
+        if bf16:
+            for m in (agent.critic, agent.critic_target, agent.actor):
+                m.to(memory_format=torch.channels_last)
+            obs = obs.contiguous(memory_format=torch.channels_last)
+            next_obs = next_obs.contiguous(memory_format=torch.channels_last)
         act = torch.rand(B, act_dim) * 2 - 1
         rew = torch.rand(B, 1)
         not_term = torch.ones(B, 1)
 
         def two_updates():
-            agent.update(obs, act, rew, next_obs, not_term)
-            agent.update(obs, act, rew, next_obs, not_term)
+            with cast():
+                agent.update(obs, act, rew, next_obs, not_term)
+                agent.update(obs, act, rew, next_obs, not_term)
 
         name = f"sac_update/{enc}_b128"
         if not only or only in name:
@@ -258,7 +268,7 @@ def bench_sac(only):
         o1 = obs[:1]
 
         def act1():
-            with torch.no_grad():
+            with torch.no_grad(), cast():
                 agent.actor(o1, deterministic=True)
 
         name = f"act/{enc}_b1"
@@ -272,13 +282,15 @@ def main():
     ap.add_argument("--sac", action="store_true", help="also time the full SAC update and one action")
     ap.add_argument("--no-conv", action="store_true", help="skip the conv shapes")
     ap.add_argument("--only", default="", help="run only workloads whose name contains this")
+    ap.add_argument("--bf16", action="store_true", help="SAC workloads under bf16 autocast with channels-last tensors")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, fp32", flush=True)
+    mode = "bf16 autocast + channels-last (SAC)" if args.bf16 else "fp32"
+    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {mode}", flush=True)
     if not args.no_conv:
         bench_convs(args.only)
     if args.sac:
-        bench_sac(args.only)
+        bench_sac(args.only, args.bf16)
 
 
 if __name__ == "__main__":
