@@ -27,7 +27,7 @@ use crate::spatial_softmax::spatial_softmax;
 /// `softmax(q)`, `v = None` means no product after the softmax.
 /// Differentiable with respect to every input.
 pub fn softmax_product(q: &Tensor, k: Option<&Tensor>, v: Option<&Tensor>) -> Result<Tensor> {
-    let (b, c, h, w) = q.dims4()?;
+    let (_, _, h, w) = q.dims4()?;
     for t in k.iter().chain(v.iter()) {
         if t.dims() != q.dims() {
             return Err(Error::Msg(format!(
@@ -40,7 +40,7 @@ pub fn softmax_product(q: &Tensor, k: Option<&Tensor>, v: Option<&Tensor>) -> Re
     let fused = q.device().is_cpu()
         && matches!(q.dtype(), DType::F32 | DType::F64)
         && k.iter().chain(v.iter()).all(|t| t.dtype() == q.dtype());
-    if !fused || (k.is_none() && v.is_none()) {
+    if !fused {
         return reference_softmax_product(q, k, v);
     }
     let op = SoftmaxProduct {
@@ -48,15 +48,15 @@ pub fn softmax_product(q: &Tensor, k: Option<&Tensor>, v: Option<&Tensor>) -> Re
         has_k: k.is_some(),
         has_v: v.is_some(),
     };
-    let q = q.contiguous()?;
-    // candle records the backward only when some input tracks gradients
-    let y = match (k, v) {
-        (Some(k), Some(v)) => q.apply_op3(&k.contiguous()?, &v.contiguous()?, op)?,
-        (Some(k), None) => q.apply_op2(&k.contiguous()?, op)?,
-        (None, Some(v)) => q.apply_op2(&v.contiguous()?, op)?,
-        (None, None) => unreachable!("handled above"),
-    };
-    y.reshape((b, c, h, w))
+    // candle records the backward only when some input tracks gradients;
+    // the output has q's shape
+    let q_c = q.contiguous()?;
+    match (k, v) {
+        (Some(k), Some(v)) => q_c.apply_op3(&k.contiguous()?, &v.contiguous()?, op),
+        (Some(k), None) => q_c.apply_op2(&k.contiguous()?, op),
+        (None, Some(v)) => q_c.apply_op2(&v.contiguous()?, op),
+        (None, None) => reference_softmax_product(q, None, None),
+    }
 }
 
 /// [`softmax_product`] from candle's own ops (the fallback, and the
