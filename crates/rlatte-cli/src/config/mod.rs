@@ -131,7 +131,9 @@ impl Default for LogSection {
 #[serde(deny_unknown_fields)]
 pub struct ComputeSection {
     /// Arithmetic of the convolutions: `F32` (default) or the experimental
-    /// `Bf16` (AMX; see `rlatte_nn::kernels::ConvPrecision`).
+    /// `Bf16` (AMX; see `rlatte_nn::kernels::ConvPrecision`). `train` (fresh
+    /// or resumed) applies it; `eval`, `collect` and `attention` always run
+    /// fp32.
     pub conv_precision: rlatte_nn::kernels::ConvPrecision,
 }
 
