@@ -293,6 +293,19 @@ impl RLatteTrunk {
     /// fused [`softmax_product`] op (one pass forward and backward instead of
     /// one per elementwise op) and without keeping the attention mask.
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        let (x_f, x_g) = self.streams(obs)?;
+        let v = || self.v_of(&x_f);
+        let attended = match self.variant {
+            Variant::HadamardBefore => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), None)?,
+            Variant::HadamardAfter => softmax_product(&self.q.forward(&x_g)?, None, Some(&v()?))?,
+            _ => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), Some(&v()?))?,
+        };
+        let x_hat_f = self.h.forward(&attended)?;
+        self.combine(&x_f, &x_hat_f)
+    }
+
+    /// The two stream outputs `(x_f, x_g)` for the observations `obs`.
+    fn streams(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
         check_obs(obs, self.obs)?;
         let x = scale_obs(obs, self.p.weight())?;
         let stacked = self.encode_frames(&x)?;
@@ -304,17 +317,15 @@ impl RLatteTrunk {
         for c in &self.g {
             x_g = c.forward(&x_g)?;
         }
-        let v = match &self.v {
-            Some(v) => Some(v.forward(&x_f)?),
-            None => None,
-        };
-        let attended = match self.variant {
-            Variant::HadamardBefore => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), None)?,
-            Variant::HadamardAfter => softmax_product(&self.q.forward(&x_g)?, None, v.as_ref())?,
-            _ => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), v.as_ref())?,
-        };
-        let x_hat_f = self.h.forward(&attended)?;
-        self.combine(&x_f, &x_hat_f)
+        Ok((x_f, x_g))
+    }
+
+    /// `v(x_f)`, for the variants that have v.
+    fn v_of(&self, x_f: &Tensor) -> Result<Tensor> {
+        match &self.v {
+            Some(v) => Ok(v.forward(x_f)?),
+            None => Err(EncoderError::config("variant", "this variant has no v")),
+        }
     }
 
     /// `x` from `x_f` and `x̂_f` as the variant combines them.
@@ -338,23 +349,8 @@ impl RLatteTrunk {
     /// Every intermediate map for the observations `obs` (composed from
     /// candle's ops, so the attention mask `A` is at hand for the pictures).
     pub fn forward_maps(&self, obs: &Tensor) -> Result<AttentionMaps> {
-        check_obs(obs, self.obs)?;
-        let x = scale_obs(obs, self.p.weight())?;
-        let stacked = self.encode_frames(&x)?;
-        let mut x_f = stacked.clone();
-        for c in &self.f {
-            x_f = c.forward(&x_f)?;
-        }
-        let mut x_g = stacked;
-        for c in &self.g {
-            x_g = c.forward(&x_g)?;
-        }
-        let v = || -> Result<Tensor> {
-            match &self.v {
-                Some(v) => Ok(v.forward(&x_f)?),
-                None => Err(EncoderError::config("variant", "this variant has no v")),
-            }
-        };
+        let (x_f, x_g) = self.streams(obs)?;
+        let v = || self.v_of(&x_f);
         let (attention, attended) = match self.variant {
             Variant::HadamardBefore => {
                 let a = spatial_softmax(&self.q.forward(&x_f)?.mul(&x_g)?)?;
