@@ -18,21 +18,11 @@ pub(crate) struct FastConv2d {
 }
 
 impl FastConv2d {
-    /// Whether this op runs the bf16 AMX kernels.
-    fn bf16(&self) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            self.precision == ConvPrecision::Bf16 && super::amx::supports(&self.geom)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    }
-
+    // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels
+    // themselves where AMX cannot (geometry, CPU, tile permission).
     fn forward(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
         #[cfg(target_arch = "x86_64")]
-        if self.bf16() {
+        if self.precision == ConvPrecision::Bf16 {
             return super::amx::forward(&self.geom, x, w, b, self.relu);
         }
         forward(&self.geom, x, w, b, self.relu)
@@ -40,7 +30,7 @@ impl FastConv2d {
 
     fn backward(&self, x: &[f32], w: &[f32], y: &[f32], dy: &[f32], need: GradMask) -> ConvGrads {
         #[cfg(target_arch = "x86_64")]
-        if self.bf16() {
+        if self.precision == ConvPrecision::Bf16 {
             return super::amx::backward(&self.geom, x, w, y, dy, self.relu, need);
         }
         backward(&self.geom, x, w, y, dy, self.relu, need)
