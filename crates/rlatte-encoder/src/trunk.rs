@@ -11,7 +11,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use rlatte_nn::{softmax_product, spatial_softmax, Conv2d, Conv2dConfig};
+use rlatte_nn::{scaled_residual, softmax_product, spatial_softmax, Conv2d, Conv2dConfig};
 
 use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
 use crate::error::{EncoderError, Result};
@@ -333,10 +333,7 @@ impl RLatteTrunk {
         Ok(match (self.variant, &self.sigma) {
             (Variant::Add, _) => (x_f + x_hat_f)?,
             (Variant::Concat, _) => Tensor::cat(&[x_f, x_hat_f], 1)?,
-            (_, Some(s)) => {
-                let c = s.dim(0)?;
-                (x_f + x_hat_f.broadcast_mul(&s.reshape((1, c, 1, 1))?)?)?
-            }
+            (_, Some(s)) => scaled_residual(x_f, x_hat_f, s)?,
             (_, None) => {
                 return Err(EncoderError::config(
                     "variant",

@@ -86,15 +86,7 @@ impl Linear {
 impl Module for Linear {
     /// `x: [.., in] → [.., out]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let w = self.weight.t()?;
-        let y = match x.rank() {
-            2 => x.matmul(&w)?,
-            _ => x.broadcast_matmul(&w)?,
-        };
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        crate::kernels::linear(x, &self.weight, self.bias.as_ref())
     }
 }
 

@@ -85,8 +85,8 @@ struct SoftmaxProduct {
     has_v: bool,
 }
 
-/// Float types the fused op runs on.
-trait Real:
+/// Float types the fused ops run on.
+pub(crate) trait Real:
     Copy
     + Send
     + Sync
@@ -220,10 +220,13 @@ fn backward<T: Real>(
 }
 
 /// The contiguous CPU data of `s`/`l` as `T`.
-fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: candle_core::WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+) -> Result<&'a [T]> {
     let (a, b) = l
         .contiguous_offsets()
-        .ok_or_else(|| Error::Msg("softmax_product: operands must be contiguous".into()))?;
+        .ok_or_else(|| Error::Msg("fused op: operands must be contiguous".into()))?;
     Ok(&s.as_slice::<T>()?[a..b])
 }
 

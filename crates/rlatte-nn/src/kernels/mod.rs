@@ -21,6 +21,7 @@
 mod amx;
 mod conv_cpu;
 mod conv_op;
+mod dense;
 mod direct;
 mod im2col;
 mod optim;
@@ -127,17 +128,51 @@ pub fn bf16_convs_available() -> bool {
     }
 }
 
+/// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]`: the product of
+/// [`crate::Linear`]. On the CPU with f32 operands (and the fast path on) it
+/// runs our dense op: the inner dimension split across threads when the
+/// output is small, dot products for a batch of a few rows, and only the
+/// gradients that are needed. Otherwise candle's `matmul`.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let fast = fast_path_enabled()
+        && x.rank() == 2
+        && [Some(x), Some(w), b]
+            .into_iter()
+            .flatten()
+            .all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
+    if fast {
+        let zero;
+        let b = match b {
+            Some(b) => b,
+            None => {
+                zero = Tensor::zeros(w.dim(0)?, DType::F32, w.device())?;
+                &zero
+            }
+        };
+        return dense::dense(x, w, b);
+    }
+    let y = match x.rank() {
+        2 => x.matmul(&w.t()?)?,
+        _ => x.broadcast_matmul(&w.t()?)?,
+    };
+    match b {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
 /// Process-wide switch of the fast conv path (on by default).
 static FAST_PATH: AtomicBool = AtomicBool::new(true);
 
-/// Turn the fast CPU conv path on or off for the whole process (it is on by
-/// default). Off, [`conv2d`] always runs [`reference_conv2d`]: for A/B
-/// comparisons of learning and speed. Affects every thread.
+/// Turn the fast CPU path on or off for the whole process (it is on by
+/// default). Off, [`conv2d`] always runs [`reference_conv2d`] and [`linear`]
+/// candle's `matmul`: for A/B comparisons of learning and speed. Affects
+/// every thread.
 pub fn set_fast_path_enabled(enabled: bool) {
     FAST_PATH.store(enabled, Ordering::Relaxed);
 }
 
-/// Whether the fast CPU conv path is switched on (see [`set_fast_path_enabled`]).
+/// Whether the fast CPU path is switched on (see [`set_fast_path_enabled`]).
 pub fn fast_path_enabled() -> bool {
     FAST_PATH.load(Ordering::Relaxed)
 }

@@ -1,0 +1,240 @@
+//! [`dense`]: the fully connected layer `y = x · wᵀ + b` on the CPU (f32) as a
+//! candle custom op, for [`crate::Linear`].
+//!
+//! Why not candle's `matmul`: the encoder head is a 39,200 → 50 layer. At
+//! batch 128 its output is only 128 × 50, too small for the `gemm` crate to
+//! split across threads, so candle's product ran at ~45 GFLOP/s; at batch 1
+//! (acting) the GEMM packed the whole 7.8 MB weight for every call. And
+//! candle's matmul backward always computes both operand gradients, so every
+//! detached input (the actor's view of the trunk) still cost a 128 × 39,200
+//! product plus its zero-filled accumulator. Here:
+//! - forward with a long inner dimension is split along it across threads
+//!   (per-thread partial products, then summed); otherwise one GEMM with the
+//!   `gemm` crate's own threads;
+//! - a batch of at most [`DOT_ROWS`] rows runs as plain dot products over the
+//!   weight rows (no packing), in parallel over the outputs;
+//! - the backward computes only the gradients whose operand tracks one.
+
+use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::conv_op::with_cpu_f32;
+use super::sgemm::{sgemm, MatRef};
+
+/// Batches up to this many rows use dot products instead of a GEMM.
+pub(crate) const DOT_ROWS: usize = 4;
+
+/// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]` (all f32, CPU),
+/// differentiable with respect to all three.
+pub(crate) fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (m, k) = x.dims2()?;
+    let (n, kw) = w.dims2()?;
+    if k != kw || b.dims() != [n] {
+        return Err(Error::Msg(format!(
+            "dense: shapes do not fit: x {:?}, w {:?}, b {:?}",
+            x.dims(),
+            w.dims(),
+            b.dims()
+        )));
+    }
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Dense { m, k, n })
+}
+
+/// The custom op: `[m, k] · [n, k]ᵀ + [n]`.
+#[derive(Debug, Clone, Copy)]
+struct Dense {
+    m: usize,
+    k: usize,
+    n: usize,
+}
+
+/// Dot product with 16 independent partial sums (vectorises).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+impl Dense {
+    fn forward(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        let Dense { m, k, n } = *self;
+        let threads = rayon::current_num_threads().max(1);
+        if m <= DOT_ROWS {
+            let mut y = vec![0.0f32; m * n];
+            y.par_chunks_mut(1).enumerate().for_each(|(idx, out)| {
+                let (i, j) = (idx / n, idx % n);
+                out[0] = b[j] + dot(&x[i * k..(i + 1) * k], &w[j * k..(j + 1) * k]);
+            });
+            return y;
+        }
+        let lhs = MatRef::row_major(x, m, k);
+        let rhs = MatRef::row_major(w, n, k).t();
+        // split the inner dimension when the output is small next to it
+        let split = threads > 1 && k >= 8 * m.max(n);
+        let mut y = if split {
+            let chunk = k.div_ceil(threads).next_multiple_of(16);
+            let partials: Vec<Vec<f32>> = (0..k.div_ceil(chunk))
+                .into_par_iter()
+                .map(|t| {
+                    let (k0, k1) = (t * chunk, ((t + 1) * chunk).min(k));
+                    let mut part = vec![0.0f32; m * n];
+                    sgemm(
+                        &mut part,
+                        sub_cols(lhs, k0, k1),
+                        sub_rows(rhs, k0, k1),
+                        false,
+                        Parallelism::None,
+                    );
+                    part
+                })
+                .collect();
+            let mut y = partials[0].clone();
+            for p in &partials[1..] {
+                y.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+            }
+            y
+        } else {
+            let mut y = vec![0.0f32; m * n];
+            sgemm(&mut y, lhs, rhs, false, par(threads));
+            y
+        };
+        y.par_chunks_mut(n)
+            .for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b));
+        y
+    }
+}
+
+fn par(threads: usize) -> Parallelism {
+    if threads > 1 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    }
+}
+
+/// Columns `c0..c1` of `a`.
+fn sub_cols(a: MatRef<'_>, c0: usize, c1: usize) -> MatRef<'_> {
+    MatRef {
+        data: &a.data[c0 * a.cs..],
+        cols: c1 - c0,
+        ..a
+    }
+}
+
+/// Rows `r0..r1` of `a`.
+fn sub_rows(a: MatRef<'_>, r0: usize, r1: usize) -> MatRef<'_> {
+    MatRef {
+        data: &a.data[r0 * a.rs..],
+        rows: r1 - r0,
+        ..a
+    }
+}
+
+impl CustomOp3 for Dense {
+    fn name(&self) -> &'static str {
+        "rlatte-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = super::conv_op::f32_slice(s1, l1, "dense input")?;
+        let w = super::conv_op::f32_slice(s2, l2, "dense weight")?;
+        let b = super::conv_op::f32_slice(s3, l3, "dense bias")?;
+        if x.len() != self.m * self.k || w.len() != self.n * self.k || b.len() != self.n {
+            return Err(Error::Msg("dense: operand sizes do not match".into()));
+        }
+        Ok((
+            CpuStorage::F32(self.forward(x, w, b)),
+            Shape::from((self.m, self.n)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let Dense { m, k, n } = *self;
+        let (need_dx, need_dw, need_db) = (x.track_op(), w.track_op(), b.track_op());
+        if !(need_dx || need_dw || need_db) {
+            return Ok((None, None, None));
+        }
+        let grad = grad.contiguous()?;
+        let threads = rayon::current_num_threads().max(1);
+        let dev = x.device();
+        let (dx, dw, db) = with_cpu_f32(&grad, "dense output gradient", |g| {
+            if g.len() != m * n {
+                return Err(Error::Msg("dense: gradient size does not match".into()));
+            }
+            let gm = MatRef::row_major(g, m, n);
+            // dx = g · w: [m, n] · [n, k]
+            let dx = if need_dx {
+                with_cpu_f32(w, "dense weight", |ws| {
+                    let mut dx = vec![0.0f32; m * k];
+                    sgemm(
+                        &mut dx,
+                        gm,
+                        MatRef::row_major(ws, n, k),
+                        false,
+                        par(threads),
+                    );
+                    Ok(Some(dx))
+                })?
+            } else {
+                None
+            };
+            // dw = gᵀ · x: [n, m] · [m, k]
+            let dw = if need_dw {
+                with_cpu_f32(x, "dense input", |xs| {
+                    let mut dw = vec![0.0f32; n * k];
+                    sgemm(
+                        &mut dw,
+                        gm.t(),
+                        MatRef::row_major(xs, m, k),
+                        false,
+                        par(threads),
+                    );
+                    Ok(Some(dw))
+                })?
+            } else {
+                None
+            };
+            let db = need_db.then(|| {
+                let mut db = vec![0.0f32; n];
+                for row in g.chunks_exact(n) {
+                    db.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+                }
+                db
+            });
+            Ok((dx, dw, db))
+        })?;
+        Ok((
+            dx.map(|v| Tensor::from_vec(v, (m, k), dev)).transpose()?,
+            dw.map(|v| Tensor::from_vec(v, (n, k), dev)).transpose()?,
+            db.map(|v| Tensor::from_vec(v, n, dev)).transpose()?,
+        ))
+    }
+}
