@@ -15,7 +15,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
-use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
+use criterion::{criterion_group, Criterion, SamplingMode};
 use rlatte_encoder::{Encoder, EncoderConfig, ObsShape, PixelEncoderConfig};
 use rlatte_nn::ParamGroup;
 
@@ -80,4 +80,11 @@ fn bench_encoders(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench_encoders);
-criterion_main!(benches);
+fn main() {
+    // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
+    if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {
+        rlatte_nn::allocator::keep_freed_memory();
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -17,7 +17,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor, Var};
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use rlatte_nn::kernels::{
     conv2d, conv2d_flops, reference_conv2d, set_conv_precision, set_direct_kernels_enabled,
     ConvParams, ConvPrecision,
@@ -294,4 +294,11 @@ fn bench_fma_peak(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench_fma_peak, bench_convs);
-criterion_main!(benches);
+fn main() {
+    // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
+    if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {
+        rlatte_nn::allocator::keep_freed_memory();
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

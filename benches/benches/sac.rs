@@ -13,7 +13,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, Criterion};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_envs::PixelShape;
 use rlatte_nn::kernels::{set_conv_precision, set_direct_kernels_enabled, ConvPrecision};
@@ -136,4 +136,11 @@ fn bench_act(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench_act, bench_update);
-criterion_main!(benches);
+fn main() {
+    // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
+    if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {
+        rlatte_nn::allocator::keep_freed_memory();
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

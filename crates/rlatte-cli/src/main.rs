@@ -30,6 +30,9 @@ struct Cli {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     progress::init_logging();
+    // tensors of 5–33 MB are allocated and freed every update: reuse them
+    // rather than re-fault fresh pages (see rlatte_nn::allocator)
+    rlatte_nn::allocator::keep_freed_memory();
     match cli.command.run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -13,6 +13,7 @@
 #![warn(missing_docs)]
 
 pub mod adam;
+pub mod allocator;
 pub mod conv2d;
 pub mod error;
 pub mod gradcheck;

@@ -101,6 +101,20 @@ pub(crate) trait Real:
     const ONE: Self;
     const NEG_INF: Self;
     fn exp(self) -> Self;
+    /// `a[i] = exp(a[i] − m)` for every element; returns `Σ a[i]`.
+    fn exp_shifted_sum(a: &mut [Self], m: Self) -> Self {
+        let mut z = Self::ZERO;
+        for x in a.iter_mut() {
+            *x = (*x - m).exp();
+            z = z + *x;
+        }
+        z
+    }
+    /// The largest element (−∞ for an empty slice).
+    fn max_of(a: &[Self]) -> Self {
+        a.iter()
+            .fold(Self::NEG_INF, |m, &x| if x > m { x } else { m })
+    }
 }
 
 impl Real for f32 {
@@ -109,6 +123,140 @@ impl Real for f32 {
     const NEG_INF: Self = f32::NEG_INFINITY;
     fn exp(self) -> Self {
         f32::exp(self)
+    }
+    fn exp_shifted_sum(a: &mut [Self], m: Self) -> Self {
+        fast_exp::exp_shifted_sum(a, m)
+    }
+    fn max_of(a: &[Self]) -> Self {
+        fast_exp::max_of(a)
+    }
+}
+
+/// A vectorisable f32 `exp` for the softmax rows: Cody–Waite reduction
+/// `x = n·ln 2 + r`, |r| ≤ ln 2 / 2, Cephes' degree-6 polynomial for `e^r`
+/// (relative error about 1e-7, like libm's `expf`), and `2^n` built in the
+/// exponent bits. libm's scalar `expf` was most of the fused op's time. The
+/// loops are plain Rust over fixed-width lanes, compiled twice: with AVX-512F
+/// (chosen at run time) and for the baseline target.
+mod fast_exp {
+    const LANES: usize = 16;
+
+    #[inline(always)]
+    fn exp_one(x: f32) -> f32 {
+        // below −87.3 the result is under f32's smallest normal: flush to 0;
+        // above 88 it saturates at e^88 (the softmax only sees x ≤ 0)
+        let xc = x.clamp(-87.3, 88.0);
+        // n = round(x / ln 2) by the 1.5·2²³ trick: no call to `round`, and
+        // the integer n sits in the low mantissa bits of t (a float-to-int
+        // `as` cast would not vectorise: it saturates)
+        let magic = 12_582_912.0f32;
+        let t = xc * std::f32::consts::LOG2_E + magic;
+        let n = t - magic;
+        let ni = t.to_bits().wrapping_sub(magic.to_bits()) as i32;
+        let r = xc - n * 0.693_359_4 - n * -2.121_944_4e-4;
+        let mut p = 1.987_569_1e-4f32;
+        p = p * r + 1.398_2e-3;
+        p = p * r + 8.333_452e-3;
+        p = p * r + 4.166_579_6e-2;
+        p = p * r + 1.666_666_5e-1;
+        p = p * r + 5.000_000_1e-1;
+        let e = p * r * r + r + 1.0;
+        let scale = f32::from_bits(((ni + 127) as u32) << 23);
+        if x < -87.3 {
+            0.0
+        } else {
+            e * scale
+        }
+    }
+
+    #[inline(always)]
+    fn exp_sum_body(a: &mut [f32], m: f32) -> f32 {
+        let mut acc = [0.0f32; LANES];
+        let mut chunks = a.chunks_exact_mut(LANES);
+        for c in &mut chunks {
+            for (x, s) in c.iter_mut().zip(acc.iter_mut()) {
+                *x = exp_one(*x - m);
+                *s += *x;
+            }
+        }
+        let mut tail = 0.0;
+        for x in chunks.into_remainder() {
+            *x = exp_one(*x - m);
+            tail += *x;
+        }
+        acc.iter().sum::<f32>() + tail
+    }
+
+    #[inline(always)]
+    fn max_body(a: &[f32]) -> f32 {
+        let mut acc = [f32::NEG_INFINITY; LANES];
+        let chunks = a.chunks_exact(LANES);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for (x, s) in c.iter().zip(acc.iter_mut()) {
+                *s = if *x > *s { *x } else { *s };
+            }
+        }
+        rest.iter()
+            .chain(acc.iter())
+            .fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m })
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn exp_sum_avx512(a: &mut [f32], m: f32) -> f32 {
+        exp_sum_body(a, m)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn max_avx512(a: &[f32]) -> f32 {
+        max_body(a)
+    }
+
+    /// `a[i] = exp(a[i] − m)`; returns `Σ a[i]`.
+    pub(super) fn exp_shifted_sum(a: &mut [f32], m: f32) -> f32 {
+        #[cfg(target_arch = "x86_64")]
+        if crate::kernels::avx512f_available() {
+            // SAFETY: the CPU has AVX-512F (checked at run time)
+            return unsafe { exp_sum_avx512(a, m) };
+        }
+        exp_sum_body(a, m)
+    }
+
+    /// The largest element (−∞ for an empty slice; NaN-free inputs).
+    pub(super) fn max_of(a: &[f32]) -> f32 {
+        #[cfg(target_arch = "x86_64")]
+        if crate::kernels::avx512f_available() {
+            // SAFETY: the CPU has AVX-512F (checked at run time)
+            return unsafe { max_avx512(a) };
+        }
+        max_body(a)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        #[test]
+        fn matches_std_exp_to_a_few_ulp_and_flushes_underflow() {
+            let mut worst = 0.0f64;
+            for i in 0..200_000 {
+                let x = -90.0 + 178.0 * (i as f32) / 200_000.0;
+                let got = super::exp_one(x) as f64;
+                let want = (x as f64).exp();
+                if x >= -87.3 {
+                    worst = worst.max(((got - want) / want).abs());
+                } else {
+                    assert_eq!(got, 0.0, "{x}");
+                }
+            }
+            assert!(worst < 3e-7, "worst relative error {worst}");
+            let mut row: Vec<f32> = (0..37).map(|i| i as f32 * 0.25 - 3.0).collect();
+            let m = super::max_of(&row);
+            assert_eq!(m, 6.0);
+            let z = super::exp_shifted_sum(&mut row, m);
+            let want: f64 = (0..37).map(|i| ((i as f64) * 0.25 - 9.0).exp()).sum();
+            assert!(((z as f64 - want) / want).abs() < 1e-6, "{z} vs {want}");
+        }
     }
 }
 
@@ -130,12 +278,8 @@ fn softmax_row<T: Real>(q: &[T], k: Option<&[T]>, a: &mut [T]) {
             .for_each(|(a, (&q, &k))| *a = q * k),
         None => a.copy_from_slice(q),
     }
-    let m = a.iter().fold(T::NEG_INF, |m, &x| if x > m { x } else { m });
-    let mut z = T::ZERO;
-    for x in a.iter_mut() {
-        *x = (*x - m).exp();
-        z = z + *x;
-    }
+    let m = T::max_of(a);
+    let z = T::exp_shifted_sum(a, m);
     let inv = T::ONE / z;
     a.iter_mut().for_each(|x| *x = *x * inv);
 }
