@@ -159,7 +159,7 @@ mod fast_exp {
         p = p * r + 8.333_452e-3;
         p = p * r + 4.166_579_6e-2;
         p = p * r + 1.666_666_5e-1;
-        p = p * r + 5.000_000_1e-1;
+        p = p * r + 0.5;
         let e = p * r * r + r + 1.0;
         let scale = f32::from_bits(((ni + 127) as u32) << 23);
         if x < -87.3 {
