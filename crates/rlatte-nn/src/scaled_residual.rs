@@ -56,17 +56,40 @@ struct ScaledResidual {
     n: usize,
 }
 
-fn forward<T: Real>(c: usize, n: usize, x: &[T], y: &[T], s: &[T]) -> Vec<T> {
-    let mut out = Vec::with_capacity(x.len());
-    out.extend_from_slice(x);
-    out.par_chunks_mut(n)
-        .zip(y.par_chunks(n))
+/// `out[r, i] = a[r, i] + s[r mod c] · b[r, i]` over rows of `n`, written
+/// by all threads straight into fresh memory (no zero-fill, no serial copy).
+fn axpy_rows<T: Real>(c: usize, n: usize, a: Option<&[T]>, b: &[T], s: &[T]) -> Vec<T> {
+    if n == 0 || b.is_empty() {
+        return Vec::new();
+    }
+    let mut out = Vec::with_capacity(b.len());
+    out.spare_capacity_mut()
+        .par_chunks_mut(n)
+        .zip(b.par_chunks(n))
         .enumerate()
-        .for_each(|(r, (o, y))| {
+        .for_each(|(r, (o, b))| {
             let s = s[r % c];
-            o.iter_mut().zip(y).for_each(|(o, &y)| *o = *o + s * y);
+            match a {
+                Some(a) => {
+                    o.iter_mut()
+                        .zip(&a[r * n..(r + 1) * n])
+                        .zip(b)
+                        .for_each(|((o, &a), &b)| {
+                            o.write(a + s * b);
+                        })
+                }
+                None => o.iter_mut().zip(b).for_each(|(o, &b)| {
+                    o.write(s * b);
+                }),
+            }
         });
+    // SAFETY: the rows above cover all `b.len()` elements (n divides it)
+    unsafe { out.set_len(b.len()) };
     out
+}
+
+fn forward<T: Real>(c: usize, n: usize, x: &[T], y: &[T], s: &[T]) -> Vec<T> {
+    axpy_rows(c, n, Some(x), y, s)
 }
 
 /// `gy = g ⊙ σ` (when `want_gy`) and `gσ[c] = Σ g ⊙ y` (when `want_gs`).
@@ -79,15 +102,7 @@ fn backward<T: Real>(
     want_gy: bool,
     want_gs: bool,
 ) -> (Option<Vec<T>>, Option<Vec<T>>) {
-    let gy = want_gy.then(|| {
-        let mut gy = Vec::with_capacity(g.len());
-        gy.extend_from_slice(g);
-        gy.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
-            let s = s[r % c];
-            row.iter_mut().for_each(|v| *v = *v * s);
-        });
-        gy
-    });
+    let gy = want_gy.then(|| axpy_rows(c, n, None, g, s));
     let gs = want_gs.then(|| {
         let dots: Vec<T> = g
             .par_chunks(n)

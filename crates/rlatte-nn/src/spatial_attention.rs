@@ -20,6 +20,7 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+use crate::kernels::par_filled;
 use crate::spatial_softmax::spatial_softmax;
 
 /// `softmax_HW(q ⊙ k) ⊙ v` for maps `[B, C, H, W]` of one shape; the softmax
@@ -285,7 +286,7 @@ fn softmax_row<T: Real>(q: &[T], k: Option<&[T]>, a: &mut [T]) {
 }
 
 fn forward<T: Real>(n: usize, q: &[T], k: Option<&[T]>, v: Option<&[T]>) -> Vec<T> {
-    let mut y = vec![T::ZERO; q.len()];
+    let mut y = par_filled(q.len(), T::ZERO);
     y.par_chunks_mut(n).enumerate().for_each(|(r, yr)| {
         let s = r * n..(r + 1) * n;
         softmax_row(&q[s.clone()], k.map(|k| &k[s.clone()]), yr);
@@ -306,9 +307,9 @@ fn backward<T: Real>(
     g: &[T],
 ) -> (Vec<T>, Option<Vec<T>>, Option<Vec<T>>) {
     let len = q.len();
-    let mut gq = vec![T::ZERO; len];
-    let mut gk = k.map(|_| vec![T::ZERO; len]);
-    let mut gv = v.map(|_| vec![T::ZERO; len]);
+    let mut gq = par_filled(len, T::ZERO);
+    let mut gk = k.map(|_| par_filled(len, T::ZERO));
+    let mut gv = v.map(|_| par_filled(len, T::ZERO));
     // one row of gq, gk, gv per task: zip the optional outputs as row chunks
     let gk_rows: Vec<Option<&mut [T]>> = match gk.as_mut() {
         Some(b) => b.chunks_mut(n).map(Some).collect(),

@@ -615,7 +615,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
     let taps = d.tap_offsets(g);
     let wa = pack_forward_weights(g, &d, w);
     let (in_len, out_len) = (g.in_len(), g.out_len());
-    let mut y = vec![0.0f32; g.batch * out_len];
+    let mut y = super::par_filled(g.batch * out_len, 0.0f32);
     if y.is_empty() {
         return y;
     }
@@ -810,7 +810,7 @@ pub(crate) fn backward(
         (s.dw_acc, s.db)
     };
 
-    let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
+    let mut dx = need.dx.then(|| super::par_filled(g.batch * in_len, 0.0f32));
     let partials: Vec<(Aligned<f32>, Vec<f32>)> =
         super::conv_cpu::per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
     let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);

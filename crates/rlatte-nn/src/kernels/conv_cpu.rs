@@ -80,7 +80,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
         return super::direct::forward(g, x, w, b, relu);
     }
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
-    let mut y = vec![0.0f32; g.batch * out_len];
+    let mut y = super::par_filled(g.batch * out_len, 0.0f32);
     if y.is_empty() {
         return y;
     }
@@ -226,7 +226,7 @@ fn im2col_backward(
         (dw, db)
     };
 
-    let mut dx = need.dx.then(|| vec![0.0f32; g.batch * in_len]);
+    let mut dx = need.dx.then(|| super::par_filled(g.batch * in_len, 0.0f32));
     let partials = per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
     let (dw, db) = sum_partials(&partials, need, dw_len, db_len);
     ConvGrads { dx, dw, db }

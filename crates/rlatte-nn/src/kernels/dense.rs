@@ -193,7 +193,7 @@ impl CustomOp3 for Dense {
             // dx = g · w: [m, n] · [n, k]
             let dx = if need_dx {
                 with_cpu_f32(w, "dense weight", |ws| {
-                    let mut dx = vec![0.0f32; m * k];
+                    let mut dx = super::par_filled(m * k, 0.0f32);
                     sgemm(
                         &mut dx,
                         gm,
@@ -209,7 +209,7 @@ impl CustomOp3 for Dense {
             // dw = gᵀ · x: [n, m] · [m, k]
             let dw = if need_dw {
                 with_cpu_f32(x, "dense input", |xs| {
-                    let mut dw = vec![0.0f32; n * k];
+                    let mut dw = super::par_filled(n * k, 0.0f32);
                     sgemm(
                         &mut dw,
                         gm.t(),

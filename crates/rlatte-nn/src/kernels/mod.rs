@@ -162,6 +162,21 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// `len` copies of `value`, written by all threads. For the large buffers of
+/// the fused ops: a serial `vec![0.0; n]` of a 20 MB map is a ~2 ms memset on
+/// one core (the allocator hands back reused, dirty memory) while the other
+/// core waits.
+pub(crate) fn par_filled<T: Copy + Send + Sync>(len: usize, value: T) -> Vec<T> {
+    use rayon::prelude::*;
+    let mut v = Vec::with_capacity(len);
+    v.spare_capacity_mut()
+        .par_chunks_mut(1 << 15)
+        .for_each(|c| c.fill(std::mem::MaybeUninit::new(value)));
+    // SAFETY: the loop above initialised all `len` elements of the capacity
+    unsafe { v.set_len(len) };
+    v
+}
+
 /// Process-wide switch of the fast conv path (on by default).
 static FAST_PATH: AtomicBool = AtomicBool::new(true);
 
