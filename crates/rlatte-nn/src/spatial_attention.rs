@@ -101,6 +101,7 @@ pub(crate) trait Real:
     const ZERO: Self;
     const ONE: Self;
     const NEG_INF: Self;
+    const NAN: Self;
     fn exp(self) -> Self;
     /// `a[i] = exp(a[i] − m)` for every element; returns `Σ a[i]`.
     fn exp_shifted_sum(a: &mut [Self], m: Self) -> Self {
@@ -122,6 +123,7 @@ impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
     const NEG_INF: Self = f32::NEG_INFINITY;
+    const NAN: Self = f32::NAN;
     fn exp(self) -> Self {
         f32::exp(self)
     }
@@ -265,6 +267,7 @@ impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
     const NEG_INF: Self = f64::NEG_INFINITY;
+    const NAN: Self = f64::NAN;
     fn exp(self) -> Self {
         f64::exp(self)
     }
@@ -286,15 +289,34 @@ fn softmax_row<T: Real>(q: &[T], k: Option<&[T]>, a: &mut [T]) {
 }
 
 fn forward<T: Real>(n: usize, q: &[T], k: Option<&[T]>, v: Option<&[T]>) -> Vec<T> {
-    let mut y = par_filled(q.len(), T::ZERO);
-    y.par_chunks_mut(n).enumerate().for_each(|(r, yr)| {
-        let s = r * n..(r + 1) * n;
-        softmax_row(&q[s.clone()], k.map(|k| &k[s.clone()]), yr);
-        if let Some(v) = v {
-            yr.iter_mut().zip(&v[s]).for_each(|(y, &v)| *y = *y * v);
-        }
-    });
-    y
+    if n == 0 || q.is_empty() {
+        return Vec::new();
+    }
+    let fill = |y: &mut [std::mem::MaybeUninit<T>]| {
+        y.par_chunks_mut(n).enumerate().for_each_init(
+            || vec![T::ZERO; n],
+            |a, (r, yr)| {
+                // the row in an L1-resident scratch, then written out once
+                let s = r * n..(r + 1) * n;
+                softmax_row(&q[s.clone()], k.map(|k| &k[s.clone()]), a);
+                match v {
+                    Some(v) => yr
+                        .iter_mut()
+                        .zip(a.iter())
+                        .zip(&v[s])
+                        .for_each(|((y, &a), &v)| {
+                            y.write(a * v);
+                        }),
+                    None => yr.iter_mut().zip(a.iter()).for_each(|(y, &a)| {
+                        y.write(a);
+                    }),
+                }
+            },
+        );
+    };
+    // SAFETY: the rows of n cover all q.len() elements (the caller checked
+    // that n divides it) and each is written in full
+    unsafe { crate::kernels::written_by(q.len(), T::NAN, fill) }
 }
 
 /// Gradients `(gq, gk, gv)` (gk / gv only where k / v are present).

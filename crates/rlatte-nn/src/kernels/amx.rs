@@ -615,36 +615,39 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
     let taps = d.tap_offsets(g);
     let wa = pack_forward_weights(g, &d, w);
     let (in_len, out_len) = (g.in_len(), g.out_len());
-    let mut y = super::par_filled(g.batch * out_len, 0.0f32);
-    if y.is_empty() {
-        return y;
+    if g.batch * out_len == 0 {
+        return Vec::new();
     }
     let per = samples_per_task(g.batch);
-    y.par_chunks_mut(per * out_len)
-        .zip(x.par_chunks(per * in_len))
-        .for_each(|(ys, xs)| {
-            let mut xb = Aligned::<u32>::zeroed(d.cp / 2 * d.xlen);
-            let mut scratch = Aligned::<f32>::zeroed(d.op * d.p_round);
-            // SAFETY: `supports` checked AMX.
-            let _tiles = unsafe { Tiles::load() };
-            for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
-                pack_channel_pairs(x_b, g.c_in, d.hw, &mut xb, d.xlen, 0);
-                let op = TapGemm {
-                    a: &wa,
-                    m_pad: d.op,
-                    k_pad: d.cp,
-                    b: &xb,
-                    blen: d.xlen,
-                    taps: &taps,
-                    positions: d.p_round,
-                };
-                // SAFETY: tiles loaded; p_round + max tap ≤ H·W + 31 < xlen.
-                unsafe { op.run(&mut scratch) };
-                // SAFETY: `supports` checked AVX-512F.
-                unsafe { finish_forward(g, &d, &scratch, b, relu, y_b) };
-            }
-        });
-    y
+    let fill = |y: &mut [std::mem::MaybeUninit<f32>]| {
+        y.par_chunks_mut(per * out_len)
+            .zip(x.par_chunks(per * in_len))
+            .for_each(|(ys, xs)| {
+                let mut xb = Aligned::<u32>::zeroed(d.cp / 2 * d.xlen);
+                let mut scratch = Aligned::<f32>::zeroed(d.op * d.p_round);
+                // SAFETY: `supports` checked AMX.
+                let _tiles = unsafe { Tiles::load() };
+                for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
+                    pack_channel_pairs(x_b, g.c_in, d.hw, &mut xb, d.xlen, 0);
+                    let op = TapGemm {
+                        a: &wa,
+                        m_pad: d.op,
+                        k_pad: d.cp,
+                        b: &xb,
+                        blen: d.xlen,
+                        taps: &taps,
+                        positions: d.p_round,
+                    };
+                    // SAFETY: tiles loaded; p_round + max tap ≤ H·W + 31 < xlen.
+                    unsafe { op.run(&mut scratch) };
+                    // SAFETY: `supports` checked AVX-512F.
+                    unsafe { finish_forward(g, &d, &scratch, b, relu, y_b) };
+                }
+            });
+    };
+    // SAFETY: the chunks cover `y`; `finish_forward` writes every element of
+    // each sample's `[c_out, oh, ow]`.
+    unsafe { super::written_by(g.batch * out_len, f32::NAN, fill) }
 }
 
 /// The valid wide positions of `scratch` (`[op][p_round]`) plus bias, ReLU'd,
@@ -659,7 +662,7 @@ unsafe fn finish_forward(
     scratch: &[f32],
     b: &[f32],
     relu: bool,
-    y: &mut [f32],
+    y: &mut [std::mem::MaybeUninit<f32>],
 ) {
     for (o, yo) in y.chunks_mut(g.oh * g.ow).enumerate() {
         let bias = b.get(o).copied().unwrap_or(0.0);
@@ -667,11 +670,13 @@ unsafe fn finish_forward(
         for (oy, row) in yo.chunks_mut(g.ow).enumerate() {
             let s = &src[oy * g.w..oy * g.w + g.ow];
             if relu {
-                row.iter_mut()
-                    .zip(s)
-                    .for_each(|(r, &v)| *r = (v + bias).max(0.0));
+                row.iter_mut().zip(s).for_each(|(r, &v)| {
+                    r.write((v + bias).max(0.0));
+                });
             } else {
-                row.iter_mut().zip(s).for_each(|(r, &v)| *r = v + bias);
+                row.iter_mut().zip(s).for_each(|(r, &v)| {
+                    r.write(v + bias);
+                });
             }
         }
     }

@@ -20,7 +20,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::conv_op::with_cpu_f32;
-use super::sgemm::{sgemm, MatRef};
+use super::sgemm::{sgemm, sgemm_into, MatRef};
 
 /// Batches up to this many rows use dot products instead of a GEMM.
 pub(crate) const DOT_ROWS: usize = 4;
@@ -193,15 +193,11 @@ impl CustomOp3 for Dense {
             // dx = g · w: [m, n] · [n, k]
             let dx = if need_dx {
                 with_cpu_f32(w, "dense weight", |ws| {
-                    let mut dx = super::par_filled(m * k, 0.0f32);
-                    sgemm(
-                        &mut dx,
-                        gm,
-                        MatRef::row_major(ws, n, k),
-                        false,
-                        par(threads),
-                    );
-                    Ok(Some(dx))
+                    let fill = |dx: &mut [std::mem::MaybeUninit<f32>]| {
+                        sgemm_into(dx, gm, MatRef::row_major(ws, n, k), par(threads))
+                    };
+                    // SAFETY: the GEMM writes all m × k elements
+                    Ok(Some(unsafe { super::written_by(m * k, f32::NAN, fill) }))
                 })?
             } else {
                 None
@@ -209,15 +205,11 @@ impl CustomOp3 for Dense {
             // dw = gᵀ · x: [n, m] · [m, k]
             let dw = if need_dw {
                 with_cpu_f32(x, "dense input", |xs| {
-                    let mut dw = super::par_filled(n * k, 0.0f32);
-                    sgemm(
-                        &mut dw,
-                        gm.t(),
-                        MatRef::row_major(xs, m, k),
-                        false,
-                        par(threads),
-                    );
-                    Ok(Some(dw))
+                    let fill = |dw: &mut [std::mem::MaybeUninit<f32>]| {
+                        sgemm_into(dw, gm.t(), MatRef::row_major(xs, m, k), par(threads))
+                    };
+                    // SAFETY: the GEMM writes all n × k elements
+                    Ok(Some(unsafe { super::written_by(n * k, f32::NAN, fill) }))
                 })?
             } else {
                 None

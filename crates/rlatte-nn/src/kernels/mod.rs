@@ -177,6 +177,28 @@ pub(crate) fn par_filled<T: Copy + Send + Sync>(len: usize, value: T) -> Vec<T> 
     v
 }
 
+/// `len` elements written by `fill` straight into fresh memory: no zero-fill
+/// for outputs that a kernel overwrites in full. Debug builds (the tests)
+/// first fill the memory with `poison` (NaN for floats), so an element that
+/// `fill` misses shows up as a test failure rather than as stale data.
+///
+/// # Safety
+/// `fill` must initialise every element of the slice it is given.
+pub(crate) unsafe fn written_by<T: Copy>(
+    len: usize,
+    poison: T,
+    fill: impl FnOnce(&mut [std::mem::MaybeUninit<T>]),
+) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    if cfg!(debug_assertions) {
+        v.spare_capacity_mut()[..len].fill(std::mem::MaybeUninit::new(poison));
+    }
+    fill(&mut v.spare_capacity_mut()[..len]);
+    // SAFETY: the caller's `fill` initialised all `len` elements
+    unsafe { v.set_len(len) };
+    v
+}
+
 /// Process-wide switch of the fast conv path (on by default).
 static FAST_PATH: AtomicBool = AtomicBool::new(true);
 

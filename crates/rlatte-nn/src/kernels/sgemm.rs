@@ -47,6 +47,28 @@ impl<'a> MatRef<'a> {
     }
 }
 
+/// `dst[m×n] = lhs[m×k] · rhs[k×n]` into fresh memory (`dst` dense
+/// row-major, never read): the `accumulate = false` case of [`sgemm`] for
+/// outputs that need no zero-fill first.
+pub(crate) fn sgemm_into(
+    dst: &mut [std::mem::MaybeUninit<f32>],
+    lhs: MatRef<'_>,
+    rhs: MatRef<'_>,
+    par: Parallelism,
+) {
+    let (m, n) = (lhs.rows, rhs.cols);
+    assert!(dst.len() >= m * n, "sgemm: destination too small");
+    if lhs.cols == 0 {
+        dst[..m * n].fill(std::mem::MaybeUninit::new(0.0));
+        return;
+    }
+    // SAFETY: with `accumulate = false` the GEMM only writes `dst` (the
+    // `gemm` crate's `read_dst = false`), so uninitialised memory is fine;
+    // `MaybeUninit<f32>` has the layout of `f32`.
+    let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<f32>(), dst.len()) };
+    sgemm(dst, lhs, rhs, false, par);
+}
+
 /// `dst[m×n] (+)= lhs[m×k] · rhs[k×n]`, `dst` dense row-major. With
 /// `accumulate`, the product is added to `dst`; otherwise `dst` is overwritten
 /// (its previous contents are never read).
