@@ -92,6 +92,9 @@ pub struct BcArgs {
     /// [default: the `run_dir` of `<data>.json`].
     #[arg(long, value_name = "DIR")]
     pub env_run_dir: Option<PathBuf>,
+    /// Convolution arithmetic [default: f32]; bf16 is experimental (AMX).
+    #[arg(long, value_enum)]
+    pub conv_precision: Option<super::common::PrecisionKind>,
     /// Output folder [default: runs/bc/<data file stem>/<encoder>-<filters>-<aug>].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -314,6 +317,12 @@ fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
 /// Run `rlatte bc`.
 pub fn run(args: &BcArgs) -> Result<()> {
     let cfg = args.config()?;
+    if let Some(p) = args.conv_precision {
+        rlatte_nn::kernels::set_conv_precision(p.precision());
+        if p == super::common::PrecisionKind::Bf16 && !rlatte_nn::kernels::bf16_convs_available() {
+            tracing::warn!("bf16 convolutions need AMX-BF16; this CPU runs them in fp32");
+        }
+    }
     let data = ReplayDataset::load(&args.data)
         .with_context(|| format!("cannot use {} as a dataset", args.data.display()))?;
     let shape = data.obs_shape();

@@ -26,6 +26,16 @@ pub enum PrecisionKind {
     Bf16,
 }
 
+impl PrecisionKind {
+    /// The kernels' precision this flag names.
+    pub fn precision(self) -> rlatte_nn::kernels::ConvPrecision {
+        match self {
+            PrecisionKind::F32 => rlatte_nn::kernels::ConvPrecision::F32,
+            PrecisionKind::Bf16 => rlatte_nn::kernels::ConvPrecision::Bf16,
+        }
+    }
+}
+
 /// Flags that choose and override an experiment's configuration.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ExperimentFlags {

@@ -855,7 +855,6 @@ unsafe fn build_grad(
     let ohw = g.oh * g.ow;
     for o in 0..g.c_out {
         let dst = &mut s.gw[o * d.p_round..(o + 1) * d.p_round];
-        let mut sum = 0.0f32;
         for oy in 0..g.oh {
             let row = &mut dst[oy * g.w..oy * g.w + g.ow];
             let src = &dy[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
@@ -867,12 +866,11 @@ unsafe fn build_grad(
             } else {
                 row.copy_from_slice(src);
             }
-            if need.db {
-                sum += super::conv_cpu::sum_f32(row);
-            }
         }
         if need.db {
-            s.db[o] += sum;
+            // one sum over the channel: its thrown-away and rounding
+            // positions are zeros (never written)
+            s.db[o] += super::conv_cpu::sum_f32(dst);
         }
     }
     if need.dx {

@@ -278,6 +278,7 @@ pub(crate) fn sum_partials(
 
 /// Sum of a slice with 16 independent partial sums (vectorises; a plain
 /// `iter().sum()` is a serial dependency chain).
+#[inline]
 pub(crate) fn sum_f32(v: &[f32]) -> f32 {
     let mut acc = [0.0f32; 16];
     let chunks = v.chunks_exact(16);

@@ -190,21 +190,35 @@ mod imp {
             let (h2, w2) = (self.hw / self.row, self.row);
             for c in 0..g.c_in {
                 let xc = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+                let oc = &mut out[c * 4 * self.hw..(c + 1) * 4 * self.hw];
                 for ry in 0..2 {
-                    for rx in 0..2 {
-                        let dst = &mut out[(c * 4 + ry * 2 + rx) * self.hw..][..self.hw];
-                        for i in 0..h2 {
-                            let y = 2 * i + ry;
-                            let drow = &mut dst[i * w2..(i + 1) * w2];
-                            if y >= g.h {
-                                drow.fill(0.0);
-                                continue;
-                            }
-                            let srow = &xc[y * g.w..(y + 1) * g.w];
-                            for (j, d) in drow.iter_mut().enumerate() {
-                                let x = 2 * j + rx;
-                                *d = if x < g.w { srow[x] } else { 0.0 };
-                            }
+                    // phases (ry, 0) and (ry, 1) side by side
+                    let (even, odd) =
+                        oc[ry * 2 * self.hw..(ry * 2 + 2) * self.hw].split_at_mut(self.hw);
+                    for i in 0..h2 {
+                        let (e, o) = (
+                            &mut even[i * w2..(i + 1) * w2],
+                            &mut odd[i * w2..(i + 1) * w2],
+                        );
+                        let y = 2 * i + ry;
+                        if y >= g.h {
+                            e.fill(0.0);
+                            o.fill(0.0);
+                            continue;
+                        }
+                        // one pass over the row, de-interleaving column pairs
+                        // (vectorises; an indexed gather per phase did not)
+                        let srow = &xc[y * g.w..(y + 1) * g.w];
+                        let pairs = srow.chunks_exact(2);
+                        let tail = pairs.remainder();
+                        for ((pe, po), p) in e.iter_mut().zip(o.iter_mut()).zip(pairs) {
+                            *pe = p[0];
+                            *po = p[1];
+                        }
+                        if let [last] = tail {
+                            // odd width: the last column has no odd partner
+                            e[w2 - 1] = *last;
+                            o[w2 - 1] = 0.0;
                         }
                     }
                 }
@@ -489,7 +503,6 @@ mod imp {
         for o in 0..g.c_out {
             let dst = &mut gbuf[o * gs..(o + 1) * gs];
             dst[..wide.pad].fill(0.0);
-            let mut sum = 0.0f32;
             for oy in 0..g.oh {
                 let row = &mut dst[wide.pad + oy * wide.row..wide.pad + (oy + 1) * wide.row];
                 let src = &dy[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
@@ -502,11 +515,11 @@ mod imp {
                     row[..g.ow].copy_from_slice(src);
                 }
                 row[g.ow..].fill(0.0);
-                sum += super::super::conv_cpu::sum_f32(&row[..g.ow]);
             }
             dst[wide.pad + g.oh * wide.row..].fill(0.0);
             if let Some(db) = db.as_deref_mut() {
-                db[o] += sum;
+                // one sum over the channel: its thrown-away columns are zeros
+                db[o] += super::super::conv_cpu::sum_f32(&dst[wide.pad..]);
             }
         }
     }
