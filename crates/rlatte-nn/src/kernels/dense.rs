@@ -51,7 +51,8 @@ struct Dense {
 }
 
 /// Dot product with 16 independent partial sums (vectorises).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+#[inline(always)]
+fn dot_body(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 16];
     let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
     let tail: f32 = ca
@@ -66,6 +67,23 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
+    dot_body(a, b)
+}
+
+/// [`dot_body`] compiled for AVX-512F when the CPU has it (the baseline
+/// build only vectorises it with SSE).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512f_available() {
+        // SAFETY: the CPU has AVX-512F (checked at run time)
+        return unsafe { dot_avx512(a, b) };
+    }
+    dot_body(a, b)
 }
 
 impl Dense {

@@ -258,6 +258,45 @@ mod imp {
         out: SendPtr,
         ostride: usize,
         positions: usize,
+        /// Write only the valid outputs, compactly: wide position
+        /// `p = oy·row + ox` goes to `oy·ow + ox` when `ox < ow` and nowhere
+        /// otherwise (`None`: every position is written at `p`). Needs
+        /// `row ≥ 16`, so one vector of positions spans at most two rows.
+        compact: Option<Compact>,
+    }
+
+    /// Row geometry of [`TapConv::compact`].
+    #[derive(Clone, Copy)]
+    struct Compact {
+        row: usize,
+        ow: usize,
+    }
+
+    /// The mask of lanes `[a, b)` (`a ≤ b ≤ 16`).
+    #[inline(always)]
+    fn lanes(a: usize, b: usize) -> u16 {
+        (((1u32 << b) - (1u32 << a)) & 0xffff) as u16
+    }
+
+    /// Where the 16 wide positions from `ps` go in the compact output: lanes
+    /// of row `ps / row` at offset `off1` (mask `m1`), lanes of the next
+    /// row at offset `off2` (mask `m2`, lane l written at `off2 + l`).
+    #[inline(always)]
+    fn compact_split(c: Compact, ps: usize, valid: u16) -> (usize, u16, isize, u16) {
+        let (r0, x0) = (ps / c.row, ps % c.row);
+        let m1 = if x0 < c.ow {
+            lanes(0, (c.ow - x0).min(16))
+        } else {
+            0
+        };
+        let d = c.row - x0;
+        let m2 = if d < 16 {
+            lanes(d, (d + c.ow).min(16))
+        } else {
+            0
+        };
+        let off2 = ((r0 + 1) * c.ow) as isize - d as isize;
+        (r0 * c.ow + x0, m1 & valid, off2, m2 & valid)
     }
 
     /// `out[j, p] = relu?(bias[j] + Σ_k wt[k][j] · inp[entries[k] + p])`
@@ -293,15 +332,26 @@ mod imp {
             wp = wp.add(op.j_total);
         }
         let zero = _mm512_setzero_ps();
+        let split: [(usize, u16, isize, u16); NU] = std::array::from_fn(|u| match op.compact {
+            Some(c) => compact_split(c, p0 + 16 * u, masks[u]),
+            None => (p0 + 16 * u, masks[u], 0, 0),
+        });
         for (j, row) in acc.iter().enumerate() {
-            let o = op.out.0.add((j0 + j) * op.ostride + p0);
+            let o = op.out.0.add((j0 + j) * op.ostride);
             for u in 0..NU {
                 let v = if op.relu {
                     _mm512_max_ps(row[u], zero)
                 } else {
                     row[u]
                 };
-                _mm512_mask_storeu_ps(o.add(16 * u), masks[u], v);
+                let (off1, m1, off2, m2) = split[u];
+                _mm512_mask_storeu_ps(o.add(off1), m1, v);
+                if m2 != 0 {
+                    // lane l lands at off2 + l ≥ 0 (l ≥ the row break):
+                    // the base itself may lie before the row, so it is
+                    // formed with wrapping arithmetic and never read
+                    _mm512_mask_storeu_ps(o.wrapping_offset(off2), m2, v);
+                }
             }
         }
     }
@@ -390,11 +440,15 @@ mod imp {
         if n == 0 {
             return Vec::new();
         }
-        // Every element of `y` is written exactly once below (through
-        // `compact_rows`), so it is not zero-filled first.
+        // Every element of `y` is written exactly once below (by the tiles'
+        // compact stores, or through `compact_rows`), so it is not
+        // zero-filled first.
         let mut y: Vec<f32> = Vec::with_capacity(n);
         let yp = SendPtr(y.as_mut_ptr());
         let ntiles = position_tiles(wide.p);
+        // rows of at least 16 positions: the tiles store the valid outputs
+        // straight into `y`; narrower rows go through a wide scratch
+        let direct_out = wide.row >= 16;
         let run = |x_b: &[f32], out: *mut f32, tiles: std::ops::Range<usize>| {
             let op = TapConv {
                 inp: x_b.as_ptr(),
@@ -404,20 +458,29 @@ mod imp {
                 bias: b,
                 relu,
                 out: SendPtr(out),
-                ostride: wide.p,
+                ostride: if direct_out { g.oh * g.ow } else { wide.p },
                 positions: wide.p,
+                compact: direct_out.then_some(Compact {
+                    row: wide.row,
+                    ow: g.ow,
+                }),
             };
             // SAFETY: AVX-512F was checked by `supports`; reads stay below
             // `entry + p ≤` the end of each (phase) channel (masked beyond
-            // `wide.p`; `x_b` is phase-split for stride 2),
-            // writes stay in `[0, wide.p)` of each of the `c_out` rows of
-            // the `c_out · wide.p` scratch `out` points to.
+            // `wide.p`; `x_b` is phase-split for stride 2); writes stay in
+            // the `c_out` rows of `out`: `[0, oh·ow)` of each (compact: wide
+            // position oy·row + ox < wide.p with ox < ow maps below oh·ow)
+            // or `[0, wide.p)` of each (the wide scratch).
             unsafe { tap_conv(&op, tiles) }
         };
         if g.batch == 1 && rayon::current_num_threads() > 1 {
             // acting: split the positions of the one sample across threads
-            let mut scratch = vec![0.0f32; g.c_out * wide.p];
-            let out = SendPtr(scratch.as_mut_ptr());
+            let mut scratch = vec![0.0f32; if direct_out { 0 } else { g.c_out * wide.p }];
+            let out = SendPtr(if direct_out {
+                yp.get()
+            } else {
+                scratch.as_mut_ptr()
+            });
             let chunks = rayon::current_num_threads() * 2;
             let per = ntiles.div_ceil(chunks).max(1);
             let phased = phase_input(g, &wide, x);
@@ -425,16 +488,19 @@ mod imp {
             (0..ntiles.div_ceil(per)).into_par_iter().for_each(|i| {
                 run(xs, out.get(), i * per..((i + 1) * per).min(ntiles));
             });
-            // SAFETY: `y` has capacity `n = out_len`; this writes all of it.
+            // SAFETY: `y` has capacity `n = out_len`; the tiles (compact) or
+            // `compact_rows` wrote all of it.
             unsafe {
-                compact_rows(g, &wide, &scratch, yp.get());
+                if !direct_out {
+                    compact_rows(g, &wide, &scratch, yp.get());
+                }
                 y.set_len(n);
             }
             return y;
         }
         let per = samples_per_task(g.batch);
         (0..g.batch.div_ceil(per)).into_par_iter().for_each(|task| {
-            let mut scratch = vec![0.0f32; g.c_out * wide.p];
+            let mut scratch = vec![0.0f32; if direct_out { 0 } else { g.c_out * wide.p }];
             let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
             for s in task * per..((task + 1) * per).min(g.batch) {
                 let x_b = &x[s * in_len..(s + 1) * in_len];
@@ -444,10 +510,17 @@ mod imp {
                 } else {
                     x_b
                 };
-                run(x_b, scratch.as_mut_ptr(), 0..ntiles);
-                // SAFETY: sample `s` owns `[s·out_len, (s+1)·out_len)` of `y`'s
-                // capacity; no other task writes there.
-                unsafe { compact_rows(g, &wide, &scratch, yp.get().add(s * out_len)) };
+                // SAFETY (of the offset): sample `s` owns
+                // `[s·out_len, (s+1)·out_len)` of `y`'s capacity; no other
+                // task writes there.
+                let y_s = unsafe { yp.get().add(s * out_len) };
+                if direct_out {
+                    run(x_b, y_s, 0..ntiles);
+                } else {
+                    run(x_b, scratch.as_mut_ptr(), 0..ntiles);
+                    // SAFETY: as above.
+                    unsafe { compact_rows(g, &wide, &scratch, y_s) };
+                }
             }
         });
         // SAFETY: every sample's range was written above.
@@ -725,6 +798,7 @@ mod imp {
                         out: SendPtr(unsafe { dxp.get().add(s * in_len) }),
                         ostride: wide.hw,
                         positions: wide.hw,
+                        compact: None,
                     };
                     // SAFETY: AVX-512F checked; reads at `q + PAD − tap` lie in
                     // `[0, PAD + H·W)` of each G channel; writes in `[0, H·W)`
