@@ -5,7 +5,7 @@
 //! Observations are `[B, 3k, H, W]` with the k RGB frames stacked on channels,
 //! **oldest frame first** (channels 0..3 are the oldest frame, the last three the
 //! newest), holding raw pixel values 0..=255 (u8 or f32); the trunk converts to
-//! its dtype and scales by 1/255. All convs are 3×3 without padding (1×1 for
+//! its dtype and scales by 1/255 (folded into the first conv's weights). All convs are 3×3 without padding (1×1 for
 //! q, v, h) and start delta-orthogonal with the ReLU gain √2 (RAD applies its
 //! conv init to every conv, the 1×1 ones included), biases zero, σ zero.
 
@@ -121,9 +121,14 @@ fn check_obs(obs: &Tensor, shape: ObsShape) -> Result<()> {
 }
 
 /// Convert raw 0..=255 observations to `dtype` and scale them to [0, 1].
-fn scale_obs(obs: &Tensor, like: &Tensor) -> Result<Tensor> {
-    Ok((obs.to_dtype(like.dtype())? * (1.0 / 255.0))?)
+/// Observations in the first conv's dtype (still 0..=255: that conv takes
+/// the 1/255 scale in its weights, see [`Conv2d::forward_scaled`]).
+fn obs_dtype(obs: &Tensor, like: &Tensor) -> Result<Tensor> {
+    Ok(obs.to_dtype(like.dtype())?)
 }
+
+/// Pixel values 0..=255 → 0..=1.
+const PIXEL_SCALE: f64 = 1.0 / 255.0;
 
 /// The SAC-AE / RAD conv stack.
 #[derive(Debug, Clone)]
@@ -166,8 +171,9 @@ impl PixelTrunk {
     /// The conv map `[B, F, H', W']`.
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
         check_obs(obs, self.obs)?;
-        let mut x = scale_obs(obs, self.convs[0].weight())?;
-        for c in &self.convs {
+        let x = obs_dtype(obs, self.convs[0].weight())?;
+        let mut x = self.convs[0].forward_scaled(&x, PIXEL_SCALE)?;
+        for c in &self.convs[1..] {
             x = c.forward(&x)?;
         }
         Ok(x)
@@ -275,15 +281,15 @@ impl RLatteTrunk {
         self.sigma.as_ref()
     }
 
-    /// The stacked per-frame features `[B, k·F, H', W']` (p applied to each
+    /// The stacked per-frame features `[B, k·F, H', W']` of raw 0..=255 pixels `x` (p, with the 1/255 scale in its weights, applied to each
     /// frame with shared weights; one conv over the stack for `stack-then-encode`).
     fn encode_frames(&self, x: &Tensor) -> Result<Tensor> {
         if self.variant == Variant::StackThenEncode {
-            return Ok(self.p.forward(x)?);
+            return Ok(self.p.forward_scaled(x, PIXEL_SCALE)?);
         }
         let (b, c, hh, ww) = x.dims4()?;
         let per_frame = x.reshape((b * self.frames, c / self.frames, hh, ww))?;
-        let y = self.p.forward(&per_frame)?;
+        let y = self.p.forward_scaled(&per_frame, PIXEL_SCALE)?;
         let (_, fc, h2, w2) = y.dims4()?;
         Ok(y.reshape((b, self.frames * fc, h2, w2))?)
     }
@@ -307,7 +313,7 @@ impl RLatteTrunk {
     /// The two stream outputs `(x_f, x_g)` for the observations `obs`.
     fn streams(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
         check_obs(obs, self.obs)?;
-        let x = scale_obs(obs, self.p.weight())?;
+        let x = obs_dtype(obs, self.p.weight())?;
         let stacked = self.encode_frames(&x)?;
         let mut x_f = stacked.clone();
         for c in &self.f {

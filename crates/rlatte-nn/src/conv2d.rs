@@ -112,14 +112,19 @@ impl Conv2d {
     pub fn bias(&self) -> &Tensor {
         &self.bias
     }
-}
 
-impl Module for Conv2d {
-    /// `x: [B, in, H, W] → [B, out, H', W']`.
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// `forward(input_scale · x)`, computed as a convolution of `x` with
+    /// `input_scale · weight`: the scale touches the weights, not the whole
+    /// input (for observations scaled by 1/255 inside the encoder, a 32 MB
+    /// pass per batch of 128). Gradients reach the weight through the scale.
+    pub fn forward_scaled(&self, x: &Tensor, input_scale: f64) -> candle_core::Result<Tensor> {
+        self.conv(x, &(&self.weight * input_scale)?)
+    }
+
+    fn conv(&self, x: &Tensor, weight: &Tensor) -> candle_core::Result<Tensor> {
         kernels::conv2d(
             x,
-            &self.weight,
+            weight,
             Some(&self.bias),
             ConvParams {
                 stride: self.cfg.stride,
@@ -131,11 +136,49 @@ impl Module for Conv2d {
     }
 }
 
+impl Module for Conv2d {
+    /// `x: [B, in, H, W] → [B, out, H', W']`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.conv(x, &self.weight)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::params::ParamGroup;
     use candle_core::{DType, Device};
+
+    #[test]
+    fn forward_scaled_equals_forward_of_the_scaled_input_with_gradients() {
+        let g = ParamGroup::with_dtype(3, DType::F64, &Device::Cpu);
+        let cfg = Conv2dConfig {
+            in_channels: 3,
+            out_channels: 4,
+            kernel: 3,
+            stride: 2,
+            input_grad: false,
+            ..Conv2dConfig::default()
+        };
+        let conv = Conv2d::new(&cfg, g.vb().pp("c")).unwrap();
+        let x = Tensor::rand(0.0f64, 255.0, (2, 3, 9, 9), &Device::Cpu).unwrap();
+        let r = Tensor::randn(0.0f64, 1.0, (2, 4, 4, 4), &Device::Cpu).unwrap();
+        let run = |scaled: bool| {
+            let y = if scaled {
+                conv.forward_scaled(&x, 1.0 / 255.0).unwrap()
+            } else {
+                conv.forward(&(&x / 255.0).unwrap()).unwrap()
+            };
+            let grads = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gw = grads.get(conv.weight()).unwrap().clone();
+            (y, gw)
+        };
+        let ((y1, g1), (y0, g0)) = (run(true), run(false));
+        let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(max((&y1 - &y0).unwrap()) < 1e-12 * max(y0.clone()).max(1.0));
+        assert!(max(g0.clone()) > 1e-3, "vacuous");
+        assert!(max((&g1 - &g0).unwrap()) < 1e-12 * max(g0));
+    }
 
     #[test]
     fn matches_candle_conv_with_bias_and_relu() {
