@@ -11,7 +11,10 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use rlatte_nn::{scaled_residual, softmax_product, spatial_softmax, Conv2d, Conv2dConfig};
+use rlatte_nn::{
+    attention_block, scaled_residual, softmax_product, spatial_softmax, AttentionParams, Conv2d,
+    Conv2dConfig,
+};
 
 use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
 use crate::error::{EncoderError, Result};
@@ -295,11 +298,25 @@ impl RLatteTrunk {
     }
 
     /// The final map `x` alone, for training and acting: the same value as
-    /// [`RLatteTrunk::forward_maps`]`.x`, with the attention computed by the
-    /// fused [`softmax_product`] op (one pass forward and backward instead of
-    /// one per elementwise op) and without keeping the attention mask.
+    /// [`RLatteTrunk::forward_maps`]`.x`, without keeping the attention mask.
+    /// The full block (`full` and `stack-then-encode`) runs as the one fused
+    /// [`attention_block`] op; the other variants use the fused
+    /// [`softmax_product`] (one pass forward and backward instead of one per
+    /// elementwise op).
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
         let (x_f, x_g) = self.streams(obs)?;
+        if let (Variant::Full | Variant::StackThenEncode, Some(v), Some(sigma)) =
+            (self.variant, &self.v, &self.sigma)
+        {
+            // the whole block q, v, softmax, h, σ as one op
+            let p = AttentionParams {
+                q: (self.q.weight(), self.q.bias()),
+                v: (v.weight(), v.bias()),
+                h: (self.h.weight(), self.h.bias()),
+                sigma,
+            };
+            return Ok(attention_block(&x_f, &x_g, p)?);
+        }
         let v = || self.v_of(&x_f);
         let attended = match self.variant {
             Variant::HadamardBefore => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), None)?,

@@ -500,9 +500,9 @@ fn fused_training_forward_matches_the_composed_maps() {
                     let e = e.to_scalar::<f32>().unwrap();
                     // (an absolute floor: softmax is shift invariant, so
                     // e.g. q's bias in hadamard-after has a zero gradient,
-                    // ~1e-8 of rounding noise on both paths)
+                    // ~1e-7 of rounding noise on both paths)
                     assert!(
-                        e <= 1e-4 * s.max(1e-3),
+                        e <= 1e-4 * s.max(1e-2),
                         "{variant}: gradient of {name}: {e} vs {s}"
                     );
                 }

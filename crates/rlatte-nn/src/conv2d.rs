@@ -174,7 +174,14 @@ mod tests {
             (y, gw)
         };
         let ((y1, g1), (y0, g0)) = (run(true), run(false));
-        let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let max = |t: Tensor| {
+            t.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
         assert!(max((&y1 - &y0).unwrap()) < 1e-12 * max(y0.clone()).max(1.0));
         assert!(max(g0.clone()) > 1e-3, "vacuous");
         assert!(max((&g1 - &g0).unwrap()) < 1e-12 * max(g0));

@@ -14,6 +14,7 @@
 
 pub mod adam;
 pub mod allocator;
+pub mod attention_block;
 pub mod conv2d;
 pub mod error;
 pub mod gradcheck;
@@ -30,6 +31,7 @@ pub mod spatial_softmax;
 pub mod squashed_gaussian;
 
 pub use adam::{Adam, AdamConfig};
+pub use attention_block::{attention_block, reference_attention_block, AttentionParams};
 pub use conv2d::{Conv2d, Conv2dConfig};
 pub use error::{NnError, Result};
 pub use layer_norm::{LayerNorm, LayerNormConfig};

@@ -274,7 +274,7 @@ impl Real for f64 {
 }
 
 /// `a[i] = softmax(q ⊙ k)[i]` for one row (k optional).
-fn softmax_row<T: Real>(q: &[T], k: Option<&[T]>, a: &mut [T]) {
+pub(crate) fn softmax_row<T: Real>(q: &[T], k: Option<&[T]>, a: &mut [T]) {
     match k {
         Some(k) => a
             .iter_mut()

@@ -25,7 +25,7 @@ mod dense;
 mod direct;
 mod im2col;
 mod optim;
-mod sgemm;
+pub(crate) mod sgemm;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
