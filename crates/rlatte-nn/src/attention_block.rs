@@ -22,6 +22,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::kernels::conv2d as conv;
+use crate::kernels::pointwise;
 use crate::kernels::sgemm::{sgemm, MatRef};
 use crate::kernels::ConvParams;
 use crate::scaled_residual::scaled_residual;
@@ -156,27 +157,19 @@ impl AttentionBlock {
         }
     }
 
-    /// `dst[c×n] = w[c×c] · src[c×n] + bias` (a 1×1 conv of one sample).
-    fn pointwise(&self, dst: &mut [f32], w: &[f32], bias: &[f32], src: &[f32]) {
-        let (c, n) = (self.c, self.n);
-        sgemm(
-            dst,
-            MatRef::row_major(w, c, c),
-            MatRef::row_major(src, c, n),
-            false,
-            Parallelism::None,
-        );
-        for (row, &b) in dst.chunks_exact_mut(n).zip(bias) {
-            row.iter_mut().for_each(|v| *v += b);
-        }
+    /// `dst[c×n] = W · src + bias` for a 1×1 conv weight `W` given
+    /// transposed (`wt = Wᵀ`, `[c_in, c_out]`).
+    fn pointwise(&self, dst: &mut [f32], wt: &[f32], bias: &[f32], src: &[f32]) {
+        let c_in = src.len() / self.n;
+        pointwise(wt, c_in, dst.len() / self.n, bias, src, self.n, dst);
     }
 
     /// The forward of one sample: fills `s.q`, `s.v`, `s.a` (the mask A),
     /// `s.att` (A ⊙ v) and `s.xh` (x̂ = h(att)).
     fn sample_forward(&self, p: &Params<'_>, xf: &[f32], xg: &[f32], s: &mut Scratch) {
         let n = self.n;
-        self.pointwise(&mut s.q, p.wq, p.bq, xf);
-        self.pointwise(&mut s.v, p.wv, p.bv, xf);
+        self.pointwise(&mut s.q, &s.wt.q, p.bq, xf);
+        self.pointwise(&mut s.v, &s.wt.v, p.bv, xf);
         for r in 0..self.c {
             let row = r * n..(r + 1) * n;
             softmax_row(
@@ -188,9 +181,7 @@ impl AttentionBlock {
                 s.att[i] = s.a[i] * s.v[i];
             }
         }
-        let att = std::mem::take(&mut s.att);
-        self.pointwise(&mut s.xh, p.wh, p.bh, &att);
-        s.att = att;
+        self.pointwise(&mut s.xh, &s.wt.h, p.bh, &s.att);
     }
 
     fn forward(&self, xf: &[f32], xg: &[f32], params: &[f32]) -> Vec<f32> {
@@ -198,24 +189,27 @@ impl AttentionBlock {
         let (c, n) = (self.c, self.n);
         let len = c * n;
         let per = samples_per_task(self.b);
-        let mut out = vec![0.0f32; self.b * len];
-        out.par_chunks_mut(per * len)
-            .enumerate()
-            .for_each(|(t, out_t)| {
-                let mut s = Scratch::new(len, false);
-                for (k, o) in out_t.chunks_exact_mut(len).enumerate() {
-                    let i = (t * per + k) * len;
-                    let (xf_s, xg_s) = (&xf[i..i + len], &xg[i..i + len]);
-                    self.sample_forward(&p, xf_s, xg_s, &mut s);
-                    for r in 0..c {
-                        let sg = p.sigma[r];
-                        for j in r * n..(r + 1) * n {
-                            o[j] = xf_s[j] + sg * s.xh[j];
+        let fill = |out: &mut [std::mem::MaybeUninit<f32>]| {
+            out.par_chunks_mut(per * len)
+                .enumerate()
+                .for_each(|(t, out_t)| {
+                    let mut s = Scratch::new(len, false, &p);
+                    for (k, o) in out_t.chunks_exact_mut(len).enumerate() {
+                        let i = (t * per + k) * len;
+                        let (xf_s, xg_s) = (&xf[i..i + len], &xg[i..i + len]);
+                        self.sample_forward(&p, xf_s, xg_s, &mut s);
+                        for r in 0..c {
+                            let sg = p.sigma[r];
+                            for j in r * n..(r + 1) * n {
+                                o[j].write(xf_s[j] + sg * s.xh[j]);
+                            }
                         }
                     }
-                }
-            });
-        out
+                });
+        };
+        // SAFETY: the task chunks cover the output and every sample's
+        // c·n elements are written
+        unsafe { crate::kernels::written_by(self.b * len, f32::NAN, fill) }
     }
 
     /// Gradients `(dx_f, dx_g, dparams)` given the output gradient `g`.
@@ -232,8 +226,13 @@ impl AttentionBlock {
         let len = c * n;
         let per = samples_per_task(self.b);
         let tasks = self.b.div_ceil(per);
-        let mut dxf = need.0.then(|| vec![0.0f32; self.b * len]);
-        let mut dxg = need.1.then(|| vec![0.0f32; self.b * len]);
+        // (every element of both is written below; filled by all threads)
+        let mut dxf = need
+            .0
+            .then(|| crate::kernels::par_filled(self.b * len, 0.0f32));
+        let mut dxg = need
+            .1
+            .then(|| crate::kernels::par_filled(self.b * len, 0.0f32));
         // per-task chunks of the optional outputs
         let (cf, cg) = (
             task_chunks(&mut dxf, per * len, tasks),
@@ -245,7 +244,7 @@ impl AttentionBlock {
             .enumerate()
             .map(|(t, (mut dxf_t, mut dxg_t))| {
                 let mut dp = vec![0.0f32; self.params_len()];
-                let mut s = Scratch::new(len, true);
+                let mut s = Scratch::new(len, true, &p);
                 let first = t * per;
                 for k in 0..per.min(self.b - first) {
                     let i = (first + k) * len;
@@ -287,7 +286,7 @@ impl AttentionBlock {
         dxg: Option<&mut [f32]>,
     ) {
         let (c, n) = (self.c, self.n);
-        let cc = c * c;
+        let (cc, len) = (c * c, c * n);
         self.sample_forward(p, xf, xg, s);
         // offsets of the packed gradient: [wq, bq, wv, bv, wh, bh, σ]
         let (o_wq, o_bq, o_wv, o_bv, o_wh, o_bh, o_s) = (
@@ -320,7 +319,6 @@ impl AttentionBlock {
         fn cm(d: &[f32], c: usize, n: usize) -> MatRef<'_> {
             MatRef::row_major(d, c, n)
         }
-        let nm = |d| cm(d, c, c);
         let cm = |d| cm(d, c, n);
         // x̂ = Wh · att + bh: dWh += dx̂ · attᵀ, datt = Whᵀ · dx̂ (into s.datt)
         sgemm(
@@ -330,13 +328,8 @@ impl AttentionBlock {
             true,
             Parallelism::None,
         );
-        sgemm(
-            &mut s.datt,
-            nm(p.wh).t(),
-            cm(&s.dx),
-            false,
-            Parallelism::None,
-        );
+        // (Whᵀ given transposed is Wh itself)
+        self.pointwise(&mut s.datt, p.wh, &[], &s.dx);
         // att = A ⊙ v, A = softmax(q ⊙ x_g): dv (into s.dv), dq (into s.dq), dx_g
         let mut dxg = dxg;
         for r in 0..c {
@@ -348,38 +341,39 @@ impl AttentionBlock {
             let (mut sq, mut sv) = (0.0f32, 0.0f32);
             for j in row {
                 let a = s.a[j];
-                s.dv[j] = s.datt[j] * a;
+                s.dqv[len + j] = s.datt[j] * a;
                 let ds = a * (s.datt[j] * s.v[j] - dot);
-                s.dq[j] = ds * xg[j];
+                s.dqv[j] = ds * xg[j];
                 if let Some(d) = dxg.as_deref_mut() {
                     d[j] = ds * s.q[j];
                 }
-                sq += s.dq[j];
-                sv += s.dv[j];
+                sq += s.dqv[j];
+                sv += s.dqv[len + j];
             }
             dp[o_bq + r] += sq;
             dp[o_bv + r] += sv;
         }
         // q = Wq · x_f + bq, v = Wv · x_f + bv
+        let (dq, dv) = s.dqv.split_at(len);
         sgemm(
             &mut dp[o_wq..o_wq + cc],
-            cm(&s.dq),
+            cm(dq),
             cm(xf).t(),
             true,
             Parallelism::None,
         );
         sgemm(
             &mut dp[o_wv..o_wv + cc],
-            cm(&s.dv),
+            cm(dv),
             cm(xf).t(),
             true,
             Parallelism::None,
         );
         if let Some(d) = dxf {
-            // dx_f = g + Wqᵀ · dq + Wvᵀ · dv
-            d.copy_from_slice(g);
-            sgemm(d, nm(p.wq).t(), cm(&s.dq), true, Parallelism::None);
-            sgemm(d, nm(p.wv).t(), cm(&s.dv), true, Parallelism::None);
+            // dx_f = g + [Wq; Wv]ᵀ · [dq; dv]: one 1×1 conv of the stacked
+            // gradients, whose transposed weight is [Wq; Wv] itself
+            self.pointwise(d, &s.wt.qv, &[], &s.dqv);
+            d.iter_mut().zip(g).for_each(|(d, &g)| *d += g);
         }
     }
 }
@@ -387,7 +381,8 @@ impl AttentionBlock {
 /// `(dx_f, dx_g, dparams)`, each where requested.
 type Grads = (Option<Vec<f32>>, Option<Vec<f32>>, Option<Vec<f32>>);
 
-/// Per-task buffers, one sample's maps each (`len = C·H·W`).
+/// Per-task buffers, one sample's maps each (`len = C·H·W`), and the
+/// weights in the layouts the 1×1 kernels take.
 struct Scratch {
     q: Vec<f32>,
     v: Vec<f32>,
@@ -396,13 +391,34 @@ struct Scratch {
     xh: Vec<f32>,
     dx: Vec<f32>,
     datt: Vec<f32>,
-    dq: Vec<f32>,
-    dv: Vec<f32>,
+    /// `[dq; dv]`, `2·len`.
+    dqv: Vec<f32>,
+    wt: Transposed,
+}
+
+/// `Wᵀ` of q, v and h (`[c_in, c_out]`), and `[Wq; Wv]` (`[2C, C]`, the
+/// transposed weight of `(x₁, x₂) ↦ Wqᵀ·x₁ + Wvᵀ·x₂`).
+struct Transposed {
+    q: Vec<f32>,
+    v: Vec<f32>,
+    h: Vec<f32>,
+    qv: Vec<f32>,
+}
+
+fn transpose(w: &[f32], c: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; c * c];
+    for o in 0..c {
+        for i in 0..c {
+            t[i * c + o] = w[o * c + i];
+        }
+    }
+    t
 }
 
 impl Scratch {
-    fn new(len: usize, backward: bool) -> Self {
+    fn new(len: usize, backward: bool, p: &Params<'_>) -> Self {
         let bwd = if backward { len } else { 0 };
+        let c = p.bq.len();
         Self {
             q: vec![0.0; len],
             v: vec![0.0; len],
@@ -411,8 +427,17 @@ impl Scratch {
             xh: vec![0.0; len],
             dx: vec![0.0; bwd],
             datt: vec![0.0; bwd],
-            dq: vec![0.0; bwd],
-            dv: vec![0.0; bwd],
+            dqv: vec![0.0; 2 * bwd],
+            wt: Transposed {
+                q: transpose(p.wq, c),
+                v: transpose(p.wv, c),
+                h: transpose(p.wh, c),
+                qv: if backward {
+                    [p.wq, p.wv].concat()
+                } else {
+                    Vec::new()
+                },
+            },
         }
     }
 }

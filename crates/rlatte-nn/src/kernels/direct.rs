@@ -38,6 +38,45 @@
 #[cfg(target_arch = "x86_64")]
 pub(crate) use imp::{backward, forward};
 
+/// A 1×1 convolution of one sample on one thread:
+/// `out[o·n + p] = bias[o] + Σ_c wt[c·c_out + o] · x[c·n + p]` (`bias` empty:
+/// none), for `x: [c_in, n]`, `wt: [c_in, c_out]` (the weight transposed),
+/// `out: [c_out, n]`. The forward tile of the direct kernels with one tap
+/// (no packing, unlike a GEMM call on such small matrices) when the CPU has
+/// AVX-512F; an sgemm otherwise.
+pub(crate) fn pointwise(
+    wt: &[f32],
+    c_in: usize,
+    c_out: usize,
+    bias: &[f32],
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+) {
+    assert!(wt.len() == c_in * c_out && x.len() == c_in * n && out.len() == c_out * n);
+    assert!(bias.is_empty() || bias.len() == c_out);
+    #[cfg(target_arch = "x86_64")]
+    if available() {
+        // SAFETY: AVX-512F checked; the sizes were asserted above, and the
+        // tiles read `x[c·n + p]` and write `out[o·n + p]` only for p < n
+        unsafe { imp::pointwise(wt, c_in, c_out, bias, x, n, out) };
+        return;
+    }
+    use super::sgemm::{sgemm, MatRef};
+    sgemm(
+        out,
+        MatRef::row_major(wt, c_in, c_out).t(),
+        MatRef::row_major(x, c_in, n),
+        false,
+        gemm::Parallelism::None,
+    );
+    if !bias.is_empty() {
+        for (row, &b) in out.chunks_exact_mut(n).zip(bias) {
+            row.iter_mut().for_each(|v| *v += b);
+        }
+    }
+}
+
 use std::sync::atomic::{AtomicBool, Ordering};
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
@@ -394,6 +433,36 @@ mod imp {
             }
             j0 += nj;
         }
+    }
+
+    /// See [`super::pointwise`].
+    ///
+    /// # Safety
+    /// AVX-512F available; `wt`, `x`, `out` of `c_in·c_out`, `c_in·n` and
+    /// `c_out·n` elements, `bias` empty or `c_out`.
+    pub(crate) unsafe fn pointwise(
+        wt: &[f32],
+        c_in: usize,
+        c_out: usize,
+        bias: &[f32],
+        x: &[f32],
+        n: usize,
+        out: &mut [f32],
+    ) {
+        let entries: Vec<usize> = (0..c_in).map(|c| c * n).collect();
+        let op = TapConv {
+            inp: x.as_ptr(),
+            entries: &entries,
+            wt,
+            j_total: c_out,
+            bias,
+            relu: false,
+            out: SendPtr(out.as_mut_ptr()),
+            ostride: n,
+            positions: n,
+            compact: None,
+        };
+        tap_conv(&op, 0..position_tiles(n));
     }
 
     fn position_tiles(positions: usize) -> usize {

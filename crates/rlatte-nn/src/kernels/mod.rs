@@ -33,6 +33,7 @@ use candle_core::{DType, Result, Tensor};
 
 use conv_op::FastConv2d;
 pub(crate) use direct::available as avx512f_available;
+pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
