@@ -62,11 +62,9 @@ pub(crate) fn sgemm_into(
         dst[..m * n].fill(std::mem::MaybeUninit::new(0.0));
         return;
     }
-    // SAFETY: with `accumulate = false` the GEMM only writes `dst` (the
-    // `gemm` crate's `read_dst = false`), so uninitialised memory is fine;
-    // `MaybeUninit<f32>` has the layout of `f32`.
-    let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<f32>(), dst.len()) };
-    sgemm(dst, lhs, rhs, false, par);
+    // SAFETY: with `accumulate = false` the product only writes `dst`
+    // (`MaybeUninit<f32>` has the layout of `f32`), so it may be uninitialised
+    unsafe { product(dst.as_mut_ptr().cast(), dst.len(), lhs, rhs, false, par) }
 }
 
 /// `dst[m×n] (+)= lhs[m×k] · rhs[k×n]`, `dst` dense row-major. With
@@ -82,29 +80,49 @@ pub(crate) fn sgemm(
     accumulate: bool,
     par: Parallelism,
 ) {
+    // SAFETY: `dst` is initialised, so it may be read when accumulating
+    unsafe { product(dst.as_mut_ptr(), dst.len(), lhs, rhs, accumulate, par) }
+}
+
+/// The product behind [`sgemm`] and [`sgemm_into`] on `dst_len` elements at
+/// `dst` (shapes asserted).
+///
+/// # Safety
+/// `dst` is valid for `dst_len` writes, and for reads when `accumulate`;
+/// it does not overlap `lhs` or `rhs`.
+unsafe fn product(
+    dst: *mut f32,
+    dst_len: usize,
+    lhs: MatRef<'_>,
+    rhs: MatRef<'_>,
+    accumulate: bool,
+    par: Parallelism,
+) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
-    assert!(dst.len() >= m * n, "sgemm: destination too small");
+    assert!(dst_len >= m * n, "sgemm: destination too small");
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
         if !accumulate {
-            dst[..m * n].fill(0.0);
+            // SAFETY: `dst` is valid for `m·n ≤ dst_len` writes
+            unsafe { std::ptr::write_bytes(dst, 0, m * n) };
         }
         return;
     }
     assert!(lhs.max_index() < lhs.data.len(), "sgemm: lhs out of bounds");
     assert!(rhs.max_index() < rhs.data.len(), "sgemm: rhs out of bounds");
     // SAFETY: every index the product touches was bounds-checked above: dst is
-    // m×n row-major inside `dst`, lhs and rhs stay within their slices; the
-    // three regions do not alias (dst is a unique borrow).
+    // m×n row-major inside the `dst_len` elements at `dst`, lhs and rhs stay
+    // within their slices; the caller guarantees `dst` overlaps neither, and
+    // with `accumulate = false` (`read_dst`) the GEMM never reads `dst`.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             accumulate,
