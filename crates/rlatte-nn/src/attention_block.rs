@@ -22,9 +22,9 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::kernels::conv2d as conv;
-use crate::kernels::pointwise;
 use crate::kernels::sgemm::{sgemm, MatRef};
 use crate::kernels::ConvParams;
+use crate::kernels::{pointwise, samples_per_task};
 use crate::scaled_residual::scaled_residual;
 use crate::spatial_attention::{slice, softmax_product, softmax_row};
 
@@ -448,11 +448,6 @@ fn task_chunks(v: &mut Option<Vec<f32>>, size: usize, tasks: usize) -> Vec<Optio
         Some(v) => v.chunks_mut(size).map(Some).collect(),
         None => (0..tasks).map(|_| None).collect(),
     }
-}
-
-fn samples_per_task(batch: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    batch.div_ceil((4 * threads).min(batch.max(1))).max(1)
 }
 
 impl CustomOp3 for AttentionBlock {

@@ -9,6 +9,9 @@ use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::{attention_block, reference_attention_block, AttentionParams};
 
+mod common;
+use common::rel_err;
+
 struct Case {
     xf: Var,
     xg: Var,
@@ -56,13 +59,6 @@ impl Case {
         v.extend(self.p.iter().cloned());
         v
     }
-}
-
-fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-    let s = b.abs().unwrap().max_all().unwrap();
-    d.to_scalar::<f32>().unwrap() / s.to_scalar::<f32>().unwrap().max(1e-20)
 }
 
 #[test]

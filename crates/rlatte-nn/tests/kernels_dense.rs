@@ -9,19 +9,15 @@ use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::kernels::linear;
 
+mod common;
+use common::rel_err;
+
 fn reference(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     let y = x.matmul(&w.t().unwrap()).unwrap();
     match b {
         Some(b) => y.broadcast_add(b).unwrap(),
         None => y,
     }
-}
-
-fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-    let s = b.abs().unwrap().max_all().unwrap();
-    d.to_scalar::<f32>().unwrap() / s.to_scalar::<f32>().unwrap().max(1e-20)
 }
 
 fn var(shape: &[usize], rng: &mut rand::rngs::StdRng) -> Var {

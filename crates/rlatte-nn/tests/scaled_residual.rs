@@ -7,6 +7,9 @@ use candle_core::{DType, Device, Tensor, Var};
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::{reference_scaled_residual, scaled_residual};
 
+mod common;
+use common::rel_err;
+
 const SHAPE: (usize, usize, usize, usize) = (3, 4, 5, 2);
 
 fn data(n: usize, seed: u64, dtype: DType, shape: &[usize]) -> Var {
@@ -47,12 +50,6 @@ fn fused_backward_matches_finite_differences_f64() {
     .unwrap();
     assert!(rep.max_abs_grad > 1e-3, "vacuous check {rep:?}");
     assert!(rep.max_rel_err < 1e-6, "{rep:?}");
-}
-
-fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-    let s = b.abs().unwrap().max_all().unwrap();
-    d.to_scalar::<f32>().unwrap() / s.to_scalar::<f32>().unwrap().max(1e-20)
 }
 
 #[test]

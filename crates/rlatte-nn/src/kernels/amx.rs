@@ -598,12 +598,6 @@ mod simd {
     }
 }
 
-fn samples_per_task(batch: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    let tasks = (4 * threads).min(batch.max(1));
-    batch.div_ceil(tasks).max(1)
-}
-
 /// `relu?(conv(x, w) + b)` for a whole batch (stride 1, no padding), bf16
 /// products with fp32 accumulation; returns `[batch, c_out, oh, ow]`.
 /// Other geometries, or no AMX, run the fp32 `conv_cpu` path.
@@ -618,7 +612,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
     if g.batch * out_len == 0 {
         return Vec::new();
     }
-    let per = samples_per_task(g.batch);
+    let per = super::samples_per_task(g.batch);
     let fill = |y: &mut [std::mem::MaybeUninit<f32>]| {
         y.par_chunks_mut(per * out_len)
             .zip(x.par_chunks(per * in_len))
@@ -729,7 +723,7 @@ pub(crate) fn backward(
         Aligned::zeroed(0)
     };
     let (in_len, out_len) = (g.in_len(), g.out_len());
-    let per = samples_per_task(g.batch);
+    let per = super::samples_per_task(g.batch);
 
     let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Aligned<f32>, Vec<f32>) {
         let n = per.min(g.batch - first);

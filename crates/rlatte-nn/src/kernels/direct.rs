@@ -567,7 +567,7 @@ mod imp {
             }
             return y;
         }
-        let per = samples_per_task(g.batch);
+        let per = super::super::samples_per_task(g.batch);
         (0..g.batch.div_ceil(per)).into_par_iter().for_each(|task| {
             let mut scratch = vec![0.0f32; if direct_out { 0 } else { g.c_out * wide.p }];
             let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
@@ -620,12 +620,6 @@ mod imp {
             wide.split_phases(g, x, &mut out);
             out
         })
-    }
-
-    fn samples_per_task(batch: usize) -> usize {
-        let threads = rayon::current_num_threads().max(1);
-        let tasks = (4 * threads).min(batch.max(1));
-        batch.div_ceil(tasks).max(1)
     }
 
     /// Builds `G[o, PAD + p]` for one sample from its output gradient `dy`
@@ -789,7 +783,7 @@ mod imp {
         let m_total = g.c_in * wide.taps;
         let dw_len = if need.dw { g.c_out * m_total } else { 0 };
         let db_len = if need.db { g.c_out } else { 0 };
-        let per = samples_per_task(g.batch);
+        let per = super::super::samples_per_task(g.batch);
         let dx_tiles = position_tiles(wide.hw);
 
         // Every element of dx is written once by the input-gradient tiles

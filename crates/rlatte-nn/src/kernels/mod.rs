@@ -163,6 +163,14 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// Samples per rayon task for work split over a batch: a few tasks per
+/// thread, so a core slowed by other work is balanced out.
+pub(crate) fn samples_per_task(batch: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    let tasks = (4 * threads).min(batch.max(1));
+    batch.div_ceil(tasks).max(1)
+}
+
 /// `len` copies of `value`, written by all threads. For the large buffers of
 /// the fused ops: a serial `vec![0.0; n]` of a 20 MB map is a ~2 ms memset on
 /// one core (the allocator hands back reused, dirty memory) while the other
