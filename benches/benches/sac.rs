@@ -58,14 +58,9 @@ fn batch() -> Batch {
     let dev = Device::Cpu;
     let n = BATCH * SHAPE.channels * SHAPE.height * SHAPE.width;
     let shape = (BATCH, SHAPE.channels, SHAPE.height, SHAPE.width);
-    let obs = Tensor::from_vec(pixels(n, 1), shape, &dev)
-        .unwrap()
-        .to_dtype(candle_core::DType::F32)
-        .unwrap();
-    let next_obs = Tensor::from_vec(pixels(n, 2), shape, &dev)
-        .unwrap()
-        .to_dtype(candle_core::DType::F32)
-        .unwrap();
+    // raw u8 pixels, as `SacAgent::make_batch` gives them to the update
+    let obs = Tensor::from_vec(pixels(n, 1), shape, &dev).unwrap();
+    let next_obs = Tensor::from_vec(pixels(n, 2), shape, &dev).unwrap();
     Batch {
         obs,
         next_obs,

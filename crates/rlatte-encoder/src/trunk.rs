@@ -9,7 +9,7 @@
 //! q, v, h) and start delta-orthogonal with the ReLU gain √2 (RAD applies its
 //! conv init to every conv, the 1×1 ones included), biases zero, σ zero.
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
 use rlatte_nn::{
     attention_block, scaled_residual, softmax_product, spatial_softmax, AttentionParams, Conv2d,
@@ -123,10 +123,15 @@ fn check_obs(obs: &Tensor, shape: ObsShape) -> Result<()> {
     Ok(())
 }
 
-/// Convert raw 0..=255 observations to `dtype` and scale them to [0, 1].
-/// Observations in the first conv's dtype (still 0..=255: that conv takes
-/// the 1/255 scale in its weights, see [`Conv2d::forward_scaled`]).
+/// Observations as the first conv takes them, still 0..=255 (that conv
+/// takes the 1/255 scale in its weights, see [`Conv2d::forward_scaled`]):
+/// raw `u8` pixels stay `u8` (`kernels::conv2d` reads them directly where
+/// its kernels can, and converts them otherwise), anything else is cast to
+/// the first conv's dtype.
 fn obs_dtype(obs: &Tensor, like: &Tensor) -> Result<Tensor> {
+    if obs.dtype() == DType::U8 {
+        return Ok(obs.clone());
+    }
     Ok(obs.to_dtype(like.dtype())?)
 }
 

@@ -36,6 +36,12 @@ fn matches_candle_matmul_forward_and_gradients_on_random_shapes() {
         (4, 1, 3),
         (128, 3200, 50),
         (3, 5, 7),
+        // one GEMM with many outputs (the MLP layers: the forward runs as
+        // (w · xᵀ)ᵀ), and a weight gradient split into column blocks
+        // (n < 128 with a long k)
+        (128, 1024, 256),
+        (9, 56, 1000),
+        (128, 4000, 100),
     ];
     for _ in 0..20 {
         let m = [1, 2, 3, 4, 5, 9, 33, 128][rng.gen_range(0..8)];

@@ -15,7 +15,8 @@ use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::kernels::{
-    conv2d, direct_kernels_active, reference_conv2d, set_direct_kernels_enabled, ConvParams,
+    accepts_u8_input, conv2d, direct_kernels_active, reference_conv2d, set_direct_kernels_enabled,
+    ConvParams,
 };
 
 const RTOL: f32 = 1e-4;
@@ -261,5 +262,89 @@ fn direct_matches_im2col_path_on_encoder_shapes() {
         let e = rel_err(&direct, &other);
         assert!(e <= RTOL, "{c:?}: direct vs im2col forward rel err {e}");
         compare(&c, 1000 + i as u64, conv2d, reference_conv2d);
+    }
+}
+
+/// (y, dw, db) of `sum(conv(x) ⊙ r)` for raw pixels `px` given as `u8` or
+/// as the same values in f32.
+fn run_pixels(c: &Case, px: &[u8], as_u8: bool, seed: u64) -> Vec<Tensor> {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut randn =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-0.01f32..0.01)).collect() };
+    let (oh, ow) = ((c.h - c.k) / c.stride + 1, (c.w - c.k) / c.stride + 1);
+    let shape = (c.batch, c.c_in, c.h, c.w);
+    let x = Tensor::from_slice(px, shape, &dev).unwrap();
+    let x = if as_u8 {
+        x
+    } else {
+        x.to_dtype(candle_core::DType::F32).unwrap()
+    };
+    let w = Var::from_vec(
+        randn(c.c_out * c.c_in * c.k * c.k),
+        (c.c_out, c.c_in, c.k, c.k),
+        &dev,
+    )
+    .unwrap();
+    let b = Var::from_vec(randn(c.c_out), c.c_out, &dev).unwrap();
+    let r = Tensor::from_vec(
+        randn(c.batch * c.c_out * oh * ow),
+        (c.batch, c.c_out, oh, ow),
+        &dev,
+    )
+    .unwrap();
+    let p = ConvParams {
+        stride: c.stride,
+        padding: 0,
+        relu: c.relu,
+        input_grad: false,
+    };
+    if as_u8 && c.stride == 2 && direct_kernels_active() {
+        assert!(
+            accepts_u8_input(&x, w.as_tensor(), Some(b.as_tensor()), p),
+            "{c:?}: u8 input should run on the direct kernels"
+        );
+    }
+    let y = conv2d(&x, w.as_tensor(), Some(b.as_tensor()), p).unwrap();
+    let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    vec![
+        y,
+        g.get(w.as_tensor()).cloned().expect("dw"),
+        g.get(b.as_tensor()).cloned().expect("db"),
+    ]
+}
+
+#[test]
+fn u8_pixels_give_the_same_output_and_gradients_as_f32() {
+    let _guard = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // stride 2 (read as u8 by the direct kernels; odd and even sizes, batch
+    // 1 takes the acting path) and stride 1 (converted to f32 first)
+    for (batch, c_in, h, w, stride) in [
+        (1, 9, 20, 20, 2),
+        (3, 3, 17, 21, 2),
+        (6, 9, 24, 24, 2),
+        (2, 4, 9, 11, 1),
+    ] {
+        let c = Case {
+            batch,
+            c_in,
+            h,
+            w,
+            c_out: 5,
+            k: 3,
+            stride,
+            relu: true,
+            bias: true,
+            input_grad: false,
+        };
+        let px: Vec<u8> = (0..batch * c_in * h * w).map(|_| rng.gen()).collect();
+        let a = run_pixels(&c, &px, true, 5);
+        let b = run_pixels(&c, &px, false, 5);
+        for (name, (x, y)) in ["y", "dw", "db"].iter().zip(a.iter().zip(&b)) {
+            assert_eq!(x.dims(), y.dims(), "{c:?}: {name} shape");
+            let e = rel_err(x, y);
+            assert!(e <= 1e-6, "{c:?}: {name} rel err {e}");
+        }
     }
 }

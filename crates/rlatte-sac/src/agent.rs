@@ -49,7 +49,8 @@ pub enum ObsRef<'a> {
 /// A training batch as tensors (observations already augmented).
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// `[B, 3k, h, w]` f32 0..=255 or `[B, state_dim]`.
+    /// `[B, 3k, h, w]` raw pixels 0..=255 (`u8` from [`Agent::make_batch`];
+    /// f32 works too) or `[B, state_dim]`.
     pub obs: Tensor,
     /// `[B, A]`.
     pub action: Tensor,
@@ -311,8 +312,8 @@ impl SacAgent {
                 };
                 let mut out = std::mem::take(&mut self.aug_scratch);
                 let o = self.augmentation().apply_eval(px, shape, &mut out)?;
-                let t = Tensor::from_slice(&out, (1, o.channels, o.height, o.width), &self.device)?
-                    .to_dtype(DType::F32)?;
+                // raw u8: the encoder's first conv reads pixels directly
+                let t = Tensor::from_slice(&out, (1, o.channels, o.height, o.width), &self.device)?;
                 self.aug_scratch = out;
                 t
             }
@@ -350,8 +351,9 @@ impl SacAgent {
         let mut out = std::mem::take(&mut self.aug_scratch);
         let aug = self.augmentation();
         let o = aug.apply_train(px, shape, &mut self.aug_rng, &mut out)?;
-        let t = Tensor::from_slice(&out, (batch, o.channels, o.height, o.width), &self.device)?
-            .to_dtype(DType::F32)?;
+        // raw u8 (a quarter of an f32 batch): the encoder's first conv reads
+        // the pixels directly, converting each sample as it phase-splits it
+        let t = Tensor::from_slice(&out, (batch, o.channels, o.height, o.width), &self.device)?;
         self.aug_scratch = out;
         Ok(t)
     }

@@ -40,8 +40,6 @@
 //! rayon task loads the tile configuration itself and releases the tiles when
 //! it ends.
 
-// Nothing outside the tests calls these kernels yet: the lead wires them in.
-
 use std::arch::asm;
 use std::sync::OnceLock;
 
@@ -725,7 +723,9 @@ pub(crate) fn backward(
     let (in_len, out_len) = (g.in_len(), g.out_len());
     let per = super::samples_per_task(g.batch);
 
-    let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Aligned<f32>, Vec<f32>) {
+    let work = |first: usize,
+                dx_chunk: Option<&mut [std::mem::MaybeUninit<f32>]>|
+     -> (Aligned<f32>, Vec<f32>) {
         let n = per.min(g.batch - first);
         let mut s = BackScratch {
             gw: Aligned::zeroed(g.c_out * d.p_round),
@@ -801,17 +801,30 @@ pub(crate) fn backward(
                 };
                 // SAFETY: tiles loaded; hw_round + PAD ≤ H·W + 31 + PAD < glen.
                 unsafe { op.run(&mut s.dx_out) };
+                // every element of this sample's dx is written here
                 for (c, row) in dx_b.chunks_mut(d.hw).enumerate() {
-                    row.copy_from_slice(&s.dx_out[c * d.hw_round..c * d.hw_round + d.hw]);
+                    let src = &s.dx_out[c * d.hw_round..c * d.hw_round + d.hw];
+                    row.iter_mut().zip(src).for_each(|(r, &v)| {
+                        r.write(v);
+                    });
                 }
             }
         }
         (s.dw_acc, s.db)
     };
 
-    let mut dx = need.dx.then(|| super::par_filled(g.batch * in_len, 0.0f32));
-    let partials: Vec<(Aligned<f32>, Vec<f32>)> =
-        super::conv_cpu::per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
+    let mut partials: Vec<(Aligned<f32>, Vec<f32>)> = Vec::new();
+    let dx = if need.dx {
+        let fill = |dx: &mut [std::mem::MaybeUninit<f32>]| {
+            partials = super::conv_cpu::per_task(g.batch, per, in_len, Some(dx), work);
+        };
+        // SAFETY: every task writes all `in_len` values of each of its
+        // samples (the copy out of `dx_out` above).
+        Some(unsafe { super::written_by(g.batch * in_len, f32::NAN, fill) })
+    } else {
+        partials = super::conv_cpu::per_task(g.batch, per, in_len, None, work);
+        None
+    };
     let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);
     let mut db = need.db.then(|| vec![0.0f32; g.c_out]);
     for (acc, pb) in &partials {

@@ -234,13 +234,14 @@ fn im2col_backward(
 
 /// Runs `work(first sample, its rows of dx)` for every task of `per`
 /// samples, in parallel, and collects the results in task order. `dx` (when
-/// given) holds `in_len` values per sample.
-pub(crate) fn per_task<R: Send>(
+/// given) holds `in_len` values per sample (`f32`, or unfilled
+/// `MaybeUninit<f32>` for kernels that write every element).
+pub(crate) fn per_task<R: Send, T: Send>(
     batch: usize,
     per: usize,
     in_len: usize,
-    dx: Option<&mut [f32]>,
-    work: impl Fn(usize, Option<&mut [f32]>) -> R + Sync + Send,
+    dx: Option<&mut [T]>,
+    work: impl Fn(usize, Option<&mut [T]>) -> R + Sync + Send,
 ) -> Vec<R> {
     match dx {
         Some(dx) if !dx.is_empty() => dx

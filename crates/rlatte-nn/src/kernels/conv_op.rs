@@ -17,23 +17,94 @@ pub(crate) struct FastConv2d {
     pub precision: ConvPrecision,
 }
 
+/// The input of the op: f32, or raw u8 pixels (only built by
+/// [`super::conv2d`] where the direct kernels take them: see
+/// [`super::accepts_u8_input`]).
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+impl Input<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Input::F32(x) => x.len(),
+            Input::U8(x) => x.len(),
+        }
+    }
+}
+
 impl FastConv2d {
     // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels
-    // themselves where AMX cannot (geometry, CPU, tile permission).
-    fn forward(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+    // themselves where AMX cannot (geometry, CPU, tile permission). A u8
+    // input goes to the direct kernels (stride 2, no input gradient: fp32
+    // in both precisions, as the AMX path has no stride-2 kernel).
+    fn forward(&self, x: Input<'_>, w: &[f32], b: &[f32]) -> Result<Vec<f32>> {
+        let x = match x {
+            Input::F32(x) => x,
+            Input::U8(x) => {
+                return u8_path(|| super::direct::forward(&self.geom, x, w, b, self.relu))
+            }
+        };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return super::amx::forward(&self.geom, x, w, b, self.relu);
+            return Ok(super::amx::forward(&self.geom, x, w, b, self.relu));
         }
-        forward(&self.geom, x, w, b, self.relu)
+        Ok(forward(&self.geom, x, w, b, self.relu))
     }
 
-    fn backward(&self, x: &[f32], w: &[f32], y: &[f32], dy: &[f32], need: GradMask) -> ConvGrads {
+    fn backward(
+        &self,
+        x: Input<'_>,
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        need: GradMask,
+    ) -> Result<ConvGrads> {
+        let x = match x {
+            Input::F32(x) => x,
+            Input::U8(x) => {
+                let need = GradMask { dx: false, ..need };
+                return u8_path(|| {
+                    super::direct::backward(&self.geom, x, w, y, dy, self.relu, need)
+                });
+            }
+        };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return super::amx::backward(&self.geom, x, w, y, dy, self.relu, need);
+            return Ok(super::amx::backward(
+                &self.geom, x, w, y, dy, self.relu, need,
+            ));
         }
-        backward(&self.geom, x, w, y, dy, self.relu, need)
+        Ok(backward(&self.geom, x, w, y, dy, self.relu, need))
+    }
+}
+
+/// Runs the direct kernels on a u8 input (x86-64 only; elsewhere
+/// [`super::conv2d`] never builds a u8 op, and this is an error).
+fn u8_path<R>(#[allow(unused_variables)] f: impl FnOnce() -> R) -> Result<R> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        Ok(f())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        Err(Error::Msg(
+            "fast conv2d: u8 input needs the direct kernels".into(),
+        ))
+    }
+}
+
+/// The contiguous f32 or u8 data of one op input.
+fn input_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<Input<'a>> {
+    let (a, b) = l
+        .contiguous_offsets()
+        .ok_or_else(|| Error::Msg("fast conv2d: input must be contiguous".into()))?;
+    match s {
+        CpuStorage::F32(v) => Ok(Input::F32(&v[a..b])),
+        CpuStorage::U8(v) => Ok(Input::U8(&v[a..b])),
+        _ => Err(Error::Msg("fast conv2d: input must be f32 or u8".into())),
     }
 }
 
@@ -77,7 +148,7 @@ impl CustomOp3 for FastConv2d {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = &self.geom;
-        let x = f32_slice(s1, l1, "input")?;
+        let x = input_slice(s1, l1)?;
         let w = f32_slice(s2, l2, "weight")?;
         let b = f32_slice(s3, l3, "bias")?;
         if x.len() != g.batch * g.in_len() || w.len() != g.c_out * g.kdim() || b.len() != g.c_out {
@@ -85,7 +156,7 @@ impl CustomOp3 for FastConv2d {
                 "fast conv2d: operand sizes do not match the geometry".into(),
             ));
         }
-        let y = self.forward(x, w, b);
+        let y = self.forward(x, w, b)?;
         Ok((
             CpuStorage::F32(y),
             Shape::from((g.batch, g.c_out, g.oh, g.ow)),
@@ -111,7 +182,12 @@ impl CustomOp3 for FastConv2d {
         }
         let grad = grad.contiguous()?;
         let res = res.contiguous()?;
-        let grads = with_cpu_f32(x, "input", |xs| {
+        let (xs, xl) = x.storage_and_layout();
+        let Storage::Cpu(xs) = &*xs else {
+            return Err(Error::Msg("fast conv2d: input must live on the CPU".into()));
+        };
+        let xs = input_slice(xs, xl)?;
+        let grads = {
             with_cpu_f32(w, "weight", |ws| {
                 with_cpu_f32(&res, "output", |ys| {
                     with_cpu_f32(&grad, "output gradient", |dys| {
@@ -120,11 +196,11 @@ impl CustomOp3 for FastConv2d {
                                 "fast conv2d: gradient size does not match the output".into(),
                             ));
                         }
-                        Ok(self.backward(xs, ws, ys, dys, need))
+                        self.backward(xs, ws, ys, dys, need)
                     })
                 })
-            })
-        })?;
+            })?
+        };
         let dev = x.device();
         let dx = grads
             .dx

@@ -20,7 +20,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::conv_op::with_cpu_f32;
-use super::sgemm::{sgemm, sgemm_into, MatRef};
+use super::sgemm::{sgemm, sgemm_into, sgemm_into_column_blocks, MatRef};
 
 /// Batches up to this many rows use dot products instead of a GEMM.
 pub(crate) const DOT_ROWS: usize = 4;
@@ -125,14 +125,44 @@ impl Dense {
             }
             y
         } else {
-            let mut y = vec![0.0f32; m * n];
-            sgemm(&mut y, lhs, rhs, false, par(threads));
-            y
+            // `x · wᵀ` with `w` row-major is a column-major right operand,
+            // which the `gemm` crate packs slowly (2.9 vs 1.9 ms at
+            // 128 × 1024 × 1024 here); `(w · xᵀ)ᵀ` has both operands
+            // row-major, and the two transposes of the small `[m, ·]`
+            // matrices cost little.
+            let xt = transposed(x, m, k);
+            let mut yt = vec![0.0f32; n * m];
+            sgemm(
+                &mut yt,
+                MatRef::row_major(w, n, k),
+                MatRef::row_major(&xt, k, m),
+                false,
+                par(threads),
+            );
+            transposed(&yt, n, m)
         };
         y.par_chunks_mut(n)
             .for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b));
         y
     }
+}
+
+/// `a` (`rows × cols`, row-major) transposed, in 16 × 16 blocks.
+fn transposed(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const B: usize = 16;
+    let fill = |t: &mut [std::mem::MaybeUninit<f32>]| {
+        for r0 in (0..rows).step_by(B) {
+            for c0 in (0..cols).step_by(B) {
+                for c in c0..(c0 + B).min(cols) {
+                    for r in r0..(r0 + B).min(rows) {
+                        t[c * rows + r].write(a[r * cols + c]);
+                    }
+                }
+            }
+        }
+    };
+    // SAFETY: the blocks cover every (row, column) once
+    unsafe { super::written_by(rows * cols, f32::NAN, fill) }
 }
 
 fn par(threads: usize) -> Parallelism {
@@ -224,7 +254,14 @@ impl CustomOp3 for Dense {
             let dw = if need_dw {
                 with_cpu_f32(x, "dense input", |xs| {
                     let fill = |dw: &mut [std::mem::MaybeUninit<f32>]| {
-                        sgemm_into(dw, gm.t(), MatRef::row_major(xs, m, k), par(threads))
+                        let (lhs, rhs) = (gm.t(), MatRef::row_major(xs, m, k));
+                        if threads > 1 && n < 128 && k >= 64 * threads {
+                            // few output rows (the encoder head): split the
+                            // columns across threads instead
+                            sgemm_into_column_blocks(dw, lhs, rhs, threads)
+                        } else {
+                            sgemm_into(dw, lhs, rhs, par(threads))
+                        }
                     };
                     // SAFETY: the GEMM writes all n × k elements
                     Ok(Some(unsafe { super::written_by(n * k, f32::NAN, fill) }))

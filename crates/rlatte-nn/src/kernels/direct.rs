@@ -127,6 +127,7 @@ mod imp {
 
     use super::super::conv_cpu::{ConvGrads, GradMask};
     use super::super::im2col::ConvGeom;
+    use super::super::InputElem;
 
     /// Positions per forward tile (3 vectors of 16).
     const NU: usize = 3;
@@ -225,7 +226,7 @@ mod imp {
 
         /// Splits one stride-2 input sample `[C, H, W]` into its parity
         /// phases `[C][4][⌈H/2⌉·⌈W/2⌉]` (zero where H or W is odd).
-        fn split_phases(&self, g: &ConvGeom, x: &[f32], out: &mut [f32]) {
+        fn split_phases<T: InputElem>(&self, g: &ConvGeom, x: &[T], out: &mut [f32]) {
             let (h2, w2) = (self.hw / self.row, self.row);
             for c in 0..g.c_in {
                 let xc = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
@@ -251,12 +252,12 @@ mod imp {
                         let pairs = srow.chunks_exact(2);
                         let tail = pairs.remainder();
                         for ((pe, po), p) in e.iter_mut().zip(o.iter_mut()).zip(pairs) {
-                            *pe = p[0];
-                            *po = p[1];
+                            *pe = p[0].into();
+                            *po = p[1].into();
                         }
                         if let [last] = tail {
                             // odd width: the last column has no odd partner
-                            e[w2 - 1] = *last;
+                            e[w2 - 1] = (*last).into();
                             o[w2 - 1] = 0.0;
                         }
                     }
@@ -500,7 +501,13 @@ mod imp {
 
     /// `relu?(conv(x, w) + b)` for a whole batch (stride 1 or 2, no
     /// padding); returns `[batch, c_out, oh, ow]`.
-    pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+    pub(crate) fn forward<T: InputElem>(
+        g: &ConvGeom,
+        x: &[T],
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+    ) -> Vec<f32> {
         let wide = Wide::new(g);
         let entries = wide.entries(g);
         let wt = transpose_forward(g, w);
@@ -552,8 +559,8 @@ mod imp {
             });
             let chunks = rayon::current_num_threads() * 2;
             let per = ntiles.div_ceil(chunks).max(1);
-            let phased = phase_input(g, &wide, x);
-            let xs = phased.as_deref().unwrap_or(x);
+            let mut buf = Vec::new();
+            let xs = sample_input(g, &wide, x, &mut buf);
             (0..ntiles.div_ceil(per)).into_par_iter().for_each(|i| {
                 run(xs, out.get(), i * per..((i + 1) * per).min(ntiles));
             });
@@ -570,15 +577,9 @@ mod imp {
         let per = super::super::samples_per_task(g.batch);
         (0..g.batch.div_ceil(per)).into_par_iter().for_each(|task| {
             let mut scratch = vec![0.0f32; if direct_out { 0 } else { g.c_out * wide.p }];
-            let mut phases = vec![0.0f32; if wide.phases == 4 { wide.in_len(g) } else { 0 }];
+            let mut buf = Vec::new();
             for s in task * per..((task + 1) * per).min(g.batch) {
-                let x_b = &x[s * in_len..(s + 1) * in_len];
-                let x_b = if wide.phases == 4 {
-                    wide.split_phases(g, x_b, &mut phases);
-                    &phases[..]
-                } else {
-                    x_b
-                };
+                let x_b = sample_input(g, &wide, &x[s * in_len..(s + 1) * in_len], &mut buf);
                 // SAFETY (of the offset): sample `s` owns
                 // `[s·out_len, (s+1)·out_len)` of `y`'s capacity; no other
                 // task writes there.
@@ -613,13 +614,28 @@ mod imp {
         }
     }
 
-    /// The phase-split copy of a one-sample stride-2 input, `None` for stride 1.
-    fn phase_input(g: &ConvGeom, wide: &Wide, x: &[f32]) -> Option<Vec<f32>> {
-        (wide.phases == 4).then(|| {
-            let mut out = vec![0.0f32; wide.in_len(g)];
-            wide.split_phases(g, x, &mut out);
-            out
-        })
+    /// One input sample as the tiles read it: split into its phases for
+    /// stride 2 (converted to f32 on the way), itself for an f32 stride-1
+    /// input, converted to f32 otherwise. `buf` is the scratch the copies go
+    /// to (grown on first use, reused for the following samples).
+    fn sample_input<'a, T: InputElem>(
+        g: &ConvGeom,
+        wide: &Wide,
+        x: &'a [T],
+        buf: &'a mut Vec<f32>,
+    ) -> &'a [f32] {
+        if wide.phases == 1 {
+            if let Some(x) = T::as_f32(x) {
+                return x;
+            }
+        }
+        buf.resize(wide.in_len(g), 0.0);
+        if wide.phases == 4 {
+            wide.split_phases(g, x, buf);
+        } else {
+            buf.iter_mut().zip(x).for_each(|(d, &v)| *d = v.into());
+        }
+        buf
     }
 
     /// Builds `G[o, PAD + p]` for one sample from its output gradient `dy`
@@ -751,9 +767,9 @@ mod imp {
     /// stride 2 without the input gradient) given its output `y` and output
     /// gradient `dy`.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn backward(
+    pub(crate) fn backward<T: InputElem>(
         g: &ConvGeom,
-        x: &[f32],
+        x: &[T],
         w: &[f32],
         y: &[f32],
         dy: &[f32],
@@ -795,14 +811,7 @@ mod imp {
             let mut dw = vec![0.0f32; dw_len];
             let mut db = vec![0.0f32; db_len];
             let mut gbuf = vec![0.0f32; g.c_out * gs];
-            let mut phases = vec![
-                0.0f32;
-                if wide.phases == 4 && need.dw {
-                    wide.in_len(g)
-                } else {
-                    0
-                }
-            ];
+            let mut buf = Vec::new();
             for s in first..first + n {
                 let dy_b = &dy[s * out_len..(s + 1) * out_len];
                 let y_b = &y[s * out_len..(s + 1) * out_len];
@@ -816,13 +825,7 @@ mod imp {
                     need.db.then_some(db.as_mut_slice()),
                 );
                 if need.dw {
-                    let x_b = &x[s * in_len..(s + 1) * in_len];
-                    let x_b = if wide.phases == 4 {
-                        wide.split_phases(g, x_b, &mut phases);
-                        &phases[..]
-                    } else {
-                        x_b
-                    };
+                    let x_b = sample_input(g, &wide, &x[s * in_len..(s + 1) * in_len], &mut buf);
                     let op = DwConv {
                         gbuf: &gbuf,
                         gstride: gs,

@@ -38,6 +38,27 @@ pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
 
+/// An element type the direct kernels read a convolution's input in: `f32`,
+/// or raw `u8` pixels, converted to f32 as each sample is phase-split (the
+/// first layers: a quarter of the memory traffic of an f32 observation
+/// batch, and no conversion pass over the whole batch).
+pub(crate) trait InputElem: Copy + Send + Sync + Into<f32> {
+    /// The slice itself when it already is f32.
+    fn as_f32(s: &[Self]) -> Option<&[f32]>;
+}
+
+impl InputElem for f32 {
+    fn as_f32(s: &[f32]) -> Option<&[f32]> {
+        Some(s)
+    }
+}
+
+impl InputElem for u8 {
+    fn as_f32(_: &[u8]) -> Option<&[f32]> {
+        None
+    }
+}
+
 /// Static parameters of one 2-D convolution (square kernel, NCHW layout).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConvParams {
@@ -58,7 +79,20 @@ pub struct ConvParams {
 /// With ReLU, the gradient passes where the output is positive (PyTorch's
 /// convention; candle's own `relu` also passes it where the pre-activation is
 /// exactly zero, a measure-zero difference).
+///
+/// `x` may also be `u8` (raw pixels, for a first layer): where the direct
+/// kernels take it (see [`accepts_u8_input`]) they convert each sample as
+/// they read it; everywhere else it is converted to `w`'s dtype first. The
+/// values are the same either way.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
+    if x.dtype() == DType::U8 && !accepts_u8_input(x, w, b, p) {
+        let dt = if w.dtype().is_float() {
+            w.dtype()
+        } else {
+            DType::F32
+        };
+        return conv2d(&x.to_dtype(dt)?, w, b, p);
+    }
     match fast_geometry(x, w, b, p) {
         Some(geom) => {
             let op = FastConv2d {
@@ -230,10 +264,9 @@ fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> O
         return None;
     }
     let cpu = x.device().is_cpu() && w.device().is_cpu() && b.is_none_or(|b| b.device().is_cpu());
-    let f32s = x.dtype() == DType::F32
-        && w.dtype() == DType::F32
-        && b.is_none_or(|b| b.dtype() == DType::F32);
-    if !cpu || !f32s {
+    let f32s = w.dtype() == DType::F32 && b.is_none_or(|b| b.dtype() == DType::F32);
+    let input = matches!(x.dtype(), DType::F32 | DType::U8);
+    if !cpu || !f32s || !input {
         return None;
     }
     let (batch, c_in, h, wd) = x.dims4().ok()?;
@@ -246,7 +279,31 @@ fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> O
             return None;
         }
     }
-    ConvGeom::new(batch, c_in, h, wd, c_out, kh, p.stride, p.padding)
+    let geom = ConvGeom::new(batch, c_in, h, wd, c_out, kh, p.stride, p.padding)?;
+    (x.dtype() == DType::F32 || u8_geometry(&geom, p)).then_some(geom)
+}
+
+/// Whether the direct kernels take a u8 input of this geometry: stride 2
+/// (the input is phase-split, and converted, sample by sample anyway) and no
+/// input gradient.
+fn u8_geometry(g: &ConvGeom, p: ConvParams) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !p.input_grad && g.stride == 2 && direct::supports(g)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, p);
+        false
+    }
+}
+
+/// Whether [`conv2d`] runs a `u8` input `x` as it is (the direct kernels,
+/// converting each sample as they read it) rather than converting the whole
+/// tensor to f32 first: CPU, fast path on, stride 2, no input gradient,
+/// AVX-512F. Either way the result is the same.
+pub fn accepts_u8_input(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> bool {
+    x.dtype() == DType::U8 && fast_geometry(x, w, b, p).is_some()
 }
 
 /// Whether [`conv2d`] would run the fast CPU kernels for these operands

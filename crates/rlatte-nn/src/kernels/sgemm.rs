@@ -64,7 +64,17 @@ pub(crate) fn sgemm_into(
     }
     // SAFETY: with `accumulate = false` the product only writes `dst`
     // (`MaybeUninit<f32>` has the layout of `f32`), so it may be uninitialised
-    unsafe { product(dst.as_mut_ptr().cast(), dst.len(), lhs, rhs, false, par) }
+    unsafe {
+        product(
+            dst.as_mut_ptr().cast(),
+            dst.len(),
+            rhs.cols,
+            lhs,
+            rhs,
+            false,
+            par,
+        )
+    }
 }
 
 /// `dst[m×n] (+)= lhs[m×k] · rhs[k×n]`, `dst` dense row-major. With
@@ -81,11 +91,77 @@ pub(crate) fn sgemm(
     par: Parallelism,
 ) {
     // SAFETY: `dst` is initialised, so it may be read when accumulating
-    unsafe { product(dst.as_mut_ptr(), dst.len(), lhs, rhs, accumulate, par) }
+    unsafe {
+        product(
+            dst.as_mut_ptr(),
+            dst.len(),
+            rhs.cols,
+            lhs,
+            rhs,
+            accumulate,
+            par,
+        )
+    }
+}
+
+/// [`sgemm_into`] with the columns of `rhs` (and of `dst`) split into
+/// `chunks` blocks (multiples of 16) run in parallel by rayon, each a
+/// single-threaded GEMM. For products with few rows and many columns (the
+/// weight gradient of the 39,200 → 50 encoder head: 50 × 39,200), which the
+/// `gemm` crate's own threading barely splits (4.7 → 3.0 ms here on 2
+/// threads).
+pub(crate) fn sgemm_into_column_blocks(
+    dst: &mut [std::mem::MaybeUninit<f32>],
+    lhs: MatRef<'_>,
+    rhs: MatRef<'_>,
+    chunks: usize,
+) {
+    use rayon::prelude::*;
+    let (m, n) = (lhs.rows, rhs.cols);
+    assert!(dst.len() >= m * n, "sgemm: destination too small");
+    let per = n.div_ceil(chunks.max(1)).next_multiple_of(16).max(16);
+    let (len, base) = (dst.len(), SendPtr(dst.as_mut_ptr().cast::<f32>()));
+    (0..n.div_ceil(per)).into_par_iter().for_each(|c| {
+        let (c0, c1) = (c * per, ((c + 1) * per).min(n));
+        let block = MatRef {
+            data: &rhs.data[(c0 * rhs.cs).min(rhs.data.len())..],
+            cols: c1 - c0,
+            ..rhs
+        };
+        // SAFETY: block `c` writes only columns `[c0, c1)` of the rows of
+        // `dst` (row stride n), disjoint from every other block's; with
+        // `accumulate = false` nothing is read, so `dst` may be unfilled.
+        unsafe {
+            product(
+                base.get().add(c0),
+                len - c0,
+                n,
+                lhs,
+                block,
+                false,
+                Parallelism::None,
+            )
+        };
+    });
+}
+
+/// A raw pointer that may cross into rayon tasks (each writes its own
+/// columns).
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: used only to hand disjoint column blocks to rayon tasks.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// The pointer (a method, so closures capture the whole `SendPtr`).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
 }
 
 /// The product behind [`sgemm`] and [`sgemm_into`] on `dst_len` elements at
-/// `dst` (shapes asserted).
+/// `dst`, rows `dst_rs` apart (shapes asserted).
 ///
 /// # Safety
 /// `dst` is valid for `dst_len` writes, and for reads when `accumulate`;
@@ -93,6 +169,7 @@ pub(crate) fn sgemm(
 unsafe fn product(
     dst: *mut f32,
     dst_len: usize,
+    dst_rs: usize,
     lhs: MatRef<'_>,
     rhs: MatRef<'_>,
     accumulate: bool,
@@ -100,21 +177,27 @@ unsafe fn product(
 ) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
-    assert!(dst_len >= m * n, "sgemm: destination too small");
     if m == 0 || n == 0 {
         return;
     }
+    assert!(
+        dst_rs >= n && dst_len >= (m - 1) * dst_rs + n,
+        "sgemm: destination too small"
+    );
     if k == 0 {
         if !accumulate {
-            // SAFETY: `dst` is valid for `m·n ≤ dst_len` writes
-            unsafe { std::ptr::write_bytes(dst, 0, m * n) };
+            for i in 0..m {
+                // SAFETY: row i's `n` elements lie inside the `dst_len`
+                // elements at `dst` (asserted above)
+                unsafe { std::ptr::write_bytes(dst.add(i * dst_rs), 0, n) };
+            }
         }
         return;
     }
     assert!(lhs.max_index() < lhs.data.len(), "sgemm: lhs out of bounds");
     assert!(rhs.max_index() < rhs.data.len(), "sgemm: rhs out of bounds");
     // SAFETY: every index the product touches was bounds-checked above: dst is
-    // m×n row-major inside the `dst_len` elements at `dst`, lhs and rhs stay
+    // m×n, rows `dst_rs` apart, inside the `dst_len` elements at `dst`, lhs and rhs stay
     // within their slices; the caller guarantees `dst` overlaps neither, and
     // with `accumulate = false` (`read_dst`) the GEMM never reads `dst`.
     unsafe {
@@ -124,7 +207,7 @@ unsafe fn product(
             k,
             dst,
             1,
-            n as isize,
+            dst_rs as isize,
             accumulate,
             lhs.data.as_ptr(),
             lhs.cs as isize,
