@@ -12,8 +12,8 @@
 use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
 use rlatte_nn::{
-    attention_block, scaled_residual, softmax_product, spatial_softmax, AttentionParams, Conv2d,
-    Conv2dConfig,
+    attention_block, attention_block_flat, forward_chain, scaled_residual, softmax_product,
+    spatial_softmax, AttentionParams, Conv2d, Conv2dConfig,
 };
 
 use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
@@ -178,13 +178,21 @@ impl PixelTrunk {
 
     /// The conv map `[B, F, H', W']`.
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        self.chain(obs, false)
+    }
+
+    /// The conv map flattened, `[B, F·H'·W']` (one op: no reshape node in
+    /// the graph).
+    pub fn forward_flat(&self, obs: &Tensor) -> Result<Tensor> {
+        self.chain(obs, true)
+    }
+
+    /// The whole stack as one [`forward_chain`] op (the same values as the
+    /// layers one by one, without a gradient accumulator between them).
+    fn chain(&self, obs: &Tensor, flat: bool) -> Result<Tensor> {
         check_obs(obs, self.obs)?;
         let x = obs_dtype(obs, self.convs[0].weight())?;
-        let mut x = self.convs[0].forward_scaled(&x, PIXEL_SCALE)?;
-        for c in &self.convs[1..] {
-            x = c.forward(&x)?;
-        }
-        Ok(x)
+        Ok(forward_chain(&self.convs, &x, PIXEL_SCALE, flat)?)
     }
 }
 
@@ -309,6 +317,16 @@ impl RLatteTrunk {
     /// [`softmax_product`] (one pass forward and backward instead of one per
     /// elementwise op).
     pub fn forward_map(&self, obs: &Tensor) -> Result<Tensor> {
+        self.map(obs, false)
+    }
+
+    /// [`RLatteTrunk::forward_map`] flattened, `[B, C·H'·W']` (for `full`
+    /// and `stack-then-encode` by the fused block itself: no reshape node).
+    pub fn forward_flat(&self, obs: &Tensor) -> Result<Tensor> {
+        self.map(obs, true)
+    }
+
+    fn map(&self, obs: &Tensor, flat: bool) -> Result<Tensor> {
         let (x_f, x_g) = self.streams(obs)?;
         if let (Variant::Full | Variant::StackThenEncode, Some(v), Some(sigma)) =
             (self.variant, &self.v, &self.sigma)
@@ -320,7 +338,11 @@ impl RLatteTrunk {
                 h: (self.h.weight(), self.h.bias()),
                 sigma,
             };
-            return Ok(attention_block(&x_f, &x_g, p)?);
+            return Ok(if flat {
+                attention_block_flat(&x_f, &x_g, p)?
+            } else {
+                attention_block(&x_f, &x_g, p)?
+            });
         }
         let v = || self.v_of(&x_f);
         let attended = match self.variant {
@@ -329,7 +351,8 @@ impl RLatteTrunk {
             _ => softmax_product(&self.q.forward(&x_f)?, Some(&x_g), Some(&v()?))?,
         };
         let x_hat_f = self.h.forward(&attended)?;
-        self.combine(&x_f, &x_hat_f)
+        let x = self.combine(&x_f, &x_hat_f)?;
+        Ok(if flat { x.flatten_from(1)? } else { x })
     }
 
     /// The two stream outputs `(x_f, x_g)` for the observations `obs`.
@@ -337,14 +360,9 @@ impl RLatteTrunk {
         check_obs(obs, self.obs)?;
         let x = obs_dtype(obs, self.p.weight())?;
         let stacked = self.encode_frames(&x)?;
-        let mut x_f = stacked.clone();
-        for c in &self.f {
-            x_f = c.forward(&x_f)?;
-        }
-        let mut x_g = stacked;
-        for c in &self.g {
-            x_g = c.forward(&x_g)?;
-        }
+        // each stream as one op (no gradient accumulator between its layers)
+        let x_f = forward_chain(&self.f, &stacked, 1.0, false)?;
+        let x_g = forward_chain(&self.g, &stacked, 1.0, false)?;
         Ok((x_f, x_g))
     }
 
@@ -459,7 +477,10 @@ impl EncoderTrunk {
 
     /// Flattened conv features `[B, D]` of raw observations `[B, 3k, H, W]` (0..=255).
     pub fn forward(&self, obs: &Tensor) -> Result<Tensor> {
-        Ok(self.forward_map(obs)?.flatten_from(1)?)
+        match self {
+            EncoderTrunk::Pixel(t) => t.forward_flat(obs),
+            EncoderTrunk::RLatte(t) => t.forward_flat(obs),
+        }
     }
 
     /// The intermediate maps (R-LAtte only; `pixel` gives [`EncoderError::NoAttention`]).

@@ -45,6 +45,17 @@ pub struct AttentionParams<'a> {
 /// [B, C, H, W]`; differentiable with respect to the maps and every
 /// parameter.
 pub fn attention_block(x_f: &Tensor, x_g: &Tensor, p: AttentionParams<'_>) -> Result<Tensor> {
+    block(x_f, x_g, p, false)
+}
+
+/// [`attention_block`] flattened to `[B, C·H·W]` by the op itself (no
+/// reshape node, and so no gradient accumulator, in front of an encoder
+/// head).
+pub fn attention_block_flat(x_f: &Tensor, x_g: &Tensor, p: AttentionParams<'_>) -> Result<Tensor> {
+    block(x_f, x_g, p, true)
+}
+
+fn block(x_f: &Tensor, x_g: &Tensor, p: AttentionParams<'_>, flat: bool) -> Result<Tensor> {
     let (b, c, h, w) = x_f.dims4()?;
     if x_g.dims() != x_f.dims() {
         return Err(Error::Msg(format!(
@@ -75,18 +86,24 @@ pub fn attention_block(x_f: &Tensor, x_g: &Tensor, p: AttentionParams<'_>) -> Re
             .iter()
             .all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
     if !fused {
-        return reference_attention_block(x_f, x_g, p);
+        let y = reference_attention_block(x_f, x_g, p)?;
+        return if flat { y.flatten_from(1) } else { Ok(y) };
     }
     // one packed parameter vector: [wq, bq, wv, bv, wh, bh, σ]
-    let flat: Vec<Tensor> = tensors[2..]
+    let parts: Vec<Tensor> = tensors[2..]
         .iter()
         .map(|t| t.flatten_all())
         .collect::<Result<_>>()?;
-    let params = Tensor::cat(&flat, 0)?;
+    let params = Tensor::cat(&parts, 0)?;
     x_f.contiguous()?.apply_op3(
         &x_g.contiguous()?,
         &params,
-        AttentionBlock { b, c, n: h * w },
+        AttentionBlock {
+            b,
+            c,
+            n: h * w,
+            flat,
+        },
     )
 }
 
@@ -120,6 +137,8 @@ struct AttentionBlock {
     b: usize,
     c: usize,
     n: usize,
+    /// Output `[B, C·H·W]` instead of the input's `[B, C, H, W]`.
+    flat: bool,
 }
 
 /// Views into the packed parameter vector.
@@ -473,7 +492,12 @@ impl CustomOp3 for AttentionBlock {
         if xf.len() != len || xg.len() != len || p.len() != self.params_len() {
             return Err(Error::Msg("attention_block: operand sizes differ".into()));
         }
-        Ok((CpuStorage::F32(self.forward(xf, xg, p)), l1.shape().clone()))
+        let shape = if self.flat {
+            Shape::from((self.b, self.c * self.n))
+        } else {
+            l1.shape().clone()
+        };
+        Ok((CpuStorage::F32(self.forward(xf, xg, p)), shape))
     }
 
     fn bwd(

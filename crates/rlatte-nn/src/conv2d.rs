@@ -136,6 +136,42 @@ impl Conv2d {
     }
 }
 
+/// `convs[L−1](… convs[0](input_scale · x))` as one op
+/// ([`kernels::conv_chain`]: no gradient accumulators between the layers;
+/// `flat` gives `[B, C·H'·W']`). The scale goes into the first layer's
+/// weights, as in [`Conv2d::forward_scaled`]. The same values as applying the
+/// layers one by one. Errors on an empty `convs`.
+pub fn forward_chain(
+    convs: &[Conv2d],
+    x: &Tensor,
+    input_scale: f64,
+    flat: bool,
+) -> candle_core::Result<Tensor> {
+    let Some(first) = convs.first() else {
+        return Err(candle_core::Error::Msg("forward_chain: no layers".into()));
+    };
+    let scaled = if input_scale == 1.0 {
+        first.weight.clone()
+    } else {
+        (&first.weight * input_scale)?
+    };
+    let layers: Vec<kernels::ChainLayer<'_>> = convs
+        .iter()
+        .enumerate()
+        .map(|(i, c)| kernels::ChainLayer {
+            weight: if i == 0 { &scaled } else { &c.weight },
+            bias: &c.bias,
+            params: ConvParams {
+                stride: c.cfg.stride,
+                padding: c.cfg.padding,
+                relu: c.cfg.relu,
+                input_grad: c.cfg.input_grad,
+            },
+        })
+        .collect();
+    kernels::conv_chain(x, &layers, flat)
+}
+
 impl Module for Conv2d {
     /// `x: [B, in, H, W] → [B, out, H', W']`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {

@@ -31,8 +31,10 @@ pub mod spatial_softmax;
 pub mod squashed_gaussian;
 
 pub use adam::{Adam, AdamConfig};
-pub use attention_block::{attention_block, reference_attention_block, AttentionParams};
-pub use conv2d::{Conv2d, Conv2dConfig};
+pub use attention_block::{
+    attention_block, attention_block_flat, reference_attention_block, AttentionParams,
+};
+pub use conv2d::{forward_chain, Conv2d, Conv2dConfig};
 pub use error::{NnError, Result};
 pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use linear::{Linear, LinearConfig};

@@ -7,7 +7,9 @@
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
-use rlatte_nn::{attention_block, reference_attention_block, AttentionParams};
+use rlatte_nn::{
+    attention_block, attention_block_flat, reference_attention_block, AttentionParams,
+};
 
 mod common;
 use common::rel_err;
@@ -140,4 +142,29 @@ fn detached_inputs_get_no_gradient_and_bad_shapes_are_errors() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("1×1 conv"), "{e}");
+}
+
+#[test]
+fn flat_variant_is_the_flattened_block_with_the_same_gradients() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+    for (b, c, h, w) in [(4, 5, 6, 7), (1, 3, 4, 4)] {
+        let k = case(b, c, h, w, &mut rng);
+        let r = Tensor::randn(0f32, 1.0, (b, c * h * w), &Device::Cpu).unwrap();
+        let flat = attention_block_flat(k.xf.as_tensor(), k.xg.as_tensor(), k.params()).unwrap();
+        assert_eq!(flat.dims(), [b, c * h * w]);
+        let map = attention_block(k.xf.as_tensor(), k.xg.as_tensor(), k.params())
+            .unwrap()
+            .flatten_from(1)
+            .unwrap();
+        assert!(rel_err(&flat, &map) <= 1e-7, "forward");
+        let ga = (&flat * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (&map * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for (i, v) in k.vars().iter().enumerate() {
+            let (x, y) = (
+                ga.get(v.as_tensor()).unwrap(),
+                gb.get(v.as_tensor()).unwrap(),
+            );
+            assert!(rel_err(x, y) <= 1e-6, "gradient #{i}: {}", rel_err(x, y));
+        }
+    }
 }

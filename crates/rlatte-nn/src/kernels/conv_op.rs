@@ -21,13 +21,13 @@ pub(crate) struct FastConv2d {
 /// [`super::conv2d`] where the direct kernels take them: see
 /// [`super::accepts_u8_input`]).
 #[derive(Clone, Copy)]
-enum Input<'a> {
+pub(crate) enum Input<'a> {
     F32(&'a [f32]),
     U8(&'a [u8]),
 }
 
 impl Input<'_> {
-    fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         match self {
             Input::F32(x) => x.len(),
             Input::U8(x) => x.len(),
@@ -40,7 +40,7 @@ impl FastConv2d {
     // themselves where AMX cannot (geometry, CPU, tile permission). A u8
     // input goes to the direct kernels (stride 2, no input gradient: fp32
     // in both precisions, as the AMX path has no stride-2 kernel).
-    fn forward(&self, x: Input<'_>, w: &[f32], b: &[f32]) -> Result<Vec<f32>> {
+    pub(crate) fn forward(&self, x: Input<'_>, w: &[f32], b: &[f32]) -> Result<Vec<f32>> {
         let x = match x {
             Input::F32(x) => x,
             Input::U8(x) => {
@@ -54,7 +54,7 @@ impl FastConv2d {
         Ok(forward(&self.geom, x, w, b, self.relu))
     }
 
-    fn backward(
+    pub(crate) fn backward(
         &self,
         x: Input<'_>,
         w: &[f32],
@@ -97,7 +97,7 @@ fn u8_path<R>(#[allow(unused_variables)] f: impl FnOnce() -> R) -> Result<R> {
 }
 
 /// The contiguous f32 or u8 data of one op input.
-fn input_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<Input<'a>> {
+pub(crate) fn input_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<Input<'a>> {
     let (a, b) = l
         .contiguous_offsets()
         .ok_or_else(|| Error::Msg("fast conv2d: input must be contiguous".into()))?;

@@ -19,6 +19,7 @@
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
+mod chain;
 mod conv_cpu;
 mod conv_op;
 mod dense;
@@ -31,6 +32,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::{DType, Result, Tensor};
 
+pub use chain::{conv_chain, ChainLayer};
 use conv_op::FastConv2d;
 pub(crate) use direct::available as avx512f_available;
 pub(crate) use direct::pointwise;
