@@ -115,6 +115,7 @@ fn outputs(
     out
 }
 
+#[allow(clippy::too_many_arguments)]
 fn check_same(
     what: &str,
     batch: usize,
