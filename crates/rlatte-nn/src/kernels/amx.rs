@@ -573,6 +573,12 @@ mod simd {
         let n = a.len();
         assert!(dst.len() >= n && b.is_none_or(|b| b.len() >= n));
         let d = dst.as_mut_ptr();
+        // word 2i ← a[i] (words 0..16 of the conversion), word 2i+1 ← b[i]
+        // (words 16..32): one permute interleaves the two halves
+        let idx = _mm512_set_epi16(
+            31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
+            4, 19, 3, 18, 2, 17, 1, 16, 0,
+        );
         let mut i = 0;
         while i < n {
             let m = mask(n - i);
@@ -583,12 +589,8 @@ mod simd {
                     Some(b) => _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
                     None => _mm512_setzero_ps(),
                 };
-                let lo: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(lo));
-                let hi: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(hi));
-                let v = _mm512_or_si512(
-                    _mm512_cvtepu16_epi32(lo),
-                    _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(hi)),
-                );
+                let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                let v = _mm512_permutexvar_epi16(idx, both);
                 _mm512_mask_storeu_epi32(d.add(i).cast(), m, v);
             }
             i += 16;
@@ -656,19 +658,33 @@ unsafe fn finish_forward(
     relu: bool,
     y: &mut [std::mem::MaybeUninit<f32>],
 ) {
-    for (o, yo) in y.chunks_mut(g.oh * g.ow).enumerate() {
-        let bias = b.get(o).copied().unwrap_or(0.0);
-        let src = &scratch[o * d.p_round..(o + 1) * d.p_round];
-        for (oy, row) in yo.chunks_mut(g.ow).enumerate() {
-            let s = &src[oy * g.w..oy * g.w + g.ow];
-            if relu {
-                row.iter_mut().zip(s).for_each(|(r, &v)| {
-                    r.write((v + bias).max(0.0));
-                });
-            } else {
-                row.iter_mut().zip(s).for_each(|(r, &v)| {
-                    r.write(v + bias);
-                });
+    use std::arch::x86_64::*;
+    let ohw = g.oh * g.ow;
+    assert!(y.len() >= g.c_out * ohw && scratch.len() >= g.c_out * d.p_round);
+    assert!(g.oh == 0 || (g.oh - 1) * g.w + g.ow <= d.p_round);
+    let (src, dst) = (scratch.as_ptr(), y.as_mut_ptr().cast::<f32>());
+    let zero = _mm512_setzero_ps();
+    for o in 0..g.c_out {
+        let bias = _mm512_set1_ps(b.get(o).copied().unwrap_or(0.0));
+        for oy in 0..g.oh {
+            let (s_row, d_row) = (o * d.p_round + oy * g.w, o * ohw + oy * g.ow);
+            let mut x = 0;
+            while x < g.ow {
+                let m: u16 = if g.ow - x >= 16 {
+                    0xffff
+                } else {
+                    (1u16 << (g.ow - x)) - 1
+                };
+                // SAFETY: lanes `< ow − x` of row oy: reads inside channel o's
+                // `p_round` wide positions, writes inside its compact rows
+                // (asserted above).
+                unsafe {
+                    let v = _mm512_maskz_loadu_ps(m, src.add(s_row + x));
+                    let v = _mm512_add_ps(v, bias);
+                    let v = if relu { _mm512_max_ps(v, zero) } else { v };
+                    _mm512_mask_storeu_ps(dst.add(d_row + x), m, v);
+                }
+                x += 16;
             }
         }
     }

@@ -247,19 +247,8 @@ mod imp {
                             continue;
                         }
                         // one pass over the row, de-interleaving column pairs
-                        // (vectorises; an indexed gather per phase did not)
                         let srow = &xc[y * g.w..(y + 1) * g.w];
-                        let pairs = srow.chunks_exact(2);
-                        let tail = pairs.remainder();
-                        for ((pe, po), p) in e.iter_mut().zip(o.iter_mut()).zip(pairs) {
-                            *pe = p[0].into();
-                            *po = p[1].into();
-                        }
-                        if let [last] = tail {
-                            // odd width: the last column has no odd partner
-                            e[w2 - 1] = (*last).into();
-                            o[w2 - 1] = 0.0;
-                        }
+                        deinterleave(srow, e, o);
                     }
                 }
             }
@@ -268,6 +257,88 @@ mod imp {
         /// Length of one channel of the padded gradient buffer.
         fn gstride(&self) -> usize {
             self.pad + self.hw
+        }
+    }
+
+    /// `e[j] = src[2j]`, `o[j] = src[2j + 1]` (zero past the end of `src`)
+    /// for `j < e.len() = o.len() = ⌈src.len() / 2⌉`: AVX-512 permutes (f32,
+    /// and u8 converted on the way) where the CPU has them.
+    fn deinterleave<T: InputElem>(src: &[T], e: &mut [f32], o: &mut [f32]) {
+        assert!(e.len() == src.len().div_ceil(2) && o.len() == e.len());
+        if let Some(s) = T::as_f32(src) {
+            // SAFETY: AVX-512F is checked by `supports` before any direct
+            // kernel runs; the lengths are asserted above.
+            return unsafe { deinterleave_f32(s, e, o) };
+        }
+        if let Some(s) = T::as_u8(src) {
+            if super::super::avx512bw_available() {
+                // SAFETY: AVX-512F (as above) and BW (checked here).
+                return unsafe { deinterleave_u8(s, e, o) };
+            }
+        }
+        let pairs = src.chunks_exact(2);
+        let tail = pairs.remainder();
+        for ((pe, po), p) in e.iter_mut().zip(o.iter_mut()).zip(pairs) {
+            *pe = p[0].into();
+            *po = p[1].into();
+        }
+        if let [last] = tail {
+            // odd width: the last column has no odd partner
+            e[e.len() - 1] = (*last).into();
+            o[o.len() - 1] = 0.0;
+        }
+    }
+
+    /// The even and odd lanes of 32 consecutive values `(lo, hi)`.
+    #[inline(always)]
+    unsafe fn split_even_odd(lo: __m512, hi: __m512) -> (__m512, __m512) {
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+        (
+            _mm512_permutex2var_ps(lo, even, hi),
+            _mm512_permutex2var_ps(lo, odd, hi),
+        )
+    }
+
+    /// [`deinterleave`] of f32.
+    ///
+    /// # Safety
+    /// AVX-512F; `e` and `o` of `⌈src.len() / 2⌉`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn deinterleave_f32(src: &[f32], e: &mut [f32], o: &mut [f32]) {
+        let n = src.len();
+        let mut x = 0;
+        while x < n {
+            let (m_lo, m_hi) = (lane_mask(x, n), lane_mask(x + 16, n));
+            let m_out = lane_mask(x / 2, e.len());
+            let lo = _mm512_maskz_loadu_ps(m_lo, src.as_ptr().add(x));
+            let hi = _mm512_maskz_loadu_ps(m_hi, src.as_ptr().add(x + 16));
+            let (ev, od) = split_even_odd(lo, hi);
+            _mm512_mask_storeu_ps(e.as_mut_ptr().add(x / 2), m_out, ev);
+            _mm512_mask_storeu_ps(o.as_mut_ptr().add(x / 2), m_out, od);
+            x += 32;
+        }
+    }
+
+    /// [`deinterleave`] of u8, converted to f32.
+    ///
+    /// # Safety
+    /// AVX-512F and BW; `e` and `o` of `⌈src.len() / 2⌉`.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn deinterleave_u8(src: &[u8], e: &mut [f32], o: &mut [f32]) {
+        let n = src.len();
+        let mut x = 0;
+        while x < n {
+            let (m_lo, m_hi) = (lane_mask(x, n), lane_mask(x + 16, n));
+            let m_out = lane_mask(x / 2, e.len());
+            let lo = _mm_maskz_loadu_epi8(m_lo, src.as_ptr().add(x).cast());
+            let hi = _mm_maskz_loadu_epi8(m_hi, src.as_ptr().add(x + 16).cast());
+            let lo = _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(lo));
+            let hi = _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(hi));
+            let (ev, od) = split_even_odd(lo, hi);
+            _mm512_mask_storeu_ps(e.as_mut_ptr().add(x / 2), m_out, ev);
+            _mm512_mask_storeu_ps(o.as_mut_ptr().add(x / 2), m_out, od);
+            x += 32;
         }
     }
 

@@ -45,19 +45,40 @@ pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, 
 /// first layers: a quarter of the memory traffic of an f32 observation
 /// batch, and no conversion pass over the whole batch).
 pub(crate) trait InputElem: Copy + Send + Sync + Into<f32> {
-    /// The slice itself when it already is f32.
+    /// The slice itself when it is f32.
     fn as_f32(s: &[Self]) -> Option<&[f32]>;
+    /// The slice itself when it is u8.
+    fn as_u8(s: &[Self]) -> Option<&[u8]>;
 }
 
 impl InputElem for f32 {
     fn as_f32(s: &[f32]) -> Option<&[f32]> {
         Some(s)
     }
+    fn as_u8(_: &[f32]) -> Option<&[u8]> {
+        None
+    }
 }
 
 impl InputElem for u8 {
     fn as_f32(_: &[u8]) -> Option<&[f32]> {
         None
+    }
+    fn as_u8(s: &[u8]) -> Option<&[u8]> {
+        Some(s)
+    }
+}
+
+/// Whether the CPU has AVX-512BW (byte and word lanes; checked once).
+pub(crate) fn avx512bw_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx512bw"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
