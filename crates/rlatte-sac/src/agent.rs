@@ -49,7 +49,7 @@ pub enum ObsRef<'a> {
 /// A training batch as tensors (observations already augmented).
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// `[B, 3k, h, w]` raw pixels 0..=255 (`u8` from [`Agent::make_batch`];
+    /// `[B, 3k, h, w]` raw pixels 0..=255 (`u8` from [`SacAgent::make_batch`];
     /// f32 works too) or `[B, state_dim]`.
     pub obs: Tensor,
     /// `[B, A]`.

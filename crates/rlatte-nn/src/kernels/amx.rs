@@ -907,12 +907,31 @@ unsafe fn build_grad(
             let (src, dst) = (&s.gw[o * d.p_round..(o + 1) * d.p_round], &mut s.g_rows);
             to_bf16(src, &mut dst[o * d.p_round..(o + 1) * d.p_round]);
         }
-        for pp0 in (0..np).step_by(16) {
-            let pp1 = (pp0 + 16).min(np);
-            for o in 0..g.c_out {
-                let row = &s.g_rows[o * d.p_round + 2 * pp0..o * d.p_round + 2 * pp1];
-                for (i, v) in row.chunks_exact(2).enumerate() {
-                    s.g_dw[(pp0 + i) * d.op + o] = v[0] as u32 | (v[1] as u32) << 16;
+        assert!(s.g_rows.len() >= g.c_out * d.p_round && s.g_dw.len() >= np * d.op);
+        assert!(g.c_out <= d.op && d.op % 16 == 0 && np * g.c_out < i32::MAX as usize);
+        use std::arch::x86_64::*;
+        let rows = s.g_rows.as_ptr().cast::<i32>();
+        let out = s.g_dw.as_mut_ptr();
+        // one gather per pair index and block of 16 channels (lanes past
+        // c_out masked: their zeros land in the pad channels, which are zero)
+        let lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+        let idx = _mm512_mullo_epi32(lane, _mm512_set1_epi32(np as i32));
+        for o0 in (0..g.c_out).step_by(16) {
+            let n = (g.c_out - o0).min(16);
+            let m: u16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            for pp in 0..np {
+                // SAFETY: reads dwords `(o0 + j)·np + pp` for `j < n`, i.e.
+                // u16 `(o0 + j)·p_round + 2pp (+1)` inside `g_rows`; writes
+                // 16 dwords at `pp·op + o0 ≤ (np−1)·op + op − 16` inside
+                // `g_dw` (asserted above).
+                unsafe {
+                    let v = _mm512_mask_i32gather_epi32::<4>(
+                        _mm512_setzero_si512(),
+                        m,
+                        idx,
+                        rows.add(o0 * np + pp),
+                    );
+                    _mm512_storeu_si512(out.add(pp * d.op + o0).cast(), v);
                 }
             }
         }
