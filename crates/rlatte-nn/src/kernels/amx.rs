@@ -908,7 +908,11 @@ unsafe fn build_grad(
             to_bf16(src, &mut dst[o * d.p_round..(o + 1) * d.p_round]);
         }
         assert!(s.g_rows.len() >= g.c_out * d.p_round && s.g_dw.len() >= np * d.op);
-        assert!(g.c_out <= d.op && d.op.next_multiple_of(16) == d.op && np * g.c_out < i32::MAX as usize);
+        assert!(
+            g.c_out <= d.op
+                && d.op.next_multiple_of(16) == d.op
+                && np * g.c_out < i32::MAX as usize
+        );
         use std::arch::x86_64::*;
         let rows = s.g_rows.as_ptr().cast::<i32>();
         let out = s.g_dw.as_mut_ptr();

@@ -44,7 +44,10 @@ impl FastConv2d {
         let x = match x {
             Input::F32(x) => x,
             Input::U8(x) => {
-                return u8_path(|| super::direct::forward(&self.geom, x, w, b, self.relu))
+                #[cfg(target_arch = "x86_64")]
+                return Ok(super::direct::forward(&self.geom, x, w, b, self.relu));
+                #[cfg(not(target_arch = "x86_64"))]
+                return Err(u8_unsupported(x));
             }
         };
         #[cfg(target_arch = "x86_64")]
@@ -66,9 +69,12 @@ impl FastConv2d {
             Input::F32(x) => x,
             Input::U8(x) => {
                 let need = GradMask { dx: false, ..need };
-                return u8_path(|| {
-                    super::direct::backward(&self.geom, x, w, y, dy, self.relu, need)
-                });
+                #[cfg(target_arch = "x86_64")]
+                return Ok(super::direct::backward(
+                    &self.geom, x, w, y, dy, self.relu, need,
+                ));
+                #[cfg(not(target_arch = "x86_64"))]
+                return Err(u8_unsupported((x, need)));
             }
         };
         #[cfg(target_arch = "x86_64")]
@@ -81,19 +87,11 @@ impl FastConv2d {
     }
 }
 
-/// Runs the direct kernels on a u8 input (x86-64 only; elsewhere
-/// [`super::conv2d`] never builds a u8 op, and this is an error).
-fn u8_path<R>(#[allow(unused_variables)] f: impl FnOnce() -> R) -> Result<R> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        Ok(f())
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        Err(Error::Msg(
-            "fast conv2d: u8 input needs the direct kernels".into(),
-        ))
-    }
+/// The error for a u8 input off x86-64, where [`super::conv2d`] never builds
+/// a u8 op (the direct kernels are x86-64 only).
+#[cfg(not(target_arch = "x86_64"))]
+fn u8_unsupported<T>(_: T) -> Error {
+    Error::Msg("fast conv2d: u8 input needs the direct kernels".into())
 }
 
 /// The contiguous f32 or u8 data of one op input.

@@ -290,7 +290,11 @@ mod imp {
     }
 
     /// The even and odd lanes of 32 consecutive values `(lo, hi)`.
-    #[inline(always)]
+    ///
+    /// # Safety
+    /// AVX-512F available.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
     unsafe fn split_even_odd(lo: __m512, hi: __m512) -> (__m512, __m512) {
         let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
         let odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
