@@ -387,17 +387,23 @@ impl ExperimentConfig {
         }
     }
 
-    /// `<encoder>[-<variant>][-crop|-shift]`, as in run folder names and plot
-    /// legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`, `state`).
+    /// `<encoder>[-<variant>][-crop|-shift][-bf16]`, as in run folder names and
+    /// plot legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`,
+    /// `pixel-crop-bf16`, `state`): runs with the experimental bf16 convs get
+    /// their own curve.
     pub fn label(&self) -> String {
         let base = match self.variant() {
             Some(Variant::Full) | None => self.encoder_kind().name().to_string(),
             Some(v) => format!("rlatte-{v}"),
         };
-        match self.augmentation() {
+        let base = match self.augmentation() {
             Augmentation::None => base,
             Augmentation::Crop { .. } => format!("{base}-crop"),
             Augmentation::Shift { .. } => format!("{base}-shift"),
+        };
+        match self.compute.conv_precision {
+            rlatte_nn::kernels::ConvPrecision::F32 => base,
+            rlatte_nn::kernels::ConvPrecision::Bf16 => format!("{base}-bf16"),
         }
     }
 
@@ -703,6 +709,8 @@ mod tests {
             .set("--conv-precision", "compute.conv_precision", "Bf16".into());
         let b = compose(&req).unwrap().0;
         assert_eq!(b.compute.conv_precision, ConvPrecision::Bf16);
+        assert_eq!(c.label(), "rlatte");
+        assert_eq!(b.label(), "rlatte-bf16", "bf16 runs get their own curve");
         // a config.ron written before `compute` existed
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("config.ron");
