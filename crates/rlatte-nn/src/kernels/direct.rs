@@ -127,7 +127,7 @@ mod imp {
 
     use super::super::conv_cpu::{ConvGrads, GradMask};
     use super::super::im2col::ConvGeom;
-    use super::super::InputElem;
+    use super::super::{InputElem, SendPtr};
 
     /// Positions per forward tile (3 vectors of 16).
     const NU: usize = 3;
@@ -137,21 +137,6 @@ mod imp {
     const DW_NO: usize = 4;
     /// (input channel, tap) pairs per weight-gradient tile.
     const DW_NM: usize = 6;
-
-    /// A raw pointer that may cross into rayon tasks; every task writes a
-    /// disjoint region.
-    #[derive(Clone, Copy)]
-    struct SendPtr(*mut f32);
-    // SAFETY: used only to hand disjoint output regions to rayon tasks.
-    unsafe impl Send for SendPtr {}
-    unsafe impl Sync for SendPtr {}
-
-    impl SendPtr {
-        /// The pointer (a method, so closures capture the whole `SendPtr`).
-        fn get(self) -> *mut f32 {
-            self.0
-        }
-    }
 
     /// Derived sizes of one unpadded convolution of stride 1 or 2.
     ///

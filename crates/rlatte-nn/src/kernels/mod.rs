@@ -40,6 +40,21 @@ pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
 
+/// A raw pointer that may cross into rayon tasks; every task writes a
+/// disjoint region of what it points to.
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: used only to hand disjoint output regions to rayon tasks.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// The pointer (a method, so closures capture the whole `SendPtr`).
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// An element type the direct kernels read a convolution's input in: `f32`,
 /// or raw `u8` pixels, converted to f32 as each sample is phase-split (the
 /// first layers: a quarter of the memory traffic of an f32 observation

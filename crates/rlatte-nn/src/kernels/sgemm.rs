@@ -3,6 +3,8 @@
 
 use gemm::Parallelism;
 
+use super::SendPtr;
+
 /// A read-only strided view of an `rows × cols` f32 matrix inside a slice.
 #[derive(Clone, Copy)]
 pub(crate) struct MatRef<'a> {
@@ -143,21 +145,6 @@ pub(crate) fn sgemm_into_column_blocks(
             )
         };
     });
-}
-
-/// A raw pointer that may cross into rayon tasks (each writes its own
-/// columns).
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint column blocks to rayon tasks.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// The pointer (a method, so closures capture the whole `SendPtr`).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// The product behind [`sgemm`] and [`sgemm_into`] on `dst_len` elements at
