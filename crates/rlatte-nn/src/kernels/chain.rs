@@ -51,12 +51,7 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
     };
     let u8_ok = super::accepts_u8_input(x, first.weight, Some(first.bias), first.params);
     if x.dtype() == DType::U8 && !u8_ok {
-        let dt = if first.weight.dtype().is_float() {
-            first.weight.dtype()
-        } else {
-            DType::F32
-        };
-        return conv_chain(&x.to_dtype(dt)?, layers, flat);
+        return conv_chain(&super::u8_converted(x, first.weight)?, layers, flat);
     }
     let Some(geoms) = fast_geometries(x, layers) else {
         // composed fallback: the same kernels (or candle's ops) layer by layer

@@ -124,12 +124,7 @@ pub struct ConvParams {
 /// values are the same either way.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
     if x.dtype() == DType::U8 && !accepts_u8_input(x, w, b, p) {
-        let dt = if w.dtype().is_float() {
-            w.dtype()
-        } else {
-            DType::F32
-        };
-        return conv2d(&x.to_dtype(dt)?, w, b, p);
+        return conv2d(&u8_converted(x, w)?, w, b, p);
     }
     match fast_geometry(x, w, b, p) {
         Some(geom) => {
@@ -319,6 +314,17 @@ fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> O
     }
     let geom = ConvGeom::new(batch, c_in, h, wd, c_out, kh, p.stride, p.padding)?;
     (x.dtype() == DType::F32 || u8_geometry(&geom, p)).then_some(geom)
+}
+
+/// A u8 input `x` converted for weights `w`: to their dtype, or to f32 when
+/// they are not a float type.
+pub(crate) fn u8_converted(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dt = if w.dtype().is_float() {
+        w.dtype()
+    } else {
+        DType::F32
+    };
+    x.to_dtype(dt)
 }
 
 /// Whether the direct kernels take a u8 input of this geometry: stride 2
