@@ -188,11 +188,8 @@ impl CustomOp2 for ConvChain {
         let mut y = Vec::new();
         for (i, (c, (o, wl, bl))) in self.convs.iter().zip(self.offsets()).enumerate() {
             let (w, b) = (&params[o..o + wl], &params[o + wl..o + wl + bl]);
-            let input = match acts.last() {
-                None if i == 0 => x,
-                Some(prev) => Input::F32(prev.as_slice()),
-                None => unreachable_layer()?,
-            };
+            // layer i reads the op input, or layer i−1's output
+            let input = if i == 0 { x } else { Input::F32(&acts[i - 1]) };
             y = c.forward(input, w, b)?;
             if i + 1 < self.convs.len() {
                 acts.push(std::mem::take(&mut y));
@@ -268,11 +265,6 @@ impl CustomOp2 for ConvChain {
             .transpose()?;
         Ok((dx, dp))
     }
-}
-
-/// Layer 0 always reads the op input; this is never reached.
-fn unreachable_layer<T>() -> Result<T> {
-    Err(Error::Msg("conv_chain: missing activation".into()))
 }
 
 /// Runs `f` on the contiguous f32 CPU data of `t`.
