@@ -47,6 +47,7 @@ use rayon::prelude::*;
 
 use super::conv_cpu::{ConvGrads, GradMask};
 use super::im2col::ConvGeom;
+use super::InputElem;
 
 /// Whether this CPU and OS can run the AMX bf16 kernels: CPUID reports
 /// AMX-TILE, AMX-BF16 and AVX-512F/BW/BF16 (the conversions), and Linux granted this process the
@@ -115,9 +116,11 @@ fn request_tile_permission() -> bool {
     false
 }
 
-/// Whether the AMX kernels run for `g`: stride 1, no padding, AMX available.
+/// Whether the AMX kernels run for `g`: stride 1 or 2, no padding, AMX
+/// available. (Stride 2 has no input gradient on the tiles: [`backward`]
+/// runs the fp32 path when one is asked for.)
 pub(crate) fn supports(g: &ConvGeom) -> bool {
-    g.stride == 1 && g.pad == 0 && g.c_in > 0 && available()
+    (g.stride == 1 || g.stride == 2) && g.pad == 0 && g.c_in > 0 && available()
 }
 
 /// Channel granularity: every channel count is zero-padded to a multiple of
@@ -316,6 +319,8 @@ fn bf16(v: f32) -> u16 {
 /// Derived sizes of one stride-1 unpadded convolution on the tiles.
 #[derive(Clone, Copy)]
 struct Dims {
+    /// Row stride of the wide positions (W; ⌈W/2⌉ for stride 2).
+    row: usize,
     /// Input positions per channel (H·W).
     hw: usize,
     /// Computed wide positions (OH−1)·W + OW, rounded up to [`PB`].
@@ -343,6 +348,7 @@ impl Dims {
         let p = (g.oh - 1) * g.w + g.ow;
         let pad = (g.k - 1) * g.w + (g.k - 1);
         Self {
+            row: g.w,
             hw,
             p_round: p.next_multiple_of(PB),
             hw_round: hw.next_multiple_of(PB),
@@ -598,13 +604,40 @@ mod simd {
     }
 }
 
-/// `relu?(conv(x, w) + b)` for a whole batch (stride 1, no padding), bf16
-/// products with fp32 accumulation; returns `[batch, c_out, oh, ow]`.
-/// Other geometries, or no AMX, run the fp32 `conv_cpu` path.
-pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+/// `relu?(conv(x, w) + b)` for a whole batch (stride 1 or 2, no padding),
+/// bf16 products with fp32 accumulation; returns `[batch, c_out, oh, ow]`.
+/// `x` is f32, or raw u8 pixels (exact in bf16). Other geometries, or no
+/// AMX, run the fp32 path.
+pub(crate) fn forward<T: InputElem>(
+    g: &ConvGeom,
+    x: &[T],
+    w: &[f32],
+    b: &[f32],
+    relu: bool,
+) -> Vec<f32> {
     if !supports(g) {
-        return super::conv_cpu::forward(g, x, w, b, relu);
+        return match T::as_f32(x) {
+            Some(x) => super::conv_cpu::forward(g, x, w, b, relu),
+            None if super::direct::supports(g) => super::direct::forward(g, x, w, b, relu),
+            None => super::conv_cpu::forward(g, &to_f32(x), w, b, relu),
+        };
     }
+    if g.stride == 2 {
+        return forward_s2(g, x, w, b, relu);
+    }
+    match T::as_f32(x) {
+        Some(x) => forward_s1(g, x, w, b, relu),
+        None => forward_s1(g, &to_f32(x), w, b, relu),
+    }
+}
+
+/// A whole input as f32 (for the rare u8 input of a path without u8 reads).
+fn to_f32<T: InputElem>(x: &[T]) -> Vec<f32> {
+    x.iter().map(|&v| v.into()).collect()
+}
+
+/// [`forward`] for stride 1.
+fn forward_s1(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
     let d = Dims::new(g);
     let taps = d.tap_offsets(g);
     let wa = pack_forward_weights(g, &d, w);
@@ -619,6 +652,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
             .for_each(|(ys, xs)| {
                 let mut xb = Aligned::<u32>::zeroed(d.cp / 2 * d.xlen);
                 let mut scratch = Aligned::<f32>::zeroed(d.op * d.p_round);
+                let mut compact = Aligned::<f32>::zeroed(out_len);
                 // SAFETY: `supports` checked AMX.
                 let _tiles = unsafe { Tiles::load() };
                 for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
@@ -635,7 +669,7 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
                     // SAFETY: tiles loaded; p_round + max tap ≤ H·W + 31 < xlen.
                     unsafe { op.run(&mut scratch) };
                     // SAFETY: `supports` checked AVX-512F.
-                    unsafe { finish_forward(g, &d, &scratch, b, relu, y_b) };
+                    unsafe { finish_forward(g, &d, &scratch, b, relu, &mut compact, y_b) };
                 }
             });
     };
@@ -645,7 +679,10 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
 }
 
 /// The valid wide positions of `scratch` (`[op][p_round]`) plus bias, ReLU'd,
-/// into the compact `[c_out, oh, ow]` output of one sample.
+/// into the compact `[c_out, oh, ow]` output `y` of one sample, through
+/// `compact` (one sample, in cache) and non-temporal stores: `y` is a
+/// batch-sized map, read back only after the whole batch is done, so
+/// streaming it saves the read-for-ownership of every line.
 ///
 /// # Safety
 /// AVX-512F available (for the vectorised loops).
@@ -656,18 +693,19 @@ unsafe fn finish_forward(
     scratch: &[f32],
     b: &[f32],
     relu: bool,
+    compact: &mut [f32],
     y: &mut [std::mem::MaybeUninit<f32>],
 ) {
     use std::arch::x86_64::*;
     let ohw = g.oh * g.ow;
-    assert!(y.len() >= g.c_out * ohw && scratch.len() >= g.c_out * d.p_round);
-    assert!(g.oh == 0 || (g.oh - 1) * g.w + g.ow <= d.p_round);
-    let (src, dst) = (scratch.as_ptr(), y.as_mut_ptr().cast::<f32>());
+    assert!(compact.len() >= g.c_out * ohw && scratch.len() >= g.c_out * d.p_round);
+    assert!(g.oh == 0 || (g.oh - 1) * d.row + g.ow <= d.p_round);
+    let (src, dst) = (scratch.as_ptr(), compact.as_mut_ptr());
     let zero = _mm512_setzero_ps();
     for o in 0..g.c_out {
         let bias = _mm512_set1_ps(b.get(o).copied().unwrap_or(0.0));
         for oy in 0..g.oh {
-            let (s_row, d_row) = (o * d.p_round + oy * g.w, o * ohw + oy * g.ow);
+            let (s_row, d_row) = (o * d.p_round + oy * d.row, o * ohw + oy * g.ow);
             let mut x = 0;
             while x < g.ow {
                 let m: u16 = if g.ow - x >= 16 {
@@ -688,6 +726,45 @@ unsafe fn finish_forward(
             }
         }
     }
+    // SAFETY: AVX-512F as above.
+    unsafe { stream_store(&compact[..g.c_out * ohw], y) };
+}
+
+/// `dst[i] = src[i]` (`dst.len() >= src.len()`, asserted) with
+/// non-temporal stores for the 64-byte lines of `dst` that `src` fills, and
+/// a store fence after them.
+///
+/// # Safety
+/// AVX-512F available.
+#[target_feature(enable = "avx512f")]
+unsafe fn stream_store(src: &[f32], dst: &mut [std::mem::MaybeUninit<f32>]) {
+    use std::arch::x86_64::*;
+    let n = src.len();
+    assert!(dst.len() >= n);
+    let (s, d) = (src.as_ptr(), dst.as_mut_ptr().cast::<f32>());
+    // elements before the first 64-byte boundary of `dst` (f32-aligned, so
+    // a whole number of elements)
+    let head = (d.align_offset(64)).min(n);
+    let mut i = 0;
+    while i < head {
+        // SAFETY: i < head ≤ n, inside both slices.
+        unsafe { d.add(i).write(*s.add(i)) };
+        i += 1;
+    }
+    while i + 16 <= n {
+        // SAFETY: 16 elements from i < n inside both slices; `d + i` is
+        // 64-byte aligned (i ≥ head, steps of 16 floats).
+        unsafe { _mm512_stream_ps(d.add(i), _mm512_loadu_ps(s.add(i))) };
+        i += 16;
+    }
+    while i < n {
+        // SAFETY: i < n, inside both slices.
+        unsafe { d.add(i).write(*s.add(i)) };
+        i += 1;
+    }
+    // the streamed lines are weakly ordered: make them visible before the
+    // task ends (and another thread reads them)
+    _mm_sfence();
 }
 
 /// Per-task buffers of [`backward`].
@@ -711,12 +788,67 @@ struct BackScratch {
     db: Vec<f32>,
 }
 
-/// Gradients of `relu?(conv(x, w) + b)` (stride 1, no padding) given its
-/// output `y` and output gradient `dy`: bf16 products with fp32 accumulation;
-/// the bias gradient is summed in fp32. Other geometries, or no AMX, run the
-/// fp32 `conv_cpu` path.
+/// Gradients of `relu?(conv(x, w) + b)` (stride 1 or 2, no padding) given
+/// its input `x` (f32 or u8), output `y` and output gradient `dy`: bf16
+/// products with fp32 accumulation; the bias gradient is summed in fp32.
+/// Other geometries, or no AMX, run the fp32 path; so does the input
+/// gradient of a stride-2 convolution (the encoders' first layers need
+/// none).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn backward(
+pub(crate) fn backward<T: InputElem>(
+    g: &ConvGeom,
+    x: &[T],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
+    if !supports(g) {
+        return fp32_backward(g, x, w, y, dy, relu, need);
+    }
+    if g.stride == 2 {
+        let mut grads = backward_s2(g, x, y, dy, relu, need);
+        if need.dx {
+            let dx_only = GradMask {
+                dx: true,
+                dw: false,
+                db: false,
+            };
+            grads.dx = fp32_backward(g, x, w, y, dy, relu, dx_only).dx;
+        }
+        return grads;
+    }
+    match T::as_f32(x) {
+        Some(x) => backward_s1(g, x, w, y, dy, relu, need),
+        None => backward_s1(g, &to_f32(x), w, y, dy, relu, need),
+    }
+}
+
+/// The fp32 kernels' [`backward`] (the direct kernels read a u8 input as it
+/// is where they can).
+#[allow(clippy::too_many_arguments)]
+fn fp32_backward<T: InputElem>(
+    g: &ConvGeom,
+    x: &[T],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
+    match T::as_f32(x) {
+        Some(x) => super::conv_cpu::backward(g, x, w, y, dy, relu, need),
+        None if super::direct::supports(g) && !need.dx => {
+            super::direct::backward(g, x, w, y, dy, relu, need)
+        }
+        None => super::conv_cpu::backward(g, &to_f32(x), w, y, dy, relu, need),
+    }
+}
+
+/// [`backward`] for stride 1.
+#[allow(clippy::too_many_arguments)]
+fn backward_s1(
     g: &ConvGeom,
     x: &[f32],
     w: &[f32],
@@ -725,9 +857,6 @@ pub(crate) fn backward(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
-    if !supports(g) {
-        return super::conv_cpu::backward(g, x, w, y, dy, relu, need);
-    }
     let d = Dims::new(g);
     let taps = d.tap_offsets(g);
     let dx_taps: Vec<usize> = taps.iter().map(|&t| d.pad - t).collect();
@@ -817,12 +946,12 @@ pub(crate) fn backward(
                 };
                 // SAFETY: tiles loaded; hw_round + PAD ≤ H·W + 31 + PAD < glen.
                 unsafe { op.run(&mut s.dx_out) };
-                // every element of this sample's dx is written here
+                // every element of this sample's dx is written here (streamed:
+                // dx is a batch-sized map, see `finish_forward`)
                 for (c, row) in dx_b.chunks_mut(d.hw).enumerate() {
                     let src = &s.dx_out[c * d.hw_round..c * d.hw_round + d.hw];
-                    row.iter_mut().zip(src).for_each(|(r, &v)| {
-                        r.write(v);
-                    });
+                    // SAFETY: `supports` checked AVX-512F.
+                    unsafe { stream_store(src, row) };
                 }
             }
         }
@@ -879,7 +1008,7 @@ unsafe fn build_grad(
     for o in 0..g.c_out {
         let dst = &mut s.gw[o * d.p_round..(o + 1) * d.p_round];
         for oy in 0..g.oh {
-            let row = &mut dst[oy * g.w..oy * g.w + g.ow];
+            let row = &mut dst[oy * d.row..oy * d.row + g.ow];
             let src = &dy[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
             if relu {
                 let ys = &y[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
@@ -942,13 +1071,235 @@ unsafe fn build_grad(
     }
 }
 
+/// A stride-2 unpadded convolution as one GEMM on the tiles.
+///
+/// The sample is split into its four parity phases, as for the fp32 direct
+/// kernels (`direct::staged_sample`): in the phases, tap `(ky, kx)` of
+/// output `(oy, ox)` reads phase `(ky mod 2, kx mod 2)` at
+/// `(oy + ky/2, ox + kx/2)`, a constant offset `off_t` from the wide
+/// position `p = oy·⌈W/2⌉ + ox`. The first layer of an encoder has few
+/// channels (9, or 3 per frame), so one tile row of 32 channels would be
+/// mostly padding; instead the taps are folded into the contraction
+/// (im2col over the phases): operand row `k = t·C₂ + c` (`C₂` = C rounded up
+/// to even) is channel c's phases shifted by `off_t`, built by one copy per
+/// row. The tiles then see one "tap" with `K = T·C₂` (81 → 96 for 9 channels)
+/// and 64-byte-aligned rows.
+struct Phases {
+    /// The sizes of the GEMM: `row = ⌈W/2⌉`, `cp` = `T·C₂` rounded up to
+    /// [`CH`], one tap, operand rows of `xlen = p_round` positions.
+    d: Dims,
+    /// Channels rounded up to even.
+    c2: usize,
+    /// Offset of each tap in a channel's phases.
+    offs: Vec<usize>,
+    /// Positions of one channel's four phases.
+    plen: usize,
+    /// Row length of the staged (unshifted) bf16 buffers: `≥ plen` and
+    /// `≥ max(offs) + p_round`, so every shifted row is in bounds.
+    slen: usize,
+}
+
+impl Phases {
+    fn new(g: &ConvGeom) -> Self {
+        let (h2, w2) = (g.h.div_ceil(2), g.w.div_ceil(2));
+        let hw2 = h2 * w2;
+        let p = (g.oh - 1) * w2 + g.ow;
+        let p_round = p.next_multiple_of(PB);
+        let offs: Vec<usize> = (0..g.k)
+            .flat_map(|ky| {
+                (0..g.k).map(move |kx| ((ky % 2) * 2 + kx % 2) * hw2 + (ky / 2) * w2 + kx / 2)
+            })
+            .collect();
+        let c2 = g.c_in.next_multiple_of(2);
+        let taps = g.k * g.k;
+        let plen = 4 * hw2;
+        let max_off = offs.iter().copied().max().unwrap_or(0);
+        Self {
+            d: Dims {
+                row: w2,
+                hw: plen,
+                p_round,
+                hw_round: 0,
+                taps,
+                pad: 0,
+                cp: (taps * c2).next_multiple_of(CH),
+                op: g.c_out.next_multiple_of(CH),
+                xlen: p_round,
+                glen: 0,
+            },
+            c2,
+            offs,
+            plen,
+            slen: (max_off + p_round).max(plen).next_multiple_of(32),
+        }
+    }
+
+    /// Forward weights `w[o][c][t]` → bf16 `[op][cp]`, column `t·C₂ + c`.
+    fn pack_weights(&self, g: &ConvGeom, w: &[f32]) -> Aligned<u16> {
+        let d = &self.d;
+        let mut a = Aligned::zeroed(d.op * d.cp);
+        for o in 0..g.c_out {
+            for c in 0..g.c_in {
+                for t in 0..d.taps {
+                    a[o * d.cp + t * self.c2 + c] = bf16(w[(o * g.c_in + c) * d.taps + t]);
+                }
+            }
+        }
+        a
+    }
+
+    /// `dst[t·n + j][..p_round] = src[j][off_t..][..p_round]` for every tap
+    /// t and staged row `j < n` (rows `slen` apart in `src`, `p_round` apart
+    /// in `dst`); rows of `dst` past `T·n` are left as they are (zero).
+    fn shifted_rows<E: Copy>(&self, src: &[E], n: usize, dst: &mut [E]) {
+        let len = self.d.p_round;
+        for (t, &off) in self.offs.iter().enumerate() {
+            for j in 0..n {
+                let from = &src[j * self.slen + off..j * self.slen + off + len];
+                dst[(t * n + j) * len..(t * n + j + 1) * len].copy_from_slice(from);
+            }
+        }
+    }
+}
+
+/// [`forward`] for stride 2 (see [`Phases`]).
+fn forward_s2<T: InputElem>(g: &ConvGeom, x: &[T], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+    let ph = Phases::new(g);
+    let d = &ph.d;
+    let wa = ph.pack_weights(g, w);
+    let (in_len, out_len) = (g.in_len(), g.out_len());
+    if g.batch * out_len == 0 {
+        return Vec::new();
+    }
+    let per = super::samples_per_task(g.batch);
+    let one_tap = [0usize];
+    let fill = |y: &mut [std::mem::MaybeUninit<f32>]| {
+        y.par_chunks_mut(per * out_len)
+            .zip(x.par_chunks(per * in_len))
+            .for_each(|(ys, xs)| {
+                let mut staged = Vec::new();
+                // channel pairs of the phases, then shifted per tap
+                let mut pairs = Aligned::<u32>::zeroed(ph.c2 / 2 * ph.slen);
+                let mut xb = Aligned::<u32>::zeroed(d.cp / 2 * d.xlen);
+                let mut scratch = Aligned::<f32>::zeroed(d.op * d.p_round);
+                let mut compact = Aligned::<f32>::zeroed(out_len);
+                // SAFETY: `supports` checked AMX.
+                let _tiles = unsafe { Tiles::load() };
+                for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
+                    let phases = super::direct::staged_sample(g, x_b, &mut staged);
+                    pack_channel_pairs(phases, g.c_in, ph.plen, &mut pairs, ph.slen, 0);
+                    ph.shifted_rows(&pairs, ph.c2 / 2, &mut xb);
+                    let op = TapGemm {
+                        a: &wa,
+                        m_pad: d.op,
+                        k_pad: d.cp,
+                        b: &xb,
+                        blen: d.xlen,
+                        taps: &one_tap,
+                        positions: d.p_round,
+                    };
+                    // SAFETY: tiles loaded; one tap at offset 0, p_round = xlen.
+                    unsafe { op.run(&mut scratch) };
+                    // SAFETY: `supports` checked AVX-512F.
+                    unsafe { finish_forward(g, d, &scratch, b, relu, &mut compact, y_b) };
+                }
+            });
+    };
+    // SAFETY: the chunks cover `y`; `finish_forward` writes every element of
+    // each sample's `[c_out, oh, ow]`.
+    unsafe { super::written_by(g.batch * out_len, f32::NAN, fill) }
+}
+
+/// [`backward`] for stride 2 (see [`Phases`]): weight and bias gradients
+/// only (the caller adds the fp32 input gradient when `need.dx`).
+fn backward_s2<T: InputElem>(
+    g: &ConvGeom,
+    x: &[T],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
+    let need = GradMask { dx: false, ..need };
+    let ph = Phases::new(g);
+    let d = &ph.d;
+    let (in_len, out_len) = (g.in_len(), g.out_len());
+    let per = super::samples_per_task(g.batch);
+    let one_tap = [0usize];
+    let sized = |on: bool, len: usize| if on { len } else { 0 };
+    let work = |first: usize, _: Option<&mut [f32]>| -> (Aligned<f32>, Vec<f32>) {
+        let n = per.min(g.batch - first);
+        let mut s = BackScratch {
+            gw: Aligned::zeroed(g.c_out * d.p_round),
+            g_dx: Aligned::zeroed(0),
+            g_dw: Aligned::zeroed(sized(need.dw, d.p_round / 2 * d.op)),
+            g_rows: Aligned::zeroed(sized(need.dw, g.c_out * d.p_round)),
+            x_dw: Aligned::zeroed(sized(need.dw, d.cp * d.xlen)),
+            dx_out: Aligned::zeroed(0),
+            dw_acc: Aligned::zeroed(sized(need.dw, d.cp * d.op)),
+            db: vec![0.0; sized(need.db, g.c_out)],
+        };
+        if !(need.dw || need.db) {
+            return (s.dw_acc, s.db);
+        }
+        let mut staged = Vec::new();
+        let mut rows = Aligned::<u16>::zeroed(sized(need.dw, ph.c2 * ph.slen));
+        // SAFETY: `supports` checked AMX.
+        let _tiles = unsafe { Tiles::load() };
+        for smp in first..first + n {
+            let dy_b = &dy[smp * out_len..(smp + 1) * out_len];
+            let y_b = &y[smp * out_len..(smp + 1) * out_len];
+            // SAFETY: `supports` checked AVX-512F/BW/BF16.
+            unsafe { build_grad(g, d, dy_b, y_b, relu, &mut s, need) };
+            if need.dw {
+                let x_b = &x[smp * in_len..(smp + 1) * in_len];
+                let phases = super::direct::staged_sample(g, x_b, &mut staged);
+                for (c, row) in phases.chunks(ph.plen).enumerate() {
+                    to_bf16(row, &mut rows[c * ph.slen..c * ph.slen + ph.plen]);
+                }
+                ph.shifted_rows(&rows, ph.c2, &mut s.x_dw);
+                let op = DwGemm {
+                    x: &s.x_dw,
+                    cp: d.cp,
+                    xlen: d.xlen,
+                    g: &s.g_dw,
+                    op: d.op,
+                    taps: &one_tap,
+                    positions: d.p_round,
+                };
+                // SAFETY: tiles loaded; one tap at offset 0, p_round = xlen.
+                unsafe { op.run(&mut s.dw_acc) };
+            }
+        }
+        (s.dw_acc, s.db)
+    };
+    let partials = super::conv_cpu::per_task(g.batch, per, in_len, None, work);
+    let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);
+    let mut db = need.db.then(|| vec![0.0f32; g.c_out]);
+    for (acc, pb) in &partials {
+        if let Some(dw) = dw.as_mut() {
+            for o in 0..g.c_out {
+                for c in 0..g.c_in {
+                    for t in 0..d.taps {
+                        dw[(o * g.c_in + c) * d.taps + t] += acc[(t * ph.c2 + c) * d.op + o];
+                    }
+                }
+            }
+        }
+        if let Some(db) = db.as_mut() {
+            db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
+        }
+    }
+    ConvGrads { dx: None, dw, db }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// f64 reference forward: `relu?(conv(x, w) + b)` (stride 1, no pad).
+    /// f64 reference forward: `relu?(conv(x, w) + b)` (no padding).
     fn ref_forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f64> {
         let (k, t_n) = (g.k, g.k * g.k);
         let mut y = vec![0.0f64; g.batch * g.out_len()];
@@ -960,7 +1311,8 @@ mod tests {
                         for c in 0..g.c_in {
                             for ky in 0..k {
                                 for kx in 0..k {
-                                    let xv = x[((n * g.c_in + c) * g.h + oy + ky) * g.w + ox + kx];
+                                    let (iy, ix) = (oy * g.stride + ky, ox * g.stride + kx);
+                                    let xv = x[((n * g.c_in + c) * g.h + iy) * g.w + ix];
                                     let wv = w[(o * g.c_in + c) * t_n + ky * k + kx];
                                     s += xv as f64 * wv as f64;
                                 }
@@ -1005,7 +1357,8 @@ mod tests {
                         for c in 0..g.c_in {
                             for ky in 0..k {
                                 for kx in 0..k {
-                                    let xi = ((n * g.c_in + c) * g.h + oy + ky) * g.w + ox + kx;
+                                    let (iy, ix) = (oy * g.stride + ky, ox * g.stride + kx);
+                                    let xi = ((n * g.c_in + c) * g.h + iy) * g.w + ix;
                                     let wi = (o * g.c_in + c) * t_n + ky * k + kx;
                                     dx[xi] += gv * w[wi] as f64;
                                     dw[wi] += gv * x[xi] as f64;
@@ -1034,18 +1387,36 @@ mod tests {
         (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
     }
 
+    /// Checks forward and all three gradients of one stride-1 shape against
+    /// the f64 reference (see [`check_strided`]).
+    fn check(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, relu: bool) {
+        check_strided(batch, c_in, h, w, c_out, k, 1, relu);
+    }
+
     /// Checks forward and all three gradients of one shape against the f64
     /// reference: within bf16 tolerance, and not within fp32 rounding (so the
-    /// bf16 tile path really ran).
-    fn check(batch: usize, c_in: usize, h: usize, w: usize, c_out: usize, k: usize, relu: bool) {
-        let g = ConvGeom::new(batch, c_in, h, w, c_out, k, 1, 0).expect("valid geometry");
-        let seed = (batch * 1_000_003 + c_in * 1009 + h * 101 + w * 7 + c_out * 3 + k) as u64;
+    /// bf16 tile path really ran). Stride 2 has no input gradient on the
+    /// tiles: its dx is the fp32 path's, within fp32 tolerance.
+    #[allow(clippy::too_many_arguments)]
+    fn check_strided(
+        batch: usize,
+        c_in: usize,
+        h: usize,
+        w: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        relu: bool,
+    ) {
+        let g = ConvGeom::new(batch, c_in, h, w, c_out, k, stride, 0).expect("valid geometry");
+        let seed = (batch * 1_000_003 + c_in * 1009 + h * 101 + w * 7 + c_out * 3 + k) as u64
+            + 17 * stride as u64;
         let mut rng = ChaCha8Rng::seed_from_u64(seed + relu as u64);
         let x = random(&mut rng, batch * g.in_len());
         let wt = random(&mut rng, c_out * c_in * k * k);
         let b = random(&mut rng, c_out);
         let dy = random(&mut rng, batch * g.out_len());
-        let shape = format!("b{batch} {c_in}→{c_out} k{k} {h}×{w} relu={relu}");
+        let shape = format!("b{batch} {c_in}→{c_out} k{k} s{stride} {h}×{w} relu={relu}");
 
         let y_ref = ref_forward(&g, &x, &wt, &b, relu);
         let y = forward(&g, &x, &wt, &b, relu);
@@ -1069,12 +1440,17 @@ mod tests {
             rel_err(&dw, &dw_ref),
             rel_err(&db, &db_ref),
         );
-        assert!(e_dx <= 2e-2, "dx {shape}: rel err {e_dx}");
+        let dx_tol = if stride == 1 { 2e-2 } else { 1e-4 };
+        assert!(e_dx <= dx_tol, "dx {shape}: rel err {e_dx}");
         assert!(e_dw <= 2e-2, "dw {shape}: rel err {e_dw}");
         // the bias gradient is an fp32 sum
         assert!(e_db <= 1e-4, "db {shape}: rel err {e_db}");
         // bf16 products: well above fp32 rounding (~1e-7)
-        for (name, e) in [("forward", e_y), ("dx", e_dx), ("dw", e_dw)] {
+        let mut bf16_results = vec![("forward", e_y), ("dw", e_dw)];
+        if stride == 1 {
+            bf16_results.push(("dx", e_dx));
+        }
+        for (name, e) in bf16_results {
             assert!(e > 1e-5, "{name} {shape}: rel err {e} too small for bf16");
         }
 
@@ -1159,8 +1535,56 @@ mod tests {
     }
 
     #[test]
+    fn matches_reference_with_stride_2() {
+        if !available() {
+            // No AMX on this CPU/OS (see above).
+            return;
+        }
+        // the encoders' first layers: 9 stacked channels, 3 per frame
+        check_strided(3, 9, 84, 84, 32, 3, 2, true);
+        check_strided(2, 3, 84, 84, 32, 3, 2, true);
+        // odd sizes (uneven phases), odd channels, other kernels
+        check_strided(2, 5, 11, 9, 7, 3, 2, false);
+        check_strided(1, 2, 10, 13, 33, 2, 2, true);
+        check_strided(2, 4, 15, 14, 6, 5, 2, true);
+        check_strided(1, 12, 3, 3, 8, 3, 2, false); // one output position
+    }
+
+    #[test]
+    fn stride_2_reads_u8_pixels_as_their_f32_values() {
+        if !available() {
+            // No AMX on this CPU/OS (see above).
+            return;
+        }
+        let g = ConvGeom::new(3, 9, 20, 17, 32, 3, 2, 0).expect("valid geometry");
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let px: Vec<u8> = (0..3 * g.in_len()).map(|_| rng.gen()).collect();
+        let xf: Vec<f32> = px.iter().map(|&v| v as f32).collect();
+        let w: Vec<f32> = random(&mut rng, 32 * 9 * 9)
+            .iter()
+            .map(|v| v / 255.0)
+            .collect();
+        let b = random(&mut rng, 32);
+        let y = forward(&g, &px, &w, &b, true);
+        assert_eq!(y, forward(&g, &xf, &w, &b, true));
+        let e = rel_err(&y, &ref_forward(&g, &xf, &w, &b, true));
+        assert!(e <= 2e-2 && e > 1e-5, "u8 forward rel err {e}");
+        let dy = random(&mut rng, 3 * g.out_len());
+        let need = GradMask {
+            dx: false,
+            dw: true,
+            db: true,
+        };
+        let from_u8 = backward(&g, &px, &w, &y, &dy, true, need);
+        let from_f32 = backward(&g, &xf, &w, &y, &dy, true, need);
+        assert!(from_u8.dx.is_none());
+        assert_eq!(from_u8.dw, from_f32.dw);
+        assert_eq!(from_u8.db, from_f32.db);
+    }
+
+    #[test]
     fn other_geometries_fall_back_to_fp32() {
-        // stride 2: not an AMX geometry, so the fp32 path runs (exact-ish)
+        // padding: not an AMX geometry, so the fp32 path runs (exact-ish)
         let g = ConvGeom::new(2, 3, 9, 9, 4, 3, 2, 1).expect("valid geometry");
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let x = random(&mut rng, 2 * g.in_len());

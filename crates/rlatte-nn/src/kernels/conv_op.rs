@@ -38,12 +38,16 @@ impl Input<'_> {
 impl FastConv2d {
     // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels
     // themselves where AMX cannot (geometry, CPU, tile permission). A u8
-    // input goes to the direct kernels (stride 2, no input gradient: fp32
-    // in both precisions, as the AMX path has no stride-2 kernel).
+    // input (stride 2, no input gradient) goes to the AMX kernels with
+    // `Bf16` and to the direct kernels otherwise.
     pub(crate) fn forward(&self, x: Input<'_>, w: &[f32], b: &[f32]) -> Result<Vec<f32>> {
         let x = match x {
             Input::F32(x) => x,
             Input::U8(x) => {
+                #[cfg(target_arch = "x86_64")]
+                if self.precision == ConvPrecision::Bf16 {
+                    return Ok(super::amx::forward(&self.geom, x, w, b, self.relu));
+                }
                 #[cfg(target_arch = "x86_64")]
                 return Ok(super::direct::forward(&self.geom, x, w, b, self.relu));
                 #[cfg(not(target_arch = "x86_64"))]
@@ -69,6 +73,12 @@ impl FastConv2d {
             Input::F32(x) => x,
             Input::U8(x) => {
                 let need = GradMask { dx: false, ..need };
+                #[cfg(target_arch = "x86_64")]
+                if self.precision == ConvPrecision::Bf16 {
+                    return Ok(super::amx::backward(
+                        &self.geom, x, w, y, dy, self.relu, need,
+                    ));
+                }
                 #[cfg(target_arch = "x86_64")]
                 return Ok(super::direct::backward(
                     &self.geom, x, w, y, dy, self.relu, need,

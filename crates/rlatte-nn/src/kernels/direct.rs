@@ -36,7 +36,7 @@
 //! back to the im2col path otherwise.
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{backward, forward};
+pub(crate) use imp::{backward, forward, staged_sample};
 
 /// A 1×1 convolution of one sample on one thread:
 /// `out[o·n + p] = bias[o] + Σ_c wt[c·c_out + o] · x[c·n + p]` (`bias` empty:
@@ -696,6 +696,19 @@ mod imp {
             buf.iter_mut().zip(x).for_each(|(d, &v)| *d = v.into());
         }
         buf
+    }
+
+    /// One sample `x` (`[C, H, W]`, f32 or u8) as the tap kernels read it:
+    /// for stride 2 its parity phases `[C][4][⌈H/2⌉·⌈W/2⌉]` (phase
+    /// `(y mod 2)·2 + x mod 2`, zero where H or W is odd), for stride 1 the
+    /// sample itself as f32 `[C][H·W]`. Written into `buf` where a copy is
+    /// needed (grown on first use, reused for the following samples).
+    pub(crate) fn staged_sample<'a, T: InputElem>(
+        g: &ConvGeom,
+        x: &'a [T],
+        buf: &'a mut Vec<f32>,
+    ) -> &'a [f32] {
+        sample_input(g, &Wide::new(g), x, buf)
     }
 
     /// Builds `G[o, PAD + p]` for one sample from its output gradient `dy`
