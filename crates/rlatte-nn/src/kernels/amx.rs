@@ -769,14 +769,12 @@ unsafe fn stream_store(src: &[f32], dst: &mut [std::mem::MaybeUninit<f32>]) {
 
 /// Per-task buffers of [`backward`].
 struct BackScratch {
-    /// Masked output gradient of one sample, fp32 wide `[c_out][p_round]`
-    /// (zeros at thrown-away and rounding positions).
-    gw: Aligned<f32>,
     /// Output-channel pairs `[op/2][glen]`, front padded (input gradient).
     g_dx: Aligned<u32>,
     /// Position pairs `[p_round/2][op]` (weight gradient).
     g_dw: Aligned<u32>,
-    /// `gw` as bf16 rows `[c_out][p_round]` (staging for `g_dw`).
+    /// The masked output gradient as bf16 wide rows `[c_out][p_round]`
+    /// (staging for `g_dw`).
     g_rows: Aligned<u16>,
     /// The input as bf16 rows `[cp][xlen]` (weight gradient).
     x_dw: Aligned<u16>,
@@ -873,7 +871,6 @@ fn backward_s1(
      -> (Aligned<f32>, Vec<f32>) {
         let n = per.min(g.batch - first);
         let mut s = BackScratch {
-            gw: Aligned::zeroed(g.c_out * d.p_round),
             g_dx: if need.dx {
                 Aligned::zeroed(d.op / 2 * d.glen)
             } else {
@@ -989,8 +986,13 @@ fn backward_s1(
     ConvGrads { dx, dw, db }
 }
 
-/// Builds this sample's masked output gradient (fp32 wide) and from it the
-/// bf16 operands the gradient kernels need; adds the bias gradient.
+/// Builds this sample's bf16 output-gradient operands in one pass over
+/// `dy` (and `y` for the ReLU mask): the output-channel pairs `g_dx` for the
+/// input gradient and the rows `g_rows`, transposed to the position pairs
+/// `g_dw`, for the weight gradient; adds the bias gradient (fp32 sums of
+/// the masked gradient). Positions outside the valid outputs (the wide rows'
+/// thrown-away columns, rounding, the input gradient's front pad) are never
+/// written, so they stay zero.
 ///
 /// # Safety
 /// AVX-512F/BW/BF16 available.
@@ -1004,45 +1006,99 @@ unsafe fn build_grad(
     s: &mut BackScratch,
     need: GradMask,
 ) {
+    use std::arch::x86_64::*;
     let ohw = g.oh * g.ow;
-    for o in 0..g.c_out {
-        let dst = &mut s.gw[o * d.p_round..(o + 1) * d.p_round];
-        for oy in 0..g.oh {
-            let row = &mut dst[oy * d.row..oy * d.row + g.ow];
-            let src = &dy[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
+    assert!(dy.len() >= g.c_out * ohw && (!relu || y.len() >= g.c_out * ohw));
+    assert!(g.oh == 0 || (g.oh - 1) * d.row + g.ow <= d.p_round);
+    assert!(!need.dx || s.g_dx.len() >= d.op / 2 * d.glen && d.pad + d.p_round <= d.glen);
+    assert!(!need.dw || s.g_rows.len() >= g.c_out * d.p_round);
+    assert!(!need.db || s.db.len() >= g.c_out);
+    // word 2i ← channel o0's g[i] (words 0..16 of the conversion), word
+    // 2i+1 ← channel o1's (words 16..32), as in `simd::pairs`
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    let zero = _mm512_setzero_ps();
+    let (dyp, yp) = (dy.as_ptr(), y.as_ptr());
+    let (gdx, grows) = (s.g_dx.as_mut_ptr(), s.g_rows.as_mut_ptr());
+    // the masked gradient of 16 positions of channel o from compact index i
+    let load = |o: usize, i: usize, m: u16| -> __m512 {
+        if o >= g.c_out {
+            return zero;
+        }
+        // SAFETY: lanes `< ow − x` of one compact row of channel o < c_out
+        // (asserted above).
+        unsafe {
+            let v = _mm512_maskz_loadu_ps(m, dyp.add(o * ohw + i));
             if relu {
-                let ys = &y[o * ohw + oy * g.ow..o * ohw + (oy + 1) * g.ow];
-                for ((r, &v), &yv) in row.iter_mut().zip(src).zip(ys) {
-                    *r = if yv > 0.0 { v } else { 0.0 };
-                }
+                let keep = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(
+                    m,
+                    _mm512_maskz_loadu_ps(m, yp.add(o * ohw + i)),
+                    zero,
+                );
+                _mm512_maskz_mov_ps(keep, v)
             } else {
-                row.copy_from_slice(src);
+                v
+            }
+        }
+    };
+    for pair in 0..g.c_out.div_ceil(2) {
+        let (o0, o1) = (2 * pair, 2 * pair + 1);
+        let (mut sum0, mut sum1) = (zero, zero);
+        for oy in 0..g.oh {
+            let mut x = 0;
+            while x < g.ow {
+                let m: u16 = if g.ow - x >= 16 {
+                    0xffff
+                } else {
+                    (1u16 << (g.ow - x)) - 1
+                };
+                let i = oy * g.ow + x;
+                let (g0, g1) = (load(o0, i, m), load(o1, i, m));
+                sum0 = _mm512_add_ps(sum0, g0);
+                sum1 = _mm512_add_ps(sum1, g1);
+                // SAFETY: a bit cast of 32 bf16 words.
+                let both: __m512i = unsafe { std::mem::transmute(_mm512_cvtne2ps_pbh(g1, g0)) };
+                let p = oy * d.row + x;
+                // SAFETY (all stores): lanes `< ow − x` of wide position
+                // p < p_round, inside pair row `pair < op/2` of `g_dx` (after
+                // its front pad) and inside rows o0, o1 < c_out of `g_rows`
+                // (asserted above).
+                unsafe {
+                    if need.dx {
+                        let v = _mm512_permutexvar_epi16(idx, both);
+                        _mm512_mask_storeu_epi32(gdx.add(pair * d.glen + d.pad + p).cast(), m, v);
+                    }
+                    if need.dw {
+                        let lo = _mm512_castsi512_si256(both);
+                        _mm256_mask_storeu_epi16(grows.add(o0 * d.p_round + p).cast(), m, lo);
+                        if o1 < g.c_out {
+                            let hi = _mm512_extracti64x4_epi64::<1>(both);
+                            _mm256_mask_storeu_epi16(grows.add(o1 * d.p_round + p).cast(), m, hi);
+                        }
+                    }
+                }
+                x += 16;
             }
         }
         if need.db {
-            // one sum over the channel: its thrown-away and rounding
-            // positions are zeros (never written)
-            s.db[o] += super::conv_cpu::sum_f32(dst);
+            s.db[o0] += _mm512_reduce_add_ps(sum0);
+            if o1 < g.c_out {
+                s.db[o1] += _mm512_reduce_add_ps(sum1);
+            }
         }
-    }
-    if need.dx {
-        pack_channel_pairs(&s.gw, g.c_out, d.p_round, &mut s.g_dx, d.glen, d.pad);
     }
     if need.dw {
         // bf16 rows `[o][p]` are position pairs `[o][p/2]` as dwords;
         // transpose them to `[p/2][o]` in blocks of 16 pairs
         let np = d.p_round / 2;
-        for o in 0..g.c_out {
-            let (src, dst) = (&s.gw[o * d.p_round..(o + 1) * d.p_round], &mut s.g_rows);
-            to_bf16(src, &mut dst[o * d.p_round..(o + 1) * d.p_round]);
-        }
         assert!(s.g_rows.len() >= g.c_out * d.p_round && s.g_dw.len() >= np * d.op);
         assert!(
             g.c_out <= d.op
                 && d.op.next_multiple_of(16) == d.op
                 && np * g.c_out < i32::MAX as usize
         );
-        use std::arch::x86_64::*;
         let rows = s.g_rows.as_ptr().cast::<i32>();
         let out = s.g_dw.as_mut_ptr();
         // one gather per pair index and block of 16 channels (lanes past
@@ -1230,7 +1286,6 @@ fn backward_s2<T: InputElem>(
     let work = |first: usize, _: Option<&mut [f32]>| -> (Aligned<f32>, Vec<f32>) {
         let n = per.min(g.batch - first);
         let mut s = BackScratch {
-            gw: Aligned::zeroed(g.c_out * d.p_round),
             g_dx: Aligned::zeroed(0),
             g_dw: Aligned::zeroed(sized(need.dw, d.p_round / 2 * d.op)),
             g_rows: Aligned::zeroed(sized(need.dw, g.c_out * d.p_round)),
