@@ -116,12 +116,22 @@ fn request_tile_permission() -> bool {
     false
 }
 
-/// Whether the AMX kernels run for `g`: stride 1 or 2, no padding, AMX
-/// available. (Stride 2 has no input gradient on the tiles: [`backward`]
-/// runs the fp32 path when one is asked for.)
+/// Whether the AMX kernels run for `g`: no padding, AMX available, and
+/// stride 1, or stride 2 with at least [`S2_MIN_OUT`] output channels.
+/// (Stride 2 has no input gradient on the tiles: [`backward`] runs the fp32
+/// path when one is asked for.)
 pub(crate) fn supports(g: &ConvGeom) -> bool {
-    (g.stride == 1 || g.stride == 2) && g.pad == 0 && g.c_in > 0 && available()
+    let stride_ok = g.stride == 1 || (g.stride == 2 && g.c_out >= S2_MIN_OUT);
+    stride_ok && g.pad == 0 && g.c_in > 0 && available()
 }
+
+/// Fewest output channels for which a stride-2 convolution runs on the
+/// tiles. Its cost there is mostly the per-sample packing (phase split,
+/// shifted rows, compaction), not the tile products, so narrow layers lose:
+/// R-LAtte's per-frame 3 → 10 layer (batch 384) measured 1.2–1.4× slower than
+/// the fp32 direct kernels, the pixel encoder's 9 → 32 layer 1.4–1.5× faster
+/// (`benches/benches/kernels.rs`, `conv_fwd`/`conv_fwdbwd`).
+const S2_MIN_OUT: usize = 16;
 
 /// Channel granularity: every channel count is zero-padded to a multiple of
 /// this (two 16-row tiles, or one 32-element bf16 tile row).
@@ -1599,10 +1609,26 @@ mod tests {
         check_strided(3, 9, 84, 84, 32, 3, 2, true);
         check_strided(2, 3, 84, 84, 32, 3, 2, true);
         // odd sizes (uneven phases), odd channels, other kernels
-        check_strided(2, 5, 11, 9, 7, 3, 2, false);
+        check_strided(2, 5, 11, 9, 17, 3, 2, false);
         check_strided(1, 2, 10, 13, 33, 2, 2, true);
-        check_strided(2, 4, 15, 14, 6, 5, 2, true);
-        check_strided(1, 12, 3, 3, 8, 3, 2, false); // one output position
+        check_strided(2, 4, 15, 14, 16, 5, 2, true);
+        check_strided(1, 12, 3, 3, 20, 3, 2, false); // one output position
+    }
+
+    #[test]
+    fn narrow_stride_2_layers_run_fp32() {
+        // fewer than S2_MIN_OUT outputs (R-LAtte's per-frame 3 → 10): the
+        // fp32 direct kernels, bit for bit, for f32 and u8 inputs
+        let g = ConvGeom::new(2, 3, 20, 20, 10, 3, 2, 0).expect("valid geometry");
+        assert!(!supports(&g));
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let px: Vec<u8> = (0..2 * g.in_len()).map(|_| rng.gen()).collect();
+        let xf: Vec<f32> = px.iter().map(|&v| v as f32).collect();
+        let w = random(&mut rng, 10 * 3 * 9);
+        let b = random(&mut rng, 10);
+        let y = forward(&g, &xf, &w, &b, true);
+        assert_eq!(y, super::super::conv_cpu::forward(&g, &xf, &w, &b, true));
+        assert_eq!(forward(&g, &px, &w, &b, true), y);
     }
 
     #[test]
