@@ -1,6 +1,8 @@
-//! Experimental bf16 AMX convolution for stride-1, unpadded convolutions
-//! (forward, input gradient, weight gradient) on raw NCHW f32 slices, with the
-//! same signatures and semantics as the fp32 kernels of `direct`.
+//! Experimental bf16 AMX convolution for unpadded convolutions of stride 1
+//! (forward, input gradient, weight gradient) and stride 2 (forward, weight
+//! gradient; see [`Phases`]) on raw NCHW slices (f32, or u8 pixels for the
+//! first layer), with the same signatures and semantics as the fp32 kernels
+//! of `direct`.
 //!
 //! Inputs are rounded to bf16 (round to nearest even) and multiplied on the
 //! AMX tile unit (`TDPBF16PS`) with fp32 accumulation; bias, ReLU and every
@@ -23,6 +25,12 @@
 //!   contracting over positions: A = the input `[c][p]` (plain bf16 rows),
 //!   B = `G` as position pairs `[p/2][o][2]`, C accumulated in memory
 //!   `[t][c][o]` across the samples of a task.
+//! - **stride 2**: the same forward and weight-gradient kernels with one tap,
+//!   on operands whose rows are one channel's parity phases shifted by one
+//!   tap's offset (im2col over the phases, [`Phases`]).
+//!
+//! The activations and input gradients, batch-sized maps, leave through
+//! non-temporal stores ([`stream_store`]).
 //!
 //! Speed (batch 128, 32→32, 3×3, 41×41, 2 threads, shared machine): forward
 //! ≈ 12 ms (≈ 290 GFLOP/s), forward + both gradients ≈ 40 ms, about 3× the
@@ -326,12 +334,14 @@ fn bf16(v: f32) -> u16 {
     }
 }
 
-/// Derived sizes of one stride-1 unpadded convolution on the tiles.
+/// Derived sizes of one stride-1 unpadded convolution on the tiles (a
+/// stride-2 one gets its own from [`Phases::new`]: one tap, K = taps ·
+/// channels, no input gradient).
 #[derive(Clone, Copy)]
 struct Dims {
     /// Row stride of the wide positions (W; ⌈W/2⌉ for stride 2).
     row: usize,
-    /// Input positions per channel (H·W).
+    /// Input positions per channel (H·W; the four phases for stride 2).
     hw: usize,
     /// Computed wide positions (OH−1)·W + OW, rounded up to [`PB`].
     p_round: usize,
