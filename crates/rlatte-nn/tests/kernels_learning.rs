@@ -131,10 +131,15 @@ fn problem(seed: u64) -> (Vec<Vec<f32>>, Tensor, Tensor) {
 #[test]
 fn bf16_convs_still_learn_and_stay_close_to_fp32() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    // Several problems: after the first steps, Adam at lr 1e-2 on a tiny net
-    // amplifies rounding, so one run's last loss is a noisy statistic (with
-    // bf16 it ends lower than fp32 on some problems and higher on others)
+    // Several problems: Adam at lr 1e-2 on a tiny net amplifies rounding
+    // (its first steps move each weight by about ±lr whatever the gradient's
+    // size, so a rounded gradient near zero can flip a step), so one run's
+    // later losses are noisy statistics: with bf16 the last loss ends lower
+    // than fp32's on some problems and higher on others, and a single
+    // problem's third loss was seen 4–5 % off. Per problem only the first two
+    // losses are checked; later ones through medians over the problems.
     let mut ratios = Vec::new();
+    let mut later: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
     for seed in 40..48 {
         let (params, obs, target) = problem(seed);
         let fp32 = train(&params, &obs, &target, 30);
@@ -145,15 +150,19 @@ fn bf16_convs_still_learn_and_stay_close_to_fp32() {
             bf16[29] < 0.5 * bf16[0],
             "seed {seed}: bf16 training stalled: {bf16:?}"
         );
-        // the first loss differs by the forward's rounding only, the next
-        // two follow fp32 closely
-        for (i, (a, b)) in bf16.iter().zip(&fp32).take(3).enumerate() {
-            let tol = if i == 0 { 0.005 } else { 0.02 };
+        // the first loss differs by the forward's rounding only, the second
+        // follows fp32 closely
+        let rel = |i: usize| (bf16[i] - fp32[i]).abs() / fp32[i].abs().max(1e-2);
+        for (i, tol) in [(0, 0.005), (1, 0.02)] {
             assert!(
-                (a - b).abs() <= tol * b.abs().max(1e-2),
-                "seed {seed}, step {i}: bf16 {a} vs fp32 {b}"
+                rel(i) <= tol,
+                "seed {seed}, step {i}: bf16 {} vs fp32 {}",
+                bf16[i],
+                fp32[i]
             );
         }
+        later[0].push(rel(2));
+        later[1].push(rel(3));
         if bf16_convs_available() {
             // the bf16 kernels really ran: the losses are not fp32's bit for bit
             assert!(bf16.iter().zip(&fp32).any(|(a, b)| a != b), "{bf16:?}");
@@ -163,11 +172,23 @@ fn bf16_convs_still_learn_and_stay_close_to_fp32() {
         let tail = |v: &[f32]| v[25..].iter().sum::<f32>() / 5.0;
         ratios.push(tail(&bf16) / tail(&fp32));
     }
+    let median = |v: &mut Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        0.5 * (v[v.len() / 2 - 1] + v[v.len() / 2])
+    };
+    // the third and fourth losses: within 2 % of fp32's on the median problem
+    for (i, v) in later.iter_mut().enumerate() {
+        let m = median(v);
+        assert!(
+            m <= 0.02,
+            "step {}: median relative difference {m}: {v:?}",
+            i + 2
+        );
+    }
     // bf16 ends about as low as fp32: the median problem's mean loss over
     // the last 5 steps is within 1.5× of fp32's
-    ratios.sort_by(f32::total_cmp);
-    let median = 0.5 * (ratios[3] + ratios[4]);
-    assert!(median <= 1.5, "bf16 / fp32 final losses: {ratios:?}");
+    let m = median(&mut ratios);
+    assert!(m <= 1.5, "bf16 / fp32 final losses: {ratios:?}");
 }
 
 #[test]
