@@ -987,14 +987,28 @@ fn backward_s1(
         partials = super::conv_cpu::per_task(g.batch, per, in_len, None, work);
         None
     };
+    let (dw, db) = sum_partials(g, &d, d.cp, &partials, need);
+    ConvGrads { dx, dw, db }
+}
+
+/// The per-task partial gradients of [`backward`] added up: weight-gradient
+/// accumulators `acc[(t·rows + c)·op + o]` (`rows` = channel rows per tap) into
+/// `dw[o][c][t]`, bias sums into `db` (`None` where not requested).
+fn sum_partials(
+    g: &ConvGeom,
+    d: &Dims,
+    rows: usize,
+    partials: &[(Aligned<f32>, Vec<f32>)],
+    need: GradMask,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
     let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);
     let mut db = need.db.then(|| vec![0.0f32; g.c_out]);
-    for (acc, pb) in &partials {
+    for (acc, pb) in partials {
         if let Some(dw) = dw.as_mut() {
             for o in 0..g.c_out {
                 for c in 0..g.c_in {
                     for t in 0..d.taps {
-                        dw[(o * g.c_in + c) * d.taps + t] += acc[(t * d.cp + c) * d.op + o];
+                        dw[(o * g.c_in + c) * d.taps + t] += acc[(t * rows + c) * d.op + o];
                     }
                 }
             }
@@ -1003,7 +1017,7 @@ fn backward_s1(
             db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
         }
     }
-    ConvGrads { dx, dw, db }
+    (dw, db)
 }
 
 /// Builds this sample's bf16 output-gradient operands in one pass over
@@ -1349,22 +1363,7 @@ fn backward_s2<T: InputElem>(
         (s.dw_acc, s.db)
     };
     let partials = super::conv_cpu::per_task(g.batch, per, in_len, None, work);
-    let mut dw = need.dw.then(|| vec![0.0f32; g.c_out * g.c_in * d.taps]);
-    let mut db = need.db.then(|| vec![0.0f32; g.c_out]);
-    for (acc, pb) in &partials {
-        if let Some(dw) = dw.as_mut() {
-            for o in 0..g.c_out {
-                for c in 0..g.c_in {
-                    for t in 0..d.taps {
-                        dw[(o * g.c_in + c) * d.taps + t] += acc[(t * ph.c2 + c) * d.op + o];
-                    }
-                }
-            }
-        }
-        if let Some(db) = db.as_mut() {
-            db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
-        }
-    }
+    let (dw, db) = sum_partials(g, d, ph.c2, &partials, need);
     ConvGrads { dx: None, dw, db }
 }
 
