@@ -19,7 +19,8 @@ pub struct GaussianHead {
 
 /// An actor that behaviour cloning can train: rlatte-sac's `Actor` (encoder →
 /// MLP → squashed Gaussian) implements it through an adapter in the caller.
-pub trait BcPolicy {
+/// `Sync`: [`ClonedPolicy::act`] runs the policy on a rayon worker.
+pub trait BcPolicy: Sync {
     /// Shape of one encoder input (u8, channels-first, stacked frames).
     fn input_shape(&self) -> ObsShape;
 
@@ -61,7 +62,15 @@ impl<'a> ClonedPolicy<'a> {
     }
 
     /// Deterministic action tanh(μ) for one stacked observation (u8, `obs_shape()`).
+    ///
+    /// Runs on a rayon worker ([`rlatte_nn::kernels::on_workers`]), as the
+    /// SAC agent's `act` does.
     pub fn act(&self, obs: &[u8]) -> Result<Vec<f32>> {
+        rlatte_nn::kernels::on_workers(|| self.act_here(obs))
+    }
+
+    /// [`Self::act`] on the calling thread.
+    fn act_here(&self, obs: &[u8]) -> Result<Vec<f32>> {
         if obs.len() != obs_len(self.obs_shape) {
             return Err(BcError::Dataset(format!(
                 "observation has {} bytes, the policy takes {:?} = {} bytes",

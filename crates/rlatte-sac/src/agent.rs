@@ -301,7 +301,16 @@ impl SacAgent {
 
     /// The action for one observation: `tanh(μ)` when `deterministic`, else a
     /// sample. Pixels get the evaluation transform (centre crop for `Crop`).
+    ///
+    /// Runs on a rayon worker ([`rlatte_nn::kernels::on_workers`]): the
+    /// batch-1 kernels' parallel regions then fork from a thread that stays
+    /// awake. The numbers are the same as on the calling thread.
     pub fn act(&mut self, obs: ObsRef<'_>, deterministic: bool) -> Result<Vec<f32>> {
+        rlatte_nn::kernels::on_workers(|| self.act_here(obs, deterministic))
+    }
+
+    /// [`Self::act`] on the calling thread.
+    fn act_here(&mut self, obs: ObsRef<'_>, deterministic: bool) -> Result<Vec<f32>> {
         let x = match (obs, self.obs_spec) {
             (ObsRef::Pixels(px), AgentObsSpec::Pixels(s)) => {
                 let shape = BatchShape {

@@ -1,7 +1,7 @@
 //! Agent tests: losses against a hand computation in f64 from the networks'
 //! own weights, target entropy and the α step, the tied trunk's gradients,
-//! Polyak rates and update frequencies, non-finite detection, and the
-//! agent-state round trip.
+//! Polyak rates and update frequencies, non-finite detection, the
+//! agent-state round trip, and acting on the rayon pool.
 
 use std::collections::BTreeMap;
 
@@ -544,4 +544,28 @@ fn standalone_actor_trains_its_own_trunk() {
             assert!(vals(g).iter().any(|x| *x != 0.0), "{n} has a zero gradient");
         }
     }
+}
+
+#[test]
+fn act_on_the_pool_gives_the_actors_own_action() {
+    // `act` runs on a rayon worker; the action must be the one the actor
+    // computes on the calling thread (full-size R-LAtte input: the batch-1
+    // kernels split the sample across threads).
+    let shape = PixelShape {
+        channels: 9,
+        height: 84,
+        width: 84,
+    };
+    let cfg = pixel_cfg(EncoderConfig::RLatte(RLatteConfig::default()));
+    let mut a = SacAgent::new(&cfg, AgentObsSpec::Pixels(shape), 3, 8, &DEV).unwrap();
+    let obs: Vec<u8> = (0..shape.len()).map(|i| (i * 29 % 251) as u8).collect();
+    let x = Tensor::from_slice(&obs, (1, 9, 84, 84), &DEV).unwrap();
+    let here = a.actor().dist(&x).unwrap().mode().unwrap();
+    let here: Vec<f32> = here.flatten_all().unwrap().to_vec1().unwrap();
+    let pooled = a.act(ObsRef::Pixels(&obs), true).unwrap();
+    assert_eq!(pooled.len(), 3);
+    assert_eq!(pooled, here);
+    // from inside the pool as well
+    let nested = rayon::scope(|_| a.act(ObsRef::Pixels(&obs), true).unwrap());
+    assert_eq!(nested, here);
 }

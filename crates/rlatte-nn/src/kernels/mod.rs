@@ -7,7 +7,9 @@
 //! input gradient when [`ConvParams::input_grad`] is false. On other devices
 //! and dtypes it falls back to [`reference_conv2d`] (candle's own ops), so a
 //! `cuda` build keeps working. [`adam_step`] and [`polyak`] are fused
-//! optimiser passes over raw f32 buffers.
+//! optimiser passes over raw f32 buffers. [`on_workers`] runs a batch-1
+//! forward pass on the rayon pool, so its many short parallel regions fork
+//! from a worker.
 //!
 //! Stride-1 unpadded convolutions (every 3×3 and 1×1 layer after the first)
 //! run the direct AVX-512 kernels of `direct` instead when the CPU has
@@ -27,6 +29,7 @@ mod direct;
 mod im2col;
 mod optim;
 pub(crate) mod sgemm;
+mod workers;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -39,6 +42,7 @@ pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
+pub use workers::on_workers;
 
 /// A raw pointer that may cross into rayon tasks; every task writes a
 /// disjoint region of what it points to.
