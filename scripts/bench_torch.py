@@ -13,7 +13,7 @@ Prints one line per workload: name, median ms, GFLOP/s (analytic, multiply-add =
 
 Needs torch (CPU is enough), e.g. in a venv:  python3 -m venv /tmp/torchvenv &&
 /tmp/torchvenv/bin/pip install torch   then
-/tmp/torchvenv/bin/python scripts/bench_torch.py --threads 2 [--sac [--bf16]] [--only conv_fwd/pixel_l2]
+/tmp/torchvenv/bin/python scripts/bench_torch.py --threads 2 [--sac [--bf16] [--profile pixel]] [--only conv_fwd/pixel_l2]
 """
 
 import argparse
@@ -236,13 +236,13 @@ class Agent:
         self.step += 1
 
 
-def bench_sac(only, bf16=False):
+def bench_sac(only, bf16=False, profile=None):
     import contextlib
 
     act_dim = 6
     # --bf16: bf16 autocast and channels-last tensors (oneDNN runs the convs on AMX)
     cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
-    for enc in ["pixel", "rlatte"]:
+    for enc in [profile] if profile else ["pixel", "rlatte"]:
         torch.manual_seed(0)
         agent = Agent(enc, act_dim)
         obs = torch.randint(0, 256, (B, 9, 84, 84), dtype=torch.uint8).float()
@@ -262,6 +262,18 @@ def bench_sac(only, bf16=False):
                 agent.update(obs, act, rew, next_obs, not_term)
 
         name = f"sac_update/{enc}_b128"
+        if profile:
+            # --profile ENC: torch.profiler's table over 6 updates (self CPU time)
+            from torch.profiler import ProfilerActivity
+            from torch.profiler import profile as torch_profile
+
+            two_updates()
+            with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(3):
+                    two_updates()
+            print(f"# {name}: torch.profiler over 6 updates")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+            return
         if not only or only in name:
             t = time_it(two_updates, min_time=6.0, min_reps=3, warmup=1) / 2
             report(name, t, 0)
@@ -283,6 +295,7 @@ def main():
     ap.add_argument("--no-conv", action="store_true", help="skip the conv shapes")
     ap.add_argument("--only", default="", help="run only workloads whose name contains this")
     ap.add_argument("--bf16", action="store_true", help="SAC workloads under bf16 autocast with channels-last tensors")
+    ap.add_argument("--profile", choices=["pixel", "rlatte"], help="with --sac: print torch.profiler's op table of this encoder's update instead of timing")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     mode = "bf16 autocast + channels-last (SAC)" if args.bf16 else "fp32"
@@ -290,7 +303,7 @@ def main():
     if not args.no_conv:
         bench_convs(args.only)
     if args.sac:
-        bench_sac(args.only, args.bf16)
+        bench_sac(args.only, args.bf16, args.profile)
 
 
 if __name__ == "__main__":

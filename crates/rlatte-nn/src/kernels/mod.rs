@@ -162,10 +162,12 @@ pub enum ConvPrecision {
     F32,
     /// Experimental: inputs, weights and output gradients rounded to bf16
     /// (round to nearest even), products accumulated in fp32, on the AMX
-    /// tile unit, for the stride-1 unpadded convolutions; bias, ReLU and
-    /// everything outside the convolutions stay fp32. Other convolutions, and
+    /// tile unit, for the unpadded convolutions of stride 1 and those of
+    /// stride 2 with at least 16 outputs; bias, ReLU and everything outside
+    /// the convolutions stay fp32. Other convolutions, and
     /// CPUs without AMX-BF16 (or a kernel that refuses the tile state), run
-    /// fp32. Not shown yet to leave learning unaffected (docs/benchmarks.md).
+    /// fp32. Learning with it was compared with fp32 on short SAC:Pixel
+    /// runs and on behaviour cloning (docs/results.md); it stays opt-in.
     Bf16,
 }
 
