@@ -295,14 +295,14 @@ def main():
     ap.add_argument("--no-conv", action="store_true", help="skip the conv shapes")
     ap.add_argument("--only", default="", help="run only workloads whose name contains this")
     ap.add_argument("--bf16", action="store_true", help="SAC workloads under bf16 autocast with channels-last tensors")
-    ap.add_argument("--profile", choices=["pixel", "rlatte"], help="with --sac: print torch.profiler's op table of this encoder's update instead of timing")
+    ap.add_argument("--profile", choices=["pixel", "rlatte"], help="(implies --sac) print torch.profiler's op table of this encoder's update instead of timing")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     mode = "bf16 autocast + channels-last (SAC)" if args.bf16 else "fp32"
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {mode}", flush=True)
     if not args.no_conv:
         bench_convs(args.only)
-    if args.sac:
+    if args.sac or args.profile:
         bench_sac(args.only, args.bf16, args.profile)
 
 
