@@ -20,6 +20,23 @@ pub mod files {
     pub const CHECKPOINTS: &str = "checkpoints";
     /// Written when the run reached its env-step budget.
     pub const DONE: &str = "DONE";
+    /// One row per start or resume: `started_utc,env_step,cpu_model,conv_isa,conv_precision,threads,git_commit`
+    /// (the machine and kernels each stretch of the run used).
+    pub const MACHINE_CSV: &str = "machine.csv";
+}
+
+/// The CPU's model name (`model name` in /proc/cpuinfo), or `unknown`.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "unknown".to_string())
 }
 
 /// The folder name of a run: `<task>__<encoder>[-<variant>]__s<seed>__<YYYYmmdd-HHMMSS>`.
@@ -135,6 +152,41 @@ impl RunDir {
     pub fn mark_finished(&self, env_step: u64) -> Result<()> {
         std::fs::write(self.file(files::DONE), format!("{env_step}\n"))
             .with_context(|| format!("cannot write {}", self.file(files::DONE).display()))
+    }
+
+    /// Append this process's row to `machine.csv`: the CPU, the kernels the
+    /// convolutions run (after [`rlatte_nn::kernels::set_conv_precision`]),
+    /// the rayon threads and the commit, from `env_step` on. The file is
+    /// rewritten whole through a temporary file and a rename.
+    pub fn record_machine(&self, env_step: u64) -> Result<()> {
+        let path = self.file(files::MACHINE_CSV);
+        let mut text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                "started_utc,env_step,cpu_model,conv_isa,conv_precision,threads,git_commit\n"
+                    .to_string()
+            }
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+        };
+        if !text.ends_with('\n') {
+            text.push('\n');
+        }
+        let k = rlatte_nn::kernels::kernels_in_use();
+        let precision = match k.precision {
+            rlatte_nn::kernels::ConvPrecision::F32 => "f32",
+            rlatte_nn::kernels::ConvPrecision::Bf16 => "bf16",
+        };
+        text.push_str(&format!(
+            "{},{env_step},{},{},{precision},{},{}\n",
+            timestamp(),
+            cpu_model().replace(',', ";"),
+            k.isa,
+            rayon::current_num_threads(),
+            git_commit()
+        ));
+        let tmp = self.file(".machine.csv.tmp");
+        std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))
     }
 
     /// Record the git commit.

@@ -1,7 +1,7 @@
 //! Encoder configuration (serde, RON): [`EncoderConfig`] selects the SAC-AE
 //! `pixel` encoder or the R-LAtte encoder with one of its [`Variant`]s.
 //!
-//! In RON: `Pixel((num_filters: 32, num_layers: 4, feature_dim: 50, tanh: true))`
+//! In RON: `Pixel((num_filters: 32, num_layers: 4, feature_dim: 50, tanh: false))`
 //! or `RLatte((variant: Full))`; omitted fields take their defaults. The
 //! variant also has kebab-case names (`full`, `stack-then-encode`,
 //! `hadamard-before`, `hadamard-after`, `add`, `concat`) through
@@ -60,7 +60,9 @@ pub struct PixelEncoderConfig {
     pub num_layers: usize,
     /// Output features of the head (50).
     pub feature_dim: usize,
-    /// Apply tanh after the head's LayerNorm (SAC-AE/CURL: on; RAD: off).
+    /// Apply tanh after the head's LayerNorm. Off by default, as in RAD
+    /// (whose actor and critic build their encoders with `output_logits=True`);
+    /// SAC-AE, CURL and DrQ apply it.
     pub tanh: bool,
 }
 
@@ -70,7 +72,7 @@ impl Default for PixelEncoderConfig {
             num_filters: 32,
             num_layers: 4,
             feature_dim: 50,
-            tanh: true,
+            tanh: false,
         }
     }
 }
@@ -88,7 +90,8 @@ pub struct RLatteConfig {
     pub num_layers: usize,
     /// Output features of the head (50).
     pub feature_dim: usize,
-    /// Apply tanh after the head's LayerNorm.
+    /// Apply tanh after the head's LayerNorm. Off by default: the paper uses
+    /// RAD's head, `Linear → LayerNorm` with no tanh.
     pub tanh: bool,
     /// Full model or one ablation.
     pub variant: Variant,
@@ -101,7 +104,7 @@ impl Default for RLatteConfig {
             num_filters: 32,
             num_layers: 3,
             feature_dim: 50,
-            tanh: true,
+            tanh: false,
             variant: Variant::Full,
         }
     }

@@ -3,7 +3,7 @@
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
 //! child `rlatte train` processes, as many at once as asked.
 
-use super::common::{AugKind, ExperimentFlags};
+use super::common::{AugKind, ExperimentFlags, PrecisionKind};
 use crate::config::EncoderKind;
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
@@ -35,8 +35,7 @@ impl Job {
             aug: opts.aug.filter(|_| self.encoder != EncoderKind::State),
             seed: Some(self.seed),
             env_steps: opts.env_steps,
-            // set through the --config overlay (`compute: (conv_precision: Bf16)`)
-            conv_precision: None,
+            conv_precision: opts.conv_precision,
             config: opts.config.clone(),
         }
     }
@@ -66,6 +65,10 @@ pub struct GridOptions {
     /// A RON overlay for every run.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Convolution precision of every run [default: the configuration's];
+    /// bf16 runs are labelled `-bf16` and so form runs of their own.
+    #[arg(long, value_enum)]
+    pub conv_precision: Option<PrecisionKind>,
     /// `--aug` for every pixel run (a flag of `sweep` only, set by it).
     #[arg(skip)]
     pub aug: Option<AugKind>,
@@ -144,6 +147,14 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     }
     if let Some(c) = &f.config {
         cmd.arg("--config").arg(c);
+    }
+    if let Some(p) = f.conv_precision {
+        use clap::ValueEnum;
+        let name = p
+            .to_possible_value()
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default();
+        cmd.arg("--conv-precision").arg(name);
     }
     if let Some(a) = f.aug {
         use clap::ValueEnum;

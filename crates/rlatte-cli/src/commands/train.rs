@@ -323,6 +323,7 @@ fn drive(
     let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), eval_keep)?;
     let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed.map(|r| r.env_step))?;
     let start = resumed.map_or(0, |r| r.env_step);
+    run.record_machine(start)?;
     let updates = trainer.agent().updates();
     let mut obs = Observer {
         eval,

@@ -78,8 +78,8 @@ impl EncoderKind {
     /// encoder; the augmentation is kept by the overlay).
     pub fn observation_ron(self) -> &'static str {
         match self {
-            EncoderKind::Rlatte => "Pixels((encoder: RLatte((frame_filters: 10, num_filters: 32, num_layers: 3, feature_dim: 50, tanh: true, variant: Full)), augmentation: None))",
-            EncoderKind::Pixel => "Pixels((encoder: Pixel((num_filters: 32, num_layers: 4, feature_dim: 50, tanh: true)), augmentation: None))",
+            EncoderKind::Rlatte => "Pixels((encoder: RLatte((frame_filters: 10, num_filters: 32, num_layers: 3, feature_dim: 50, tanh: false, variant: Full)), augmentation: None))",
+            EncoderKind::Pixel => "Pixels((encoder: Pixel((num_filters: 32, num_layers: 4, feature_dim: 50, tanh: false)), augmentation: None))",
             EncoderKind::State => "State",
         }
     }

@@ -203,6 +203,60 @@ pub fn bf16_convs_available() -> bool {
     }
 }
 
+/// The convolution kernels this process runs, as recorded next to every
+/// result: which instruction set the fast convolutions use and which
+/// arithmetic they actually run (a requested [`ConvPrecision::Bf16`] runs fp32
+/// where the CPU has no AMX-BF16).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KernelsInUse {
+    /// The instruction set of the fast convolutions.
+    pub isa: ConvIsa,
+    /// The precision the convolutions run at.
+    pub precision: ConvPrecision,
+}
+
+/// Instruction set of the fast convolutions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvIsa {
+    /// bf16 on the AMX tiles (with AVX-512 for the rest).
+    Amx,
+    /// The AVX-512 direct kernels (fp32).
+    Avx512,
+    /// im2col and the `gemm` crate's own runtime-dispatched GEMM.
+    Im2colGemm,
+}
+
+impl std::fmt::Display for ConvIsa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ConvIsa::Amx => "amx",
+            ConvIsa::Avx512 => "avx512",
+            ConvIsa::Im2colGemm => "im2col-gemm",
+        })
+    }
+}
+
+/// What the fast convolutions run in this process now, given the precision
+/// set by [`set_conv_precision`] and this CPU.
+pub fn kernels_in_use() -> KernelsInUse {
+    let bf16 = conv_precision() == ConvPrecision::Bf16 && bf16_convs_available();
+    let isa = if bf16 {
+        ConvIsa::Amx
+    } else if direct_kernels_active() {
+        ConvIsa::Avx512
+    } else {
+        ConvIsa::Im2colGemm
+    };
+    KernelsInUse {
+        isa,
+        precision: if bf16 {
+            ConvPrecision::Bf16
+        } else {
+            ConvPrecision::F32
+        },
+    }
+}
+
 /// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]`: the product of
 /// [`crate::Linear`]. On the CPU with f32 operands (and the fast path on) it
 /// runs our dense op: the inner dimension split across threads when the
