@@ -1,7 +1,11 @@
 //! End-to-end SAC benchmarks on the CPU: one full update at batch 128 (critic
 //! step with the target computation; actor and α step every second update,
 //! amortised over two updates; Polyak target updates) and one deterministic
-//! action at batch 1, for the R-LAtte and the pixel encoder, 84×84, 3 frames.
+//! action at batch 1, for the R-LAtte and the pixel encoder, 84×84, 3 frames;
+//! and DrQ's update (`drq_b128`: `SacConfig::drq()`, the pixel encoder with
+//! K = 2 target and M = 2 critic copies, so two observation and two
+//! next-observation copies per batch; the augmentation itself is not timed,
+//! as in the other update benches).
 //!
 //! Run: `cargo bench -p rlatte-benches --bench sac`; compare side by side with
 //! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks.md).
@@ -54,6 +58,22 @@ fn pixels(n: usize, seed: u64) -> Vec<u8> {
         .collect()
 }
 
+/// A batch with `extra_obs` further observation copies and `extra_next`
+/// further next-observation copies (DrQ's M − 1 and K − 1), each its own
+/// pixels.
+fn batch_with_copies(extra_obs: usize, extra_next: usize) -> Batch {
+    let dev = Device::Cpu;
+    let n = BATCH * SHAPE.channels * SHAPE.height * SHAPE.width;
+    let shape = (BATCH, SHAPE.channels, SHAPE.height, SHAPE.width);
+    // raw u8 pixels, as `SacAgent::make_batch` gives them to the update
+    let px = |seed: u64| Tensor::from_vec(pixels(n, seed), shape, &dev).unwrap();
+    Batch {
+        obs_extra: (0..extra_obs as u64).map(|i| px(10 + i)).collect(),
+        next_obs_extra: (0..extra_next as u64).map(|i| px(20 + i)).collect(),
+        ..batch()
+    }
+}
+
 fn batch() -> Batch {
     let dev = Device::Cpu;
     let n = BATCH * SHAPE.channels * SHAPE.height * SHAPE.width;
@@ -67,6 +87,8 @@ fn batch() -> Batch {
         action: Tensor::rand(-1f32, 1.0, (BATCH, ACTION_DIM), &dev).unwrap(),
         reward: Tensor::rand(0f32, 1.0, (BATCH, 1), &dev).unwrap(),
         not_terminated: Tensor::ones((BATCH, 1), candle_core::DType::F32, &dev).unwrap(),
+        obs_extra: Vec::new(),
+        next_obs_extra: Vec::new(),
     }
 }
 
@@ -110,9 +132,30 @@ fn bench_update(c: &mut Criterion) {
             })
         });
     }
-    g.finish();
     set_direct_kernels_enabled(true);
     set_conv_precision(ConvPrecision::F32);
+    // DrQ: every fast fp32 kernel, as `pixel_b128`, with K = M = 2 copies.
+    let drq = SacConfig::drq();
+    let mut a = SacAgent::new(
+        &drq,
+        AgentObsSpec::Pixels(SHAPE),
+        ACTION_DIM,
+        0,
+        &Device::Cpu,
+    )
+    .expect("DrQ agent");
+    let b = batch_with_copies(drq.copies.critic - 1, drq.copies.target - 1);
+    g.bench_function(format!("drq_b{BATCH}"), |bch| {
+        bch.iter_custom(|iters| {
+            let start = Instant::now();
+            for _ in 0..iters {
+                black_box(a.update(&b).unwrap());
+                black_box(a.update(&b).unwrap());
+            }
+            start.elapsed() / 2
+        })
+    });
+    g.finish();
 }
 
 fn bench_act(c: &mut Criterion) {

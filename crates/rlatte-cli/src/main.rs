@@ -13,6 +13,7 @@ mod plot;
 mod plot_bc;
 mod progress;
 mod run_dir;
+mod signals;
 
 use clap::Parser;
 use std::process::ExitCode;
@@ -37,6 +38,10 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             progress::clear();
+            if let Some(i) = e.downcast_ref::<signals::Interrupted>() {
+                eprintln!("stopped: {i}");
+                return ExitCode::from(signals::INTERRUPTED_EXIT);
+            }
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }

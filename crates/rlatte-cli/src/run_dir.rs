@@ -82,21 +82,26 @@ pub fn format_utc(secs: u64) -> String {
 
 /// The commit of the sources: `git rev-parse HEAD` in the current folder,
 /// else in the crate's source folder (runs started outside the repository),
-/// else `unknown`.
+/// else `unknown`; with `-dirty` appended when tracked files differ from it.
 pub fn git_commit() -> String {
-    let try_in = |dir: Option<&str>| {
+    let git = |dir: Option<&str>, args: &[&str]| {
         let mut cmd = std::process::Command::new("git");
         if let Some(d) = dir {
             cmd.args(["-C", d]);
         }
-        cmd.args(["rev-parse", "HEAD"])
+        cmd.args(args)
             .stderr(std::process::Stdio::null())
             .output()
             .ok()
             .filter(|o| o.status.success())
             .and_then(|o| String::from_utf8(o.stdout).ok())
             .map(|s| s.trim().to_string())
-            .filter(|s| !s.is_empty())
+    };
+    let try_in = |dir: Option<&str>| {
+        let head = git(dir, &["rev-parse", "HEAD"]).filter(|s| !s.is_empty())?;
+        let dirty = git(dir, &["status", "--porcelain", "--untracked-files=no"])
+            .is_some_and(|s| !s.is_empty());
+        Some(if dirty { format!("{head}-dirty") } else { head })
     };
     try_in(None)
         .or_else(|| try_in(Some(env!("CARGO_MANIFEST_DIR"))))

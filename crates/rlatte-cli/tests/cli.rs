@@ -616,3 +616,137 @@ fn pixel_encoder_with_crop_stores_the_render_and_crops_to_the_image_size() {
     let err = fails(d, &["attention", "--run-dir", "run", "--out", "att"]);
     assert!(err.contains("not an R-LAtte run"), "{err}");
 }
+
+/// `(update index)` of every update row of train.csv.
+fn update_rows(run: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(run.join("train.csv")).unwrap_or_default();
+    text.lines()
+        .filter(|l| l.starts_with("update,"))
+        .map(|l| l.split(',').nth(6).unwrap().parse().unwrap())
+        .collect()
+}
+
+#[test]
+fn sigterm_checkpoints_and_the_resumed_run_logs_nothing_twice() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let common = [
+        "train",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--env-steps",
+        "4000",
+    ];
+    // the uninterrupted reference
+    ok(d, &[&common[..], &["--run-dir", "whole"]].concat());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rlatte"))
+        .args(common)
+        .args(["--run-dir", "cut"])
+        .current_dir(d)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let cut = d.join("cut");
+    // wait until it is mid-run (past its first updates), then SIGTERM it
+    let mut waited = 0;
+    while update_rows(&cut).len() < 3 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it could be interrupted"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        waited += 1;
+        assert!(waited < 30_000, "the run never logged its first updates");
+    }
+    let pid = child.id().to_string();
+    let kill = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(75), "{stderr}");
+    assert!(
+        stderr.contains("checkpoint written at env step"),
+        "{stderr}"
+    );
+    assert!(!cut.join("DONE").exists());
+    let latest = std::fs::read_to_string(cut.join("checkpoints/latest")).unwrap();
+    let state =
+        std::fs::read_to_string(cut.join("checkpoints").join(&latest).join("state.ron")).unwrap();
+    assert!(state.contains("kind: Interrupted"), "{state}");
+    ok(d, &["train", "--resume", "cut"]);
+    assert!(cut.join("DONE").is_file());
+    let whole = d.join("whole");
+    assert_eq!(eval_steps(&cut), eval_steps(&whole));
+    assert_eq!(update_rows(&cut), update_rows(&whole));
+    let eps = episode_rows(&cut);
+    assert!(
+        eps.windows(2).all(|w| w[0].0 < w[1].0 && w[0].1 < w[1].1),
+        "episode rows repeat: {eps:?}"
+    );
+    let machine = std::fs::read_to_string(cut.join("machine.csv")).unwrap();
+    assert_eq!(
+        machine.lines().count(),
+        3,
+        "a header and one row per start: {machine}"
+    );
+}
+
+#[test]
+fn drq_is_a_whole_agent_for_train_and_sweep() {
+    let (dir, _) = setup();
+    let d = dir.path();
+    // a tiny SAC-AE encoder of the same kind, so the drq layer's shifts and copies stay
+    let tiny = d.join("tiny_drq.ron");
+    std::fs::write(
+        &tiny,
+        TINY.replace(
+            "RLatte((frame_filters: 2, num_filters: 4, num_layers: 1, feature_dim: 8))",
+            "Pixel((num_filters: 4, num_layers: 1, feature_dim: 8))",
+        ),
+    )
+    .unwrap();
+    let t = tiny.to_str().unwrap();
+    let cfg = ok(d, &["config", "--agent", "drq", "--config", t]);
+    let flat: String = cfg.split_whitespace().collect();
+    assert!(flat.contains("copies:(target:2,critic:2,)"), "{cfg}");
+    assert!(flat.contains("augmentation:Shift(pad:4,)"), "{cfg}");
+    assert!(flat.contains("tanh:true"), "{cfg}");
+    let log = ok(
+        d,
+        &[
+            "sweep",
+            "--encoders",
+            "drq",
+            "--seeds",
+            "1",
+            "--env-steps",
+            "2000",
+            "--config",
+            t,
+            "--runs-root",
+            "runs",
+        ],
+    );
+    assert!(log.contains("start  cartpole_swingup__drq__s1"), "{log}");
+    let runs = runs_in(&d.join("runs"));
+    assert_eq!(runs.len(), 1);
+    assert!(runs[0].join("DONE").is_file());
+    assert_eq!(eval_steps(&runs[0]), vec![0, 1000, 2000]);
+    assert!(
+        update_rows(&runs[0]).len() >= 2,
+        "the DrQ agent updated and logged"
+    );
+    // --agent is part of the run's config.ron: a resume may not change it
+    let err = fails(
+        d,
+        &[
+            "train",
+            "--resume",
+            runs[0].to_str().unwrap(),
+            "--agent",
+            "sac",
+        ],
+    );
+    assert!(err.contains("only --env-steps"), "{err}");
+}

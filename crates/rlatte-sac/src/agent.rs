@@ -1,6 +1,9 @@
 //! [`SacAgent`]: actor, twin critic, target critic and learned temperature,
 //! their parameter groups and optimizers, `act` and `update` exactly as RAD
-//! runs SAC (see `shared/reference/sac-rad.md`).
+//! runs SAC (see `shared/reference/sac-rad.md`), with DrQ's regularisation
+//! (Kostrikov, Yarats and Fergus 2020) when [`SacConfig::copies`] asks for
+//! more than one augmented copy: the target averaged over K copies of the next
+//! observation, the critic loss summed over M copies of the observation.
 //!
 //! Parameter groups: `critic` (encoder trunk + head + Q1 + Q2, one Adam),
 //! `actor` (its encoder head + MLP, one Adam; the trunk variables live in the
@@ -47,33 +50,82 @@ pub enum ObsRef<'a> {
 }
 
 /// A training batch as tensors (observations already augmented).
+///
+/// `obs` and `next_obs` are the first augmented copies; DrQ's further copies
+/// (drawn independently, each sample with its own shifts) are in `obs_extra`
+/// and `next_obs_extra`, empty for plain SAC / RAD.
 #[derive(Debug, Clone)]
 pub struct Batch {
     /// `[B, 3k, h, w]` raw pixels 0..=255 (`u8` from [`SacAgent::make_batch`];
-    /// f32 works too) or `[B, state_dim]`.
+    /// f32 works too) or `[B, state_dim]`. The first observation copy: the
+    /// one the actor and temperature update see.
     pub obs: Tensor,
     /// `[B, A]`.
     pub action: Tensor,
     /// `[B, 1]`.
     pub reward: Tensor,
-    /// Same layout as `obs`.
+    /// Same layout as `obs`. The first next-observation copy.
     pub next_obs: Tensor,
     /// `[B, 1]`, 1 − terminated.
     pub not_terminated: Tensor,
+    /// The M − 1 further augmented copies of the observation (DrQ's critic
+    /// copies, [`crate::config::AugmentedCopies::critic`]), each laid out as
+    /// `obs`; empty for plain SAC.
+    pub obs_extra: Vec<Tensor>,
+    /// The K − 1 further augmented copies of the next observation (DrQ's
+    /// target copies, [`crate::config::AugmentedCopies::target`]), each laid
+    /// out as `next_obs`; empty for plain SAC.
+    pub next_obs_extra: Vec<Tensor>,
+}
+
+impl Batch {
+    /// All observation copies, `obs` first.
+    pub fn obs_copies(&self) -> impl Iterator<Item = &Tensor> {
+        std::iter::once(&self.obs).chain(&self.obs_extra)
+    }
+
+    /// All next-observation copies, `next_obs` first.
+    pub fn next_obs_copies(&self) -> impl Iterator<Item = &Tensor> {
+        std::iter::once(&self.next_obs).chain(&self.next_obs_extra)
+    }
+
+    /// Every copy must have the dims of the first one.
+    fn check_copies(&self) -> Result<()> {
+        for (what, first, extra) in [
+            ("obs_extra", &self.obs, &self.obs_extra),
+            ("next_obs_extra", &self.next_obs, &self.next_obs_extra),
+        ] {
+            if let Some((i, t)) = extra
+                .iter()
+                .enumerate()
+                .find(|(_, t)| t.dims() != first.dims())
+            {
+                return Err(SacError::Input(format!(
+                    "batch {what}[{i}] has dims {:?}, the first copy {:?}",
+                    t.dims(),
+                    first.dims()
+                )));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The critic loss and its parts.
 #[derive(Debug, Clone)]
 pub struct CriticTerms {
-    /// MSE(Q1, y) + MSE(Q2, y), scalar.
+    /// Σ over the M observation copies s_i of MSE(Q1(s_i, a), y) +
+    /// MSE(Q2(s_i, a), y), scalar (M = 1: MSE(Q1, y) + MSE(Q2, y)).
     pub loss: Tensor,
-    /// Q1(s, a), `[B, 1]`.
+    /// Q1(s, a) of the first observation copy, `[B, 1]`.
     pub q1: Tensor,
-    /// Q2(s, a), `[B, 1]`.
+    /// Q2(s, a) of the first observation copy, `[B, 1]`.
     pub q2: Tensor,
-    /// Bootstrap target y (detached), `[B, 1]`.
+    /// Bootstrap target y (detached), the mean over the K next-observation
+    /// copies of their targets, `[B, 1]`.
     pub target: Tensor,
-    /// Critic trunk output of `obs` (with gradient), `[B, D]`.
+    /// Critic trunk output of the first observation copy `obs` (with
+    /// gradient), `[B, D]`.
     pub trunk_obs: Tensor,
 }
 
@@ -166,6 +218,16 @@ impl SacAgent {
         let net_obs = match (&cfg.observation, obs_spec) {
             (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(s)) => {
                 let (h, w) = p.augmentation.output_hw(s.height, s.width)?;
+                if !cfg.copies.is_single() && (h, w) == (s.height, s.width) {
+                    if let Augmentation::Crop { size } = p.augmentation {
+                        return Err(SacError::Config(format!(
+                            "copies > 1 need a random augmentation; `Crop(size: {size})` of \
+                             {}x{} frames always crops the whole frame, so the copies \
+                             would be identical",
+                            s.height, s.width
+                        )));
+                    }
+                }
                 ObsDims::Pixels(ObsShape {
                     channels: s.channels,
                     height: h,
@@ -368,14 +430,26 @@ impl SacAgent {
     }
 
     /// Turn sampled host buffers into a [`Batch`], augmenting observations and
-    /// next observations independently (as RAD and DrQ do).
+    /// next observations independently (as RAD and DrQ do). With DrQ's
+    /// copies ([`SacConfig::copies`]) every further copy is augmented
+    /// independently too, each sample with its own offsets, all from the
+    /// agent's augmentation generator, drawn in the order `obs`, `next_obs`,
+    /// `obs_extra…`, `next_obs_extra…` (one copy of each: the draws of plain SAC).
     pub fn make_batch(&mut self, s: &SampleBuffers) -> Result<Batch> {
         let b = s.batch;
+        let (mut obs_extra, mut next_obs_extra) = (Vec::new(), Vec::new());
         let (obs, next_obs) = match self.obs_spec {
-            AgentObsSpec::Pixels(p) => (
-                self.pixels_tensor(&s.obs_pixels, b, p)?,
-                self.pixels_tensor(&s.next_pixels, b, p)?,
-            ),
+            AgentObsSpec::Pixels(p) => {
+                let obs = self.pixels_tensor(&s.obs_pixels, b, p)?;
+                let next_obs = self.pixels_tensor(&s.next_pixels, b, p)?;
+                for _ in 1..self.cfg.copies.critic {
+                    obs_extra.push(self.pixels_tensor(&s.obs_pixels, b, p)?);
+                }
+                for _ in 1..self.cfg.copies.target {
+                    next_obs_extra.push(self.pixels_tensor(&s.next_pixels, b, p)?);
+                }
+                (obs, next_obs)
+            }
             AgentObsSpec::State(d) => {
                 if s.obs_state.len() != b * d {
                     return Err(SacError::Input(format!(
@@ -401,27 +475,57 @@ impl SacAgent {
             action: Tensor::from_slice(&s.action, (b, self.action_dim), &self.device)?,
             reward: Tensor::from_slice(&s.reward, (b, 1), &self.device)?,
             not_terminated: Tensor::from_slice(&s.not_terminated, (b, 1), &self.device)?,
+            obs_extra,
+            next_obs_extra,
         })
     }
 
-    /// The critic loss with the policy noise for a' ~ π(·|s') given explicitly
-    /// (`next_noise`: `[B, A]` standard normal). y = r + γ·(1 − terminated)·
-    /// (min(Q̄1, Q̄2)(s', a') − α·log π(a'|s')), detached.
-    pub fn critic_terms(&self, batch: &Batch, next_noise: &Tensor) -> Result<CriticTerms> {
+    /// The critic loss with the policy noise for a' ~ π(·|s') given
+    /// explicitly: `next_noise` holds one `[B, A]` standard-normal tensor per
+    /// next-observation copy (`1 + batch.next_obs_extra.len()` of them, else
+    /// [`SacError::Input`]).
+    ///
+    /// For next-observation copy j, a'_j = the policy's sample at s'_j with
+    /// `next_noise[j]` and y_j = r + γ·(1 − terminated)·(min(Q̄1, Q̄2)(s'_j,
+    /// a'_j) − α·log π(a'_j|s'_j)); the target y is the mean of the y_j,
+    /// detached. The loss is the sum over the observation copies s_i (`obs`,
+    /// then `obs_extra`) of MSE(Q1(s_i, a), y) + MSE(Q2(s_i, a), y). With one
+    /// copy of each this is plain SAC's loss, computed by the same ops.
+    pub fn critic_terms(&self, batch: &Batch, next_noise: &[Tensor]) -> Result<CriticTerms> {
+        let copies = 1 + batch.next_obs_extra.len();
+        if next_noise.len() != copies {
+            return Err(SacError::Input(format!(
+                "{} next-action noise tensors for {copies} next-observation copies",
+                next_noise.len()
+            )));
+        }
+        batch.check_copies()?;
         let alpha = self.log_alpha.as_tensor().exp()?.detach();
-        let trunk_next = self.critic.encoder().trunk(&batch.next_obs)?.detach();
-        let next = self
-            .actor
-            .dist_from_trunk(&trunk_next)?
-            .sample_with_noise(next_noise)?;
-        let next_action = next.action.detach();
-        let (tq1, tq2) = self.target.q(&batch.next_obs, &next_action)?;
-        let target_v = (tq1.minimum(&tq2)? - next.log_prob.broadcast_mul(&alpha)?)?;
+        let mut target_sum: Option<Tensor> = None;
+        for (next_obs, noise) in batch.next_obs_copies().zip(next_noise) {
+            let y = self.copy_target(batch, next_obs, noise, &alpha)?;
+            target_sum = Some(match target_sum {
+                None => y,
+                Some(sum) => (sum + y)?,
+            });
+        }
         let target =
-            (&batch.reward + (batch.not_terminated.mul(&target_v)? * self.cfg.discount)?)?.detach();
+            target_sum.ok_or_else(|| SacError::Input("no next-observation copy".into()))?;
+        let target = if copies == 1 {
+            target
+        } else {
+            (target / copies as f64)?.detach()
+        };
         let trunk_obs = self.critic.encoder().trunk(&batch.obs)?;
         let (q1, q2) = self.critic.q_from_trunk(&trunk_obs, &batch.action)?;
-        let loss = ((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)?;
+        let mut loss =
+            ((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)?;
+        for obs in &batch.obs_extra {
+            let (q1_i, q2_i) = self.critic.q(obs, &batch.action)?;
+            let loss_i =
+                ((&q1_i - &target)?.sqr()?.mean_all()? + (&q2_i - &target)?.sqr()?.mean_all()?)?;
+            loss = (loss + loss_i)?;
+        }
         Ok(CriticTerms {
             loss,
             q1,
@@ -429,6 +533,26 @@ impl SacAgent {
             target,
             trunk_obs,
         })
+    }
+
+    /// One next-observation copy's detached target y_j = r + γ·(1 −
+    /// terminated)·(min(Q̄1, Q̄2)(s'_j, a'_j) − α·log π(a'_j|s'_j)).
+    fn copy_target(
+        &self,
+        batch: &Batch,
+        next_obs: &Tensor,
+        next_noise: &Tensor,
+        alpha: &Tensor,
+    ) -> Result<Tensor> {
+        let trunk_next = self.critic.encoder().trunk(next_obs)?.detach();
+        let next = self
+            .actor
+            .dist_from_trunk(&trunk_next)?
+            .sample_with_noise(next_noise)?;
+        let next_action = next.action.detach();
+        let (tq1, tq2) = self.target.q(next_obs, &next_action)?;
+        let target_v = (tq1.minimum(&tq2)? - next.log_prob.broadcast_mul(alpha)?)?;
+        Ok((&batch.reward + (batch.not_terminated.mul(&target_v)? * self.cfg.discount)?)?.detach())
     }
 
     /// The actor and temperature losses from the critic's trunk output of `obs`
@@ -469,11 +593,33 @@ impl SacAgent {
     /// One SAC update: critic every call, actor and α every
     /// `actor_update_every`, target Polyak every `target_update_every`. A
     /// non-finite loss returns [`SacError::NonFinite`] before its optimizer steps.
+    ///
+    /// The batch must hold the configured copies (`copies.critic − 1` in
+    /// `obs_extra`, `copies.target − 1` in `next_obs_extra`, as
+    /// [`Self::make_batch`] gives), else [`SacError::Input`]. The policy noise
+    /// is drawn as K next-action tensors (one per target copy, in copy order)
+    /// and then the actor's; the actor and α see the first copy `obs`.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateMetrics> {
         let u = self.updates;
+        let copies = self.cfg.copies;
+        if batch.obs_extra.len() + 1 != copies.critic
+            || batch.next_obs_extra.len() + 1 != copies.target
+        {
+            return Err(SacError::Input(format!(
+                "batch has {} observation and {} next-observation copies, the agent's \
+                 copies.critic = {} and copies.target = {} need as many (build it with \
+                 `make_batch`)",
+                batch.obs_extra.len() + 1,
+                batch.next_obs_extra.len() + 1,
+                copies.critic,
+                copies.target
+            )));
+        }
         let b = batch.reward.dim(0)?;
         let alpha = self.alpha()?;
-        let next_noise = self.noise(b)?;
+        let next_noise = (0..copies.target)
+            .map(|_| self.noise(b))
+            .collect::<Result<Vec<_>>>()?;
         let ct = self.critic_terms(batch, &next_noise)?;
         let critic_loss = to_f32(&ct.loss)?;
         check_finite(u, "critic_loss", critic_loss)?;

@@ -33,6 +33,9 @@ pub enum CheckpointKind {
     Periodic,
     /// At the end of the run.
     Final,
+    /// The run was asked to stop (a signal) before its budget; stored like a
+    /// periodic checkpoint (`step-<agent step>`), possibly mid-episode.
+    Interrupted,
     /// A loss became non-finite; the state is the one that produced it.
     Failure(FailureReport),
 }
@@ -240,7 +243,9 @@ impl DirCheckpointSink {
 impl crate::train::CheckpointSink for DirCheckpointSink {
     fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> Result<()> {
         let name = match kind {
-            CheckpointKind::Periodic => format!("step-{:010}", ckpt.state.counter.agent_steps()),
+            CheckpointKind::Periodic | CheckpointKind::Interrupted => {
+                format!("step-{:010}", ckpt.state.counter.agent_steps())
+            }
             CheckpointKind::Final => "final".to_string(),
             CheckpointKind::Failure(r) => format!("failure-{:010}", r.update),
         };

@@ -1,9 +1,10 @@
-//! Typed configuration of the SAC agent ([`SacConfig`]) and of the training
+//! Typed configuration of the SAC agent ([`SacConfig`], with DrQ's
+//! [`AugmentedCopies`] and the [`SacConfig::drq`] preset) and of the training
 //! loop ([`TrainConfig`]); defaults are the paper's Table 1 and RAD's code
 //! (see `shared/reference/sac-rad.md`). Every constant used by the agent and
 //! the loop lives here.
 
-use rlatte_encoder::EncoderConfig;
+use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_nn::AdamConfig;
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,53 @@ pub enum TargetEntropy {
     Value(f64),
 }
 
+/// Most augmented copies of either kind: every copy is one more encoder
+/// forward (and, for critic copies, backward) over the whole batch, with its
+/// activations kept for the backward pass (about 100 MB per copy for the
+/// pixel encoder at 84×84 and batch 128), so larger values mostly exhaust
+/// memory; DrQ itself uses 2.
+pub const MAX_AUGMENTED_COPIES: usize = 8;
+
+/// DrQ's augmented copies (K target copies, M critic copies); 1 and 1 is plain SAC / RAD.
+///
+/// With K target copies the bootstrap target is the mean over K independently
+/// augmented copies of the next observation (each with its own a' ~ π(·|s'));
+/// with M critic copies the critic loss is the sum over M independently
+/// augmented copies of the observation, all regressed on that same target
+/// (Kostrikov, Yarats and Fergus 2020, "Image Augmentation Is All You Need",
+/// Algorithm 1). The actor and temperature use the first observation copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AugmentedCopies {
+    /// K: augmented copies of the next observation averaged in the target (DrQ: 2).
+    pub target: usize,
+    /// M: augmented copies of the observation summed in the critic loss (DrQ: 2).
+    pub critic: usize,
+}
+
+impl Default for AugmentedCopies {
+    /// One copy of each: plain SAC (RAD when the augmentation is random).
+    fn default() -> Self {
+        Self {
+            target: 1,
+            critic: 1,
+        }
+    }
+}
+
+impl AugmentedCopies {
+    /// DrQ's K = 2, M = 2 (the paper's Section 4 and its reference code).
+    pub const DRQ: Self = Self {
+        target: 2,
+        critic: 2,
+    };
+
+    /// True when both counts are 1 (plain SAC / RAD).
+    pub fn is_single(&self) -> bool {
+        self.target == 1 && self.critic == 1
+    }
+}
+
 /// Hyperparameters of the SAC agent.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,6 +131,10 @@ pub struct SacConfig {
     /// *before* the critic step (saves one conv forward per actor update;
     /// RAD recomputes them after the critic step, which is the default `false`).
     pub actor_reuses_critic_trunk: bool,
+    /// DrQ's K target and M critic copies of each sampled observation (1 and
+    /// 1, plain SAC, by default; more than 1 needs pixels with a random
+    /// augmentation).
+    pub copies: AugmentedCopies,
 }
 
 impl Default for SacConfig {
@@ -117,6 +169,7 @@ impl Default for SacConfig {
             target_update_every: 2,
             batch_size: 128,
             actor_reuses_critic_trunk: false,
+            copies: AugmentedCopies::default(),
         }
     }
 }
@@ -127,6 +180,69 @@ impl SacConfig {
         Self {
             observation: ObservationConfig::State,
             ..Self::default()
+        }
+    }
+
+    /// DrQ's agent (Kostrikov, Yarats and Fergus 2020): SAC on the SAC-AE
+    /// pixel encoder with random shifts, K = 2 target and M = 2 critic copies.
+    ///
+    /// Sources: the paper's hyperparameter table (Appendix) and its reference
+    /// code's `config.yaml` / `drq.py` (github.com/denisyarats/drq):
+    /// - encoder: 4 conv layers of 32 3×3 filters (stride 2, then 1), head
+    ///   Linear → 50 → LayerNorm → **tanh** (DrQ's `Encoder` applies tanh,
+    ///   unlike RAD's `output_logits=True`);
+    /// - augmentation: random shift, replicate-pad 4 then random crop back to
+    ///   84×84 (`image_pad: 4`);
+    /// - copies: K = 2, M = 2 (the paper's Section 4; the code's `obs_aug`,
+    ///   `next_obs_aug`);
+    /// - actor and Q MLPs: 2 hidden layers of 1024 (`hidden_dim: 1024`,
+    ///   `hidden_depth: 2`), log σ bounds [−10, 2] (fixed in the policy);
+    /// - Adam lr 1e-3 for actor, critic *and* log α (`lr: 1e-3`, one `lr` for
+    ///   all three optimizers), torch's default betas (0.9, 0.999) for all three,
+    ///   log α included (RAD's α uses betas (0.5, 0.999) and lr 1e-4);
+    /// - initial temperature 0.1, target entropy −|A|, discount 0.99;
+    /// - critic_tau 0.01 for the target Q networks and encoder_tau 0.05 for
+    ///   the target encoder (the paper's table; its code averages the whole
+    ///   critic, encoder included, at `critic_tau: 0.01`);
+    /// - actor and target updates every 2 updates (`actor_update_frequency: 2`,
+    ///   `critic_target_update_frequency: 2`);
+    /// - batch size 128: the code's default; the paper's results used 512
+    ///   (the code's comment asks for 512 to reproduce them). We keep 128
+    ///   so an update fits a 2-core CPU's time budget.
+    ///
+    /// Action repeat, frame stack (3) and replay size (100k) are
+    /// [`TrainConfig`]'s.
+    pub fn drq() -> Self {
+        let adam = AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        };
+        Self {
+            observation: ObservationConfig::Pixels(PixelObservationConfig {
+                encoder: EncoderConfig::Pixel(PixelEncoderConfig {
+                    num_filters: 32,
+                    num_layers: 4,
+                    feature_dim: 50,
+                    tanh: true,
+                }),
+                augmentation: Augmentation::Shift { pad: 4 },
+            }),
+            hidden_dims: vec![1024, 1024],
+            discount: 0.99,
+            init_temperature: 0.1,
+            target_entropy: TargetEntropy::NegActionDim,
+            critic_optimizer: adam,
+            actor_optimizer: adam,
+            alpha_optimizer: adam,
+            critic_tau: 0.01,
+            encoder_tau: 0.05,
+            actor_update_every: 2,
+            target_update_every: 2,
+            batch_size: 128,
+            actor_reuses_critic_trunk: false,
+            copies: AugmentedCopies::DRQ,
         }
     }
 
@@ -159,7 +275,44 @@ impl SacConfig {
         if self.hidden_dims.contains(&0) {
             return bad("hidden_dims must not contain 0".into());
         }
-        Ok(())
+        self.validate_copies()
+    }
+
+    /// `copies`: each count in `1..=MAX_AUGMENTED_COPIES`, and more than one
+    /// copy only of pixels under a random augmentation (otherwise every copy
+    /// would be the same observation).
+    fn validate_copies(&self) -> Result<()> {
+        let bad = |m: String| Err(SacError::Config(m));
+        let AugmentedCopies { target, critic } = self.copies;
+        for (name, n) in [("copies.target", target), ("copies.critic", critic)] {
+            if !(1..=MAX_AUGMENTED_COPIES).contains(&n) {
+                return bad(format!(
+                    "{name} must be in 1..={MAX_AUGMENTED_COPIES}, got {n} \
+                     (1 is plain SAC; each copy costs a full encoder pass and its activations)"
+                ));
+            }
+        }
+        if self.copies.is_single() {
+            return Ok(());
+        }
+        let which = format!("(copies.target = {target}, copies.critic = {critic})");
+        let identical = |with: &str| {
+            bad(format!(
+                "copies > 1 need a random augmentation; \
+                 with `{with}` the copies would be identical {which}"
+            ))
+        };
+        match &self.observation {
+            ObservationConfig::State => bad(format!(
+                "copies > 1 need pixel observations with a random augmentation; \
+                 with `observation: State` the copies would be identical {which}"
+            )),
+            ObservationConfig::Pixels(p) => match p.augmentation {
+                Augmentation::None => identical("augmentation: None"),
+                Augmentation::Shift { pad: 0 } => identical("augmentation: Shift(pad: 0)"),
+                Augmentation::Shift { .. } | Augmentation::Crop { .. } => Ok(()),
+            },
+        }
     }
 }
 

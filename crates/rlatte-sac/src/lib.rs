@@ -28,13 +28,14 @@ pub use checkpoint::{
     Checkpoint, CheckpointKind, CheckpointMeta, DirCheckpointSink, FailureReport, LoadedCheckpoint,
 };
 pub use config::{
-    ObservationConfig, PixelObservationConfig, SacConfig, TargetEntropy, TrainConfig,
+    AugmentedCopies, ObservationConfig, PixelObservationConfig, SacConfig, TargetEntropy,
+    TrainConfig,
 };
 pub use error::{Result, SacError};
 pub use metrics::{EpisodeMetrics, EvalMetrics, UpdateMetrics};
 pub use replay::{ReplayBuffer, ReplayConfig, ReplayLayout, SampleBuffers};
 pub use rng::RngState;
 pub use train::{
-    Budget, CheckpointSink, NoopObserver, StepCounter, TrainObserver, TrainSummary, Trainer,
-    TrainerState,
+    Budget, CheckpointSink, NoopObserver, StepCounter, StopFlag, TrainObserver, TrainSummary,
+    Trainer, TrainerState,
 };

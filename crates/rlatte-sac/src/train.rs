@@ -10,7 +10,16 @@
 //! Periodic checkpoints are taken at the first episode end after every
 //! `checkpoint_every_agent_steps`, so a resumed run (with the replay in the
 //! checkpoint and seeded, deterministic envs) continues exactly.
+//!
+//! A [`StopFlag`] handed to [`Trainer::set_stop_flag`] (the CLI sets it from
+//! SIGTERM/SIGINT; the library installs no handlers) stops the loop at the next
+//! agent-step boundary, after the update in progress: it writes an
+//! [`CheckpointKind::Interrupted`] checkpoint (mid-episode if need be) and
+//! returns with [`TrainSummary::interrupted`] set, and a resume from that
+//! checkpoint logs no row twice.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
@@ -138,6 +147,36 @@ pub struct TrainSummary {
     pub episodes: u64,
     /// The last evaluation.
     pub last_eval: Option<EvalMetrics>,
+    /// The run stopped early on its [`StopFlag`] (an interrupted checkpoint was
+    /// written; the budget is not used up).
+    pub interrupted: bool,
+}
+
+/// A request to stop a [`Trainer`] cleanly, shareable with a signal handler or
+/// another thread.
+#[derive(Debug, Clone, Default)]
+pub struct StopFlag(Arc<AtomicBool>);
+
+impl StopFlag {
+    /// A flag that is not raised.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Ask the trainer to stop at the next agent-step boundary.
+    pub fn raise(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a stop was asked for.
+    pub fn is_raised(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+
+    /// The shared atomic (e.g. for `signal_hook::flag::register`).
+    pub fn as_atomic(&self) -> &Arc<AtomicBool> {
+        &self.0
+    }
 }
 
 /// Stacks the last k frames (oldest first), repeating the first at a reset.
@@ -190,6 +229,7 @@ pub struct Trainer {
     explore_rng: ChaCha8Rng,
     samples: SampleBuffers,
     frame: Option<PixelShape>,
+    stop: Option<StopFlag>,
 }
 
 fn check_spec(
@@ -290,7 +330,13 @@ impl Trainer {
             explore_rng,
             samples: SampleBuffers::default(),
             frame,
+            stop: None,
         })
+    }
+
+    /// Stop cleanly when `flag` is raised (see the module docs).
+    pub fn set_stop_flag(&mut self, flag: StopFlag) {
+        self.stop = Some(flag);
     }
 
     /// Continue the run saved in `ckpt` (built for an env with `spec`). Without
@@ -461,6 +507,18 @@ impl Trainer {
             if budget.exhausted(&self.state.counter) {
                 break;
             }
+            if self.stop.as_ref().is_some_and(StopFlag::is_raised) {
+                self.state.mid_episode = obs.is_some();
+                let ck = self.checkpoint();
+                sink.save(&ck, &CheckpointKind::Interrupted)?;
+                return Ok(TrainSummary {
+                    agent_steps: self.state.counter.agent_steps(),
+                    env_steps: self.state.counter.env_steps(),
+                    episodes: self.state.episodes,
+                    last_eval,
+                    interrupted: true,
+                });
+            }
             if obs.is_none() {
                 let ts = env.reset(mix(self.train.seed, 4, self.state.episodes))?;
                 self.state.episodes += 1;
@@ -554,6 +612,7 @@ impl Trainer {
             env_steps: self.state.counter.env_steps(),
             episodes: self.state.episodes,
             last_eval,
+            interrupted: false,
         })
     }
 

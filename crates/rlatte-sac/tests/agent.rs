@@ -104,6 +104,8 @@ fn state_batch(b: usize, sd: usize, ad: usize, seed: u64) -> (Batch, HostBatch) 
         action: t(&action, ad),
         reward: t(&reward, 1),
         not_terminated: t(&not_term, 1),
+        obs_extra: Vec::new(),
+        next_obs_extra: Vec::new(),
     };
     let f = |x: &[f32]| x.iter().map(|&y| y as f64).collect::<Vec<f64>>();
     (
@@ -148,7 +150,9 @@ fn critic_and_actor_losses_match_a_hand_computation() {
         vals(&target["q1.fc0.weight"])
     );
 
-    let ct = agent.critic_terms(&batch, &noise).unwrap();
+    let ct = agent
+        .critic_terms(&batch, std::slice::from_ref(&noise))
+        .unwrap();
     let mut loss = 0.0;
     for i in 0..b {
         let s = &h.obs[i * sd..(i + 1) * sd];
@@ -238,6 +242,8 @@ fn pixel_batch(b: usize, shape: PixelShape, ad: usize, seed: u64) -> Batch {
         action: Tensor::full(0.3f32, (b, ad), &DEV).unwrap(),
         reward: Tensor::full(1.0f32, (b, 1), &DEV).unwrap(),
         not_terminated: Tensor::ones((b, 1), candle_core::DType::F32, &DEV).unwrap(),
+        obs_extra: Vec::new(),
+        next_obs_extra: Vec::new(),
     }
 }
 
@@ -305,7 +311,9 @@ fn check_tied_trunk(encoder: EncoderConfig) {
         }
     }
     // The critic loss does reach the trunk.
-    let ct = agent.critic_terms(&batch, &noise).unwrap();
+    let ct = agent
+        .critic_terms(&batch, std::slice::from_ref(&noise))
+        .unwrap();
     let grads = ct.loss.backward().unwrap();
     for (n, v) in &trunk {
         if n.ends_with("weight") {

@@ -48,6 +48,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     for seed in 1..=args.seeds {
         for v in std::iter::once(None).chain(variants.iter().cloned().map(Some)) {
             jobs.push(Job {
+                agent: crate::config::AgentKind::Sac,
                 task,
                 encoder: EncoderKind::Rlatte,
                 variant: v,

@@ -1,7 +1,7 @@
 //! Pieces shared by several commands: the experiment flags and how they
 //! become configuration overrides, and the "not available yet" error.
 
-use crate::config::{self, EncoderKind, ExperimentConfig, Request};
+use crate::config::{self, AgentKind, EncoderKind, ExperimentConfig, Request};
 use anyhow::{anyhow, Result};
 use rlatte_envs::task::Task;
 use std::path::PathBuf;
@@ -58,6 +58,10 @@ pub struct ExperimentFlags {
     /// Training budget in env steps [default: 500000].
     #[arg(long)]
     pub env_steps: Option<u64>,
+    /// The whole agent [default: sac]: `drq` layers configs/agents/drq.ron
+    /// (SAC-AE encoder, random shifts, K = M = 2 augmented copies) after the task's file.
+    #[arg(long, value_enum)]
+    pub agent: Option<AgentKind>,
     /// Convolution arithmetic [default: f32]; bf16 is experimental (AMX).
     #[arg(long, value_enum)]
     pub conv_precision: Option<PrecisionKind>,
@@ -78,6 +82,7 @@ impl ExperimentFlags {
             req.flags.set("--task", "env.task", task.name().into());
         }
         req.encoder = self.encoder;
+        req.agent = self.agent;
         if self.encoder == Some(EncoderKind::State)
             && (self.variant.is_some() || self.aug.is_some())
         {

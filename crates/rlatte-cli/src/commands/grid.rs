@@ -4,7 +4,7 @@
 //! child `rlatte train` processes, as many at once as asked.
 
 use super::common::{AugKind, ExperimentFlags, PrecisionKind};
-use crate::config::EncoderKind;
+use crate::config::{AgentKind, EncoderKind};
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
 use rlatte_envs::task::Task;
@@ -17,6 +17,8 @@ use std::time::Duration;
 pub struct Job {
     /// Task.
     pub task: Task,
+    /// The whole agent (SAC with `encoder`, or DrQ).
+    pub agent: AgentKind,
     /// Encoder kind.
     pub encoder: EncoderKind,
     /// R-LAtte variant (`None` or `full`: the full model).
@@ -29,6 +31,7 @@ impl Job {
     /// The flags `rlatte train` gets for this job.
     fn flags(&self, opts: &GridOptions) -> ExperimentFlags {
         ExperimentFlags {
+            agent: (self.agent != AgentKind::Sac).then_some(self.agent),
             task: Some(self.task.name().to_string()),
             encoder: Some(self.encoder),
             variant: self.variant.clone(),
@@ -137,6 +140,9 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     }
     let f = job.flags(opts);
     cmd.arg("--task").arg(job.task.name());
+    if let Some(a) = f.agent {
+        cmd.arg("--agent").arg(a.name());
+    }
     cmd.arg("--encoder").arg(job.encoder.name());
     if let Some(v) = &f.variant {
         cmd.arg("--variant").arg(v);
@@ -193,9 +199,21 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     queue.reverse();
     let mut running: Vec<(String, Child)> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
+    let mut stopped: Vec<String> = Vec::new();
     let total = queue.len();
+    let stop = crate::signals::stop_on_signals()?;
+    let mut forwarded = false;
     while !queue.is_empty() || !running.is_empty() {
-        while running.len() < opts.jobs {
+        if stop.is_raised() && !forwarded {
+            // no new runs; each running one checkpoints and exits
+            forwarded = true;
+            queue.clear();
+            for (name, child) in &running {
+                tracing::info!("stopping {name} (signal)");
+                crate::signals::terminate(child);
+            }
+        }
+        while running.len() < opts.jobs && !stop.is_raised() {
             let Some((name, job, p)) = queue.pop() else {
                 break;
             };
@@ -217,6 +235,9 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
                     let (name, _) = running.swap_remove(i);
                     if status.success() {
                         tracing::info!("finished {name}");
+                    } else if status.code() == Some(i32::from(crate::signals::INTERRUPTED_EXIT)) {
+                        tracing::info!("stopped {name} at its checkpoint");
+                        stopped.push(name);
                     } else {
                         tracing::error!("failed {name} ({status})");
                         failed.push(name);
@@ -228,6 +249,14 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
         if !running.is_empty() {
             std::thread::sleep(Duration::from_millis(100));
         }
+    }
+    if stop.is_raised() && failed.is_empty() {
+        return Err(crate::signals::Interrupted(format!(
+            "signal received; {} runs stopped at their checkpoints ({}); rerun the same command to resume them",
+            stopped.len(),
+            stopped.join(", ")
+        ))
+        .into());
     }
     if !failed.is_empty() {
         bail!(
@@ -290,6 +319,7 @@ mod tests {
     fn plans_follow_the_run_folders() {
         let root = tempfile::tempdir().unwrap();
         let job = Job {
+            agent: AgentKind::Sac,
             task: Task::CartpoleSwingup,
             encoder: EncoderKind::Rlatte,
             variant: Some("concat".into()),

@@ -2,7 +2,7 @@
 
 use super::common::AugKind;
 use super::grid::{parse_seeds, run_grid, GridOptions, Job};
-use crate::config::EncoderKind;
+use crate::config::{AgentKind, EncoderKind};
 use anyhow::{anyhow, bail, Result};
 use rlatte_envs::task::Task;
 
@@ -12,7 +12,8 @@ pub struct SweepArgs {
     /// Tasks, comma-separated (e.g. cartpole_swingup,walker_walk).
     #[arg(long, default_value = "cartpole_swingup")]
     tasks: String,
-    /// Encoders, comma-separated: rlatte, pixel, state, or rlatte-<variant> (e.g. rlatte-concat).
+    /// Encoders, comma-separated: rlatte, pixel, state, rlatte-<variant> (e.g.
+    /// rlatte-concat), or drq (the whole DrQ agent, `--agent drq`).
     #[arg(long, default_value = "rlatte")]
     encoders: String,
     /// Seeds: a list and/or inclusive ranges, e.g. 1,2,3 or 1..3.
@@ -26,20 +27,22 @@ pub struct SweepArgs {
     aug: Option<AugKind>,
 }
 
-/// Parse `rlatte`, `pixel`, `state` or `rlatte-<variant>`.
-pub fn parse_encoder(s: &str) -> Result<(EncoderKind, Option<String>)> {
+/// Parse `rlatte`, `pixel`, `state`, `drq` or `rlatte-<variant>`.
+pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<String>)> {
+    let sac = |(e, v)| (AgentKind::Sac, e, v);
     match s {
-        "rlatte" => Ok((EncoderKind::Rlatte, None)),
-        "pixel" => Ok((EncoderKind::Pixel, None)),
-        "state" => Ok((EncoderKind::State, None)),
+        "rlatte" => Ok(sac((EncoderKind::Rlatte, None))),
+        "pixel" => Ok(sac((EncoderKind::Pixel, None))),
+        "state" => Ok(sac((EncoderKind::State, None))),
+        "drq" => Ok((AgentKind::Drq, EncoderKind::Pixel, None)),
         _ => {
             let v = s.strip_prefix("rlatte-").ok_or_else(|| {
-                anyhow!("unknown encoder `{s}`: use rlatte, pixel, state or rlatte-<variant>")
+                anyhow!("unknown encoder `{s}`: use rlatte, pixel, state, drq or rlatte-<variant>")
             })?;
             if v != "full" && crate::config::ablation_ron(v).is_none() {
                 bail!("unknown R-LAtte variant `{v}` in `{s}`");
             }
-            Ok((EncoderKind::Rlatte, Some(v.to_string())))
+            Ok(sac((EncoderKind::Rlatte, Some(v.to_string()))))
         }
     }
 }
@@ -66,9 +69,10 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     }
     let mut jobs = Vec::new();
     for &task in &tasks {
-        for (encoder, variant) in &encoders {
+        for (agent, encoder, variant) in &encoders {
             for &seed in &seeds {
                 jobs.push(Job {
+                    agent: *agent,
                     task,
                     encoder: *encoder,
                     variant: variant.clone(),

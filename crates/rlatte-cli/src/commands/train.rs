@@ -1,7 +1,8 @@
 //! `rlatte train`: compose and check the configuration, build the environment
 //! stack and the trainer, create the run folder (config.ron and the git commit
 //! first), then train with a progress bar, CSV logs and checkpoints; or resume
-//! a run folder from its latest checkpoint.
+//! a run folder from its latest checkpoint. SIGTERM or SIGINT stops a run
+//! cleanly: checkpoint at the next agent step, exit status 75.
 
 use super::common::ExperimentFlags;
 use crate::config::{load_run_config, ExperimentConfig};
@@ -68,7 +69,8 @@ impl Sink {
 impl CheckpointSink for Sink {
     fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> rlatte_sac::Result<()> {
         self.inner.save(ckpt, kind)?;
-        if let (CheckpointKind::Periodic, Some(newest)) = (kind, self.inner.written().last()) {
+        let superseding = matches!(kind, CheckpointKind::Periodic | CheckpointKind::Interrupted);
+        if let (true, Some(newest)) = (superseding, self.inner.written().last()) {
             let newest = newest.clone();
             self.prune(&newest);
         }
@@ -254,6 +256,7 @@ fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>)
 fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
     let f = &args.flags;
     if f.task.is_some()
+        || f.agent.is_some()
         || f.encoder.is_some()
         || f.variant.is_some()
         || f.aug.is_some()
@@ -342,12 +345,22 @@ fn drive(
         root: run.checkpoints(),
         stop_after,
     };
+    trainer.set_stop_flag(crate::signals::stop_on_signals()?);
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
     let Observer { progress, error, .. } = obs;
     progress.finish();
     let summary = result.context("training failed")?;
     if let Some(e) = error {
         return Err(e.context("writing the run's CSV files failed"));
+    }
+    if summary.interrupted {
+        return Err(crate::signals::Interrupted(format!(
+            "signal received; checkpoint written at env step {} in {}; continue with `rlatte train --resume {}`",
+            summary.env_steps,
+            run.checkpoints().display(),
+            run.path().display()
+        ))
+        .into());
     }
     run.mark_finished(summary.env_steps)?;
     tracing::info!(

@@ -53,6 +53,39 @@ pub fn task_ron(task: Task) -> (&'static str, &'static str) {
     }
 }
 
+/// A whole agent, as `--agent` selects it: a layer over the base and task
+/// configuration (after the task's file, before ablations, `--config` and flags).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum AgentKind {
+    /// SAC as the paper runs it (configs/base.ron; the encoder from `--encoder`).
+    #[default]
+    Sac,
+    /// DrQ: SAC-AE encoder, random shifts, K = 2 target and M = 2 critic copies
+    /// (configs/agents/drq.ron).
+    Drq,
+}
+
+impl AgentKind {
+    /// Lower-case name (as on the command line).
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentKind::Sac => "sac",
+            AgentKind::Drq => "drq",
+        }
+    }
+
+    /// The embedded layer of this agent (`sac` has none: it is the base).
+    pub fn layer_ron(self) -> Option<(&'static str, &'static str)> {
+        match self {
+            AgentKind::Sac => None,
+            AgentKind::Drq => Some((
+                "configs/agents/drq.ron",
+                include_str!("../../../../configs/agents/drq.ron"),
+            )),
+        }
+    }
+}
+
 /// Which observation and encoder an agent uses (derived from `sac.observation`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EncoderKind {
@@ -387,19 +420,32 @@ impl ExperimentConfig {
         }
     }
 
-    /// `<encoder>[-<variant>][-crop|-shift][-bf16]`, as in run folder names and
-    /// plot legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`,
-    /// `pixel-crop-bf16`, `state`): runs with the experimental bf16 convs get
-    /// their own curve.
+    /// `<encoder>[-<variant>][-crop|-shift][-k<K>m<M>][-bf16]`, as in run folder
+    /// names and plot legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`,
+    /// `pixel-crop-bf16`, `state`); DrQ (SAC-AE encoder, shifts, K = M = 2) is
+    /// `drq`. Runs with the experimental bf16 convs get their own curve.
     pub fn label(&self) -> String {
         let base = match self.variant() {
             Some(Variant::Full) | None => self.encoder_kind().name().to_string(),
             Some(v) => format!("rlatte-{v}"),
         };
+        let copies = self.sac.copies;
+        let drq = rlatte_sac::config::AugmentedCopies::DRQ;
         let base = match self.augmentation() {
+            // DrQ exactly: SAC-AE encoder, shifts, K = M = 2
+            Augmentation::Shift { .. }
+                if copies == drq && self.encoder_kind() == EncoderKind::Pixel =>
+            {
+                "drq".to_string()
+            }
             Augmentation::None => base,
             Augmentation::Crop { .. } => format!("{base}-crop"),
             Augmentation::Shift { .. } => format!("{base}-shift"),
+        };
+        let base = if copies.is_single() || base == "drq" {
+            base
+        } else {
+            format!("{base}-k{}m{}", copies.target, copies.critic)
         };
         match self.compute.conv_precision {
             rlatte_nn::kernels::ConvPrecision::F32 => base,
@@ -466,6 +512,8 @@ pub struct Request {
     pub variant: Option<String>,
     /// `--encoder`: applied after `--config`, keeping its encoder settings when of this kind.
     pub encoder: Option<EncoderKind>,
+    /// `--agent`: its layer goes right after the task's file.
+    pub agent: Option<AgentKind>,
     /// Flag overrides, applied last.
     pub flags: FlagOverrides,
 }
@@ -527,6 +575,9 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     };
     let (name, text) = task_ron(task);
     layers.overlay(Layers::parse(text, name).map_err(wrap)?);
+    if let Some((name, text)) = req.agent.and_then(AgentKind::layer_ron) {
+        layers.overlay(Layers::parse(text, name).map_err(wrap)?);
+    }
     if let Some(v) = &req.variant {
         let (name, text) = ablation_ron(v).ok_or_else(|| {
             wrap(LocatedError {
@@ -646,6 +697,34 @@ mod tests {
                 ..Request::default()
             };
             compose(&req).unwrap_or_else(|e| panic!("{v}: {e}"));
+        }
+    }
+
+    #[test]
+    fn the_drq_layer_is_rlatte_sacs_drq_preset_on_every_task() {
+        for t in Task::ALL {
+            let mut req = Request {
+                agent: Some(AgentKind::Drq),
+                ..Request::default()
+            };
+            req.flags.set("--task", "env.task", t.name().into());
+            let (cfg, _) = compose(&req).unwrap_or_else(|e| panic!("{t}: {e}"));
+            assert_eq!(cfg.sac, SacConfig::drq(), "{t}");
+            assert_eq!(cfg.label(), "drq");
+            assert_eq!((cfg.env.render.width, cfg.env.render.height), (84, 84));
+            // the task's action repeat (PlaNet's, as DrQ uses) is kept
+            let (_, task_text) = task_ron(t);
+            let plain = compose(&{
+                let mut r = Request::default();
+                r.flags.set("--task", "env.task", t.name().into());
+                r
+            })
+            .unwrap()
+            .0;
+            assert_eq!(
+                cfg.train.action_repeat, plain.train.action_repeat,
+                "{task_text}"
+            );
         }
     }
 
