@@ -1,6 +1,8 @@
 //! Figures: the learning curves (one panel per task, one line per encoder or
-//! variant, mean ± standard deviation across seeds, x in env steps) and the
-//! shared panel drawing that `plot_bc` uses for Figure 4; PNG and SVG.
+//! variant, mean ± standard deviation across seeds, x in env steps, optional
+//! dashed reference levels such as published scores), the table of every
+//! label's returns at one env step ([`table_at`]), and the shared panel
+//! drawing that `plot_bc` uses for Figure 4; PNG and SVG.
 //!
 //! Text in the PNG uses plotters' pure-Rust `ab_glyph` backend with a TrueType
 //! font loaded at run time (`RLATTE_FONT`, else DejaVu Sans or Liberation Sans
@@ -23,8 +25,51 @@ pub struct Curve {
     pub task: String,
     /// Encoder or variant label (one line each).
     pub label: String,
+    /// The run's seed (for tables).
+    pub seed: u64,
     /// Its evaluations.
     pub rows: Vec<EvalRow>,
+}
+
+/// A horizontal reference level (e.g. a published score) drawn dashed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reference {
+    /// Only in this task's panel (`None`: every panel).
+    pub task: Option<String>,
+    /// Legend text.
+    pub label: String,
+    /// The level (return).
+    pub value: f64,
+}
+
+impl std::str::FromStr for Reference {
+    type Err = String;
+
+    /// `[TASK:]LABEL=VALUE`, e.g. `cartpole_swingup:DrQ, published (100k)=759`.
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        let (head, value) = s
+            .rsplit_once('=')
+            .ok_or_else(|| format!("`{s}`: expected [TASK:]LABEL=VALUE"))?;
+        let value: f64 = value
+            .trim()
+            .parse()
+            .map_err(|e| format!("`{s}`: the value `{value}` is not a number ({e})"))?;
+        if !value.is_finite() {
+            return Err(format!("`{s}`: the value must be finite"));
+        }
+        let (task, label) = match head.split_once(':') {
+            Some((t, l)) if !t.is_empty() && !t.contains(' ') => (Some(t.to_string()), l),
+            _ => (None, head),
+        };
+        if label.trim().is_empty() {
+            return Err(format!("`{s}`: the label is empty"));
+        }
+        Ok(Reference {
+            task,
+            label: label.trim().to_string(),
+            value,
+        })
+    }
 }
 
 /// Mean and standard deviation across seeds at one env step.
@@ -127,6 +172,14 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// Colours of the dashed reference levels (greys and browns, unlike the lines').
+const REFERENCE_COLORS: [RGBColor; 4] = [
+    RGBColor(90, 90, 90),
+    RGBColor(160, 120, 60),
+    RGBColor(150, 150, 150),
+    RGBColor(100, 60, 30),
+];
+
 /// Where a panel's legend goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LegendCorner {
@@ -149,6 +202,8 @@ pub struct Panel {
     pub legend: LegendCorner,
     /// One line per label, in legend order.
     pub lines: Vec<(String, Vec<Point>)>,
+    /// Dashed horizontal levels (label, value), after the lines in the legend.
+    pub references: Vec<(String, f64)>,
 }
 
 /// Decimals for y tick labels so that ticks over `span` stay distinct.
@@ -207,6 +262,9 @@ where
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
                 (lo.min(p.mean - p.std), hi.max(p.mean + p.std))
             });
+        for (_, v) in &panel.references {
+            (y_min, y_max) = (y_min.min(*v), y_max.max(*v));
+        }
         if !y_min.is_finite() {
             (y_min, y_max) = (0.0, 1.0);
         }
@@ -270,6 +328,22 @@ where
                 });
             }
         }
+        for (i, (label, v)) in panel.references.iter().enumerate() {
+            let color = REFERENCE_COLORS[i % REFERENCE_COLORS.len()];
+            let series = chart
+                .draw_series(DashedLineSeries::new(
+                    [(0.0, *v), (x_max, *v)],
+                    8,
+                    5,
+                    color.stroke_width(2),
+                ))
+                .map_err(err)?;
+            if text {
+                series.label(label.as_str()).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+            }
+        }
         if text {
             chart
                 .configure_series_labels()
@@ -319,8 +393,9 @@ pub fn draw_figure(panels: &[Panel], out: &Path) -> Result<(PathBuf, PathBuf)> {
     Ok((png, svg))
 }
 
-/// Draw the curves into `<out stem>.png` and `<out stem>.svg`; returns both paths.
-pub fn plot(curves: &[Curve], out: &Path) -> Result<(PathBuf, PathBuf)> {
+/// Draw the curves, with the reference levels of their tasks, into
+/// `<out stem>.png` and `<out stem>.svg`; returns both paths.
+pub fn plot(curves: &[Curve], references: &[Reference], out: &Path) -> Result<(PathBuf, PathBuf)> {
     if curves.is_empty() {
         bail!("no evaluations to plot: the run folders have empty eval.csv files");
     }
@@ -331,10 +406,74 @@ pub fn plot(curves: &[Curve], out: &Path) -> Result<(PathBuf, PathBuf)> {
             x_desc: "env steps".into(),
             y_desc: "return".into(),
             legend: LegendCorner::LowerRight,
+            references: references
+                .iter()
+                .filter(|r| r.task.as_deref().is_none_or(|t| t == task))
+                .map(|r| (r.label.clone(), r.value))
+                .collect(),
             lines: lines.into_iter().collect(),
         })
         .collect();
     draw_figure(&panels, out)
+}
+
+/// A Markdown table of every (task, label) at env step `step`: seeds that
+/// evaluated there, mean ± population std over them, each seed's value, and
+/// the seeds that have not reached `step` yet (with their last evaluated
+/// step); then the reference levels of each task.
+pub fn table_at(curves: &[Curve], references: &[Reference], step: u64) -> String {
+    let mut by: BTreeMap<(&str, &str), Vec<&Curve>> = BTreeMap::new();
+    for c in curves {
+        by.entry((c.task.as_str(), c.label.as_str()))
+            .or_default()
+            .push(c);
+    }
+    let mut out = format!(
+        "| task | agent | seeds at {step} | mean ± std at {step} | per seed | not there yet (last step) |\n| --- | --- | ---: | ---: | --- | --- |\n"
+    );
+    for ((task, label), mut runs) in by {
+        runs.sort_by_key(|c| c.seed);
+        let mut vals = Vec::new();
+        let mut per_seed = Vec::new();
+        let mut short = Vec::new();
+        for c in runs {
+            match c.rows.iter().find(|r| r.env_step == step) {
+                Some(r) => {
+                    vals.push(r.mean_return);
+                    per_seed.push(format!("s{}: {:.1}", c.seed, r.mean_return));
+                }
+                None => short.push(format!(
+                    "s{} ({})",
+                    c.seed,
+                    c.rows.iter().map(|r| r.env_step).max().unwrap_or(0)
+                )),
+            }
+        }
+        let stat = if vals.is_empty() {
+            "–".to_string()
+        } else {
+            let p = point(step, &vals);
+            format!("{:.1} ± {:.1}", p.mean, p.std)
+        };
+        out.push_str(&format!(
+            "| {task} | {label} | {} | {stat} | {} | {} |\n",
+            vals.len(),
+            per_seed.join(", "),
+            short.join(", ")
+        ));
+    }
+    if !references.is_empty() {
+        out.push_str("\n| task | reference | value |\n| --- | --- | ---: |\n");
+        for r in references {
+            out.push_str(&format!(
+                "| {} | {} | {} |\n",
+                r.task.as_deref().unwrap_or("all"),
+                r.label,
+                r.value
+            ));
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -356,11 +495,13 @@ mod tests {
             Curve {
                 task: "t".into(),
                 label: "rlatte".into(),
+                seed: 1,
                 rows: vec![row(10, 1.0), row(20, 3.0)],
             },
             Curve {
                 task: "t".into(),
                 label: "rlatte".into(),
+                seed: 1,
                 rows: vec![row(10, 3.0), row(20, 3.0)],
             },
         ];
@@ -393,18 +534,61 @@ mod tests {
             Curve {
                 task: "a".into(),
                 label: "x".into(),
+                seed: 1,
                 rows: vec![row(0, 1.0), row(5, 2.0)],
             },
             Curve {
                 task: "b".into(),
                 label: "y".into(),
+                seed: 1,
                 rows: vec![row(0, 0.0), row(5, 4.0)],
             },
         ];
-        let (png, svg) = plot(&curves, &dir.path().join("c.png")).unwrap();
+        let refs = vec!["a:published=7".parse::<Reference>().unwrap()];
+        let (png, svg) = plot(&curves, &refs, &dir.path().join("c.png")).unwrap();
         let img = image::open(&png).unwrap();
         assert_eq!((img.width(), img.height()), (920, 360));
         let s = std::fs::read_to_string(svg).unwrap();
         assert!(s.contains("<svg") && s.contains("env steps"));
+        // the reference is drawn (with its legend entry) in panel `a` only
+        assert_eq!(s.matches("published").count(), 1, "{s}");
+    }
+
+    #[test]
+    fn references_parse_with_and_without_a_task() {
+        let r: Reference = "cartpole_swingup:DrQ, published (100k)=759"
+            .parse()
+            .unwrap();
+        assert_eq!(r.task.as_deref(), Some("cartpole_swingup"));
+        assert_eq!(r.label, "DrQ, published (100k)");
+        assert_eq!(r.value, 759.0);
+        let r: Reference = "Dreamer = 326.5".parse().unwrap();
+        assert_eq!(
+            (r.task, r.label.as_str(), r.value),
+            (None, "Dreamer", 326.5)
+        );
+        for bad in ["no value", "x=abc", "=3", "x=inf", "t:=1"] {
+            assert!(bad.parse::<Reference>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_table_lists_seeds_there_and_seeds_not_there_yet() {
+        let c = |seed, rows| Curve {
+            task: "t".into(),
+            label: "rlatte".into(),
+            seed,
+            rows,
+        };
+        let curves = vec![
+            c(2, vec![row(0, 1.0), row(100, 30.0)]),
+            c(1, vec![row(0, 1.0), row(100, 10.0)]),
+            c(3, vec![row(0, 1.0), row(50, 5.0)]),
+        ];
+        let t = table_at(&curves, &[], 100);
+        assert!(
+            t.contains("| t | rlatte | 2 | 20.0 ± 10.0 | s1: 10.0, s2: 30.0 | s3 (50) |"),
+            "{t}"
+        );
     }
 }

@@ -541,6 +541,7 @@ pub fn plot_bc(studies: &[BcStudy], out: &Path) -> Result<BcFigure> {
             x_desc: "epoch".into(),
             y_desc: m.title().to_string(),
             legend: m.legend(),
+            references: Vec::new(),
             lines,
         });
     }

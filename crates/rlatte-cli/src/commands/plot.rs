@@ -5,7 +5,7 @@
 
 use crate::config::load_run_config;
 use crate::csv::read_eval;
-use crate::plot::{plot, Curve};
+use crate::plot::{plot, table_at, Curve, Reference};
 use crate::plot_bc::{dedup_labels, is_bc_folder, load_bc_folder, plot_bc};
 use crate::run_dir::files;
 use anyhow::{bail, Context, Result};
@@ -24,6 +24,14 @@ pub struct PlotArgs {
     /// figure4.png for bc folders].
     #[arg(long)]
     out: Option<PathBuf>,
+    /// A dashed reference level in the learning-curve panels, `[TASK:]LABEL=VALUE`
+    /// (e.g. `cartpole_swingup:DrQ, published (100k)=759`); repeatable.
+    #[arg(long, value_name = "[TASK:]LABEL=VALUE")]
+    reference: Vec<Reference>,
+    /// Also write `<out stem>.md`: every agent's mean ± std over seeds and the
+    /// per-seed values at this env step, and the reference levels.
+    #[arg(long, value_name = "ENV_STEP")]
+    table_at: Option<u64>,
 }
 
 /// The folders found, by kind.
@@ -125,10 +133,19 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         curves.push(Curve {
             task: cfg.env.task.name().to_string(),
             label: cfg.label(),
+            seed: cfg.train.seed,
             rows,
         });
     }
-    let (png, svg) = plot(&curves, &out)?;
+    let (png, svg) = plot(&curves, &args.reference, &out)?;
+    if let Some(step) = args.table_at {
+        let md = out.with_extension("md");
+        let tmp = out.with_extension("md.tmp");
+        std::fs::write(&tmp, table_at(&curves, &args.reference, step))
+            .with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &md).with_context(|| format!("cannot write {}", md.display()))?;
+        tracing::info!("wrote {}", md.display());
+    }
     tracing::info!(
         "wrote {} and {} from {} runs",
         png.display(),
