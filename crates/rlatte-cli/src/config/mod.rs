@@ -423,7 +423,8 @@ impl ExperimentConfig {
     /// `<encoder>[-<variant>][-crop|-shift][-k<K>m<M>][-bf16]`, as in run folder
     /// names and plot legends (`rlatte`, `rlatte-concat`, `pixel`, `pixel-crop`,
     /// `pixel-crop-bf16`, `state`); DrQ (SAC-AE encoder, shifts, K = M = 2) is
-    /// `drq`. Runs with the experimental bf16 convs get their own curve.
+    /// `drq`. Pixel runs with the experimental bf16 convs get their own curve
+    /// (state runs have no convs, so no suffix).
     pub fn label(&self) -> String {
         let base = match self.variant() {
             Some(Variant::Full) | None => self.encoder_kind().name().to_string(),
@@ -447,9 +448,10 @@ impl ExperimentConfig {
         } else {
             format!("{base}-k{}m{}", copies.target, copies.critic)
         };
-        match self.compute.conv_precision {
-            rlatte_nn::kernels::ConvPrecision::F32 => base,
-            rlatte_nn::kernels::ConvPrecision::Bf16 => format!("{base}-bf16"),
+        match (self.compute.conv_precision, self.encoder_kind()) {
+            // a state agent has no convolutions: the precision changes nothing
+            (rlatte_nn::kernels::ConvPrecision::F32, _) | (_, EncoderKind::State) => base,
+            (rlatte_nn::kernels::ConvPrecision::Bf16, _) => format!("{base}-bf16"),
         }
     }
 
