@@ -11,6 +11,10 @@ use std::path::{Path, PathBuf};
 pub trait CsvRow {
     /// Column names, in order.
     const HEADER: &'static [&'static str];
+    /// Headers of earlier versions of the file, still read: a file with one
+    /// of them is rewritten with [`Self::HEADER`] on open, each kept cell
+    /// under its column's name and the new columns empty.
+    const OLDER_HEADERS: &'static [&'static [&'static str]] = &[];
     /// The cells of this row, in header order (empty string for "not applicable").
     fn cells(&self) -> Vec<String>;
     /// Whether a row read back from the file (`cells` in header order) was
@@ -93,6 +97,8 @@ pub struct TrainRow {
     pub alpha: Option<f32>,
     /// Policy entropy estimate, when the actor updated.
     pub entropy: Option<f32>,
+    /// Mean |σ| of R-LAtte's adaptive scale (update rows of encoders with σ).
+    pub sigma_abs_mean: Option<f32>,
     /// Wall-clock seconds since the (re)start of the process.
     pub wall_s: f64,
 }
@@ -117,8 +123,26 @@ impl CsvRow for TrainRow {
         "alpha_loss",
         "alpha",
         "entropy",
+        "sigma_abs_mean",
         "wall_s",
     ];
+    const OLDER_HEADERS: &'static [&'static [&'static str]] = &[&[
+        "kind",
+        "env_step",
+        "episode",
+        "episode_return",
+        "episode_length",
+        "agent_steps_per_sec",
+        "update",
+        "critic_loss",
+        "q1_mean",
+        "target_q_mean",
+        "actor_loss",
+        "alpha_loss",
+        "alpha",
+        "entropy",
+        "wall_s",
+    ]];
     fn cells(&self) -> Vec<String> {
         vec![
             match self.kind {
@@ -139,6 +163,7 @@ impl CsvRow for TrainRow {
             opt(self.alpha_loss),
             opt(self.alpha),
             opt(self.entropy),
+            opt(self.sigma_abs_mean),
             format!("{:.3}", self.wall_s),
         ]
     }
@@ -170,24 +195,45 @@ impl<R: CsvRow> CsvWriter<R> {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
             let mut lines = text.lines();
-            if lines.next() != Some(header.as_str()) {
+            let first = lines.next().unwrap_or_default();
+            // an older header: map each column to its place in today's
+            let remap: Option<Vec<Option<usize>>> = if first == header {
+                None
+            } else if let Some(old) = R::OLDER_HEADERS.iter().find(|h| h.join(",") == first) {
+                Some(
+                    R::HEADER
+                        .iter()
+                        .map(|name| old.iter().position(|o| o == name))
+                        .collect(),
+                )
+            } else {
                 bail!(
                     "{} has an unexpected header (expected `{header}`); move it away or pick another run folder",
                     path.display()
                 );
-            }
-            if let Some(at) = resume_at {
+            };
+            if resume_at.is_some() || remap.is_some() {
                 let mut kept = String::new();
                 kept.push_str(&header);
                 kept.push('\n');
                 for l in lines {
-                    let cells: Vec<&str> = l.split(',').collect();
-                    if R::keep_on_resume(&cells, at) {
-                        kept.push_str(l);
+                    let old_cells: Vec<&str> = l.split(',').collect();
+                    let cells: Vec<&str> = match &remap {
+                        None => old_cells,
+                        Some(map) => map
+                            .iter()
+                            .map(|i| i.and_then(|i| old_cells.get(i).copied()).unwrap_or(""))
+                            .collect(),
+                    };
+                    if resume_at.is_none_or(|at| R::keep_on_resume(&cells, at)) {
+                        kept.push_str(&cells.join(","));
                         kept.push('\n');
                     }
                 }
-                std::fs::write(path, kept)
+                let tmp = path.with_extension("csv.tmp");
+                std::fs::write(&tmp, kept)
+                    .with_context(|| format!("cannot rewrite {}", path.display()))?;
+                std::fs::rename(&tmp, path)
                     .with_context(|| format!("cannot rewrite {}", path.display()))?;
             }
         } else {
@@ -245,6 +291,41 @@ pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_older_train_csv_is_rewritten_with_the_new_column_empty() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("train.csv");
+        let old = TrainRow::OLDER_HEADERS[0].join(",");
+        std::fs::write(
+            &p,
+            format!(
+                "{old}\nepisode,1000,0,12.5,125,9.000,,,,,,,,,3.000\nupdate,2000,,,,,100,0.5,1,2,3,4,0.1,-1,9.000\n"
+            ),
+        )
+        .unwrap();
+        let mut w = CsvWriter::<TrainRow>::open(&p, Some(1500)).unwrap();
+        w.write(&TrainRow {
+            kind: Some(TrainRowKind::Update),
+            env_step: 1600,
+            update: Some(60),
+            sigma_abs_mean: Some(0.25),
+            ..TrainRow::default()
+        })
+        .unwrap();
+        drop(w);
+        let text = std::fs::read_to_string(&p).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], TrainRow::HEADER.join(","));
+        // the old episode row, its cells under the same names, σ empty; the
+        // update row after the checkpoint dropped; the new row with σ
+        assert_eq!(lines[1], "episode,1000,0,12.5,125,9.000,,,,,,,,,,3.000");
+        assert_eq!(lines.len(), 3, "{text}");
+        assert!(
+            lines[2].starts_with("update,1600,") && lines[2].contains(",0.25,"),
+            "{text}"
+        );
+    }
 
     #[test]
     fn eval_rows_round_trip_and_resume_truncates() {

@@ -483,6 +483,15 @@ impl EncoderTrunk {
         }
     }
 
+    /// R-LAtte's per-channel scale σ (`[C]`), for the variants that have it;
+    /// `None` for `pixel`, `add` and `concat`.
+    pub fn sigma(&self) -> Option<&Tensor> {
+        match self {
+            EncoderTrunk::Pixel(_) => None,
+            EncoderTrunk::RLatte(t) => t.sigma(),
+        }
+    }
+
     /// The intermediate maps (R-LAtte only; `pixel` gives [`EncoderError::NoAttention`]).
     pub fn forward_maps(&self, obs: &Tensor) -> Result<AttentionMaps> {
         match self {

@@ -73,7 +73,17 @@ fn shapes_for_84_and_100_pixels() {
             let y = enc.forward(&x).unwrap();
             assert_eq!(y.dims(), &[2, 50]);
             let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            assert!(yv.iter().all(|v| v.is_finite() && v.abs() <= 1.0));
+            // RAD's head (the default): LayerNorm output, no tanh, so each
+            // row has mean 0 and variance 1 (weight 1, bias 0 at init)
+            for row in yv.chunks(50) {
+                assert!(row.iter().all(|v| v.is_finite()));
+                let mean = row.iter().sum::<f32>() / 50.0;
+                let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 50.0;
+                assert!(
+                    mean.abs() < 1e-4 && (var - 1.0).abs() < 1e-2,
+                    "{mean} {var}"
+                );
+            }
             if let EncoderConfig::RLatte(_) = cfg {
                 let m = enc.forward_maps(&x).unwrap();
                 assert_eq!(m.x_f.dims(), &[2, 32, side, side]);

@@ -46,6 +46,31 @@ fn encoders_match_pytorch() {
         assert_eq!(got.len(), common::BATCH * 50);
         let d = max_diff(&got, &want);
         assert!(d < TOL, "{name}: max |rust - torch| = {d}");
+        // RAD's head (no tanh, the default) on the same weights: tanh of it is
+        // the fixture.
+        let rad = match cfg {
+            rlatte_encoder::EncoderConfig::Pixel(c) => {
+                rlatte_encoder::EncoderConfig::Pixel(rlatte_encoder::PixelEncoderConfig {
+                    tanh: false,
+                    ..c
+                })
+            }
+            rlatte_encoder::EncoderConfig::RLatte(c) => {
+                rlatte_encoder::EncoderConfig::RLatte(rlatte_encoder::RLatteConfig {
+                    tanh: false,
+                    ..c
+                })
+            }
+        };
+        let (_, rad_enc) = common::build(&rad, seed);
+        let rad_out = common::values(&rad_enc.forward(&x).unwrap());
+        assert!(
+            rad_out.iter().any(|v| v.abs() > 1.0),
+            "{name}: the RAD head has no tanh"
+        );
+        let squashed: Vec<f32> = rad_out.iter().map(|v| v.tanh()).collect();
+        let d = max_diff(&squashed, &want);
+        assert!(d < TOL, "{name} (RAD head): max |tanh(rust) - torch| = {d}");
         // The two samples differ, so the comparison is not of a constant.
         assert!(max_diff(&got[..50], &got[50..]) > 1e-2, "{name}");
         // The fixture is sensitive to the attention path: zeroing σ moves the output.

@@ -635,6 +635,7 @@ impl SacAgent {
             alpha_loss: None,
             entropy: None,
             target_updated: false,
+            sigma_abs_mean: None,
         };
         if u.checked_rem(self.cfg.actor_update_every) == Some(0) {
             let trunk = if self.cfg.actor_reuses_critic_trunk {
@@ -658,6 +659,10 @@ impl SacAgent {
             self.soft_update_target()?;
             metrics.target_updated = true;
         }
+        metrics.sigma_abs_mean = match self.critic.encoder().sigma() {
+            Some(sigma) => Some(to_f32(&sigma.abs()?.mean_all()?)?),
+            None => None,
+        };
         self.updates += 1;
         Ok(metrics)
     }

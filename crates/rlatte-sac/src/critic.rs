@@ -34,6 +34,14 @@ impl ObsEncoder {
         }
     }
 
+    /// R-LAtte's σ (`[C]`) when the trunk has one.
+    pub fn sigma(&self) -> Option<&Tensor> {
+        match self {
+            ObsEncoder::Pixels(e) => e.trunk().sigma(),
+            ObsEncoder::State { .. } => None,
+        }
+    }
+
     /// Head on trunk output (identity for states).
     pub fn head(&self, trunk: &Tensor) -> Result<Tensor> {
         match self {

@@ -25,6 +25,10 @@ pub struct UpdateMetrics {
     pub entropy: Option<f32>,
     /// Whether the target critic was Polyak-updated.
     pub target_updated: bool,
+    /// Mean |σ| of R-LAtte's adaptive scale in the critic's encoder after
+    /// this update (σ starts at 0: how much the attention branch is used);
+    /// `None` for encoders without σ.
+    pub sigma_abs_mean: Option<f32>,
 }
 
 /// One finished training episode.

@@ -157,6 +157,7 @@ impl TrainObserver for Observer {
             alpha_loss: m.alpha_loss,
             alpha: Some(m.alpha),
             entropy: m.entropy,
+            sigma_abs_mean: m.sigma_abs_mean,
             wall_s: self.started.elapsed().as_secs_f64(),
             ..TrainRow::default()
         };

@@ -17,10 +17,18 @@ pub fn obs_shape() -> ObsShape {
 }
 
 /// `(fixture name, config, seed)` of every encoder in the fixture file.
+///
+/// The fixtures were made with the SAC-AE head (tanh after the LayerNorm,
+/// `head(tanh=True)` in the script), so every case turns tanh on; the RAD head
+/// (the default, no tanh) is the same up to that tanh, which `fixtures.rs`
+/// checks too.
 pub fn cases() -> Vec<(String, EncoderConfig, u64)> {
     let mut v = vec![(
         "pixel".to_string(),
-        EncoderConfig::Pixel(PixelEncoderConfig::default()),
+        EncoderConfig::Pixel(PixelEncoderConfig {
+            tanh: true,
+            ..Default::default()
+        }),
         100,
     )];
     for (i, variant) in Variant::ALL.into_iter().enumerate() {
@@ -28,6 +36,7 @@ pub fn cases() -> Vec<(String, EncoderConfig, u64)> {
             format!("rlatte-{variant}"),
             EncoderConfig::RLatte(RLatteConfig {
                 variant,
+                tanh: true,
                 ..Default::default()
             }),
             200 + i as u64,
