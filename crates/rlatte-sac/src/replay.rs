@@ -101,6 +101,20 @@ pub struct SampleBuffers {
     pub positions: Vec<usize>,
 }
 
+/// A zeroed vector of `len` elements (`None`: the size overflowed), or an
+/// error when the allocator cannot provide it. Zeroed as `calloc` does, so
+/// pages not written yet take no memory.
+fn zeroed<T: bytemuck::Zeroable>(len: Option<usize>, what: &str) -> Result<Vec<T>> {
+    let too_big = || {
+        SacError::Config(format!(
+            "the replay's {what} ({} elements of {} bytes) do not fit in memory",
+            len.map_or_else(|| "more than usize::MAX".to_string(), |n| n.to_string()),
+            std::mem::size_of::<T>()
+        ))
+    };
+    bytemuck::allocation::try_zeroed_vec(len.ok_or_else(too_big)?).map_err(|()| too_big())
+}
+
 /// Replay buffer of transitions with frames stored once.
 #[derive(Debug, Clone)]
 pub struct ReplayBuffer {
@@ -145,19 +159,24 @@ impl ReplayBuffer {
         }
         let extra = (config.capacity as f64 * config.frame_headroom).ceil() as usize;
         let frame_capacity = config.capacity + extra.max(config.frame_stack + 1);
-        Ok(Self::allocate(config.clone(), layout, frame_capacity))
+        Self::allocate(config.clone(), layout, frame_capacity)
     }
 
-    fn allocate(config: ReplayConfig, layout: ReplayLayout, frame_capacity: usize) -> Self {
+    /// All storage, zeroed; a size that overflows or that the allocator
+    /// refuses is an error (never an abort).
+    fn allocate(config: ReplayConfig, layout: ReplayLayout, frame_capacity: usize) -> Result<Self> {
         let c = config.capacity;
-        Self {
-            frames: vec![0; frame_capacity * layout.frame_len()],
-            states: vec![0.0; frame_capacity * layout.state_dim],
-            actions: vec![0.0; c * layout.action_dim],
-            rewards: vec![0.0; c],
-            flags: vec![0; c],
-            next_frame: vec![0; c],
-            episode_first: vec![0; c],
+        let frame_bytes = frame_capacity.checked_mul(layout.frame_len());
+        let state_values = frame_capacity.checked_mul(layout.state_dim);
+        let action_values = c.checked_mul(layout.action_dim);
+        Ok(Self {
+            frames: zeroed(frame_bytes, "frames")?,
+            states: zeroed(state_values, "states")?,
+            actions: zeroed(action_values, "actions")?,
+            rewards: zeroed(Some(c), "rewards")?,
+            flags: zeroed(Some(c), "flags")?,
+            next_frame: zeroed(Some(c), "frame indices")?,
+            episode_first: zeroed(Some(c), "episode starts")?,
             total_transitions: 0,
             total_frames: 0,
             valid_start: 0,
@@ -165,7 +184,7 @@ impl ReplayBuffer {
             frame_capacity,
             config,
             layout,
-        }
+        })
     }
 
     /// The configuration the buffer was built with.
@@ -558,6 +577,7 @@ impl ReplayBuffer {
             )));
         }
         let headroom = f64::from_bits(headroom_bits);
+        let fl = fc.checked_mul(fh).and_then(|n| n.checked_mul(fw));
         let sane = capacity > 0
             && capacity <= 1 << 32
             && frame_stack > 0
@@ -565,8 +585,7 @@ impl ReplayBuffer {
             && frame_capacity > capacity
             && frame_capacity <= 1 << 33
             && has_frame <= 1
-            && (has_frame == 1) == (fc * fh * fw > 0)
-            && fc * fh * fw <= 1 << 26
+            && fl.is_some_and(|fl| (has_frame == 1) == (fl > 0) && fl <= 1 << 26)
             && sd <= 1 << 24
             && ad > 0
             && ad <= 1 << 16
@@ -574,7 +593,10 @@ impl ReplayBuffer {
             && total_t <= total_f
             && open <= 1
             && headroom.is_finite()
-            && headroom >= 0.0;
+            && headroom >= 0.0
+            // the ring size follows from the config, as in `new`
+            && frame_capacity
+                == capacity + ((capacity as f64 * headroom).ceil() as u64).max(frame_stack + 1);
         if !sane {
             return Err(bad("header holds inconsistent shapes or counters".into()));
         }
@@ -594,21 +616,32 @@ impl ReplayBuffer {
         };
         let slots = total_t.min(capacity);
         let frames = total_f.min(frame_capacity);
-        let fl = fc * fh * fw;
-        let expected = 8
-            + 16 * 8
-            + frames * fl
-            + 4 * frames * sd
-            + 4 * slots * ad
-            + 4 * slots
-            + slots
-            + 16 * slots;
-        if file_len != expected {
+        let fl = fl.unwrap_or(0);
+        // every product checked: a hostile header must not wrap around
+        let expected = [
+            Some(8 + 16 * 8),
+            frames.checked_mul(fl),
+            frames.checked_mul(sd).and_then(|n| n.checked_mul(4)),
+            slots.checked_mul(ad).and_then(|n| n.checked_mul(4)),
+            slots.checked_mul(4 + 1 + 16),
+        ]
+        .into_iter()
+        .try_fold(0u64, |acc, n| n.and_then(|n| acc.checked_add(n)));
+        if expected != Some(file_len) {
             return Err(bad(format!(
-                "file has {file_len} bytes, its header implies {expected} (truncated or corrupt)"
+                "file has {file_len} bytes, its header implies {} (truncated or corrupt)",
+                expected.map_or_else(|| "more than 2^64".to_string(), |e| e.to_string())
             )));
         }
-        let mut buf = Self::allocate(config, layout, frame_capacity as usize);
+        // The whole ring is allocated (a resumed run keeps filling it); its
+        // size is computed with checked products and allocated fallibly, so
+        // a header asking for more than the machine can give is an error,
+        // not an abort.
+        let mut buf = Self::allocate(config, layout, frame_capacity as usize).map_err(|e| {
+            bad(format!(
+                "header asks for a buffer this machine cannot hold: {e}"
+            ))
+        })?;
         let (slots, frames) = (slots as usize, frames as usize);
         let read = |e: std::io::Error| SacError::io(path, e);
         r.read_exact(&mut buf.frames[..frames * fl as usize])

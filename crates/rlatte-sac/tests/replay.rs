@@ -336,3 +336,79 @@ fn per_position_reader_matches_gather() {
     assert!(buf.episode_id(buf.len()).is_err());
     assert!(buf.obs_stack_into(0, &mut [0u8; 5]).is_err());
 }
+
+/// The 16 header words of a replay file after the magic bytes, for
+/// hand-made hostile files.
+fn hostile_file(dir: &std::path::Path, words: [u64; 16]) -> std::path::PathBuf {
+    let p = dir.join("hostile.bin");
+    let mut bytes = rlatte_sac::replay::REPLAY_MAGIC.to_vec();
+    for w in words {
+        bytes.extend_from_slice(&w.to_le_bytes());
+    }
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+#[test]
+fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = rlatte_sac::replay::REPLAY_FORMAT_VERSION;
+    let headroom = 0.1f64.to_bits();
+    // 2^33 frame slots of 4096x4096x3 and nothing stored: 136 bytes that once
+    // asked the allocator for ~4e17 bytes and aborted the process
+    let cap = 1u64 << 32;
+    let ring = cap + (cap as f64 * 0.1).ceil() as u64;
+    let cases: [[u64; 16]; 3] = [
+        [
+            v,
+            cap,
+            3,
+            1 << 33,
+            1,
+            3,
+            4096,
+            4096,
+            0,
+            1,
+            0,
+            0,
+            0,
+            0,
+            0,
+            headroom,
+        ],
+        // a ring consistent with the config, still far beyond memory
+        [
+            v, cap, 3, ring, 1, 3, 4096, 4096, 0, 1, 0, 0, 0, 0, 0, headroom,
+        ],
+        // frame dims whose product wraps around u64
+        [
+            v,
+            10,
+            3,
+            14,
+            1,
+            1 << 32,
+            1 << 32,
+            1 << 32,
+            0,
+            1,
+            0,
+            0,
+            0,
+            0,
+            0,
+            headroom,
+        ],
+    ];
+    for words in cases {
+        let p = hostile_file(dir.path(), words);
+        assert_eq!(std::fs::metadata(&p).unwrap().len(), 136);
+        let err = ReplayBuffer::load(&p).unwrap_err().to_string();
+        assert!(err.contains("hostile.bin"), "{err}");
+        assert!(
+            err.contains("inconsistent") || err.contains("cannot hold"),
+            "{words:?}: {err}"
+        );
+    }
+}
