@@ -1514,6 +1514,23 @@ mod tests {
             rel_err(&dw, &dw_ref),
             rel_err(&db, &db_ref),
         );
+        if !available() {
+            // No AMX on this CPU/OS: the fp32 kernels run instead, exactly
+            // as `conv_cpu` computes, and at fp32 accuracy.
+            assert_eq!(
+                y,
+                super::super::conv_cpu::forward(&g, &x, &wt, &b, relu),
+                "{shape}"
+            );
+            let f = super::super::conv_cpu::backward(&g, &x, &wt, &y32, &dy, relu, need);
+            assert_eq!(f.dx.as_deref(), Some(dx.as_slice()), "dx {shape}");
+            assert_eq!(f.dw.as_deref(), Some(dw.as_slice()), "dw {shape}");
+            assert_eq!(f.db.as_deref(), Some(db.as_slice()), "db {shape}");
+            for (name, e) in [("forward", e_y), ("dx", e_dx), ("dw", e_dw), ("db", e_db)] {
+                assert!(e <= 1e-4, "fp32 fallback {name} {shape}: rel err {e}");
+            }
+            return;
+        }
         let dx_tol = if stride == 1 { 2e-2 } else { 1e-4 };
         assert!(e_dx <= dx_tol, "dx {shape}: rel err {e_dx}");
         assert!(e_dw <= 2e-2, "dw {shape}: rel err {e_dw}");
@@ -1581,13 +1598,10 @@ mod tests {
         assert!(f32::from_bits((bf16(f32::NAN) as u32) << 16).is_nan());
     }
 
+    // Where AMX is missing, `check` asserts the fp32 fallback instead of the
+    // bf16 tolerances (see `check_strided`).
     #[test]
     fn matches_reference_on_encoder_shapes() {
-        if !available() {
-            // No AMX on this CPU/OS: forward/backward would run the fp32
-            // path, which the bf16 tolerances below cannot tell apart.
-            return;
-        }
         check(3, 30, 41, 41, 32, 3, true);
         check(3, 32, 41, 41, 32, 3, true);
         check(3, 32, 35, 35, 32, 1, false);
@@ -1595,10 +1609,6 @@ mod tests {
 
     #[test]
     fn matches_reference_on_odd_shapes() {
-        if !available() {
-            // No AMX on this CPU/OS (see above).
-            return;
-        }
         check(1, 3, 9, 11, 10, 3, true);
         check(2, 10, 7, 6, 17, 3, false);
         check(1, 17, 5, 5, 3, 2, true);
@@ -1610,10 +1620,6 @@ mod tests {
 
     #[test]
     fn matches_reference_with_stride_2() {
-        if !available() {
-            // No AMX on this CPU/OS (see above).
-            return;
-        }
         // the encoders' first layers: 9 stacked channels, 3 per frame
         check_strided(3, 9, 84, 84, 32, 3, 2, true);
         check_strided(2, 3, 84, 84, 32, 3, 2, true);
@@ -1642,10 +1648,6 @@ mod tests {
 
     #[test]
     fn stride_2_reads_u8_pixels_as_their_f32_values() {
-        if !available() {
-            // No AMX on this CPU/OS (see above).
-            return;
-        }
         let g = ConvGeom::new(3, 9, 20, 17, 32, 3, 2, 0).expect("valid geometry");
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let px: Vec<u8> = (0..3 * g.in_len()).map(|_| rng.gen()).collect();
@@ -1658,7 +1660,12 @@ mod tests {
         let y = forward(&g, &px, &w, &b, true);
         assert_eq!(y, forward(&g, &xf, &w, &b, true));
         let e = rel_err(&y, &ref_forward(&g, &xf, &w, &b, true));
-        assert!(e <= 2e-2 && e > 1e-5, "u8 forward rel err {e}");
+        if available() {
+            assert!(e <= 2e-2 && e > 1e-5, "u8 forward rel err {e}");
+        } else {
+            // the fp32 fallback
+            assert!(e <= 1e-4, "u8 forward (fp32 fallback) rel err {e}");
+        }
         let dy = random(&mut rng, 3 * g.out_len());
         let need = GradMask {
             dx: false,
