@@ -750,3 +750,40 @@ fn drq_is_a_whole_agent_for_train_and_sweep() {
     );
     assert!(err.contains("only --env-steps"), "{err}");
 }
+
+#[test]
+fn eval_reads_checkpoints_through_the_library_with_its_version_check() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let t = tiny.to_str().unwrap();
+    ok(
+        d,
+        &[
+            "train",
+            "--config",
+            t,
+            "--encoder",
+            "state",
+            "--env-steps",
+            "1000",
+            "--run-dir",
+            "run",
+        ],
+    );
+    ok(d, &["eval", "--run-dir", "run", "--episodes", "1"]);
+    let latest = std::fs::read_to_string(d.join("run/checkpoints/latest")).unwrap();
+    let state = d
+        .join("run/checkpoints")
+        .join(latest.trim())
+        .join("state.ron");
+    let text = std::fs::read_to_string(&state).unwrap();
+    assert!(text.contains("format_version: "), "{text}");
+    let v = text
+        .lines()
+        .find(|l| l.contains("format_version"))
+        .unwrap()
+        .to_string();
+    std::fs::write(&state, text.replace(&v, "    format_version: 999,")).unwrap();
+    let err = fails(d, &["eval", "--run-dir", "run", "--episodes", "1"]);
+    assert!(err.contains("checkpoint format version 999"), "{err}");
+}

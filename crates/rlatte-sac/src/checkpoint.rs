@@ -169,6 +169,17 @@ pub fn write_checkpoint_dir(
 
 /// Read a folder written by [`write_checkpoint_dir`], tensors onto `device`.
 pub fn read_checkpoint_dir(dir: &Path, device: &Device) -> Result<LoadedCheckpoint> {
+    read_checkpoint(dir, device, true)
+}
+
+/// Read a folder written by [`write_checkpoint_dir`] without its replay (to
+/// evaluate or inspect the agent: the replay can be gigabytes); the format
+/// version is checked as by [`read_checkpoint_dir`] and `replay` is `None`.
+pub fn read_checkpoint_agent(dir: &Path, device: &Device) -> Result<LoadedCheckpoint> {
+    read_checkpoint(dir, device, false)
+}
+
+fn read_checkpoint(dir: &Path, device: &Device, with_replay: bool) -> Result<LoadedCheckpoint> {
     let state_path = dir.join(STATE_FILE);
     let text = fs::read_to_string(&state_path).map_err(|e| SacError::io(&state_path, e))?;
     let meta: CheckpointMeta = ron::from_str(&text).map_err(|e| SacError::BadFile {
@@ -192,7 +203,7 @@ pub fn read_checkpoint_dir(dir: &Path, device: &Device) -> Result<LoadedCheckpoi
         })?
         .into_iter()
         .collect();
-    let replay = if meta.has_replay {
+    let replay = if meta.has_replay && with_replay {
         Some(ReplayBuffer::load(&dir.join(REPLAY_FILE))?)
     } else {
         None

@@ -9,7 +9,7 @@ use crate::run_dir::{files, RunDir};
 use anyhow::{Context, Result};
 use candle_core::Device;
 use rlatte_envs::{Env, PixelShape, TimeStep};
-use rlatte_sac::checkpoint::CheckpointMeta;
+use rlatte_sac::checkpoint::read_checkpoint_agent;
 use rlatte_sac::{AgentObsSpec, DirCheckpointSink, ObsRef, ObservationConfig, SacAgent};
 use std::path::{Path, PathBuf};
 
@@ -39,16 +39,10 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
             dir.display()
         )
     })?;
-    let state_path = ckpt.join("state.ron");
-    let text = std::fs::read_to_string(&state_path)
-        .with_context(|| format!("cannot read {}", state_path.display()))?;
-    let meta: CheckpointMeta = ron::from_str(&text).with_context(|| {
-        format!(
-            "{} is not a checkpoint state of this version",
-            state_path.display()
-        )
-    })?;
-    let tensors = rlatte_nn::params::load_tensors(&ckpt.join("agent.safetensors"), device)?;
+    // through the checkpoint format's owner, with its version check
+    let rlatte_sac::LoadedCheckpoint { meta, tensors, .. } =
+        read_checkpoint_agent(&ckpt, device)
+            .with_context(|| format!("cannot read checkpoint {}", ckpt.display()))?;
     let env = envs::build_with(&cfg, render)?;
     let spec = env.spec().clone();
     let k = meta.train.replay.frame_stack;
