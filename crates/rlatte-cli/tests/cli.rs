@@ -207,6 +207,21 @@ fn train_eval_attention_and_plot_end_to_end() {
         assert_eq!((img.width(), img.height()), (96, 16));
     }
     assert!(!d.join("att/step_003.png").exists());
+    let share = std::fs::read_to_string(d.join("att/attention_share.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = share
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|c| c.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(share.lines().next(), Some("step,rms_x_f,rms_sigma_x_hat_f"));
+    assert_eq!(rows.len(), 3, "{share}");
+    // x_f is a ReLU map of real frames (> 0); σ ⊙ x̂_f is finite and, this
+    // early in training (σ starts at 0), far smaller
+    assert!(
+        rows.iter()
+            .all(|r| r[1] > 0.0 && r[2].is_finite() && r[2] < r[1]),
+        "{share}"
+    );
 
     ok(d, &["plot", "runs", "--out", "fig/curves.png"]);
     let png = image::open(d.join("fig/curves.png")).unwrap();

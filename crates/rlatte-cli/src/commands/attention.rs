@@ -2,7 +2,9 @@
 //! deterministic evaluation episode, a PNG per step with six panels, left to
 //! right: the newest input frame, x_f, x_g, the attention mask A, x̂_f and x
 //! (each map as the mean over channels, or one chosen channel, min-max
-//! normalised per panel, in a blue-to-yellow colour map).
+//! normalised per panel, in a blue-to-yellow colour map), and
+//! `attention_share.csv`: per step, the rms of x_f and of what the attention
+//! branch adds to it (σ ⊙ x̂_f), with σ's size in the log.
 
 use super::agent;
 use anyhow::{bail, Context, Result};
@@ -96,6 +98,9 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
         ObsEncoder::Pixels(e) => e.clone(),
         ObsEncoder::State { .. } => bail!("the agent has no pixel encoder"),
     };
+    // how much the attention branch adds: rms of x_f and of x − x_f = σ ⊙ x̂_f
+    let mut shares = String::from("step,rms_x_f,rms_sigma_x_hat_f\n");
+    let rms = |t: &Tensor| -> Result<f32> { Ok(t.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?) };
     let _ = la.episode(&mut *env, args.seed, |view| {
         if view.t >= steps {
             return Ok(());
@@ -113,6 +118,8 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
         let _ = size;
         let t = Tensor::from_vec(obs.clone(), (1, 3 * k, h, w), &device)?.to_dtype(candle_core::DType::F32)?;
         let maps = encoder.forward_maps(&t)?;
+        let added = (&maps.x - &maps.x_f)?;
+        shares.push_str(&format!("{},{},{}\n", view.t, rms(&maps.x_f)?, rms(&added)?));
         let mut canvas = RgbImage::new(6 * p, p);
         // Newest frame: the last 3 channels.
         let newest = &obs[(k - 1) * 3 * h * w..];
@@ -131,9 +138,20 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
         written += 1;
         Ok(())
     })?;
+    let stats = args.out.join("attention_share.csv");
+    let tmp = args.out.join(".attention_share.csv.tmp");
+    std::fs::write(&tmp, &shares).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &stats).with_context(|| format!("cannot write {}", stats.display()))?;
+    if let Some(sigma) = encoder.trunk().sigma() {
+        let v = sigma.flatten_all()?.to_vec1::<f32>()?;
+        let mean_abs = v.iter().map(|x| x.abs()).sum::<f32>() / v.len().max(1) as f32;
+        let max_abs = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        tracing::info!("σ: mean |σ| {mean_abs:.3e}, max |σ| {max_abs:.3e} over {} channels", v.len());
+    }
     tracing::info!(
-        "wrote {written} grids (frame, x_f, x_g, A, x̂_f, x) to {}",
-        args.out.display()
+        "wrote {written} grids (frame, x_f, x_g, A, x̂_f, x) to {} and the rms of x_f and σ ⊙ x̂_f per step to {}",
+        args.out.display(),
+        stats.display()
     );
     Ok(())
 }
