@@ -215,11 +215,12 @@ fn train_eval_attention_and_plot_end_to_end() {
         .collect();
     assert_eq!(share.lines().next(), Some("step,rms_x_f,rms_sigma_x_hat_f"));
     assert_eq!(rows.len(), 3, "{share}");
-    // x_f is a ReLU map of real frames (> 0); σ ⊙ x̂_f is finite and, this
-    // early in training (σ starts at 0), far smaller
+    // rms values: finite and non-negative; this early in training (σ starts
+    // at 0) the attention branch adds no more than x_f holds (the tiny
+    // network's ReLUs may all be off: then both are 0)
     assert!(
         rows.iter()
-            .all(|r| r[1] > 0.0 && r[2].is_finite() && r[2] < r[1]),
+            .all(|r| r[1] >= 0.0 && r[2] >= 0.0 && r[2].is_finite() && r[2] <= r[1] + 1e-6),
         "{share}"
     );
 
