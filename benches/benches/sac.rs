@@ -119,18 +119,7 @@ fn bench_update(c: &mut Criterion) {
         set_direct_kernels_enabled(direct);
         set_conv_precision(precision);
         let mut a = agent(enc);
-        g.bench_function(format!("{name}_b{BATCH}{suffix}"), |bch| {
-            // two updates per iteration (one with, one without the actor step),
-            // reported per update
-            bch.iter_custom(|iters| {
-                let start = Instant::now();
-                for _ in 0..iters {
-                    black_box(a.update(&b).unwrap());
-                    black_box(a.update(&b).unwrap());
-                }
-                start.elapsed() / 2
-            })
-        });
+        bench_updates(&mut g, &format!("{name}_b{BATCH}{suffix}"), &mut a, &b);
     }
     set_direct_kernels_enabled(true);
     set_conv_precision(ConvPrecision::F32);
@@ -145,17 +134,28 @@ fn bench_update(c: &mut Criterion) {
     )
     .expect("DrQ agent");
     let b = batch_with_copies(drq.copies.critic - 1, drq.copies.target - 1);
-    g.bench_function(format!("drq_b{BATCH}"), |bch| {
+    bench_updates(&mut g, &format!("drq_b{BATCH}"), &mut a, &b);
+    g.finish();
+}
+
+/// Time `a.update(b)`: two updates per iteration (one with, one without the
+/// actor step), reported per update.
+fn bench_updates(
+    g: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    name: &str,
+    a: &mut SacAgent,
+    b: &Batch,
+) {
+    g.bench_function(name, |bch| {
         bch.iter_custom(|iters| {
             let start = Instant::now();
             for _ in 0..iters {
-                black_box(a.update(&b).unwrap());
-                black_box(a.update(&b).unwrap());
+                black_box(a.update(b).unwrap());
+                black_box(a.update(b).unwrap());
             }
             start.elapsed() / 2
         })
     });
-    g.finish();
 }
 
 fn bench_act(c: &mut Criterion) {

@@ -11,10 +11,26 @@ use std::path::{Path, PathBuf};
 pub trait CsvRow {
     /// Column names, in order.
     const HEADER: &'static [&'static str];
-    /// Headers of earlier versions of the file, still read: a file with one
-    /// of them is rewritten with [`Self::HEADER`] on open, each kept cell
-    /// under its column's name and the new columns empty.
-    const OLDER_HEADERS: &'static [&'static [&'static str]] = &[];
+    /// Columns added to [`Self::HEADER`] after files were first written, newest
+    /// last. A file whose header is today's without the newest n of them
+    /// (an earlier version) is still read: on open it is rewritten with
+    /// today's header, each kept cell under its column's name, the new
+    /// columns empty.
+    const ADDED_COLUMNS: &'static [&'static str] = &[];
+
+    /// The headers of the earlier versions (see [`Self::ADDED_COLUMNS`]).
+    fn older_headers() -> Vec<Vec<&'static str>> {
+        (0..Self::ADDED_COLUMNS.len())
+            .map(|keep| {
+                let dropped = &Self::ADDED_COLUMNS[keep..];
+                Self::HEADER
+                    .iter()
+                    .copied()
+                    .filter(|h| !dropped.contains(h))
+                    .collect()
+            })
+            .collect()
+    }
     /// The cells of this row, in header order (empty string for "not applicable").
     fn cells(&self) -> Vec<String>;
     /// Whether a row read back from the file (`cells` in header order) was
@@ -126,23 +142,7 @@ impl CsvRow for TrainRow {
         "sigma_abs_mean",
         "wall_s",
     ];
-    const OLDER_HEADERS: &'static [&'static [&'static str]] = &[&[
-        "kind",
-        "env_step",
-        "episode",
-        "episode_return",
-        "episode_length",
-        "agent_steps_per_sec",
-        "update",
-        "critic_loss",
-        "q1_mean",
-        "target_q_mean",
-        "actor_loss",
-        "alpha_loss",
-        "alpha",
-        "entropy",
-        "wall_s",
-    ]];
+    const ADDED_COLUMNS: &'static [&'static str] = &["sigma_abs_mean"];
     fn cells(&self) -> Vec<String> {
         vec![
             match self.kind {
@@ -199,7 +199,10 @@ impl<R: CsvRow> CsvWriter<R> {
             // an older header: map each column to its place in today's
             let remap: Option<Vec<Option<usize>>> = if first == header {
                 None
-            } else if let Some(old) = R::OLDER_HEADERS.iter().find(|h| h.join(",") == first) {
+            } else if let Some(old) = R::older_headers()
+                .into_iter()
+                .find(|h| h.join(",") == first)
+            {
                 Some(
                     R::HEADER
                         .iter()
@@ -296,7 +299,8 @@ mod tests {
     fn an_older_train_csv_is_rewritten_with_the_new_column_empty() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("train.csv");
-        let old = TrainRow::OLDER_HEADERS[0].join(",");
+        let old = TrainRow::older_headers()[0].join(",");
+        assert!(!old.contains("sigma_abs_mean") && old.ends_with("entropy,wall_s"));
         std::fs::write(
             &p,
             format!(
