@@ -155,22 +155,19 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         cmd.arg("--config").arg(c);
     }
     if let Some(p) = f.conv_precision {
-        use clap::ValueEnum;
-        let name = p
-            .to_possible_value()
-            .map(|v| v.get_name().to_string())
-            .unwrap_or_default();
-        cmd.arg("--conv-precision").arg(name);
+        cmd.arg("--conv-precision").arg(flag_value(p));
     }
     if let Some(a) = f.aug {
-        use clap::ValueEnum;
-        let name = a
-            .to_possible_value()
-            .map(|v| v.get_name().to_string())
-            .unwrap_or_default();
-        cmd.arg("--aug").arg(name);
+        cmd.arg("--aug").arg(flag_value(a));
     }
     Ok(cmd)
+}
+
+/// The command-line spelling of a flag's enum value.
+fn flag_value(v: impl clap::ValueEnum) -> String {
+    v.to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default()
 }
 
 /// Run the grid; an error lists the jobs that failed.
