@@ -97,8 +97,10 @@ impl Budget {
 pub trait TrainObserver {
     /// A training episode finished.
     fn on_episode(&mut self, _metrics: &EpisodeMetrics) {}
-    /// An update finished.
-    fn on_update(&mut self, _metrics: &UpdateMetrics) {}
+    /// An update finished; `at` is the loop's step count when it ran (the
+    /// agent steps done before it: the update that precedes acting at agent
+    /// step `at.agent_steps()`).
+    fn on_update(&mut self, _metrics: &UpdateMetrics, _at: &StepCounter) {}
     /// An evaluation finished.
     fn on_eval(&mut self, _metrics: &EvalMetrics) {}
 }
@@ -532,7 +534,7 @@ impl Trainer {
             if step >= self.train.init_steps && !self.replay.is_empty() {
                 for _ in 0..self.train.updates_per_step {
                     let m = self.update_once(sink)?;
-                    observer.on_update(&m);
+                    observer.on_update(&m, &self.state.counter);
                 }
             }
             let action: Vec<f32> = if step < self.train.init_steps {

@@ -12,13 +12,15 @@ use rlatte_sac::checkpoint::read_checkpoint_dir;
 use rlatte_sac::{
     Augmentation, CheckpointKind, DirCheckpointSink, EpisodeMetrics, EvalMetrics, NoopObserver,
     ObservationConfig, PixelObservationConfig, ReplayBuffer, ReplayConfig, SacConfig, SacError,
-    TrainConfig, TrainObserver, Trainer, UpdateMetrics,
+    StepCounter, TrainConfig, TrainObserver, Trainer, UpdateMetrics,
 };
 
 #[derive(Default)]
 struct Recorder {
     episodes: Vec<EpisodeMetrics>,
     updates: Vec<UpdateMetrics>,
+    /// Agent steps done when each update ran.
+    update_steps: Vec<u64>,
     evals: Vec<EvalMetrics>,
 }
 
@@ -26,8 +28,9 @@ impl TrainObserver for Recorder {
     fn on_episode(&mut self, m: &EpisodeMetrics) {
         self.episodes.push(*m);
     }
-    fn on_update(&mut self, m: &UpdateMetrics) {
+    fn on_update(&mut self, m: &UpdateMetrics, at: &StepCounter) {
         self.updates.push(*m);
+        self.update_steps.push(at.agent_steps());
     }
     fn on_eval(&mut self, m: &EvalMetrics) {
         self.evals.push(m.clone());
@@ -74,6 +77,8 @@ fn sac_state_learns_the_point_mass() {
         .unwrap();
     assert_eq!(summary.agent_steps, 3000);
     assert_eq!(rec.updates.len(), 2500);
+    // one update before acting at each agent step from init_steps on
+    assert_eq!(rec.update_steps, (500..3000).collect::<Vec<u64>>());
     assert_eq!(rec.episodes.len(), 60);
     let evals: Vec<f64> = rec.evals.iter().map(|e| e.mean_return).collect();
     assert_eq!(

@@ -16,7 +16,7 @@ use rlatte_sac::checkpoint::read_checkpoint_dir;
 use rlatte_sac::checkpoint::Checkpoint;
 use rlatte_sac::{
     CheckpointKind, CheckpointSink, DirCheckpointSink, EpisodeMetrics, EvalMetrics, SacError,
-    TrainObserver, Trainer, UpdateMetrics,
+    StepCounter, TrainObserver, Trainer, UpdateMetrics,
 };
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -101,9 +101,6 @@ struct Observer {
     progress: TrainProgress,
     started: Instant,
     update_every: u64,
-    action_repeat: u64,
-    init_steps: u64,
-    updates_per_step: u64,
     env_step: u64,
     error: Option<anyhow::Error>,
 }
@@ -137,10 +134,8 @@ impl TrainObserver for Observer {
         self.progress.update(m.total_env_steps, None);
     }
 
-    fn on_update(&mut self, m: &UpdateMetrics) {
-        // Update k runs at agent step init_steps + k / updates_per_step.
-        let agent_step = self.init_steps + m.update / self.updates_per_step.max(1);
-        let env_step = agent_step * self.action_repeat;
+    fn on_update(&mut self, m: &UpdateMetrics, at: &StepCounter) {
+        let env_step = at.env_steps();
         self.progress.update(env_step, Some(m.update + 1));
         #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87; MSRV is 1.85
         if m.update % self.update_every != 0 {
@@ -335,9 +330,6 @@ fn drive(
         progress: TrainProgress::new(start, cfg.train.total_env_steps, updates),
         started: Instant::now(),
         update_every: cfg.log.update_every.max(1),
-        action_repeat: cfg.train.action_repeat,
-        init_steps: cfg.train.init_steps,
-        updates_per_step: cfg.train.updates_per_step,
         env_step: start,
         error: None,
     };
