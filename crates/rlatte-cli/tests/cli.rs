@@ -803,3 +803,30 @@ fn eval_reads_checkpoints_through_the_library_with_its_version_check() {
     let err = fails(d, &["eval", "--run-dir", "run", "--episodes", "1"]);
     assert!(err.contains("checkpoint format version 999"), "{err}");
 }
+
+#[test]
+fn variant_is_a_typed_flag_that_beats_config_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let concat = d.join("concat.ron");
+    std::fs::write(
+        &concat,
+        "(sac: (observation: Pixels((encoder: RLatte((variant: Concat))))))",
+    )
+    .unwrap();
+    let c = concat.to_str().unwrap();
+    let flat = |args: &[&str]| -> String { ok(d, args).split_whitespace().collect() };
+    assert!(flat(&["config", "--config", c]).contains("variant:Concat"));
+    // the flag overrides the file, and `full` is a real choice
+    assert!(flat(&["config", "--config", c, "--variant", "add"]).contains("variant:Add"));
+    assert!(flat(&["config", "--config", c, "--variant", "full"]).contains("variant:Full"));
+    let err = fails(d, &["config", "--variant", "bogus"]);
+    assert!(
+        err.contains("unknown variant `bogus`") && err.contains("stack-then-encode"),
+        "{err}"
+    );
+    let err = fails(d, &["sweep", "--encoders", "rlatte-bogus"]);
+    assert!(err.contains("unknown variant `bogus`"), "{err}");
+    let err = fails(d, &["ablate", "--variant", "full"]);
+    assert!(err.contains("not an ablation"), "{err}");
+}

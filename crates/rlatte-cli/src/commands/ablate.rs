@@ -2,7 +2,8 @@
 //! (or every variant with `--all`), through the grid of `grid.rs`.
 
 use super::grid::{run_grid, GridOptions, Job};
-use crate::config::{EncoderKind, ABLATIONS};
+use crate::config::EncoderKind;
+use rlatte_encoder::Variant;
 use anyhow::{anyhow, bail, Result};
 use rlatte_envs::task::Task;
 
@@ -11,7 +12,7 @@ use rlatte_envs::task::Task;
 pub struct AblateArgs {
     /// Variant: stack-then-encode, hadamard-before, hadamard-after, add or concat.
     #[arg(long, required_unless_present = "all")]
-    variant: Option<String>,
+    variant: Option<Variant>,
     /// Run every variant.
     #[arg(long, conflicts_with = "variant")]
     all: bool,
@@ -32,21 +33,21 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
-    let variants: Vec<String> = if args.all {
-        ABLATIONS.iter().map(|a| a.0.to_string()).collect()
-    } else {
-        let v = args.variant.clone().unwrap_or_default();
-        if v == "full" || crate::config::ablation_ron(&v).is_none() {
-            bail!(
-                "--variant: `{v}` is not an ablation; use one of {} (full R-LAtte always runs alongside)",
-                ABLATIONS.iter().map(|a| a.0).collect::<Vec<_>>().join(", ")
-            );
-        }
-        vec![v]
+    let ablations: Vec<Variant> = Variant::ALL
+        .into_iter()
+        .filter(|v| *v != Variant::Full)
+        .collect();
+    let variants: Vec<Variant> = match args.variant {
+        _ if args.all => ablations,
+        Some(v) if v != Variant::Full => vec![v],
+        _ => bail!(
+            "--variant: `full` is not an ablation; use one of {} (full R-LAtte always runs alongside)",
+            ablations.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", ")
+        ),
     };
     let mut jobs = Vec::new();
     for seed in 1..=args.seeds {
-        for v in std::iter::once(None).chain(variants.iter().cloned().map(Some)) {
+        for v in std::iter::once(None).chain(variants.iter().copied().map(Some)) {
             jobs.push(Job {
                 agent: crate::config::AgentKind::Sac,
                 task,

@@ -3,6 +3,7 @@
 
 use crate::config::{self, AgentKind, EncoderKind, ExperimentConfig, Request};
 use anyhow::{anyhow, Result};
+use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 use std::path::PathBuf;
 
@@ -46,9 +47,10 @@ pub struct ExperimentFlags {
     /// Encoder and observation kind [default: rlatte].
     #[arg(long, value_enum)]
     pub encoder: Option<EncoderKind>,
-    /// R-LAtte variant: full, stack-then-encode, hadamard-before, hadamard-after, add, concat.
+    /// R-LAtte variant: full, stack-then-encode, hadamard-before, hadamard-after, add, concat
+    /// (sets `sac.observation.encoder.variant`, after any `--config` file).
     #[arg(long)]
-    pub variant: Option<String>,
+    pub variant: Option<Variant>,
     /// Augmentation of sampled batches [default: none].
     #[arg(long, value_enum)]
     pub aug: Option<AugKind>,
@@ -90,27 +92,16 @@ impl ExperimentFlags {
                 "--encoder state has no image encoder: drop --variant and --aug"
             ));
         }
-        if self.variant.as_deref().is_some_and(|v| v != "full")
-            && self.encoder == Some(EncoderKind::Pixel)
-        {
+        if self.variant.is_some() && self.encoder == Some(EncoderKind::Pixel) {
             return Err(anyhow!(
                 "--variant is an R-LAtte variant: use --encoder rlatte (the default)"
             ));
         }
-        if let Some(v) = &self.variant {
-            if v != "full" {
-                if config::ablation_ron(v).is_none() {
-                    return Err(anyhow!(
-                        "--variant: unknown variant `{v}`; use one of full, {}",
-                        config::ABLATIONS
-                            .iter()
-                            .map(|a| a.0)
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ));
-                }
-                req.variant = Some(v.clone());
-            }
+        if let Some(v) = self.variant {
+            // a flag: it overrides the layered encoder settings, --config included
+            let ident = ron::to_string(&v).map_err(|e| anyhow!("--variant: {e}"))?;
+            req.flags
+                .set("--variant", "sac.observation.encoder.variant", ident);
         }
         if let Some(a) = self.aug {
             let v = match a {

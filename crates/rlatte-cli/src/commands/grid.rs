@@ -7,6 +7,7 @@ use super::common::{AugKind, ExperimentFlags, PrecisionKind};
 use crate::config::{AgentKind, EncoderKind};
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
+use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -21,8 +22,8 @@ pub struct Job {
     pub agent: AgentKind,
     /// Encoder kind.
     pub encoder: EncoderKind,
-    /// R-LAtte variant (`None` or `full`: the full model).
-    pub variant: Option<String>,
+    /// R-LAtte variant (`None`: the configuration's, the full model by default).
+    pub variant: Option<Variant>,
     /// Seed.
     pub seed: u64,
 }
@@ -34,7 +35,7 @@ impl Job {
             agent: (self.agent != AgentKind::Sac).then_some(self.agent),
             task: Some(self.task.name().to_string()),
             encoder: Some(self.encoder),
-            variant: self.variant.clone(),
+            variant: self.variant,
             aug: opts.aug.filter(|_| self.encoder != EncoderKind::State),
             seed: Some(self.seed),
             env_steps: opts.env_steps,
@@ -144,8 +145,8 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         cmd.arg("--agent").arg(a.name());
     }
     cmd.arg("--encoder").arg(job.encoder.name());
-    if let Some(v) = &f.variant {
-        cmd.arg("--variant").arg(v);
+    if let Some(v) = f.variant {
+        cmd.arg("--variant").arg(v.to_string());
     }
     cmd.arg("--seed").arg(job.seed.to_string());
     if let Some(n) = f.env_steps {
@@ -319,7 +320,7 @@ mod tests {
             agent: AgentKind::Sac,
             task: Task::CartpoleSwingup,
             encoder: EncoderKind::Rlatte,
-            variant: Some("concat".into()),
+            variant: Some(Variant::Concat),
             seed: 2,
         };
         let label = job.label(&GridOptions::default()).unwrap();

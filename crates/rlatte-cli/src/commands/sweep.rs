@@ -4,6 +4,7 @@ use super::common::AugKind;
 use super::grid::{parse_seeds, run_grid, GridOptions, Job};
 use crate::config::{AgentKind, EncoderKind};
 use anyhow::{anyhow, bail, Result};
+use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 
 /// Arguments of `rlatte sweep`.
@@ -28,7 +29,7 @@ pub struct SweepArgs {
 }
 
 /// Parse `rlatte`, `pixel`, `state`, `drq` or `rlatte-<variant>`.
-pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<String>)> {
+pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>)> {
     let sac = |(e, v)| (AgentKind::Sac, e, v);
     match s {
         "rlatte" => Ok(sac((EncoderKind::Rlatte, None))),
@@ -39,10 +40,8 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<String>)
             let v = s.strip_prefix("rlatte-").ok_or_else(|| {
                 anyhow!("unknown encoder `{s}`: use rlatte, pixel, state, drq or rlatte-<variant>")
             })?;
-            if v != "full" && crate::config::ablation_ron(v).is_none() {
-                bail!("unknown R-LAtte variant `{v}` in `{s}`");
-            }
-            Ok(sac((EncoderKind::Rlatte, Some(v.to_string()))))
+            let v: Variant = v.parse().map_err(|e| anyhow!("`{s}`: {e}"))?;
+            Ok(sac((EncoderKind::Rlatte, Some(v))))
         }
     }
 }
@@ -75,7 +74,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
                     agent: *agent,
                     task,
                     encoder: *encoder,
-                    variant: variant.clone(),
+                    variant: *variant,
                     seed,
                 });
             }

@@ -1,6 +1,7 @@
 //! The experiment configuration: [`ExperimentConfig`] composes each crate's own
 //! config type; [`compose`] layers it from the embedded `configs/base.ron`, the
-//! task's file, the ablation's file, a `--config` overlay and flags, and
+//! task's file, the agent's file (`--agent`), a `--config` overlay and flags
+//! (`--variant` among them), and
 //! [`ExperimentConfig::validate`] rejects impossible values with the file, line
 //! and column that set them.
 
@@ -54,7 +55,7 @@ pub fn task_ron(task: Task) -> (&'static str, &'static str) {
 }
 
 /// A whole agent, as `--agent` selects it: a layer over the base and task
-/// configuration (after the task's file, before ablations, `--config` and flags).
+/// configuration (after the task's file, before `--config` and flags).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum AgentKind {
     /// SAC as the paper runs it (configs/base.ron; the encoder from `--encoder`).
@@ -510,8 +511,6 @@ fn finish(layers: Layers) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
 pub struct Request {
     /// `--config FILE`.
     pub config_file: Option<PathBuf>,
-    /// `--variant` (an ablation file name).
-    pub variant: Option<String>,
     /// `--encoder`: applied after `--config`, keeping its encoder settings when of this kind.
     pub encoder: Option<EncoderKind>,
     /// `--agent`: its layer goes right after the task's file.
@@ -520,7 +519,7 @@ pub struct Request {
     pub flags: FlagOverrides,
 }
 
-/// Compose base ← task file ← ablation file ← `--config` ← flags.
+/// Compose base ← task file ← agent file ← `--config` ← `--encoder` ← flags.
 ///
 /// The task is the one named by `--task`, else by the `--config` file, else the base's.
 pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
@@ -580,22 +579,6 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     if let Some((name, text)) = req.agent.and_then(AgentKind::layer_ron) {
         layers.overlay(Layers::parse(text, name).map_err(wrap)?);
     }
-    if let Some(v) = &req.variant {
-        let (name, text) = ablation_ron(v).ok_or_else(|| {
-            wrap(LocatedError {
-                origin: layers::Origin {
-                    file: "command line (--variant)".into(),
-                    line: 1,
-                    col: 1,
-                },
-                message: format!(
-                    "unknown variant `{v}`; known: full, {}",
-                    ABLATIONS.iter().map(|a| a.0).collect::<Vec<_>>().join(", ")
-                ),
-            })
-        })?;
-        layers.overlay(Layers::parse(text, name).map_err(wrap)?);
-    }
     if let Some(u) = user {
         layers.overlay(u);
     }
@@ -627,43 +610,6 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     finish(layers)
 }
 
-/// The ablation variants with their embedded files `configs/ablations/<variant>.ron`.
-pub const ABLATIONS: [(&str, &str, &str); 5] = [
-    (
-        "stack-then-encode",
-        "configs/ablations/stack-then-encode.ron",
-        include_str!("../../../../configs/ablations/stack-then-encode.ron"),
-    ),
-    (
-        "hadamard-before",
-        "configs/ablations/hadamard-before.ron",
-        include_str!("../../../../configs/ablations/hadamard-before.ron"),
-    ),
-    (
-        "hadamard-after",
-        "configs/ablations/hadamard-after.ron",
-        include_str!("../../../../configs/ablations/hadamard-after.ron"),
-    ),
-    (
-        "add",
-        "configs/ablations/add.ron",
-        include_str!("../../../../configs/ablations/add.ron"),
-    ),
-    (
-        "concat",
-        "configs/ablations/concat.ron",
-        include_str!("../../../../configs/ablations/concat.ron"),
-    ),
-];
-
-/// The embedded file of an ablation variant (`full` has none).
-pub fn ablation_ron(variant: &str) -> Option<(&'static str, &'static str)> {
-    ABLATIONS
-        .iter()
-        .find(|a| a.0 == variant)
-        .map(|a| (a.1, a.2))
-}
-
 /// Load a run folder's `config.ron` (no overlays).
 pub fn load_run_config(path: &Path) -> Result<ExperimentConfig, ConfigErrors> {
     let wrap = |e: LocatedError| ConfigErrors(vec![e]);
@@ -693,12 +639,15 @@ mod tests {
             let (cfg, _) = compose(&req).unwrap_or_else(|e| panic!("{t}: {e}"));
             assert_eq!(cfg.env.task, t);
         }
-        for (v, _, _) in ABLATIONS {
-            let req = Request {
-                variant: Some(v.into()),
-                ..Request::default()
-            };
-            compose(&req).unwrap_or_else(|e| panic!("{v}: {e}"));
+        for v in Variant::ALL {
+            let mut req = Request::default();
+            req.flags.set(
+                "--variant",
+                "sac.observation.encoder.variant",
+                ron::to_string(&v).unwrap(),
+            );
+            let (cfg, _) = compose(&req).unwrap_or_else(|e| panic!("{v}: {e}"));
+            assert_eq!(cfg.variant(), Some(v));
         }
     }
 
