@@ -4,7 +4,7 @@
 use super::grid::{run_grid, GridOptions, Job};
 use crate::config::EncoderKind;
 use rlatte_encoder::Variant;
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Result};
 use rlatte_envs::task::Task;
 
 /// Arguments of `rlatte ablate`.
@@ -18,7 +18,7 @@ pub struct AblateArgs {
     all: bool,
     /// Task.
     #[arg(long, default_value = "cartpole_swingup")]
-    task: String,
+    task: Task,
     /// Number of seeds (seeds 1..=N).
     #[arg(long, default_value_t = 3)]
     seeds: u64,
@@ -29,7 +29,7 @@ pub struct AblateArgs {
 
 /// Run the command.
 pub fn run(args: &AblateArgs) -> Result<()> {
-    let task: Task = args.task.parse().map_err(|e| anyhow!("--task: {e}"))?;
+    let task = args.task;
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }

@@ -43,7 +43,7 @@ pub struct ExperimentFlags {
     /// Task, e.g. cartpole_swingup, walker_walk, cheetah_run, finger_spin,
     /// reacher_easy, ball_in_cup_catch, hopper_stand [default: cartpole_swingup].
     #[arg(long)]
-    pub task: Option<String>,
+    pub task: Option<Task>,
     /// Encoder and observation kind [default: rlatte].
     #[arg(long, value_enum)]
     pub encoder: Option<EncoderKind>,
@@ -79,8 +79,7 @@ impl ExperimentFlags {
             config_file: self.config.clone(),
             ..Request::default()
         };
-        if let Some(t) = &self.task {
-            let task: Task = t.parse().map_err(|e| anyhow!("--task: {e}"))?;
+        if let Some(task) = self.task {
             req.flags.set("--task", "env.task", task.name().into());
         }
         req.encoder = self.encoder;

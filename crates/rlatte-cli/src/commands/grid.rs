@@ -33,7 +33,7 @@ impl Job {
     fn flags(&self, opts: &GridOptions) -> ExperimentFlags {
         ExperimentFlags {
             agent: (self.agent != AgentKind::Sac).then_some(self.agent),
-            task: Some(self.task.name().to_string()),
+            task: Some(self.task),
             encoder: Some(self.encoder),
             variant: self.variant,
             aug: opts.aug.filter(|_| self.encoder != EncoderKind::State),

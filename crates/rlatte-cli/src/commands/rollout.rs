@@ -15,7 +15,7 @@ use std::path::PathBuf;
 pub struct RolloutArgs {
     /// Task, e.g. walker_walk.
     #[arg(long, default_value = "cartpole_swingup")]
-    task: String,
+    task: Task,
     /// Seed of the reset (and of the uniform actions).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -38,7 +38,7 @@ pub struct RolloutArgs {
 
 /// Roll out and write the files.
 pub fn run(args: &RolloutArgs) -> Result<()> {
-    let task: Task = args.task.parse().map_err(|e| anyhow::anyhow!("--task: {e}"))?;
+    let task = args.task;
     let actions = match &args.actions {
         Some(p) => {
             let f = std::fs::File::open(p)

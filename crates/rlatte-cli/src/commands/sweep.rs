@@ -11,8 +11,8 @@ use rlatte_envs::task::Task;
 #[derive(Debug, clap::Args)]
 pub struct SweepArgs {
     /// Tasks, comma-separated (e.g. cartpole_swingup,walker_walk).
-    #[arg(long, default_value = "cartpole_swingup")]
-    tasks: String,
+    #[arg(long, value_delimiter = ',', default_value = "cartpole_swingup")]
+    tasks: Vec<Task>,
     /// Encoders, comma-separated: rlatte, pixel, state, rlatte-<variant> (e.g.
     /// rlatte-concat), or drq (the whole DrQ agent, `--agent drq`).
     #[arg(long, default_value = "rlatte")]
@@ -48,13 +48,7 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>
 
 /// Run the command.
 pub fn run(args: &SweepArgs) -> Result<()> {
-    let tasks = args
-        .tasks
-        .split(',')
-        .map(str::trim)
-        .filter(|t| !t.is_empty())
-        .map(|t| t.parse::<Task>().map_err(|e| anyhow!("--tasks: {e}")))
-        .collect::<Result<Vec<_>>>()?;
+    let tasks = &args.tasks;
     let encoders = args
         .encoders
         .split(',')
@@ -67,7 +61,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         bail!("give at least one task and one encoder");
     }
     let mut jobs = Vec::new();
-    for &task in &tasks {
+    for &task in tasks {
         for (agent, encoder, variant) in &encoders {
             for &seed in &seeds {
                 jobs.push(Job {
