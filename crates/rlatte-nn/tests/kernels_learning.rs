@@ -223,3 +223,20 @@ fn fast_path_leaves_the_first_updates_unchanged() {
         );
     }
 }
+
+#[test]
+fn conv_precision_names_round_trip() {
+    use rlatte_nn::kernels::ConvPrecision;
+    for p in ConvPrecision::ALL {
+        assert_eq!(p.as_str().parse::<ConvPrecision>().unwrap(), p);
+        assert_eq!(
+            p.to_string()
+                .to_uppercase()
+                .parse::<ConvPrecision>()
+                .unwrap(),
+            p
+        );
+    }
+    let err = "fp16".parse::<ConvPrecision>().unwrap_err().to_string();
+    assert!(err.contains("fp16") && err.contains("bf16"), "{err}");
+}

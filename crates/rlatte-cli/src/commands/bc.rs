@@ -92,9 +92,9 @@ pub struct BcArgs {
     /// [default: the `run_dir` of `<data>.json`].
     #[arg(long, value_name = "DIR")]
     pub env_run_dir: Option<PathBuf>,
-    /// Convolution arithmetic [default: f32]; bf16 is experimental (AMX).
-    #[arg(long, value_enum)]
-    pub conv_precision: Option<super::common::PrecisionKind>,
+    /// Convolution arithmetic, f32 or bf16 [default: f32]; bf16 is experimental (AMX).
+    #[arg(long)]
+    pub conv_precision: Option<rlatte_nn::kernels::ConvPrecision>,
     /// Output folder [default: runs/bc/<data file stem>/<encoder>-<filters>-<aug>].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -318,8 +318,8 @@ fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
 pub fn run(args: &BcArgs) -> Result<()> {
     let cfg = args.config()?;
     if let Some(p) = args.conv_precision {
-        rlatte_nn::kernels::set_conv_precision(p.precision());
-        if p == super::common::PrecisionKind::Bf16 && !rlatte_nn::kernels::bf16_convs_available() {
+        rlatte_nn::kernels::set_conv_precision(p);
+        if p == rlatte_nn::kernels::ConvPrecision::Bf16 && !rlatte_nn::kernels::bf16_convs_available() {
             tracing::warn!("bf16 convolutions need AMX-BF16; this CPU runs them in fp32");
         }
     }

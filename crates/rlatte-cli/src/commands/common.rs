@@ -5,6 +5,7 @@ use crate::config::{self, AgentKind, EncoderKind, ExperimentConfig, Request};
 use anyhow::{anyhow, Result};
 use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
+use rlatte_nn::kernels::ConvPrecision;
 use std::path::PathBuf;
 
 /// Augmentation choices on the command line.
@@ -16,25 +17,6 @@ pub enum AugKind {
     Crop,
     /// DrQ random shift (pad 4, crop back).
     Shift,
-}
-
-/// Convolution arithmetic on the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum PrecisionKind {
-    /// fp32 everywhere.
-    F32,
-    /// Experimental: bf16 AMX convolutions, fp32 accumulation.
-    Bf16,
-}
-
-impl PrecisionKind {
-    /// The kernels' precision this flag names.
-    pub fn precision(self) -> rlatte_nn::kernels::ConvPrecision {
-        match self {
-            PrecisionKind::F32 => rlatte_nn::kernels::ConvPrecision::F32,
-            PrecisionKind::Bf16 => rlatte_nn::kernels::ConvPrecision::Bf16,
-        }
-    }
 }
 
 /// Flags that choose and override an experiment's configuration.
@@ -64,9 +46,9 @@ pub struct ExperimentFlags {
     /// (SAC-AE encoder, random shifts, K = M = 2 augmented copies) after the task's file.
     #[arg(long, value_enum)]
     pub agent: Option<AgentKind>,
-    /// Convolution arithmetic [default: f32]; bf16 is experimental (AMX).
-    #[arg(long, value_enum)]
-    pub conv_precision: Option<PrecisionKind>,
+    /// Convolution arithmetic, f32 or bf16 [default: f32]; bf16 is experimental (AMX).
+    #[arg(long)]
+    pub conv_precision: Option<ConvPrecision>,
     /// A RON file overlaid on the base and task configuration (any subset of fields).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -114,12 +96,9 @@ impl ExperimentFlags {
             req.flags.set("--seed", "train.seed", s.to_string());
         }
         if let Some(p) = self.conv_precision {
-            let v = match p {
-                PrecisionKind::F32 => "F32",
-                PrecisionKind::Bf16 => "Bf16",
-            };
+            let ident = ron::to_string(&p).map_err(|e| anyhow!("--conv-precision: {e}"))?;
             req.flags
-                .set("--conv-precision", "compute.conv_precision", v.to_string());
+                .set("--conv-precision", "compute.conv_precision", ident);
         }
         if let Some(s) = self.env_steps {
             req.flags

@@ -3,12 +3,13 @@
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
 //! child `rlatte train` processes, as many at once as asked.
 
-use super::common::{AugKind, ExperimentFlags, PrecisionKind};
+use super::common::{AugKind, ExperimentFlags};
 use crate::config::{AgentKind, EncoderKind};
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
 use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
+use rlatte_nn::kernels::ConvPrecision;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -69,10 +70,10 @@ pub struct GridOptions {
     /// A RON overlay for every run.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Convolution precision of every run [default: the configuration's];
+    /// Convolution precision of every run, f32 or bf16 [default: the configuration's];
     /// bf16 runs are labelled `-bf16` and so form runs of their own.
-    #[arg(long, value_enum)]
-    pub conv_precision: Option<PrecisionKind>,
+    #[arg(long)]
+    pub conv_precision: Option<ConvPrecision>,
     /// `--aug` for every pixel run (a flag of `sweep` only, set by it).
     #[arg(skip)]
     pub aug: Option<AugKind>,
@@ -156,7 +157,7 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         cmd.arg("--config").arg(c);
     }
     if let Some(p) = f.conv_precision {
-        cmd.arg("--conv-precision").arg(flag_value(p));
+        cmd.arg("--conv-precision").arg(p.as_str());
     }
     if let Some(a) = f.aug {
         cmd.arg("--aug").arg(flag_value(a));

@@ -171,6 +171,40 @@ pub enum ConvPrecision {
     Bf16,
 }
 
+impl ConvPrecision {
+    /// Every precision, the default first.
+    pub const ALL: [ConvPrecision; 2] = [ConvPrecision::F32, ConvPrecision::Bf16];
+
+    /// The lower-case name (`f32`, `bf16`), as on command lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ConvPrecision::F32 => "f32",
+            ConvPrecision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for ConvPrecision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for ConvPrecision {
+    type Err = crate::NnError;
+
+    /// `f32` or `bf16` (any case).
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        ConvPrecision::ALL
+            .into_iter()
+            .find(|p| p.as_str().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| crate::NnError::InvalidConfig {
+                field: "conv_precision",
+                reason: format!("unknown precision `{s}`; use f32 or bf16"),
+            })
+    }
+}
+
 /// Process-wide precision of the fast conv path (fp32 unless changed).
 static PRECISION: AtomicBool = AtomicBool::new(false);
 
