@@ -1,6 +1,6 @@
 //! [`SacAgent`]: actor, twin critic, target critic and learned temperature,
 //! their parameter groups and optimizers, `act` and `update` exactly as RAD
-//! runs SAC (see `shared/reference/sac-rad.md`), with DrQ's regularisation
+//! runs SAC (see docs/sac.md), with DrQ's regularisation
 //! (Kostrikov, Yarats and Fergus 2020) when [`SacConfig::copies`] asks for
 //! more than one augmented copy: the target averaged over K copies of the next
 //! observation, the critic loss summed over M copies of the observation.

@@ -1,7 +1,7 @@
 //! Typed configuration of the SAC agent ([`SacConfig`], with DrQ's
 //! [`AugmentedCopies`] and the [`SacConfig::drq`] preset) and of the training
 //! loop ([`TrainConfig`]); defaults are the paper's Table 1 and RAD's code
-//! (see `shared/reference/sac-rad.md`). Every constant used by the agent and
+//! (docs/sac.md lists them with their sources). Every constant used by the agent and
 //! the loop lives here.
 
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
