@@ -1,6 +1,7 @@
 //! Configuration of a behaviour-cloning study: which architecture, which
 //! augmentation, the optimiser, the learning-rate search, the validation split,
-//! seeds and evaluation (paper Appendix A; constants in `sac-rad.md`).
+//! seeds and evaluation (the paper's Appendix A: Adam betas (0.9, 0.999),
+//! batch 128, learning rates searched over 3e-4, 1e-3 and 3e-3).
 //!
 //! Choices the paper does not fix are marked *(ours)*: the number of epochs,
 //! the validation fraction and how it is split, the checkpoint interval.

@@ -1,6 +1,6 @@
 //! [`LayerNorm`] over the last dimension, built from differentiable candle ops
 //! (candle's fused `layer_norm` records no backward, so it would silently stop
-//! gradients: see the project's candle-pitfalls notes).
+//! gradients; this file's finite-difference test checks the ones we get).
 
 use candle_core::{Module, Tensor, D};
 use candle_nn::VarBuilder;
