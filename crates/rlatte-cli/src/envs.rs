@@ -7,64 +7,9 @@
 use crate::config::ExperimentConfig;
 use anyhow::{Context, Result};
 use rlatte_envs::dmc::{DmcConfig, DmcEnv};
-use rlatte_envs::wrappers::{image_ops, ActionRepeat};
-use rlatte_envs::{Env, EnvError, EnvSpec, PixelShape, TimeStep};
+use rlatte_envs::wrappers::{ActionRepeat, Resize};
+use rlatte_envs::Env;
 use rlatte_sac::ObservationConfig;
-
-/// Area-resizes every pixel observation to `size`×`size`.
-pub struct Resize<E> {
-    inner: E,
-    spec: EnvSpec,
-    from: PixelShape,
-}
-
-impl<E: Env> Resize<E> {
-    /// Wrap `inner`, whose spec must have pixels.
-    pub fn new(inner: E, size: usize) -> Result<Self, EnvError> {
-        let from = inner.spec().pixels.ok_or_else(|| {
-            EnvError::InvalidArgument("Resize needs an environment that renders".into())
-        })?;
-        let mut spec = inner.spec().clone();
-        spec.pixels = Some(PixelShape {
-            channels: from.channels,
-            height: size,
-            width: size,
-        });
-        Ok(Self { inner, spec, from })
-    }
-
-    fn map(&self, mut ts: TimeStep) -> Result<TimeStep, EnvError> {
-        if let Some(px) = ts.observation.pixels.take() {
-            let to = self.spec.pixels.expect("set in new");
-            ts.observation.pixels = Some(image_ops::area_resize(
-                &px,
-                self.from.channels,
-                self.from.height,
-                self.from.width,
-                to.height,
-                to.width,
-            )?);
-        }
-        Ok(ts)
-    }
-}
-
-impl<E: Env> Env for Resize<E> {
-    fn spec(&self) -> &EnvSpec {
-        &self.spec
-    }
-    fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
-        let ts = self.inner.reset(seed)?;
-        self.map(ts)
-    }
-    fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
-        let ts = self.inner.step(action)?;
-        self.map(ts)
-    }
-    fn set_render(&mut self, on: bool) {
-        self.inner.set_render(on)
-    }
-}
 
 /// The DMC task of `cfg`, rendering when the agent sees pixels or `render` is set.
 pub fn dmc(cfg: &ExperimentConfig, render: bool) -> Result<DmcEnv> {

@@ -1,4 +1,4 @@
-//! Environment wrappers (no MuJoCo): [`ActionRepeat`], [`FrameStack`], and the image operations
+//! Environment wrappers (no MuJoCo): [`ActionRepeat`], [`FrameStack`], [`Resize`], and the image operations
 //! the agent side applies to channels-first u8 frames ([`image_ops`]).
 //!
 //! Each wrapper is a plain struct over any `E: Env`, itself an [`Env`], so they nest:
@@ -7,9 +7,11 @@
 mod action_repeat;
 mod frame_stack;
 pub mod image_ops;
+mod resize;
 
 pub use action_repeat::ActionRepeat;
 pub use frame_stack::FrameStack;
+pub use resize::Resize;
 
 use crate::env::{Env, EnvSpec, TimeStep};
 use crate::error::EnvError;
