@@ -1,7 +1,8 @@
 //! Loading a trained agent from a run folder (its latest checkpoint, without
 //! the replay) and acting with it episode by episode, stacking frames the way
 //! the trainer does (oldest first, the first frame repeated after a reset).
-//! Shared by `eval` and `attention`.
+//! Shared by `eval`, `attention` and `collect`; the convolutions run at the
+//! precision the run trained with (`compute.conv_precision`).
 
 use crate::config::{load_run_config, ExperimentConfig};
 use crate::envs;
@@ -43,6 +44,8 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
     let rlatte_sac::LoadedCheckpoint { meta, tensors, .. } =
         read_checkpoint_agent(&ckpt, device)
             .with_context(|| format!("cannot read checkpoint {}", ckpt.display()))?;
+    // act with the arithmetic the run trained with
+    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
     let env = envs::build_with(&cfg, render)?;
     let spec = env.spec().clone();
     let k = meta.train.replay.frame_stack;
