@@ -262,6 +262,64 @@ impl<R: CsvRow> CsvWriter<R> {
     }
 }
 
+/// The metrics of `update` rows in `train.csv` that `plot --train-metrics` can draw.
+pub const UPDATE_METRICS: [&str; 8] = [
+    "critic_loss",
+    "q1_mean",
+    "target_q_mean",
+    "actor_loss",
+    "alpha_loss",
+    "alpha",
+    "entropy",
+    "sigma_abs_mean",
+];
+
+/// `(env_step, value)` of every `update` row of a `train.csv` (today's layout
+/// or an earlier one) whose `metric` cell is not empty.
+pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> {
+    if !UPDATE_METRICS.contains(&metric) {
+        bail!(
+            "`{metric}` is not an update metric of train.csv; use one of {}",
+            UPDATE_METRICS.join(", ")
+        );
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let first = lines.next().unwrap_or_default();
+    let header: Vec<&str> = first.split(',').collect();
+    let known = first == TrainRow::HEADER.join(",")
+        || TrainRow::older_headers()
+            .iter()
+            .any(|h| h.join(",") == first);
+    if !known {
+        bail!("{} does not start with a train.csv header", path.display());
+    }
+    let Some(col) = header.iter().position(|h| *h == metric) else {
+        // an earlier layout without this column: nothing logged
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for (i, l) in lines.enumerate() {
+        let c: Vec<&str> = l.split(',').collect();
+        if c.first() != Some(&"update") {
+            continue;
+        }
+        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+        if c.len() != header.len() {
+            bail!(bad());
+        }
+        if c[col].is_empty() {
+            continue;
+        }
+        out.push((
+            c[1].parse().with_context(bad)?,
+            c[col].parse().with_context(bad)?,
+        ));
+    }
+    Ok(out)
+}
+
 /// Read an `eval.csv`.
 pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
     let text =
@@ -294,6 +352,42 @@ pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn update_metrics_read_back_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("train.csv");
+        let mut w = CsvWriter::<TrainRow>::open(&p, None).unwrap();
+        for (step, alpha) in [(800u64, Some(0.1f32)), (1600, None), (2400, Some(0.05))] {
+            w.write(&TrainRow {
+                kind: Some(TrainRowKind::Update),
+                env_step: step,
+                alpha,
+                ..TrainRow::default()
+            })
+            .unwrap();
+        }
+        w.write(&TrainRow {
+            kind: Some(TrainRowKind::Episode),
+            env_step: 3000,
+            episode_return: Some(1.0),
+            ..TrainRow::default()
+        })
+        .unwrap();
+        drop(w);
+        let got = read_update_metric(&p, "alpha").unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[0].0, 800);
+        assert!((got[1].1 - 0.05).abs() < 1e-7);
+        assert!(read_update_metric(&p, "sigma_abs_mean").unwrap().is_empty());
+        let err = read_update_metric(&p, "episode_return")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not an update metric"), "{err}");
+        std::fs::write(&p, format!("{}\nupdate,12,x\n", TrainRow::HEADER.join(","))).unwrap();
+        let err = read_update_metric(&p, "alpha").unwrap_err().to_string();
+        assert!(err.contains("train.csv:2"), "{err}");
+    }
 
     #[test]
     fn an_older_train_csv_is_rewritten_with_the_new_column_empty() {

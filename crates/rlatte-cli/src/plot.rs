@@ -100,19 +100,26 @@ pub fn point(x: u64, v: &[f64]) -> Point {
 
 /// Group curves by task, then label, and aggregate seeds step by step.
 pub fn aggregate(curves: &[Curve]) -> BTreeMap<String, BTreeMap<String, Vec<Point>>> {
+    aggregate_series(curves.iter().map(|c| {
+        let xy = c.rows.iter().map(|r| (r.env_step, r.mean_return));
+        (c.task.clone(), c.label.clone(), xy.collect())
+    }))
+}
+
+/// Group `(panel, label, [(x, y)])` series by panel, then label, and
+/// aggregate the series of one label (its seeds) x by x.
+pub fn aggregate_series(
+    series: impl IntoIterator<Item = (String, String, Vec<(u64, f64)>)>,
+) -> BTreeMap<String, BTreeMap<String, Vec<Point>>> {
     let mut raw: BTreeMap<String, BTreeMap<String, BTreeMap<u64, Vec<f64>>>> = BTreeMap::new();
-    for c in curves {
-        let by_step = raw
-            .entry(c.task.clone())
-            .or_default()
-            .entry(c.label.clone())
-            .or_default();
-        for r in &c.rows {
-            by_step.entry(r.env_step).or_default().push(r.mean_return);
+    for (panel, label, xy) in series {
+        let by_step = raw.entry(panel).or_default().entry(label).or_default();
+        for (x, y) in xy {
+            by_step.entry(x).or_default().push(y);
         }
     }
     raw.into_iter()
-        .map(|(task, labels)| {
+        .map(|(panel, labels)| {
             let labels = labels
                 .into_iter()
                 .map(|(label, steps)| {
@@ -120,9 +127,40 @@ pub fn aggregate(curves: &[Curve]) -> BTreeMap<String, BTreeMap<String, Vec<Poin
                     (label, pts)
                 })
                 .collect();
-            (task, labels)
+            (panel, labels)
         })
         .collect()
+}
+
+/// One panel per (task, metric) of the training metrics: `series` holds
+/// `(task, metric, label, [(env step, value)])`, one entry per run; lines
+/// are mean ± std over a label's runs. Drawn into `<out stem>.png/.svg`.
+pub fn plot_train_metrics(
+    series: Vec<(String, String, String, Vec<(u64, f64)>)>,
+    out: &Path,
+) -> Result<(PathBuf, PathBuf)> {
+    let mut metric_of: BTreeMap<String, String> = BTreeMap::new();
+    let keyed = series.into_iter().map(|(task, metric, label, xy)| {
+        let key = format!("{} · {metric}", task.replace('_', " "));
+        metric_of.insert(key.clone(), metric);
+        (key, label, xy)
+    });
+    let agg = aggregate_series(keyed.collect::<Vec<_>>());
+    let panels: Vec<Panel> = agg
+        .into_iter()
+        .map(|(title, lines)| Panel {
+            y_desc: metric_of.get(&title).cloned().unwrap_or_default(),
+            title,
+            x_desc: "env steps".into(),
+            legend: LegendCorner::UpperRight,
+            references: Vec::new(),
+            lines: lines.into_iter().collect(),
+        })
+        .collect();
+    if panels.is_empty() {
+        bail!("no update rows with these metrics in the runs' train.csv files");
+    }
+    draw_figure(&panels, out)
 }
 
 fn font_loaded() -> bool {

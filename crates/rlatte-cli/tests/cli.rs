@@ -224,7 +224,24 @@ fn train_eval_attention_and_plot_end_to_end() {
         "{share}"
     );
 
-    ok(d, &["plot", "runs", "--out", "fig/curves.png"]);
+    ok(
+        d,
+        &[
+            "plot",
+            "runs",
+            "--out",
+            "fig/curves.png",
+            "--train-metrics",
+            "alpha,sigma_abs_mean",
+        ],
+    );
+    let train_svg = std::fs::read_to_string(d.join("fig/curves_train.svg")).unwrap();
+    assert!(
+        train_svg.contains("alpha") && train_svg.contains("sigma_abs_mean"),
+        "one panel per metric"
+    );
+    let err = fails(d, &["plot", "runs", "--train-metrics", "episode_return"]);
+    assert!(err.contains("not an update metric"), "{err}");
     let png = image::open(d.join("fig/curves.png")).unwrap();
     assert!(png.width() > 100 && png.height() > 100);
     let svg = std::fs::read_to_string(d.join("fig/curves.svg")).unwrap();

@@ -4,8 +4,8 @@
 //! the folders given.
 
 use crate::config::load_run_config;
-use crate::csv::read_eval;
-use crate::plot::{plot, table_at, Curve, Reference};
+use crate::csv::{read_eval, read_update_metric};
+use crate::plot::{plot, plot_train_metrics, table_at, Curve, Reference};
 use crate::plot_bc::{dedup_labels, is_bc_folder, load_bc_folder, plot_bc};
 use crate::run_dir::files;
 use anyhow::{bail, Context, Result};
@@ -32,6 +32,12 @@ pub struct PlotArgs {
     /// per-seed values at this env step, and the reference levels.
     #[arg(long, value_name = "ENV_STEP")]
     table_at: Option<u64>,
+    /// Also draw these update metrics of train.csv (comma-separated: critic_loss,
+    /// q1_mean, target_q_mean, actor_loss, alpha_loss, alpha, entropy,
+    /// sigma_abs_mean) into `<out stem>_train.png/.svg`, one panel per task and
+    /// metric, mean ± std over seeds.
+    #[arg(long, value_delimiter = ',', value_name = "METRICS")]
+    train_metrics: Vec<String>,
 }
 
 /// The folders found, by kind.
@@ -88,6 +94,16 @@ fn find(dirs: &[PathBuf]) -> Result<Found> {
 
 /// Read every run's eval.csv (or every bc folder) and draw the figure.
 pub fn run(args: &PlotArgs) -> Result<()> {
+    if let Some(m) = args
+        .train_metrics
+        .iter()
+        .find(|m| !crate::csv::UPDATE_METRICS.contains(&m.as_str()))
+    {
+        bail!(
+            "--train-metrics: `{m}` is not an update metric of train.csv; use one of {}",
+            crate::csv::UPDATE_METRICS.join(", ")
+        );
+    }
     let found = find(&args.runs)?;
     if !found.bc.is_empty() {
         let out = args
@@ -138,6 +154,19 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         });
     }
     let (png, svg) = plot(&curves, &args.reference, &out)?;
+    if !args.train_metrics.is_empty() {
+        let mut series = Vec::new();
+        for (d, c) in found.runs.iter().zip(&curves) {
+            for m in &args.train_metrics {
+                let xy = read_update_metric(&d.join(files::TRAIN_CSV), m)?;
+                series.push((c.task.clone(), m.clone(), c.label.clone(), xy));
+            }
+        }
+        let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let train_out = out.with_file_name(format!("{stem}_train.png"));
+        let (tp, ts) = plot_train_metrics(series, &train_out)?;
+        tracing::info!("wrote {} and {}", tp.display(), ts.display());
+    }
     if let Some(step) = args.table_at {
         let md = out.with_extension("md");
         let tmp = out.with_extension("md.tmp");
