@@ -132,18 +132,27 @@ pub fn aggregate_series(
         .collect()
 }
 
-/// One panel per (task, metric) of the training metrics: `series` holds
-/// `(task, metric, label, [(env step, value)])`, one entry per run; lines
-/// are mean ± std over a label's runs. Drawn into `<out stem>.png/.svg`.
-pub fn plot_train_metrics(
-    series: Vec<(String, String, String, Vec<(u64, f64)>)>,
-    out: &Path,
-) -> Result<(PathBuf, PathBuf)> {
+/// One run's values of one training metric.
+#[derive(Debug, Clone)]
+pub struct MetricSeries {
+    /// Task name (with the metric, one panel).
+    pub task: String,
+    /// The train.csv column.
+    pub metric: String,
+    /// Encoder or variant label (one line).
+    pub label: String,
+    /// `(env step, value)`.
+    pub points: Vec<(u64, f64)>,
+}
+
+/// One panel per (task, metric) of the training metrics, one line per label:
+/// mean ± std over a label's runs. Drawn into `<out stem>.png/.svg`.
+pub fn plot_train_metrics(series: Vec<MetricSeries>, out: &Path) -> Result<(PathBuf, PathBuf)> {
     let mut metric_of: BTreeMap<String, String> = BTreeMap::new();
-    let keyed = series.into_iter().map(|(task, metric, label, xy)| {
-        let key = format!("{} · {metric}", task.replace('_', " "));
-        metric_of.insert(key.clone(), metric);
-        (key, label, xy)
+    let keyed = series.into_iter().map(|m| {
+        let key = format!("{} · {}", m.task.replace('_', " "), m.metric);
+        metric_of.insert(key.clone(), m.metric);
+        (key, m.label, m.points)
     });
     let agg = aggregate_series(keyed.collect::<Vec<_>>());
     let panels: Vec<Panel> = agg

@@ -5,7 +5,7 @@
 
 use crate::config::load_run_config;
 use crate::csv::{read_eval, read_update_metric};
-use crate::plot::{plot, plot_train_metrics, table_at, Curve, Reference};
+use crate::plot::{plot, plot_train_metrics, table_at, Curve, MetricSeries, Reference};
 use crate::plot_bc::{dedup_labels, is_bc_folder, load_bc_folder, plot_bc};
 use crate::run_dir::files;
 use anyhow::{bail, Context, Result};
@@ -158,8 +158,12 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         let mut series = Vec::new();
         for (d, c) in found.runs.iter().zip(&curves) {
             for m in &args.train_metrics {
-                let xy = read_update_metric(&d.join(files::TRAIN_CSV), m)?;
-                series.push((c.task.clone(), m.clone(), c.label.clone(), xy));
+                series.push(MetricSeries {
+                    task: c.task.clone(),
+                    metric: m.clone(),
+                    label: c.label.clone(),
+                    points: read_update_metric(&d.join(files::TRAIN_CSV), m)?,
+                });
             }
         }
         let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
