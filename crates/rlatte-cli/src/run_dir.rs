@@ -10,7 +10,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 pub mod files {
     /// The resolved configuration, written before training starts.
     pub const CONFIG: &str = "config.ron";
-    /// The git commit the binary ran from (`git rev-parse HEAD`, or `unknown`).
+    /// The commit the binary was built from (see [`super::git_commit`]).
     pub const GIT_COMMIT: &str = "git_commit.txt";
     /// Evaluation curve: `env_step,mean_return,std_return,episodes`.
     pub const EVAL_CSV: &str = "eval.csv";
@@ -80,32 +80,11 @@ pub fn format_utc(secs: u64) -> String {
     )
 }
 
-/// The commit of the sources: `git rev-parse HEAD` in the current folder,
-/// else in the crate's source folder (runs started outside the repository),
-/// else `unknown`; with `-dirty` appended when tracked files differ from it.
-pub fn git_commit() -> String {
-    let git = |dir: Option<&str>, args: &[&str]| {
-        let mut cmd = std::process::Command::new("git");
-        if let Some(d) = dir {
-            cmd.args(["-C", d]);
-        }
-        cmd.args(args)
-            .stderr(std::process::Stdio::null())
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .and_then(|o| String::from_utf8(o.stdout).ok())
-            .map(|s| s.trim().to_string())
-    };
-    let try_in = |dir: Option<&str>| {
-        let head = git(dir, &["rev-parse", "HEAD"]).filter(|s| !s.is_empty())?;
-        let dirty = git(dir, &["status", "--porcelain", "--untracked-files=no"])
-            .is_some_and(|s| !s.is_empty());
-        Some(if dirty { format!("{head}-dirty") } else { head })
-    };
-    try_in(None)
-        .or_else(|| try_in(Some(env!("CARGO_MANIFEST_DIR"))))
-        .unwrap_or_else(|| "unknown".to_string())
+/// The commit this binary was built from (embedded by build.rs: `git
+/// rev-parse HEAD` at build time, `-dirty` when tracked files differed from it,
+/// `unknown` when built outside a git checkout).
+pub fn git_commit() -> &'static str {
+    env!("RLATTE_BUILD_COMMIT")
 }
 
 /// An open run folder.

@@ -717,7 +717,19 @@ fn sigterm_checkpoints_and_the_resumed_run_logs_nothing_twice() {
         eps.windows(2).all(|w| w[0].0 < w[1].0 && w[0].1 < w[1].1),
         "episode rows repeat: {eps:?}"
     );
+    // the commit the binary was built from, the same in both files
+    let commit = std::fs::read_to_string(cut.join("git_commit.txt")).unwrap();
+    let commit = commit.trim();
+    let hash = commit.strip_suffix("-dirty").unwrap_or(commit);
+    assert!(
+        commit == "unknown" || (hash.len() == 40 && hash.chars().all(|c| c.is_ascii_hexdigit())),
+        "{commit}"
+    );
     let machine = std::fs::read_to_string(cut.join("machine.csv")).unwrap();
+    assert!(
+        machine.lines().skip(1).all(|l| l.ends_with(commit)),
+        "{machine}"
+    );
     assert_eq!(
         machine.lines().count(),
         3,
