@@ -595,8 +595,8 @@ impl ReplayBuffer {
             && headroom.is_finite()
             && headroom >= 0.0
             // the ring size follows from the config, as in `new`
-            && frame_capacity
-                == capacity + ((capacity as f64 * headroom).ceil() as u64).max(frame_stack + 1);
+            && capacity.checked_add(((capacity as f64 * headroom).ceil() as u64).max(frame_stack + 1))
+                == Some(frame_capacity);
         if !sane {
             return Err(bad("header holds inconsistent shapes or counters".into()));
         }

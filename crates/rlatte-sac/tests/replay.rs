@@ -358,7 +358,7 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
     // asked the allocator for ~4e17 bytes and aborted the process
     let cap = 1u64 << 32;
     let ring = cap + (cap as f64 * 0.1).ceil() as u64;
-    let cases: [[u64; 16]; 3] = [
+    let cases: [[u64; 16]; 4] = [
         [
             v,
             cap,
@@ -399,6 +399,25 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
             0,
             0,
             headroom,
+        ],
+        // a headroom so large that the ring size overflows u64
+        [
+            v,
+            10,
+            3,
+            14,
+            0,
+            0,
+            0,
+            0,
+            1,
+            1,
+            0,
+            0,
+            0,
+            0,
+            0,
+            1e300f64.to_bits(),
         ],
     ];
     for words in cases {
