@@ -262,17 +262,15 @@ impl<R: CsvRow> CsvWriter<R> {
     }
 }
 
-/// The metrics of `update` rows in `train.csv` that `plot --train-metrics` can draw.
-pub const UPDATE_METRICS: [&str; 8] = [
-    "critic_loss",
-    "q1_mean",
-    "target_q_mean",
-    "actor_loss",
-    "alpha_loss",
-    "alpha",
-    "entropy",
-    "sigma_abs_mean",
-];
+/// The metrics of `update` rows in `train.csv` that `plot --train-metrics` can
+/// draw: the columns from `critic_loss` to `sigma_abs_mean`.
+pub const UPDATE_METRICS: &[&str] = {
+    let h = TrainRow::HEADER;
+    match h {
+        [_kind, _step, _ep, _ret, _len, _sps, _update, metrics @ .., _wall] => metrics,
+        _ => &[],
+    }
+};
 
 /// `(env_step, value)` of every `update` row of a `train.csv` (today's layout
 /// or an earlier one) whose `metric` cell is not empty.
@@ -352,6 +350,13 @@ pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn update_metrics_are_the_metric_columns() {
+        assert_eq!(UPDATE_METRICS.first(), Some(&"critic_loss"));
+        assert_eq!(UPDATE_METRICS.last(), Some(&"sigma_abs_mean"));
+        assert_eq!(UPDATE_METRICS.len(), 8);
+    }
 
     #[test]
     fn update_metrics_read_back_by_name() {
