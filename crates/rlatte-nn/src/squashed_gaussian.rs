@@ -202,10 +202,19 @@ mod tests {
     #[test]
     fn gradient_check_of_log_prob_and_action_f64() {
         let dev = Device::Cpu;
-        let mu = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2), &dev).unwrap()).unwrap();
-        let raw = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2), &dev).unwrap()).unwrap();
-        let eps = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (3, 2), &dev).unwrap();
+        // seeded inputs: candle's own `randn` is unseeded, and some draws put
+        // an action so close to ±1 that central differences lose accuracy
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let mut normal = |std: f64| {
+            let v: Vec<f64> = (0..6)
+                .map(|_| std * Distribution::<f64>::sample(&StandardNormal, &mut rng))
+                .collect();
+            Tensor::from_vec(v, (3, 2), &dev).unwrap()
+        };
+        let mu = Var::from_tensor(&normal(0.5)).unwrap();
+        let raw = Var::from_tensor(&normal(0.5)).unwrap();
+        let eps = normal(1.0);
+        let r = normal(1.0);
         let f = || {
             let d = SquashedGaussian::from_raw(mu.as_tensor().clone(), raw.as_tensor())
                 .map_err(candle_core::Error::wrap)?;
