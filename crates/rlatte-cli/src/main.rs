@@ -13,6 +13,7 @@ mod plot;
 mod plot_bc;
 mod progress;
 mod run_dir;
+mod run_lock;
 mod signals;
 
 use clap::Parser;

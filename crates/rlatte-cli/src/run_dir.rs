@@ -132,6 +132,27 @@ impl RunDir {
         self.root.join(files::CHECKPOINTS)
     }
 
+    /// Remove what an attempt that ended before its first checkpoint left
+    /// (configuration, CSV files, commit, machine record), so the run can
+    /// start again in this folder. Call it holding the folder's lock.
+    pub fn clear_attempt(&self) -> Result<()> {
+        for f in [
+            files::CONFIG,
+            files::EVAL_CSV,
+            files::TRAIN_CSV,
+            files::GIT_COMMIT,
+            files::MACHINE_CSV,
+        ] {
+            let p = self.file(f);
+            match std::fs::remove_file(&p) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e).with_context(|| format!("cannot remove {}", p.display())),
+            }
+        }
+        Ok(())
+    }
+
     /// Mark the run finished at `env_step`.
     pub fn mark_finished(&self, env_step: u64) -> Result<()> {
         std::fs::write(self.file(files::DONE), format!("{env_step}\n"))

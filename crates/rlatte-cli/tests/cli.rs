@@ -859,3 +859,104 @@ fn variant_is_a_typed_flag_that_beats_config_files() {
     let err = fails(d, &["ablate", "--variant", "full"]);
     assert!(err.contains("not an ablation"), "{err}");
 }
+
+#[test]
+fn a_slurm_grid_file_runs_cell_by_cell_and_reports_its_state() {
+    // the Slurm side is tested against a real Slurm in tests/slurm.rs; here the
+    // grid file, one cell run by hand, the status table and the errors
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let t = tiny.to_str().unwrap();
+    let grid = [
+        "sweep",
+        "--encoders",
+        "state,pixel",
+        "--seeds",
+        "1",
+        "--env-steps",
+        "1000",
+        "--config",
+        t,
+        "--runs-root",
+        "g",
+        "--slurm",
+        "--cpus-per-task",
+        "2",
+        "--max-parallel",
+        "1",
+    ];
+    let out = ok(d, &grid);
+    assert!(out.contains("(2 cells)") && out.contains("sbatch"), "{out}");
+    let script = std::fs::read_to_string(d.join("g/slurm.sh")).unwrap();
+    assert!(script.contains("#SBATCH --array=0-1%1"), "{script}");
+    assert!(script.contains("#SBATCH --cpus-per-task=2"), "{script}");
+    let status = ok(d, &["sweep", "--status", "g"]);
+    assert!(
+        status.contains("2 cells: 0 done, 0 started, 2 not started, 0 failed"),
+        "{status}"
+    );
+    // writing the same grid again keeps it; another grid there is refused
+    assert!(ok(d, &grid).contains("already holds this grid"));
+    let err = fails(d, &[&grid[..4], &["1,2"], &grid[5..]].concat());
+    assert!(
+        err.contains("already holds a grid with other cells"),
+        "{err}"
+    );
+    // cell 0 (state), run here as an array task would run it
+    ok(d, &["sweep", "--grid", "g/grid.ron", "--cell", "0"]);
+    let status = ok(d, &["sweep", "--status", "g"]);
+    assert!(status.contains("done (1000 env steps)"), "{status}");
+    assert!(
+        status.contains("2 cells: 1 done, 0 started, 1 not started"),
+        "{status}"
+    );
+    let log = ok(d, &["sweep", "--grid", "g/grid.ron", "--cell", "0"]);
+    assert!(log.contains("is finished"), "{log}");
+    let err = fails(d, &["sweep", "--grid", "g/grid.ron", "--cell", "2"]);
+    assert!(
+        err.contains("cell 2 is out of range") && err.contains("has 2 cells"),
+        "{err}"
+    );
+    // a failing cell is recorded for --status: its folder is held by a live
+    // process on another host
+    let pixel = runs_in(&d.join("g")).len();
+    assert_eq!(pixel, 1);
+    let text = std::fs::read_to_string(d.join("g/grid.ron")).unwrap();
+    let run_dir = text
+        .split("run_dir: \"")
+        .nth(2)
+        .and_then(|s| s.split('"').next())
+        .unwrap()
+        .to_string();
+    std::fs::create_dir_all(d.join("g").join(&run_dir)).unwrap();
+    std::fs::write(
+        d.join("g").join(&run_dir).join("LOCK"),
+        r#"(host: "node7", pid: 9, slurm_job: Some("7"), slurm_array_task: None, since_utc: "20261217-000000")"#,
+    )
+    .unwrap();
+    let err = fails(d, &["sweep", "--grid", "g/grid.ron", "--cell", "1"]);
+    assert!(
+        err.contains("in use by another run (host node7, pid 9, Slurm job 7"),
+        "{err}"
+    );
+    let status = ok(d, &["sweep", "--status", "g"]);
+    assert!(
+        status.contains("failed: ") && status.contains("node7"),
+        "{status}"
+    );
+    // a grid file from another version, or none at all
+    std::fs::write(
+        d.join("g/grid.ron"),
+        text.replacen("version: 1", "version: 9", 1),
+    )
+    .unwrap();
+    let err = fails(d, &["sweep", "--status", "g"]);
+    assert!(err.contains("version 9 grid file"), "{err}");
+    let err = fails(d, &["sweep", "--grid", "nowhere/grid.ron", "--cell", "0"]);
+    assert!(err.contains("must be on storage"), "{err}");
+    // flags that need --slurm, and --jobs with it
+    let err = fails(d, &["sweep", "--submit"]);
+    assert!(err.contains("--slurm"), "{err}");
+    let err = fails(d, &["sweep", "--runs-root", "h", "--slurm", "--jobs", "2"]);
+    assert!(err.contains("--max-parallel"), "{err}");
+}

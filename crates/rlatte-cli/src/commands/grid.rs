@@ -4,7 +4,8 @@
 //! child `rlatte train` processes, as many at once as asked.
 
 use super::common::{AugKind, ExperimentFlags};
-use crate::config::{AgentKind, EncoderKind};
+use super::slurm::SlurmArgs;
+use crate::config::{AgentKind, EncoderKind, ExperimentConfig};
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
 use rlatte_encoder::Variant;
@@ -45,13 +46,16 @@ impl Job {
         }
     }
 
+    /// This job's resolved configuration.
+    pub fn resolve(&self, opts: &GridOptions) -> Result<ExperimentConfig> {
+        self.flags(opts)
+            .resolve()
+            .with_context(|| format!("configuration of {} seed {}", self.task, self.seed))
+    }
+
     /// The run label of this job's resolved configuration (as in its folder name).
     fn label(&self, opts: &GridOptions) -> Result<String> {
-        let cfg = self
-            .flags(opts)
-            .resolve()
-            .with_context(|| format!("configuration of {} seed {}", self.task, self.seed))?;
-        Ok(cfg.label())
+        Ok(self.resolve(opts)?.label())
     }
 }
 
@@ -77,6 +81,9 @@ pub struct GridOptions {
     /// `--aug` for every pixel run (a flag of `sweep` only, set by it).
     #[arg(skip)]
     pub aug: Option<AugKind>,
+    /// Run the grid on a Slurm cluster instead.
+    #[command(flatten)]
+    pub slurm: SlurmArgs,
 }
 
 /// What to do with one job.
@@ -90,9 +97,10 @@ pub enum Plan {
     Start(Option<PathBuf>),
 }
 
-/// Decide what to do with the job labelled `label` given the run folders under `root`.
-pub fn plan(root: &Path, job: &Job, label: &str) -> Plan {
-    let runs = find_runs(root, &run_prefix(job.task.name(), label, job.seed));
+/// Decide what to do with a job given its run folders under `root`: those
+/// whose names start with `prefix` (`<task>__<label>__s<seed>__`).
+pub fn plan(root: &Path, prefix: &str) -> Plan {
+    let runs = find_runs(root, prefix);
     if let Some(done) = runs.iter().find(|r| r.join(files::DONE).is_file()) {
         return Plan::Skip(done.clone());
     }
@@ -121,20 +129,9 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         }
         Plan::Start(reuse) => {
             if let Some(dir) = reuse {
-                // An attempt that died before its first checkpoint: start it again.
-                for f in [
-                    files::CONFIG,
-                    files::EVAL_CSV,
-                    files::TRAIN_CSV,
-                    files::GIT_COMMIT,
-                ] {
-                    let p = dir.join(f);
-                    if p.exists() {
-                        std::fs::remove_file(&p)
-                            .with_context(|| format!("cannot remove {}", p.display()))?;
-                    }
-                }
-                cmd.arg("--run-dir").arg(dir);
+                // An attempt that died before its first checkpoint: the child
+                // clears it under the folder's lock and starts again.
+                cmd.arg("--run-dir").arg(dir).arg("--restart-attempt");
             } else {
                 cmd.arg("--runs-root").arg(&opts.runs_root);
             }
@@ -174,6 +171,9 @@ fn flag_value(v: impl clap::ValueEnum) -> String {
 
 /// Run the grid; an error lists the jobs that failed.
 pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
+    if opts.slurm.slurm {
+        return super::slurm::write_grid(jobs, opts);
+    }
     if opts.jobs == 0 {
         bail!("--jobs must be at least 1");
     }
@@ -185,7 +185,10 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     for job in jobs {
         let label = job.label(opts)?;
         let name = format!("{}__{label}__s{}", job.task, job.seed);
-        let p = plan(&opts.runs_root, job, &label);
+        let p = plan(
+            &opts.runs_root,
+            &run_prefix(job.task.name(), &label, job.seed),
+        );
         match &p {
             Plan::Skip(dir) => tracing::info!("skip   {name} (finished: {})", dir.display()),
             Plan::Resume(dir) => tracing::info!("resume {name} ({})", dir.display()),
@@ -326,20 +329,29 @@ mod tests {
         };
         let label = job.label(&GridOptions::default()).unwrap();
         assert_eq!(label, "rlatte-concat");
-        assert_eq!(plan(root.path(), &job, &label), Plan::Start(None));
+        assert_eq!(
+            plan(root.path(), &run_prefix(job.task.name(), &label, job.seed)),
+            Plan::Start(None)
+        );
         let d = root
             .path()
             .join("cartpole_swingup__rlatte-concat__s2__20260101-000000");
         std::fs::create_dir_all(d.join("checkpoints")).unwrap();
         std::fs::write(d.join("config.ron"), "()").unwrap();
         assert_eq!(
-            plan(root.path(), &job, &label),
+            plan(root.path(), &run_prefix(job.task.name(), &label, job.seed)),
             Plan::Start(Some(d.clone()))
         );
         std::fs::write(d.join("checkpoints/latest"), "step-1").unwrap();
-        assert_eq!(plan(root.path(), &job, &label), Plan::Resume(d.clone()));
+        assert_eq!(
+            plan(root.path(), &run_prefix(job.task.name(), &label, job.seed)),
+            Plan::Resume(d.clone())
+        );
         std::fs::write(d.join("DONE"), "1").unwrap();
-        assert_eq!(plan(root.path(), &job, &label), Plan::Skip(d));
+        assert_eq!(
+            plan(root.path(), &run_prefix(job.task.name(), &label, job.seed)),
+            Plan::Skip(d)
+        );
         let crop = GridOptions {
             aug: Some(AugKind::Crop),
             ..GridOptions::default()

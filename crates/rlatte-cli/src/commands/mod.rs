@@ -6,6 +6,7 @@
 pub mod agent;
 pub mod common;
 pub mod grid;
+pub mod slurm;
 
 macro_rules! commands {
     ($( $(#[$doc:meta])* $variant:ident => $module:ident :: $args:ident ),* $(,)?) => {

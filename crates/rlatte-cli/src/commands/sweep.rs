@@ -1,4 +1,7 @@
-//! `rlatte sweep`: a grid of tasks × encoders × seeds (see `grid.rs`).
+//! `rlatte sweep`: a grid of tasks × encoders × seeds (see `grid.rs`), run
+//! here or written as a Slurm job array (`--slurm`, see `slurm/`); also the
+//! two halves of a Slurm grid: one cell (`--grid FILE --cell I`) and the
+//! grid's state (`--status DIR`).
 
 use super::common::AugKind;
 use super::grid::{parse_seeds, run_grid, GridOptions, Job};
@@ -6,6 +9,7 @@ use crate::config::{AgentKind, EncoderKind};
 use anyhow::{anyhow, bail, Result};
 use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
+use std::path::PathBuf;
 
 /// Arguments of `rlatte sweep`.
 #[derive(Debug, clap::Args)]
@@ -26,6 +30,15 @@ pub struct SweepArgs {
     /// Augmentation of every pixel run.
     #[arg(long, value_enum)]
     aug: Option<AugKind>,
+    /// Run one cell of a grid file written by `--slurm` (what each array task runs).
+    #[arg(long = "grid", value_name = "FILE", requires = "cell", conflicts_with = "status")]
+    grid_file: Option<PathBuf>,
+    /// The cell of --grid to run (0-based: $SLURM_ARRAY_TASK_ID).
+    #[arg(long, requires = "grid_file")]
+    cell: Option<usize>,
+    /// List the cells of the Slurm grid in DIR: done, started, not started or failed.
+    #[arg(long, value_name = "DIR")]
+    status: Option<PathBuf>,
 }
 
 /// Parse `rlatte`, `pixel`, `state`, `drq` or `rlatte-<variant>`.
@@ -48,6 +61,12 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>
 
 /// Run the command.
 pub fn run(args: &SweepArgs) -> Result<()> {
+    if let (Some(grid), Some(cell)) = (&args.grid_file, args.cell) {
+        return super::slurm::cell::run(grid, cell);
+    }
+    if let Some(dir) = &args.status {
+        return super::slurm::status::run(dir);
+    }
     let tasks = &args.tasks;
     let encoders = args
         .encoders

@@ -2,7 +2,8 @@
 //! stack and the trainer, create the run folder (config.ron and the git commit
 //! first), then train with a progress bar, CSV logs and checkpoints; or resume
 //! a run folder from its latest checkpoint. SIGTERM or SIGINT stops a run
-//! cleanly: checkpoint at the next agent step, exit status 75.
+//! cleanly: checkpoint at the next agent step, exit status 75. A run holds its
+//! folder's lock (`run_lock.rs`) while it writes there.
 
 use super::common::ExperimentFlags;
 use crate::config::{load_run_config, ExperimentConfig};
@@ -10,13 +11,14 @@ use crate::csv::{CsvWriter, EvalRow, TrainRow, TrainRowKind};
 use crate::envs;
 use crate::progress::TrainProgress;
 use crate::run_dir::{self, files, RunDir};
+use crate::run_lock::RunLock;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rlatte_sac::checkpoint::read_checkpoint_dir;
 use rlatte_sac::checkpoint::Checkpoint;
 use rlatte_sac::{
     CheckpointKind, CheckpointSink, DirCheckpointSink, EpisodeMetrics, EvalMetrics, SacError,
-    StepCounter, TrainObserver, Trainer, UpdateMetrics,
+    StepCounter, StopFlag, TrainObserver, Trainer, UpdateMetrics,
 };
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -39,6 +41,11 @@ pub struct TrainArgs {
     /// interruption on purpose, for tests and for training in chunks.
     #[arg(long, value_name = "N", hide = true)]
     pub stop_after_checkpoints: Option<u64>,
+    /// With --run-dir: the folder holds an attempt that ended before its first
+    /// checkpoint; clear its files (under the folder's lock) and start again.
+    /// Set by `sweep`.
+    #[arg(long, requires = "run_dir", hide = true)]
+    pub restart_attempt: bool,
 }
 
 /// The run folder's checkpoint sink: keeps only the newest periodic
@@ -206,22 +213,48 @@ pub fn default_run_dir(root: &Path, cfg: &ExperimentConfig) -> PathBuf {
 
 /// Run the command.
 pub fn run(args: &TrainArgs) -> Result<()> {
+    run_with(args, crate::signals::stop_on_signals()?)
+}
+
+/// Run the command, stopping at a checkpoint when `stop` is raised.
+pub fn run_with(args: &TrainArgs, stop: StopFlag) -> Result<()> {
     let device = Device::Cpu;
     match &args.resume {
-        Some(dir) => resume(args, dir, &device),
+        Some(dir) => resume(args, dir, &device, stop),
         None => {
             let cfg = args.flags.resolve()?;
             let dir = args
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| default_run_dir(&args.runs_root, &cfg));
-            fresh(&cfg, &dir, &device, args.stop_after_checkpoints)
+            let how = Fresh {
+                stop_after: args.stop_after_checkpoints,
+                restart_attempt: args.restart_attempt,
+            };
+            fresh(&cfg, &dir, &device, how, stop)
         }
     }
 }
 
-fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>) -> Result<()> {
-    if dir.join(files::CONFIG).exists() {
+/// How a fresh run starts.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Fresh {
+    /// `--stop-after-checkpoints`.
+    pub stop_after: Option<u64>,
+    /// The folder holds an attempt that ended before its first checkpoint:
+    /// clear it (once the folder's lock is held) and start again.
+    pub restart_attempt: bool,
+}
+
+/// Start a run with the resolved configuration `cfg` in `dir`.
+pub fn fresh(
+    cfg: &ExperimentConfig,
+    dir: &Path,
+    device: &Device,
+    how: Fresh,
+    stop: StopFlag,
+) -> Result<()> {
+    if dir.join(files::CONFIG).exists() && !how.restart_attempt {
         bail!(
             "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
             dir.display(),
@@ -235,6 +268,19 @@ fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>)
     let mut trainer = Trainer::new(&cfg.sac, &cfg.train, env.spec(), device)
         .context("the configuration does not fit the environment")?;
     let run = RunDir::create(dir)?;
+    let _lock = RunLock::acquire(run.path())?;
+    if how.restart_attempt {
+        if run.checkpoints().join("latest").exists() {
+            bail!(
+                "{} has a checkpoint now; continue it with `train --resume {}`",
+                dir.display(),
+                dir.display()
+            );
+        }
+        run.clear_attempt()?;
+    } else if run.file(files::CONFIG).exists() {
+        bail!("{} was started by another run meanwhile", dir.display());
+    }
     std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)
         .with_context(|| format!("cannot write {}", run.file(files::CONFIG).display()))?;
     run.write_git_commit()?;
@@ -246,10 +292,15 @@ fn fresh(cfg: &ExperimentConfig, dir: &Path, device: &Device, stop: Option<u64>)
         cfg.train.total_env_steps,
         run.path().display()
     );
+    let stop = Stopping {
+        after_checkpoints: how.stop_after,
+        flag: stop,
+    };
     drive(cfg, &run, &mut trainer, &mut *env, &mut *eval_env, None, stop)
 }
 
-fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
+/// Resume the run in `dir` from its latest checkpoint (`args` may only change the budget).
+pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> Result<()> {
     let f = &args.flags;
     if f.task.is_some()
         || f.agent.is_some()
@@ -263,6 +314,7 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
         bail!("a resumed run keeps its config.ron; only --env-steps may be given with --resume");
     }
     let run = RunDir::open(dir)?;
+    let _lock = RunLock::acquire(run.path())?;
     let mut cfg = load_run_config(&run.file(files::CONFIG))?;
     let latest = DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
         format!(
@@ -304,7 +356,26 @@ fn resume(args: &TrainArgs, dir: &Path, device: &Device) -> Result<()> {
         latest.display()
     );
     let resumed = Resumed { env_step: start, eval_done };
-    drive(&cfg, &run, &mut trainer, &mut *env, &mut *eval_env, Some(resumed), args.stop_after_checkpoints)
+    drive(
+        &cfg,
+        &run,
+        &mut trainer,
+        &mut *env,
+        &mut *eval_env,
+        Some(resumed),
+        Stopping {
+            after_checkpoints: args.stop_after_checkpoints,
+            flag: stop,
+        },
+    )
+}
+
+/// When a run stops before its budget.
+struct Stopping {
+    /// `--stop-after-checkpoints`.
+    after_checkpoints: Option<u64>,
+    /// Raised by a signal: checkpoint at the next agent step and stop.
+    flag: StopFlag,
 }
 
 fn drive(
@@ -314,7 +385,7 @@ fn drive(
     env: &mut dyn rlatte_envs::Env,
     eval_env: &mut dyn rlatte_envs::Env,
     resumed: Option<Resumed>,
-    stop_after: Option<u64>,
+    stop: Stopping,
 ) -> Result<()> {
     // On resume, drop what was logged after the checkpoint: the resumed run
     // logs it again.
@@ -336,9 +407,9 @@ fn drive(
     let mut sink = Sink {
         inner: DirCheckpointSink::new(run.checkpoints())?,
         root: run.checkpoints(),
-        stop_after,
+        stop_after: stop.after_checkpoints,
     };
-    trainer.set_stop_flag(crate::signals::stop_on_signals()?);
+    trainer.set_stop_flag(stop.flag);
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
     let Observer { progress, error, .. } = obs;
     progress.finish();
