@@ -46,7 +46,9 @@ if ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; then
         echo "slurm-wlm and munge are not installed, and installing them needs root" >&2
         exit 1
     fi
-    DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends slurm-wlm munge >"$dir/apt.log" 2>&1 \
+    install() { DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends slurm-wlm munge; }
+    # a machine whose package lists are stale or missing needs an update first
+    { install || { apt-get update && install; }; } >"$dir/apt.log" 2>&1 \
         || { tail -20 "$dir/apt.log" >&2; exit 1; }
 fi
 if [[ $(id -u) != 0 ]]; then
@@ -73,10 +75,12 @@ munged --force --key-file="$dir/munge.key" --socket="$dir/munge.socket" \
 cat >"$dir/slurm.conf" <<EOF
 # one-node test cluster written by scripts/slurm/one_node_cluster.sh
 ClusterName=rlatte-test
-SlurmctldHost=$host
+SlurmctldHost=$host(127.0.0.1)
 SlurmUser=root
 AuthType=auth/munge
-AuthInfo=socket=$dir/munge.socket
+# cred_expire: a requeued job waits this long (Slurm's default: 120 s) so the
+# node has forgotten the earlier instance's revoked credential
+AuthInfo=socket=$dir/munge.socket,cred_expire=10
 CredType=cred/munge
 StateSaveLocation=$dir/state
 SlurmdSpoolDir=$dir/spool
@@ -100,7 +104,7 @@ JobRequeue=1
 KillWait=30
 MinJobAge=3600
 SchedulerParameters=bf_interval=1
-NodeName=$host CPUs=$cpus RealMemory=$mem_mb State=UNKNOWN
+NodeName=$host NodeAddr=127.0.0.1 CPUs=$cpus RealMemory=$mem_mb State=UNKNOWN
 PartitionName=debug Nodes=$host Default=YES MaxTime=INFINITE State=UP
 EOF
 export SLURM_CONF=$dir/slurm.conf

@@ -341,26 +341,25 @@ fn a_grid_runs_as_a_slurm_job_array_and_survives_signals_and_requeues() {
         !run1.join("LOCK").exists(),
         "the stopped cell left its lock"
     );
+    // requeued by hand once the first instance has left the queue
+    cl.wait_until("seed 1 to leave the queue", 120, || {
+        cl.run("squeue", &["-h", "-j", &t1]).trim().is_empty()
+    });
     cl.run("scontrol", &["requeue", &t1]);
-    // seed 2 requeued itself: a requeued job waits ~2 minutes before it is eligible
+    // seed 2 requeued itself; both become eligible after the cluster's
+    // cred_expire (10 s here, 120 s by default)
     cl.wait_until("seed 2 to requeue itself", 120, || {
         let j = cl.job(&t2);
-        j.contains("JobState=PENDING") && j.contains("Restarts=1")
+        j.contains("Restarts=1") && !j.contains("JobState=FAILED")
     });
-    for t in [&t1, &t2] {
-        cl.run(
-            "scontrol",
-            &["update", &format!("JobId={t}"), "StartTime=now"],
-        );
-    }
     cl.wait_until("the second array", 600, || cl.array_finished(&job));
     let status = ok(&cl, w, &["sweep", "--status", "b"]);
     assert!(
         status.contains("3 cells: 3 done"),
-        "{status}\n{}\n{}\n{}",
+        "{status}\n{}\n{}\nslurmd:\n{}",
         cl.job(&t1),
         std::fs::read_to_string(b.join("logs/cell-0.log")).unwrap_or_default(),
-        std::fs::read_to_string(cl.dir.path().join("log/slurmctld.log")).unwrap_or_default()
+        std::fs::read_to_string(cl.dir.path().join("log/slurmd.log")).unwrap_or_default(),
     );
     for (seed, signal) in [(1, "TERM"), (2, "USR1")] {
         let log = std::fs::read_to_string(b.join(format!("logs/cell-{}.log", seed - 1))).unwrap();
