@@ -318,6 +318,42 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
     Ok(out)
 }
 
+/// `(env_step, episode_return, agent_steps_per_sec)` of every `episode` row of
+/// a `train.csv` (today's layout or an earlier one).
+pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let first = lines.next().unwrap_or_default();
+    let header: Vec<&str> = first.split(',').collect();
+    let known = first == TrainRow::HEADER.join(",")
+        || TrainRow::older_headers()
+            .iter()
+            .any(|h| h.join(",") == first);
+    if !known {
+        bail!("{} does not start with a train.csv header", path.display());
+    }
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or(0);
+    let (ret, sps) = (col("episode_return"), col("agent_steps_per_sec"));
+    let mut out = Vec::new();
+    for (i, l) in lines.enumerate() {
+        let c: Vec<&str> = l.split(',').collect();
+        if c.first() != Some(&"episode") {
+            continue;
+        }
+        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+        if c.len() != header.len() {
+            bail!(bad());
+        }
+        out.push((
+            c[1].parse().with_context(bad)?,
+            c[ret].parse().with_context(bad)?,
+            c[sps].parse().with_context(bad)?,
+        ));
+    }
+    Ok(out)
+}
+
 /// Read an `eval.csv`.
 pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
     let text =

@@ -15,6 +15,7 @@ mod progress;
 mod run_dir;
 mod run_lock;
 mod signals;
+mod tensorboard;
 
 use clap::Parser;
 use std::process::ExitCode;

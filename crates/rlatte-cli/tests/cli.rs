@@ -735,6 +735,63 @@ fn sigterm_checkpoints_and_the_resumed_run_logs_nothing_twice() {
         3,
         "a header and one row per start: {machine}"
     );
+    // TensorBoard: one event file per start; what TensorBoard shows (each
+    // later file supersedes the earlier ones from its restart step on) is
+    // exactly eval.csv, and the same as the uninterrupted run's steps
+    let (files, shown) = tensorboard_scalars(&cut, "eval/mean_return");
+    assert_eq!(files, 2);
+    let csv = std::fs::read_to_string(cut.join("eval.csv")).unwrap();
+    let want: Vec<(i64, f32)> = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (c[0].parse().unwrap(), c[1].parse::<f64>().unwrap() as f32)
+        })
+        .collect();
+    assert_eq!(shown, want);
+    let (files, whole_shown) = tensorboard_scalars(&whole, "eval/mean_return");
+    assert_eq!(files, 1);
+    let steps = |v: &[(i64, f32)]| v.iter().map(|x| x.0).collect::<Vec<_>>();
+    assert_eq!(steps(&shown), steps(&whole_shown));
+    let (_, alpha) = tensorboard_scalars(&cut, "train/alpha");
+    assert_eq!(alpha.len(), update_rows(&cut).len());
+}
+
+/// The event files of a run (their number) and the `tag` scalars TensorBoard
+/// shows from them: a file's `SessionLog.START` at step s drops the earlier
+/// files' events from step s on.
+fn tensorboard_scalars(run: &Path, tag: &str) -> (usize, Vec<(i64, f32)>) {
+    use tfrecord::protobuf::{event::What, session_log::SessionStatus, summary};
+    let mut files: Vec<PathBuf> = std::fs::read_dir(run.join("tensorboard"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    files.sort();
+    let mut shown: Vec<(i64, f32)> = Vec::new();
+    for f in &files {
+        let events = tfrecord::EventIter::open(f, Default::default()).unwrap();
+        for ev in events {
+            let ev = ev.unwrap();
+            match ev.what {
+                Some(What::SessionLog(s)) if s.status == SessionStatus::Start as i32 => {
+                    shown.retain(|(step, _)| *step < ev.step)
+                }
+                Some(What::Summary(s)) => {
+                    for v in s.value {
+                        if let (true, Some(summary::value::Value::SimpleValue(x))) =
+                            (v.tag == tag, v.value)
+                        {
+                            shown.push((ev.step, x));
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    (files.len(), shown)
 }
 
 #[test]

@@ -10,6 +10,9 @@ use rlatte_encoder::{
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::ParamGroup;
 
+mod common;
+use common::randn;
+
 fn obs(b: usize, shape: ObsShape, dtype: DType) -> Tensor {
     // Deterministic pseudo-image with values in 0..=255.
     let n = b * shape.channels * shape.height * shape.width;
@@ -241,10 +244,10 @@ fn sigma_zero_gives_exactly_the_x_f_output() {
 fn every_parameter_of_every_variant_gets_a_gradient() {
     let shape = ObsShape::frames(3, 24, 24);
     let x = obs(2, shape, DType::F32);
-    for cfg in all_configs() {
+    for (i, cfg) in all_configs().into_iter().enumerate() {
         let g = ParamGroup::new(11, &Device::Cpu);
         let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (2, 50), &Device::Cpu).unwrap();
+        let r = randn(400 + i as u64, 0f32, 1.0, (2, 50), &Device::Cpu);
         let grad_norms = |g: &ParamGroup| {
             let loss = enc.forward(&x).unwrap().mul(&r).unwrap().sum_all().unwrap();
             let grads = loss.backward().unwrap();
@@ -302,7 +305,7 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
 fn gradient_check_of_the_attention_trunks_f64() {
     let shape = ObsShape::frames(2, 11, 11); // p: 5×5, one stream layer: 3×3
     let x = obs(2, shape, DType::F64);
-    for variant in Variant::ALL {
+    for (vi, variant) in Variant::ALL.into_iter().enumerate() {
         let cfg = EncoderConfig::RLatte(RLatteConfig {
             frame_filters: 2,
             num_filters: 3,
@@ -315,11 +318,12 @@ fn gradient_check_of_the_attention_trunks_f64() {
         let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
         // Move every parameter off its structured init (zero biases, zero σ,
         // zero off-centre taps) so every path is exercised.
-        for (_, v) in g.named_vars() {
-            let noise = Tensor::randn(0f64, 0.3, v.shape(), &Device::Cpu).unwrap();
+        for (j, (_, v)) in g.named_vars().into_iter().enumerate() {
+            let seed = 1000 + 100 * vi as u64 + j as u64;
+            let noise = randn(seed, 0f64, 0.3, v.shape(), &Device::Cpu);
             v.set(&(v.as_tensor() + noise).unwrap()).unwrap();
         }
-        let r = Tensor::randn(0f64, 1.0, (2, 4), &Device::Cpu).unwrap();
+        let r = randn(500 + vi as u64, 0f64, 1.0, (2, 4), &Device::Cpu);
         let vars: Vec<Var> = g.vars();
         let rep = check_gradients(
             &vars,
@@ -446,14 +450,17 @@ fn fused_training_forward_matches_the_composed_maps() {
         width: 24,
     };
     let x = obs(2, shape, DType::F32);
-    for variant in [
+    for (vi, variant) in [
         Variant::Full,
         Variant::StackThenEncode,
         Variant::HadamardBefore,
         Variant::HadamardAfter,
         Variant::Add,
         Variant::Concat,
-    ] {
+    ]
+    .into_iter()
+    .enumerate()
+    {
         let cfg = EncoderConfig::RLatte(RLatteConfig {
             variant,
             ..Default::default()
@@ -481,7 +488,7 @@ fn fused_training_forward_matches_the_composed_maps() {
         let d = d.to_scalar::<f32>().unwrap();
         assert!(d <= 1e-5 * scale.max(1.0), "{variant}: {d} (scale {scale})");
         // gradients of every parameter through both forwards
-        let r = Tensor::randn(0f32, 1.0, fused.shape(), &Device::Cpu).unwrap();
+        let r = randn(600 + vi as u64, 0f32, 1.0, fused.shape(), &Device::Cpu);
         let gf = (&fused * &r)
             .unwrap()
             .sum_all()

@@ -183,6 +183,7 @@ impl Module for Conv2d {
 mod tests {
     use super::*;
     use crate::params::ParamGroup;
+    use crate::test_util::{randn, uniform};
     use candle_core::{DType, Device};
 
     #[test]
@@ -197,8 +198,8 @@ mod tests {
             ..Conv2dConfig::default()
         };
         let conv = Conv2d::new(&cfg, g.vb().pp("c")).unwrap();
-        let x = Tensor::rand(0.0f64, 255.0, (2, 3, 9, 9), &Device::Cpu).unwrap();
-        let r = Tensor::randn(0.0f64, 1.0, (2, 4, 4, 4), &Device::Cpu).unwrap();
+        let x = uniform(131, 0.0f64, 255.0, (2, 3, 9, 9), &Device::Cpu);
+        let r = randn(132, 0.0f64, 1.0, (2, 4, 4, 4), &Device::Cpu);
         let run = |scaled: bool| {
             let y = if scaled {
                 conv.forward_scaled(&x, 1.0 / 255.0).unwrap()
@@ -237,13 +238,13 @@ mod tests {
         // Give the kernel and bias arbitrary values so every tap matters.
         g.get("weight")
             .unwrap()
-            .set(&Tensor::randn(0f32, 1.0, (4, 3, 3, 3), &dev).unwrap())
+            .set(&randn(133, 0f32, 1.0, (4, 3, 3, 3), &dev))
             .unwrap();
         g.get("bias")
             .unwrap()
             .set(&Tensor::new(&[0.5f32, -0.5, 0.0, 1.0], &dev).unwrap())
             .unwrap();
-        let x = Tensor::randn(0f32, 1.0, (2, 3, 9, 9), &dev).unwrap();
+        let x = randn(134, 0f32, 1.0, (2, 3, 9, 9), &dev);
         let y = c.forward(&x).unwrap();
         assert_eq!(y.dims(), &[2, 4, 4, 4]);
         assert_eq!(cfg.output_size(9), Some(4));

@@ -103,6 +103,7 @@ mod tests {
     use super::*;
     use crate::gradcheck::check_gradients;
     use crate::params::ParamGroup;
+    use crate::test_util::randn;
     use candle_core::{DType, Device, Var};
 
     #[test]
@@ -110,7 +111,7 @@ mod tests {
         let dev = Device::Cpu;
         let g = ParamGroup::new(0, &dev);
         let ln = LayerNorm::new(&LayerNormConfig::new(6), g.vb()).unwrap();
-        let x = Tensor::randn(0f32, 3.0, (4, 6), &dev).unwrap();
+        let x = randn(101, 0f32, 3.0, (4, 6), &dev);
         let y = ln.forward(&x).unwrap();
         let w = Tensor::ones(6, DType::F32, &dev).unwrap();
         let b = Tensor::zeros(6, DType::F32, &dev).unwrap();
@@ -142,13 +143,12 @@ mod tests {
         let g = ParamGroup::with_dtype(1, DType::F64, &dev);
         let ln = LayerNorm::new(&LayerNormConfig::new(5), g.vb()).unwrap();
         // Non-trivial affine parameters.
-        for (name, var) in g.named_vars() {
-            var.set(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap())
-                .unwrap();
+        for (i, (name, var)) in g.named_vars().into_iter().enumerate() {
+            var.set(&randn(102 + i as u64, 0f64, 1.0, 5, &dev)).unwrap();
             assert!(name == "weight" || name == "bias");
         }
-        let x = Var::from_tensor(&Tensor::randn(0f64, 2.0, (3, 5), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (3, 5), &dev).unwrap();
+        let x = Var::from_tensor(&randn(104, 0f64, 2.0, (3, 5), &dev)).unwrap();
+        let r = randn(105, 0f64, 1.0, (3, 5), &dev);
         let mut inputs = vec![x.clone()];
         inputs.extend(g.vars());
         let rep = check_gradients(

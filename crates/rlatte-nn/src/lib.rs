@@ -29,6 +29,8 @@ pub mod scaled_residual;
 pub mod spatial_attention;
 pub mod spatial_softmax;
 pub mod squashed_gaussian;
+#[cfg(test)]
+pub(crate) mod test_util;
 
 pub use adam::{Adam, AdamConfig};
 pub use attention_block::{

@@ -94,6 +94,7 @@ impl Module for Linear {
 mod tests {
     use super::*;
     use crate::params::ParamGroup;
+    use crate::test_util::randn;
     use candle_core::Device;
 
     #[test]
@@ -112,7 +113,7 @@ mod tests {
                 assert!((d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-12);
             }
         }
-        let x = Tensor::randn(0f64, 1.0, (3, 6), &dev).unwrap();
+        let x = randn(111, 0f64, 1.0, (3, 6), &dev);
         let y = l.forward(&x).unwrap().to_vec2::<f64>().unwrap();
         let xv = x.to_vec2::<f64>().unwrap();
         for i in 0..3 {

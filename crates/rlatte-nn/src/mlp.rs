@@ -86,6 +86,7 @@ impl Module for Mlp {
 mod tests {
     use super::*;
     use crate::params::ParamGroup;
+    use crate::test_util::randn;
     use candle_core::{DType, Device};
 
     #[test]
@@ -108,7 +109,7 @@ mod tests {
                 "pi.fc2.weight"
             ]
         );
-        let x = Tensor::randn(0f32, 1.0, (4, 5), &Device::Cpu).unwrap();
+        let x = randn(121, 0f32, 1.0, (4, 5), &Device::Cpu);
         let y = mlp.forward(&x).unwrap();
         assert_eq!(y.dims(), &[4, 3]);
         // By hand: relu between layers, linear at the end (biases are zero).

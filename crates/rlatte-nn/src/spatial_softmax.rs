@@ -35,12 +35,13 @@ impl Module for SpatialSoftmax {
 mod tests {
     use super::*;
     use crate::gradcheck::check_gradients;
+    use crate::test_util::randn;
     use candle_core::{Device, Var};
 
     #[test]
     fn sums_to_one_per_sample_and_channel_and_matches_candle() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 4.0, (2, 3, 5, 4), &dev).unwrap();
+        let x = randn(141, 0f32, 4.0, (2, 3, 5, 4), &dev);
         let y = spatial_softmax(&x).unwrap();
         let s = y
             .sum((2, 3))
@@ -78,8 +79,8 @@ mod tests {
     #[test]
     fn gradient_check_f64() {
         let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f64, 1.5, (2, 2, 3, 3), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (2, 2, 3, 3), &dev).unwrap();
+        let x = Var::from_tensor(&randn(142, 0f64, 1.5, (2, 2, 3, 3), &dev)).unwrap();
+        let r = randn(143, 0f64, 1.0, (2, 2, 3, 3), &dev);
         let rep = check_gradients(
             std::slice::from_ref(&x),
             || spatial_softmax(x.as_tensor())?.mul(&r)?.sum_all(),

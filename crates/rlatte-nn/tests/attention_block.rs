@@ -12,7 +12,7 @@ use rlatte_nn::{
 };
 
 mod common;
-use common::rel_err;
+use common::{randn, rel_err};
 
 struct Case {
     xf: Var,
@@ -75,9 +75,9 @@ fn fused_matches_the_composed_ops_forward_and_gradients() {
             rng.gen_range(1..12),
         ));
     }
-    for (b, c, h, w) in shapes {
+    for (i, (b, c, h, w)) in shapes.into_iter().enumerate() {
         let k = case(b, c, h, w, &mut rng);
-        let r = Tensor::randn(0f32, 1.0, (b, c, h, w), &Device::Cpu).unwrap();
+        let r = randn(300 + i as u64, 0f32, 1.0, (b, c, h, w), &Device::Cpu);
         let run = |f: fn(&Tensor, &Tensor, AttentionParams<'_>) -> candle_core::Result<Tensor>| {
             let y = f(k.xf.as_tensor(), k.xg.as_tensor(), k.params()).unwrap();
             let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -109,7 +109,7 @@ fn fused_gradients_match_finite_differences() {
     // wrong factor or a missing term is an O(1) relative error
     let mut rng = rand::rngs::StdRng::seed_from_u64(9);
     let k = case(2, 3, 2, 3, &mut rng);
-    let r = Tensor::randn(0f32, 1.0, (2, 3, 2, 3), &Device::Cpu).unwrap();
+    let r = randn(261, 0f32, 1.0, (2, 3, 2, 3), &Device::Cpu);
     let vars = k.vars();
     let rep = check_gradients(
         &vars,
@@ -147,9 +147,9 @@ fn detached_inputs_get_no_gradient_and_bad_shapes_are_errors() {
 #[test]
 fn flat_variant_is_the_flattened_block_with_the_same_gradients() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(21);
-    for (b, c, h, w) in [(4, 5, 6, 7), (1, 3, 4, 4)] {
+    for (i, (b, c, h, w)) in [(4, 5, 6, 7), (1, 3, 4, 4)].into_iter().enumerate() {
         let k = case(b, c, h, w, &mut rng);
-        let r = Tensor::randn(0f32, 1.0, (b, c * h * w), &Device::Cpu).unwrap();
+        let r = randn(270 + i as u64, 0f32, 1.0, (b, c * h * w), &Device::Cpu);
         let flat = attention_block_flat(k.xf.as_tensor(), k.xg.as_tensor(), k.params()).unwrap();
         assert_eq!(flat.dims(), [b, c * h * w]);
         let map = attention_block(k.xf.as_tensor(), k.xg.as_tensor(), k.params())

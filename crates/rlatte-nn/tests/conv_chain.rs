@@ -15,7 +15,7 @@ use rlatte_nn::kernels::{
 };
 
 mod common;
-use common::rel_err;
+use common::{randn, rel_err};
 
 /// Serialises the tests: one of them switches the process-wide precision.
 static LOCK: Mutex<()> = Mutex::new(());
@@ -277,7 +277,7 @@ fn chain_falls_back_off_the_fast_path_and_checks_its_input() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     // f64 parameters: not the fast path; the composed layers run
     let n = net(3, &STREAM, true, DType::F64, 5);
-    let x = Tensor::randn(0f64, 1.0, (2, 3, 9, 10), &Device::Cpu).unwrap();
+    let x = randn(231, 0f64, 1.0, (2, 3, 9, 10), &Device::Cpu);
     let a = conv_chain(&x, &n.layers(), false).unwrap();
     let b = n.composed(&x);
     let d = (a - b)
@@ -305,9 +305,8 @@ fn chain_backward_matches_finite_differences() {
     // loss is smooth (a kink crossed by the step would spoil the quotient)
     let specs = [(3, 3, 1, false), (2, 3, 1, false)];
     let n = net(2, &specs, true, DType::F32, 9);
-    let x =
-        Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 2, 7, 8), &Device::Cpu).unwrap()).unwrap();
-    let r = Tensor::randn(0f32, 1.0, (2, 2, 3, 4), &Device::Cpu).unwrap();
+    let x = Var::from_tensor(&randn(232, 0f32, 1.0, (2, 2, 7, 8), &Device::Cpu)).unwrap();
+    let r = randn(233, 0f32, 1.0, (2, 2, 3, 4), &Device::Cpu);
     let mut inputs = vec![x.clone()];
     inputs.extend(n.vars().into_iter().cloned());
     let rep = check_gradients(

@@ -8,6 +8,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::kernels::{conv2d, reference_conv2d, uses_fast_path, ConvParams};
 
+mod common;
+
 const RTOL: f32 = 1e-4;
 
 /// One convolution problem.
@@ -302,9 +304,9 @@ fn constant_weights_still_give_input_gradient() {
 #[test]
 fn non_f32_falls_back_to_candle() {
     let dev = Device::Cpu;
-    let x = Tensor::randn(0f64, 1.0, (2, 3, 7, 7), &dev).unwrap();
-    let w = Tensor::randn(0f64, 1.0, (4, 3, 3, 3), &dev).unwrap();
-    let b = Tensor::randn(0f64, 1.0, 4, &dev).unwrap();
+    let x = common::randn(241, 0f64, 1.0, (2, 3, 7, 7), &dev);
+    let w = common::randn(242, 0f64, 1.0, (4, 3, 3, 3), &dev);
+    let b = common::randn(243, 0f64, 1.0, 4, &dev);
     let p = ConvParams {
         stride: 2,
         padding: 1,

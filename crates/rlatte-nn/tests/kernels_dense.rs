@@ -10,7 +10,7 @@ use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::kernels::linear;
 
 mod common;
-use common::rel_err;
+use common::{randn, rel_err};
 
 fn reference(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     let y = x.matmul(&w.t().unwrap()).unwrap();
@@ -47,12 +47,13 @@ fn matches_candle_matmul_forward_and_gradients_on_random_shapes() {
         let m = [1, 2, 3, 4, 5, 9, 33, 128][rng.gen_range(0..8)];
         shapes.push((m, rng.gen_range(1..2500), rng.gen_range(1..70)));
     }
-    for (m, k, n) in shapes {
+    for (i, (m, k, n)) in shapes.into_iter().enumerate() {
         for bias in [true, false] {
             let x = var(&[m, k], &mut rng);
             let w = var(&[n, k], &mut rng);
             let b = var(&[n], &mut rng);
-            let r = Tensor::randn(0f32, 1.0, (m, n), &Device::Cpu).unwrap();
+            let seed = 1000 + 2 * i as u64 + u64::from(bias);
+            let r = randn(seed, 0f32, 1.0, (m, n), &Device::Cpu);
             let bt = bias.then(|| b.as_tensor());
             let yf = linear(x.as_tensor(), w.as_tensor(), bt).unwrap();
             let yr = reference(x.as_tensor(), w.as_tensor(), bt);
@@ -98,13 +99,16 @@ fn gradients_match_finite_differences() {
     // y is linear in each operand, so central differences are exact up to f32
     // rounding: a wrong gradient factor shows up as an O(1) relative error
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
-    for (m, k, n) in [(2, 300, 4), (9, 20, 5), (6, 400, 3)] {
+    for (i, (m, k, n)) in [(2, 300, 4), (9, 20, 5), (6, 400, 3)]
+        .into_iter()
+        .enumerate()
+    {
         let vars = [
             var(&[m, k], &mut rng),
             var(&[n, k], &mut rng),
             var(&[n], &mut rng),
         ];
-        let r = Tensor::randn(0f32, 1.0, (m, n), &Device::Cpu).unwrap();
+        let r = randn(251 + i as u64, 0f32, 1.0, (m, n), &Device::Cpu);
         let rep = check_gradients(
             &vars,
             || {

@@ -8,7 +8,7 @@ use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::{reference_scaled_residual, scaled_residual};
 
 mod common;
-use common::rel_err;
+use common::{randn, rel_err};
 
 const SHAPE: (usize, usize, usize, usize) = (3, 4, 5, 2);
 
@@ -36,7 +36,7 @@ fn vars(dtype: DType) -> [Var; 3] {
 #[test]
 fn fused_backward_matches_finite_differences_f64() {
     let v = vars(DType::F64);
-    let r = Tensor::randn(0f64, 1.0, SHAPE, &Device::Cpu).unwrap();
+    let r = randn(201, 0f64, 1.0, SHAPE, &Device::Cpu);
     let rep = check_gradients(
         &v,
         || {
@@ -55,7 +55,7 @@ fn fused_backward_matches_finite_differences_f64() {
 #[test]
 fn fused_matches_reference_in_f32() {
     let v = vars(DType::F32);
-    let r = Tensor::randn(0f32, 1.0, SHAPE, &Device::Cpu).unwrap();
+    let r = randn(202, 0f32, 1.0, SHAPE, &Device::Cpu);
     let run = |f: fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>| {
         let y = f(v[0].as_tensor(), v[1].as_tensor(), v[2].as_tensor()).unwrap();
         let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();

@@ -7,6 +7,9 @@ use candle_core::{DType, Device, Tensor, Var};
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::{reference_softmax_product, softmax_product};
 
+mod common;
+use common::randn;
+
 const SHAPE: (usize, usize, usize, usize) = (2, 3, 4, 5);
 
 /// (has k, has v): full, Hadamard before the softmax, Hadamard after.
@@ -43,9 +46,9 @@ fn apply(
 
 #[test]
 fn fused_backward_matches_finite_differences_f64() {
-    for kind in KINDS {
+    for (i, kind) in KINDS.into_iter().enumerate() {
         let v = vars(DType::F64, 5);
-        let r = Tensor::randn(0f64, 1.0, SHAPE, &Device::Cpu).unwrap();
+        let r = randn(211 + i as u64, 0f64, 1.0, SHAPE, &Device::Cpu);
         let used: Vec<Var> = [true, kind.0, kind.1]
             .iter()
             .zip(v.iter())
@@ -66,9 +69,9 @@ fn fused_backward_matches_finite_differences_f64() {
 
 #[test]
 fn fused_matches_reference_in_f32() {
-    for kind in KINDS {
+    for (i, kind) in KINDS.into_iter().enumerate() {
         let v = vars(DType::F32, 9);
-        let r = Tensor::randn(0f32, 1.0, SHAPE, &Device::Cpu).unwrap();
+        let r = randn(221 + i as u64, 0f32, 1.0, SHAPE, &Device::Cpu);
         let run = |f| {
             let y = apply(f, &v, kind).unwrap();
             let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();

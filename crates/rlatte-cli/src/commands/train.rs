@@ -12,6 +12,7 @@ use crate::envs;
 use crate::progress::TrainProgress;
 use crate::run_dir::{self, files, RunDir};
 use crate::run_lock::RunLock;
+use crate::tensorboard::TensorBoard;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rlatte_sac::checkpoint::read_checkpoint_dir;
@@ -109,6 +110,7 @@ struct Observer {
     started: Instant,
     update_every: u64,
     env_step: u64,
+    tensorboard: Option<TensorBoard>,
     error: Option<anyhow::Error>,
 }
 
@@ -119,6 +121,23 @@ impl Observer {
                 self.error = Some(e);
             }
         }
+    }
+
+    /// Log `values` (tag, value; `None` skipped) to TensorBoard at `step`.
+    fn tensorboard(&mut self, step: u64, values: &[(&str, Option<f64>)], flush: bool) {
+        let Some(tb) = self.tensorboard.as_mut() else {
+            return;
+        };
+        let mut r = Ok(());
+        for (tag, v) in values {
+            if let (Some(v), true) = (v, r.is_ok()) {
+                r = tb.scalar(tag, step, *v);
+            }
+        }
+        if flush && r.is_ok() {
+            r = tb.flush();
+        }
+        self.record(r);
     }
 }
 
@@ -138,6 +157,14 @@ impl TrainObserver for Observer {
         };
         let r = self.train.write(&row);
         self.record(r);
+        self.tensorboard(
+            m.total_env_steps,
+            &[
+                ("train/episode_return", Some(m.episode_return)),
+                ("train/agent_steps_per_sec", Some(m.agent_steps_per_sec)),
+            ],
+            true,
+        );
         self.progress.update(m.total_env_steps, None);
     }
 
@@ -165,6 +192,21 @@ impl TrainObserver for Observer {
         };
         let r = self.train.write(&row);
         self.record(r);
+        let f = |x: f32| Some(f64::from(x));
+        self.tensorboard(
+            env_step,
+            &[
+                ("train/critic_loss", f(m.critic_loss)),
+                ("train/q1_mean", f(m.q1_mean)),
+                ("train/target_q_mean", f(m.target_q_mean)),
+                ("train/actor_loss", m.actor_loss.and_then(f)),
+                ("train/alpha_loss", m.alpha_loss.and_then(f)),
+                ("train/alpha", f(m.alpha)),
+                ("train/entropy", m.entropy.and_then(f)),
+                ("train/sigma_abs_mean", m.sigma_abs_mean.and_then(f)),
+            ],
+            false,
+        );
     }
 
     fn on_eval(&mut self, m: &EvalMetrics) {
@@ -189,6 +231,14 @@ impl TrainObserver for Observer {
         };
         let r = self.eval.write(&row);
         self.record(r);
+        self.tensorboard(
+            m.env_steps,
+            &[
+                ("eval/mean_return", Some(m.mean_return)),
+                ("eval/std_return", Some(std)),
+            ],
+            true,
+        );
     }
 }
 
@@ -370,6 +420,31 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
     )
 }
 
+/// A new event file for this start. On resume its restart marker supersedes
+/// the earlier files from the checkpoint's env step on; the rows at that
+/// very step that the CSV files keep (an evaluation done before the
+/// checkpoint, the episode that ended there) are logged again after it.
+fn open_tensorboard(run: &RunDir, resumed: Option<Resumed>) -> Result<TensorBoard> {
+    let Some(r) = resumed else {
+        return TensorBoard::create(run.path(), None);
+    };
+    let mut tb = TensorBoard::create(run.path(), Some(r.env_step))?;
+    for row in crate::csv::read_eval(&run.file(files::EVAL_CSV))? {
+        if row.env_step >= r.env_step {
+            tb.scalar("eval/mean_return", row.env_step, row.mean_return)?;
+            tb.scalar("eval/std_return", row.env_step, row.std_return)?;
+        }
+    }
+    for (step, ret, sps) in crate::csv::read_episodes(&run.file(files::TRAIN_CSV))? {
+        if step >= r.env_step {
+            tb.scalar("train/episode_return", step, ret)?;
+            tb.scalar("train/agent_steps_per_sec", step, sps)?;
+        }
+    }
+    tb.flush()?;
+    Ok(tb)
+}
+
 /// When a run stops before its budget.
 struct Stopping {
     /// `--stop-after-checkpoints`.
@@ -395,6 +470,11 @@ fn drive(
     let start = resumed.map_or(0, |r| r.env_step);
     run.record_machine(start)?;
     let updates = trainer.agent().updates();
+    let tensorboard = if cfg.log.tensorboard {
+        Some(open_tensorboard(run, resumed)?)
+    } else {
+        None
+    };
     let mut obs = Observer {
         eval,
         train,
@@ -402,6 +482,7 @@ fn drive(
         started: Instant::now(),
         update_every: cfg.log.update_every.max(1),
         env_step: start,
+        tensorboard,
         error: None,
     };
     let mut sink = Sink {
@@ -411,7 +492,17 @@ fn drive(
     };
     trainer.set_stop_flag(stop.flag);
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
-    let Observer { progress, error, .. } = obs;
+    let Observer {
+        progress,
+        mut error,
+        tensorboard,
+        ..
+    } = obs;
+    if let Some(mut tb) = tensorboard {
+        if let (Err(e), None) = (tb.flush(), &error) {
+            error = Some(e);
+        }
+    }
     progress.finish();
     let summary = result.context("training failed")?;
     if let Some(e) = error {

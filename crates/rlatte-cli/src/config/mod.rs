@@ -150,13 +150,24 @@ impl Default for EnvSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LogSection {
-    /// Write one `update` row to train.csv every this many updates.
+    /// Write one `update` row to train.csv (and to TensorBoard) every this many updates.
     pub update_every: u64,
+    /// Also write TensorBoard event files into `<run>/tensorboard/` (absent
+    /// in run folders written before it existed: then on).
+    #[serde(default = "yes")]
+    pub tensorboard: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for LogSection {
     fn default() -> Self {
-        Self { update_every: 100 }
+        Self {
+            update_every: 100,
+            tensorboard: true,
+        }
     }
 }
 

@@ -2,10 +2,11 @@
 //! (`examples/export_fixture_weights.rs`) and the fixture test: the encoder
 //! configurations, their seeds, the deterministic parameter perturbation, and
 //! the input formulas (regenerated here and in `scripts/make_encoder_fixtures.py`
-//! instead of being stored).
+//! instead of being stored). Also a seeded `randn` for the behaviour tests
+//! (`encoders.rs`), in place of candle's unseeded `Tensor::randn`.
 #![allow(dead_code)]
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, FloatDType, Shape, Tensor};
 use rlatte_encoder::{Encoder, EncoderConfig, ObsShape, PixelEncoderConfig, RLatteConfig, Variant};
 use rlatte_nn::ParamGroup;
 
@@ -110,4 +111,26 @@ pub fn values(t: &Tensor) -> Vec<f32> {
         .unwrap()
         .to_vec1::<f32>()
         .unwrap()
+}
+
+/// Seeded stand-in for candle's unseeded `Tensor::randn(mean, std, shape, dev)`:
+/// i.i.d. normal values of dtype `T` with that mean and standard deviation,
+/// drawn by rlatte-nn's seeded `ParamGroup` initialisation (a ChaCha8 stream
+/// derived from `seed`), detached, and the same for the same arguments.
+pub fn randn<T: FloatDType, S: Into<Shape>>(
+    seed: u64,
+    mean: T,
+    std: T,
+    shape: S,
+    dev: &Device,
+) -> Tensor {
+    let init = candle_nn::Init::Randn {
+        mean: mean.to_f64(),
+        stdev: std.to_f64(),
+    };
+    ParamGroup::with_dtype(seed, T::DTYPE, dev)
+        .vb()
+        .get_with_hints(shape, "randn", init)
+        .expect("seeded test tensor")
+        .detach()
 }
