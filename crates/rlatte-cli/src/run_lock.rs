@@ -7,10 +7,11 @@
 //! `LOCK` exists (atomic on local file systems and on NFS), and removed when
 //! the [`RunLock`] is dropped. A lock left by a process that died without
 //! removing it is taken over, with a warning, only where its owner is
-//! provably gone: the same Slurm job id (Slurm runs one instance of a job at a
-//! time, so a requeued task's earlier instance has ended) or the same host
-//! with the pid no longer alive. Any other existing lock is an error that
-//! names the owner and the file to remove.
+//! provably gone: on this host, when its pid is no longer alive; on another
+//! host, when it was an earlier instance of this very Slurm job (same job id,
+//! lower `SLURM_RESTART_COUNT`: Slurm runs one instance of a job at a time, so
+//! a requeued task's earlier instance has ended). Any other existing lock is
+//! an error that names the owner and the file to remove.
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -31,6 +32,9 @@ pub struct LockOwner {
     pub slurm_job: Option<String>,
     /// `<SLURM_ARRAY_JOB_ID>_<SLURM_ARRAY_TASK_ID>`, the id `squeue` shows, for array tasks.
     pub slurm_array_task: Option<String>,
+    /// `SLURM_RESTART_COUNT`: how often the job was requeued (unset before the first requeue).
+    #[serde(default)]
+    pub slurm_restart: Option<u32>,
     /// When the lock was taken (UTC, `YYYYmmdd-HHMMSS`).
     pub since_utc: String,
 }
@@ -48,23 +52,24 @@ impl LockOwner {
             pid: std::process::id(),
             slurm_job: var("SLURM_JOB_ID"),
             slurm_array_task,
+            slurm_restart: var("SLURM_RESTART_COUNT").and_then(|v| v.trim().parse().ok()),
             since_utc: crate::run_dir::timestamp(),
         }
     }
 
     /// Why the lock of `self` may be taken over by `me`, if it provably may.
     fn gone(&self, me: &LockOwner) -> Option<String> {
-        if let (Some(a), Some(b)) = (&self.slurm_job, &me.slurm_job) {
-            if a == b {
-                return Some(format!(
-                    "it belongs to an earlier instance of this Slurm job ({a}), which has ended"
-                ));
-            }
+        if self.host == me.host {
+            // here the pid says it all (a live one may be another process of this job)
+            return (self.pid != me.pid && !pid_alive(self.pid))
+                .then(|| format!("process {} on this host has exited", self.pid));
         }
-        if self.host == me.host && self.pid != me.pid && !pid_alive(self.pid) {
-            return Some(format!("process {} on this host has exited", self.pid));
+        match (&self.slurm_job, &me.slurm_job) {
+            (Some(a), Some(b)) if a == b && self.slurm_restart < me.slurm_restart => Some(format!(
+                "it belongs to an earlier instance of this Slurm job ({a}), which has ended"
+            )),
+            _ => None,
         }
-        None
     }
 }
 
@@ -225,19 +230,27 @@ mod tests {
             pid,
             slurm_job: job.map(Into::into),
             slurm_array_task: None,
+            slurm_restart: None,
             since_utc: "20261217-000000".into(),
         }
     }
 
     #[test]
     fn only_provably_gone_owners_are_stale() {
-        let me = owner(&host_name(), std::process::id(), Some("42"));
-        // the same Slurm job (a requeued task), anywhere
+        let mut me = owner(&host_name(), std::process::id(), Some("42"));
+        me.slurm_restart = Some(1);
+        // an earlier instance of this Slurm job (a requeued task) on another node
         assert!(owner("node7", 1, Some("42")).gone(&me).is_some());
+        // the same instance on another node (a multi-node job): not stale
+        let mut same = owner("node7", 1, Some("42"));
+        same.slurm_restart = Some(1);
+        assert!(same.gone(&me).is_none());
         // another job on another host: unknown, so not stale
         assert!(owner("node7", 1, Some("41")).gone(&me).is_none());
         assert!(owner("node7", 1, None).gone(&me).is_none());
-        // this host: a live pid is not stale (pid 1 always exists), an exited one is
+        // this host: a live pid is not stale even of the same job (pid 1
+        // always exists), an exited one is
+        assert!(owner(&host_name(), 1, Some("42")).gone(&me).is_none());
         assert!(owner(&host_name(), 1, None).gone(&me).is_none());
         let mut child = std::process::Command::new("true").spawn().unwrap();
         let pid = child.id();

@@ -263,11 +263,7 @@ pub fn default_run_dir(root: &Path, cfg: &ExperimentConfig) -> PathBuf {
 
 /// Run the command.
 pub fn run(args: &TrainArgs) -> Result<()> {
-    run_with(args, crate::signals::stop_on_signals()?)
-}
-
-/// Run the command, stopping at a checkpoint when `stop` is raised.
-pub fn run_with(args: &TrainArgs, stop: StopFlag) -> Result<()> {
+    let stop = crate::signals::stop_on_signals()?;
     let device = Device::Cpu;
     match &args.resume {
         Some(dir) => resume(args, dir, &device, stop),
@@ -506,7 +502,7 @@ fn drive(
     progress.finish();
     let summary = result.context("training failed")?;
     if let Some(e) = error {
-        return Err(e.context("writing the run's CSV files failed"));
+        return Err(e.context("writing the run's CSV or TensorBoard files failed"));
     }
     if summary.interrupted {
         return Err(crate::signals::Interrupted(format!(
