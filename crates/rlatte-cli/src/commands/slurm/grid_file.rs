@@ -176,6 +176,78 @@ mod tests {
         assert!(e.contains("cell 0") && e.contains("batch_size"), "{e}");
     }
 
+    /// Every truncation and 512 random multi-byte corruptions of a real grid
+    /// file: each is an error or a grid that passed every check, never a
+    /// panic (proptest catches one and fails the test).
+    #[test]
+    fn truncated_and_corrupted_grid_files_are_errors_not_panics() {
+        use proptest::prelude::*;
+        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+        let mut g = grid();
+        g.cells.push(Cell {
+            name: "walker_walk__pixel__s2".into(),
+            run_dir: "walker_walk__pixel__s2__20261217-000000".into(),
+            config: ExperimentConfig::default(),
+        });
+        let text = g.to_ron().unwrap();
+        let p = Path::new("grid.ron");
+        let mut truncations = 0;
+        for cut in 0..text.len() {
+            if text.is_char_boundary(cut) {
+                assert!(GridFile::parse(&text[..cut], p).is_err(), "cut at {cut}");
+                truncations += 1;
+            }
+        }
+        let bytes = text.as_bytes().to_vec();
+        let n = bytes.len();
+        let tried = std::cell::Cell::new(0usize);
+        let accepted = std::cell::Cell::new(0usize);
+        let config = Config {
+            cases: 512,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        let rng = TestRng::deterministic_rng(RngAlgorithm::ChaCha);
+        let mut runner = TestRunner::new_with_rng(config, rng);
+        let flips = proptest::collection::vec((0..n, any::<u8>()), 1..4);
+        runner
+            .run(&flips, |flips| {
+                tried.set(tried.get() + 1);
+                let mut b = bytes.clone();
+                for (at, v) in flips {
+                    b[at] = v;
+                }
+                // a corrupted file need not be UTF-8: read() would fail on it
+                if let Ok(t) = std::str::from_utf8(&b) {
+                    if let Ok(g) = GridFile::parse(t, p) {
+                        accepted.set(accepted.get() + 1);
+                        for c in &g.cells {
+                            prop_assert!(c.config.validate().is_empty());
+                        }
+                    }
+                }
+                Ok(())
+            })
+            .unwrap();
+        println!(
+            "grid.ron: {truncations} truncations, {} corrupted copies ({} still valid grids)",
+            tried.get(),
+            accepted.get()
+        );
+        assert_eq!(tried.get(), 512);
+        assert!(truncations > 1000);
+    }
+
+    #[test]
+    fn an_oversized_file_is_refused_before_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(FILE_NAME);
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(MAX_BYTES + 1).unwrap(); // sparse: nothing is written
+        let e = GridFile::read(&path).unwrap_err().to_string();
+        assert!(e.contains("not a grid file"), "{e}");
+    }
+
     #[test]
     fn a_missing_grid_file_points_at_shared_storage() {
         let e = GridFile::read(Path::new("/nonexistent/grid.ron"))
