@@ -133,8 +133,9 @@ impl RunDir {
     }
 
     /// Remove what an attempt that ended before its first checkpoint left
-    /// (configuration, CSV files, commit, machine record), so the run can
-    /// start again in this folder. Call it holding the folder's lock.
+    /// (configuration, CSV files, commit, machine record, TensorBoard
+    /// events), so the run can start again in this folder. Call it holding
+    /// the folder's lock.
     pub fn clear_attempt(&self) -> Result<()> {
         for f in [
             files::CONFIG,
@@ -150,7 +151,12 @@ impl RunDir {
                 Err(e) => return Err(e).with_context(|| format!("cannot remove {}", p.display())),
             }
         }
-        Ok(())
+        let tb = self.file(crate::tensorboard::DIR);
+        match std::fs::remove_dir_all(&tb) {
+            Ok(()) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(e).with_context(|| format!("cannot remove {}", tb.display())),
+        }
     }
 
     /// Mark the run finished at `env_step`.

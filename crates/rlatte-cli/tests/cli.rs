@@ -1017,3 +1017,69 @@ fn a_slurm_grid_file_runs_cell_by_cell_and_reports_its_state() {
     let err = fails(d, &["sweep", "--runs-root", "h", "--slurm", "--jobs", "2"]);
     assert!(err.contains("--max-parallel"), "{err}");
 }
+
+#[test]
+fn sweep_restarts_an_attempt_that_died_before_its_first_checkpoint_in_place() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let t = tiny.to_str().unwrap();
+    let run = d.join("runs/cartpole_swingup__state__s3__20260101-000000");
+    let common = [
+        "--config",
+        t,
+        "--encoder",
+        "state",
+        "--seed",
+        "3",
+        "--env-steps",
+        "1000",
+    ];
+    ok(
+        d,
+        &[
+            &["train"][..],
+            &common,
+            &["--run-dir", run.to_str().unwrap()],
+        ]
+        .concat(),
+    );
+    // make it an attempt that died before its first checkpoint
+    std::fs::remove_dir_all(run.join("checkpoints")).unwrap();
+    std::fs::remove_file(run.join("DONE")).unwrap();
+    assert_eq!(
+        std::fs::read_dir(run.join("tensorboard")).unwrap().count(),
+        1
+    );
+    let log = ok(
+        d,
+        &[
+            "sweep",
+            "--encoders",
+            "state",
+            "--seeds",
+            "3",
+            "--env-steps",
+            "1000",
+            "--config",
+            t,
+            "--runs-root",
+            "runs",
+        ],
+    );
+    assert!(log.contains("start  cartpole_swingup__state__s3"), "{log}");
+    assert_eq!(
+        runs_in(&d.join("runs")),
+        vec![run.clone()],
+        "the folder is reused"
+    );
+    assert!(run.join("DONE").is_file());
+    assert_eq!(eval_steps(&run), vec![0, 1000]);
+    // the dead attempt's records are gone, not appended to
+    let machine = std::fs::read_to_string(run.join("machine.csv")).unwrap();
+    assert_eq!(machine.lines().count(), 2, "{machine}");
+    assert_eq!(
+        std::fs::read_dir(run.join("tensorboard")).unwrap().count(),
+        1
+    );
+    assert!(!run.join("LOCK").exists());
+}
