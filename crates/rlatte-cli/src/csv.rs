@@ -272,6 +272,18 @@ pub const UPDATE_METRICS: &[&str] = {
     }
 };
 
+/// The columns of a train.csv header line (today's layout or an earlier one).
+fn train_header<'a>(first: &'a str, path: &Path) -> Result<Vec<&'a str>> {
+    let known = first == TrainRow::HEADER.join(",")
+        || TrainRow::older_headers()
+            .iter()
+            .any(|h| h.join(",") == first);
+    if !known {
+        bail!("{} does not start with a train.csv header", path.display());
+    }
+    Ok(first.split(',').collect())
+}
+
 /// `(env_step, value)` of every `update` row of a `train.csv` (today's layout
 /// or an earlier one) whose `metric` cell is not empty.
 pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> {
@@ -284,15 +296,7 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut lines = text.lines();
-    let first = lines.next().unwrap_or_default();
-    let header: Vec<&str> = first.split(',').collect();
-    let known = first == TrainRow::HEADER.join(",")
-        || TrainRow::older_headers()
-            .iter()
-            .any(|h| h.join(",") == first);
-    if !known {
-        bail!("{} does not start with a train.csv header", path.display());
-    }
+    let header = train_header(lines.next().unwrap_or_default(), path)?;
     let Some(col) = header.iter().position(|h| *h == metric) else {
         // an earlier layout without this column: nothing logged
         return Ok(Vec::new());
@@ -324,15 +328,7 @@ pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut lines = text.lines();
-    let first = lines.next().unwrap_or_default();
-    let header: Vec<&str> = first.split(',').collect();
-    let known = first == TrainRow::HEADER.join(",")
-        || TrainRow::older_headers()
-            .iter()
-            .any(|h| h.join(",") == first);
-    if !known {
-        bail!("{} does not start with a train.csv header", path.display());
-    }
+    let header = train_header(lines.next().unwrap_or_default(), path)?;
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or(0);
     let (ret, sps) = (col("episode_return"), col("agent_steps_per_sec"));
     let mut out = Vec::new();

@@ -138,15 +138,15 @@ fn record_failure(path: &Path, message: &str) {
         crate::run_lock::host_name(),
         message.replace('\n', " | ")
     );
-    let write = || -> std::io::Result<()> {
+    let write = || -> Result<()> {
         if let Some(p) = path.parent() {
             std::fs::create_dir_all(p)?;
         }
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, text)?;
-        std::fs::rename(&tmp, path)
+        Ok(rlatte_sac::fileio::atomic_write(path, |w| {
+            std::io::Write::write_all(w, text.as_bytes())
+        })?)
     };
     if let Err(e) = write() {
-        tracing::warn!("cannot write {}: {e}", path.display());
+        tracing::warn!("cannot write {}: {e:#}", path.display());
     }
 }

@@ -13,7 +13,7 @@ pub mod status;
 use super::grid::{GridOptions, Job};
 use anyhow::{anyhow, bail, Context, Result};
 use grid_file::{Cell, GridFile};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 /// The flags of `--slurm`.
@@ -183,11 +183,10 @@ fn submit(script: &Path) -> Result<String> {
     Ok(id)
 }
 
-/// Write `text` to `path` through a temporary file and a rename.
+/// Write `text` to `path` atomically (rlatte-sac's temporary file, fsync, rename).
 fn atomic_write(path: &Path, text: &str) -> Result<()> {
-    let tmp: PathBuf = path.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    rlatte_sac::fileio::atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn make_executable(path: &Path) -> Result<()> {
