@@ -180,7 +180,16 @@ impl AttentionBlock {
     /// transposed (`wt = Wᵀ`, `[c_in, c_out]`).
     fn pointwise(&self, dst: &mut [f32], wt: &[f32], bias: &[f32], src: &[f32]) {
         let c_in = src.len() / self.n;
-        pointwise(wt, c_in, dst.len() / self.n, bias, src, self.n, dst);
+        pointwise(
+            crate::kernels::vector_isa(),
+            wt,
+            c_in,
+            dst.len() / self.n,
+            bias,
+            src,
+            self.n,
+            dst,
+        );
     }
 
     /// The forward of one sample: fills `s.q`, `s.v`, `s.a` (the mask A),

@@ -155,23 +155,25 @@ fn project_out_avx512(panel: &[f64], n: usize, v: &mut [f64]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 fn project_out_avx2(panel: &[f64], n: usize, v: &mut [f64]) {
     project_out_body(panel, n, v)
 }
 
-/// [`project_out_body`] compiled for the widest vector unit this CPU has
-/// (the arithmetic, hence the result, is the same for all of them).
+/// [`project_out_body`] compiled for the widest vector unit of the current
+/// instruction-set level ([`crate::kernels::cpu_isa`]; the arithmetic, hence
+/// the result, is the same for all of them).
 fn project_out(panel: &[f64], n: usize, v: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { project_out_avx512(panel, n, v) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { project_out_avx2(panel, n, v) };
+        use crate::kernels::CpuIsa;
+        // the level never exceeds what the CPU has
+        match crate::kernels::vector_isa() {
+            // SAFETY: the CPU supports AVX-512F (the level says so).
+            CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { project_out_avx512(panel, n, v) },
+            // SAFETY: the CPU supports AVX2 and FMA (the level says so).
+            CpuIsa::Avx2 => return unsafe { project_out_avx2(panel, n, v) },
+            CpuIsa::Portable => {}
         }
     }
     project_out_body(panel, n, v)

@@ -139,9 +139,12 @@ impl Real for f32 {
 /// `x = n·ln 2 + r`, |r| ≤ ln 2 / 2, Cephes' degree-6 polynomial for `e^r`
 /// (relative error about 1e-7, like libm's `expf`), and `2^n` built in the
 /// exponent bits. libm's scalar `expf` was most of the fused op's time. The
-/// loops are plain Rust over fixed-width lanes, compiled twice: with AVX-512F
-/// (chosen at run time) and for the baseline target.
+/// loops are plain Rust over fixed-width lanes, compiled three times: with
+/// AVX-512F, with AVX2 + FMA (chosen at run time, see
+/// [`crate::kernels::cpu_isa`]) and for the baseline target.
 mod fast_exp {
+    use crate::kernels::CpuIsa;
+
     const LANES: usize = 16;
 
     #[inline(always)]
@@ -217,23 +220,56 @@ mod fast_exp {
         max_body(a)
     }
 
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn exp_sum_avx2(a: &mut [f32], m: f32) -> f32 {
+        exp_sum_body(a, m)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn max_avx2(a: &[f32]) -> f32 {
+        max_body(a)
+    }
+
+    /// The vector width to compile for: `isa` lowered to what the CPU has.
+    fn level(isa: CpuIsa) -> CpuIsa {
+        isa.min(crate::kernels::detected_cpu_isa())
+    }
+
     /// `a[i] = exp(a[i] − m)`; returns `Σ a[i]`.
     pub(super) fn exp_shifted_sum(a: &mut [f32], m: f32) -> f32 {
+        exp_shifted_sum_at(crate::kernels::vector_isa(), a, m)
+    }
+
+    /// [`exp_shifted_sum`] at `isa` (lowered to what the CPU has).
+    pub(super) fn exp_shifted_sum_at(isa: CpuIsa, a: &mut [f32], m: f32) -> f32 {
         #[cfg(target_arch = "x86_64")]
-        if crate::kernels::avx512f_available() {
-            // SAFETY: the CPU has AVX-512F (checked at run time)
-            return unsafe { exp_sum_avx512(a, m) };
+        match level(isa) {
+            // SAFETY (both): the CPU has the features (`level`)
+            CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { exp_sum_avx512(a, m) },
+            CpuIsa::Avx2 => return unsafe { exp_sum_avx2(a, m) },
+            CpuIsa::Portable => {}
         }
+        let _ = isa;
         exp_sum_body(a, m)
     }
 
     /// The largest element (−∞ for an empty slice; NaN-free inputs).
     pub(super) fn max_of(a: &[f32]) -> f32 {
+        max_of_at(crate::kernels::vector_isa(), a)
+    }
+
+    /// [`max_of`] at `isa` (lowered to what the CPU has).
+    pub(super) fn max_of_at(isa: CpuIsa, a: &[f32]) -> f32 {
         #[cfg(target_arch = "x86_64")]
-        if crate::kernels::avx512f_available() {
-            // SAFETY: the CPU has AVX-512F (checked at run time)
-            return unsafe { max_avx512(a) };
+        match level(isa) {
+            // SAFETY (both): the CPU has the features (`level`)
+            CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { max_avx512(a) },
+            CpuIsa::Avx2 => return unsafe { max_avx2(a) },
+            CpuIsa::Portable => {}
         }
+        let _ = isa;
         max_body(a)
     }
 
@@ -259,6 +295,26 @@ mod fast_exp {
             let z = super::exp_shifted_sum(&mut row, m);
             let want: f64 = (0..37).map(|i| ((i as f64) * 0.25 - 9.0).exp()).sum();
             assert!(((z as f64 - want) / want).abs() < 1e-6, "{z} vs {want}");
+        }
+
+        /// Every instruction-set level gives the portable results (the
+        /// same arithmetic; a level the CPU lacks runs as the one it has).
+        #[test]
+        fn every_isa_level_agrees_with_the_portable_loop() {
+            use crate::kernels::CpuIsa;
+            let row: Vec<f32> = (0..203)
+                .map(|i| ((i * 37) % 101) as f32 * 0.1 - 5.0)
+                .collect();
+            let mut want = row.clone();
+            let m = super::max_body(&row);
+            let z = super::exp_sum_body(&mut want, m);
+            for isa in CpuIsa::ALL {
+                assert_eq!(super::max_of_at(isa, &row), m, "{isa}");
+                let mut got = row.clone();
+                let zg = super::exp_shifted_sum_at(isa, &mut got, m);
+                assert_eq!(got, want, "{isa}");
+                assert!((zg - z).abs() <= 1e-6 * z, "{isa}: {zg} vs {z}");
+            }
         }
     }
 }

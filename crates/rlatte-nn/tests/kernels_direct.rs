@@ -1,13 +1,15 @@
-//! Correctness guard for the direct AVX-512 kernels (stride 1, no padding):
-//! forward output and every gradient against candle's own conv2d on random
-//! shapes (odd channel counts, batch 1 and odd batches, 1×1 (sgemm path) to
-//! 5×5 kernels,
-//! widths unlike heights), against the im2col path on the encoder's full-size
-//! shapes, and "on this CPU they really run".
+//! Correctness guard for the direct kernels (AVX-512 and AVX2; stride 1 and
+//! 2, no padding): forward output and every gradient against candle's own
+//! conv2d on random shapes (odd channel counts, batch 1 and odd batches, 1×1
+//! (sgemm path) to 5×5 kernels, widths unlike heights), against the im2col
+//! path on the encoder's full-size shapes, and "on this CPU they really
+//! run". Every comparison runs the fast path at each vector level the CPU
+//! has (AVX2 through the instruction-set cap on an AVX-512 machine).
 //!
 //! One test function per concern, all in one binary that toggles the
-//! process-wide switch only inside `direct_matches_im2col_path` (tests in
-//! this binary run one at a time, see `LOCK`).
+//! process-wide switch only inside `direct_matches_im2col_path` and the
+//! process-wide cap only around each fast run (tests in this binary run one
+//! at a time, see `LOCK`).
 
 use std::sync::Mutex;
 
@@ -15,14 +17,47 @@ use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::kernels::{
-    accepts_u8_input, conv2d, direct_kernels_active, reference_conv2d, set_direct_kernels_enabled,
-    ConvParams,
+    accepts_u8_input, conv2d, cpu_isa, cpu_isa_env_cap, detected_cpu_isa, direct_kernels_active,
+    kernels_in_use, reference_conv2d, set_cpu_isa_cap, set_direct_kernels_enabled, ConvIsa,
+    ConvParams, CpuIsa,
 };
 
 const RTOL: f32 = 1e-4;
 
-/// Serialises the tests: one of them flips the process-wide switch.
+/// Serialises the tests: they flip the process-wide switch and cap.
 static LOCK: Mutex<()> = Mutex::new(());
+
+/// The vector levels the fast path is checked at: AVX2 and AVX-512 where the
+/// CPU has them (the lower one through the cap), else the one it has; never
+/// above the cap of `RLATTE_CPU_ISA`, which the tests may run under.
+fn levels() -> Vec<CpuIsa> {
+    let top = env_level().min(CpuIsa::Avx512);
+    let v: Vec<CpuIsa> = [CpuIsa::Avx2, CpuIsa::Avx512]
+        .into_iter()
+        .filter(|&l| l <= top)
+        .collect();
+    if v.is_empty() {
+        vec![top]
+    } else {
+        v
+    }
+}
+
+/// The level the environment's cap leaves.
+fn env_level() -> CpuIsa {
+    match cpu_isa_env_cap() {
+        Ok(Some(cap)) => detected_cpu_isa().min(cap),
+        _ => detected_cpu_isa(),
+    }
+}
+
+/// `f` with the instruction set capped at `isa`.
+fn at<R>(isa: CpuIsa, f: impl FnOnce() -> R) -> R {
+    set_cpu_isa_cap(Some(isa));
+    let r = f();
+    set_cpu_isa_cap(None);
+    r
+}
 
 #[derive(Debug, Clone, Copy)]
 struct Case {
@@ -101,14 +136,20 @@ fn run(c: &Case, seed: u64, f: Conv) -> Vec<Option<Tensor>> {
 }
 
 fn compare(c: &Case, seed: u64, fast: Conv, reference: Conv) {
-    let a = run(c, seed, fast);
     let b = run(c, seed, reference);
+    for isa in levels() {
+        let a = at(isa, || run(c, seed, fast));
+        compare_runs(c, isa, &a, &b);
+    }
+}
+
+fn compare_runs(c: &Case, isa: CpuIsa, a: &[Option<Tensor>], b: &[Option<Tensor>]) {
     for (i, name) in ["y", "dx", "dw", "db"].iter().enumerate() {
         match (&a[i], &b[i]) {
             (Some(x), Some(y)) => {
-                assert_eq!(x.dims(), y.dims(), "{c:?}: {name} shape");
+                assert_eq!(x.dims(), y.dims(), "{isa} {c:?}: {name} shape");
                 let e = rel_err(x, y);
-                assert!(e <= RTOL, "{c:?}: {name} rel err {e}");
+                assert!(e <= RTOL, "{isa} {c:?}: {name} rel err {e}");
             }
             (None, None) => {}
             (x, y) => panic!(
@@ -123,15 +164,36 @@ fn compare(c: &Case, seed: u64, fast: Conv, reference: Conv) {
 }
 
 #[test]
-fn direct_kernels_run_where_the_cpu_has_avx512() {
+fn direct_kernels_run_where_the_cpu_has_avx2_or_avx512() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     #[cfg(target_arch = "x86_64")]
-    assert_eq!(
-        direct_kernels_active(),
-        std::arch::is_x86_feature_detected!("avx512f")
+    let has = (
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+        std::arch::is_x86_feature_detected!("avx512f"),
     );
     #[cfg(not(target_arch = "x86_64"))]
-    assert!(!direct_kernels_active());
+    let has = (false, false);
+    // the detection agrees with the CPU's own report
+    let want = if has.1 {
+        CpuIsa::Avx512
+    } else if has.0 {
+        CpuIsa::Avx2
+    } else {
+        CpuIsa::Portable
+    };
+    assert_eq!(detected_cpu_isa().min(CpuIsa::Avx512), want);
+    for isa in levels() {
+        at(isa, || {
+            assert_eq!(cpu_isa().min(CpuIsa::Avx512), isa);
+            assert_eq!(direct_kernels_active(), isa >= CpuIsa::Avx2);
+            let kind = kernels_in_use().isa;
+            match isa {
+                CpuIsa::Portable => assert_eq!(kind, ConvIsa::Im2colGemm),
+                CpuIsa::Avx2 => assert_eq!(kind, ConvIsa::Avx2),
+                _ => assert_eq!(kind, ConvIsa::Avx512),
+            }
+        });
+    }
 }
 
 #[test]
@@ -324,6 +386,7 @@ fn u8_pixels_give_the_same_output_and_gradients_as_f32() {
         (1, 9, 20, 20, 2),
         (3, 3, 17, 21, 2),
         (6, 9, 24, 24, 2),
+        (2, 9, 35, 84, 2),
         (2, 4, 9, 11, 1),
     ] {
         let c = Case {
@@ -339,12 +402,15 @@ fn u8_pixels_give_the_same_output_and_gradients_as_f32() {
             input_grad: false,
         };
         let px: Vec<u8> = (0..batch * c_in * h * w).map(|_| rng.gen()).collect();
-        let a = run_pixels(&c, &px, true, 5);
-        let b = run_pixels(&c, &px, false, 5);
-        for (name, (x, y)) in ["y", "dw", "db"].iter().zip(a.iter().zip(&b)) {
-            assert_eq!(x.dims(), y.dims(), "{c:?}: {name} shape");
-            let e = rel_err(x, y);
-            assert!(e <= 1e-6, "{c:?}: {name} rel err {e}");
+        for isa in levels() {
+            let (a, b) = at(isa, || {
+                (run_pixels(&c, &px, true, 5), run_pixels(&c, &px, false, 5))
+            });
+            for (name, (x, y)) in ["y", "dw", "db"].iter().zip(a.iter().zip(&b)) {
+                assert_eq!(x.dims(), y.dims(), "{isa} {c:?}: {name} shape");
+                let e = rel_err(x, y);
+                assert!(e <= 1e-6, "{isa} {c:?}: {name} rel err {e}");
+            }
         }
     }
 }

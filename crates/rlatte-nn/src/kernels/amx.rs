@@ -49,47 +49,27 @@
 //! it ends.
 
 use std::arch::asm;
-use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
 use super::conv_cpu::{ConvGrads, GradMask};
 use super::im2col::ConvGeom;
+use super::isa::CpuIsa;
 use super::InputElem;
 
-/// Whether this CPU and OS can run the AMX bf16 kernels: CPUID reports
-/// AMX-TILE, AMX-BF16 and AVX-512F/BW/BF16 (the conversions), and Linux granted this process the
-/// tile-data state (asked for once, on the first call). Never panics.
+/// Whether this CPU and OS can run the AMX bf16 kernels now: CPUID reports
+/// AMX-TILE, AMX-BF16 and AVX-512F/BW/BF16 (the conversions), the
+/// instruction-set cap allows AMX, and Linux granted this process the
+/// tile-data state (asked for once, see `isa`). Never panics.
 pub(crate) fn available() -> bool {
-    static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(detect)
-}
-
-/// The check behind [`available`].
-fn detect() -> bool {
-    use std::arch::x86_64::{__cpuid, __cpuid_count};
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512bf16");
-    if !avx512 {
-        return false;
-    }
-    // leaf 7 is read only when the maximum basic leaf (leaf 0, EAX) covers it
-    let max_leaf = __cpuid(0).eax;
-    if max_leaf < 7 {
-        return false;
-    }
-    let edx = __cpuid_count(7, 0).edx;
-    let amx_bf16 = (edx >> 22) & 1 == 1;
-    let amx_tile = (edx >> 24) & 1 == 1;
-    amx_bf16 && amx_tile && request_tile_permission()
+    super::isa::amx_allowed()
 }
 
 /// Asks Linux (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`) for
 /// permission to use the 8 KiB tile-data state, then reads the permitted set
 /// back. Process-wide: once granted, every thread may use the tiles.
 #[cfg(target_os = "linux")]
-fn request_tile_permission() -> bool {
+pub(crate) fn request_tile_permission() -> bool {
     const ARCH_GET_XCOMP_PERM: libc::c_long = 0x1022;
     const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
     const XFEATURE_XTILEDATA: libc::c_long = 18;
@@ -120,7 +100,7 @@ fn request_tile_permission() -> bool {
 
 /// Other systems: no known way to enable the tile state, so no AMX.
 #[cfg(not(target_os = "linux"))]
-fn request_tile_permission() -> bool {
+pub(crate) fn request_tile_permission() -> bool {
     false
 }
 
@@ -628,6 +608,7 @@ mod simd {
 /// bf16 products with fp32 accumulation; returns `[batch, c_out, oh, ow]`.
 /// `x` is f32, or raw u8 pixels (exact in bf16). Other geometries, or no
 /// AMX, run the fp32 path.
+#[cfg(test)]
 pub(crate) fn forward<T: InputElem>(
     g: &ConvGeom,
     x: &[T],
@@ -635,11 +616,26 @@ pub(crate) fn forward<T: InputElem>(
     b: &[f32],
     relu: bool,
 ) -> Vec<f32> {
-    if !supports(g) {
+    forward_at(super::isa::vector_isa(), g, x, w, b, relu)
+}
+
+/// [`forward`] where the fp32 path (and AMX, below AVX-512) runs at `isa`.
+pub(crate) fn forward_at<T: InputElem>(
+    isa: CpuIsa,
+    g: &ConvGeom,
+    x: &[T],
+    w: &[f32],
+    b: &[f32],
+    relu: bool,
+) -> Vec<f32> {
+    if !(isa >= CpuIsa::Avx512 && supports(g)) {
         return match T::as_f32(x) {
-            Some(x) => super::conv_cpu::forward(g, x, w, b, relu),
-            None if super::direct::supports(g) => super::direct::forward(g, x, w, b, relu),
-            None => super::conv_cpu::forward(g, &to_f32(x), w, b, relu),
+            Some(x) => super::conv_cpu::forward(isa, g, x, w, b, relu),
+            None if super::direct::supports(g, isa) => {
+                super::direct::forward(isa, g, x, w, b, relu)
+                    .unwrap_or_else(|| super::conv_cpu::forward(isa, g, &to_f32(x), w, b, relu))
+            }
+            None => super::conv_cpu::forward(isa, g, &to_f32(x), w, b, relu),
         };
     }
     if g.stride == 2 {
@@ -812,6 +808,7 @@ struct BackScratch {
 /// Other geometries, or no AMX, run the fp32 path; so does the input
 /// gradient of a stride-2 convolution (the encoders' first layers need
 /// none).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward<T: InputElem>(
     g: &ConvGeom,
@@ -822,8 +819,23 @@ pub(crate) fn backward<T: InputElem>(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
-    if !supports(g) {
-        return fp32_backward(g, x, w, y, dy, relu, need);
+    backward_at(super::isa::vector_isa(), g, x, w, y, dy, relu, need)
+}
+
+/// [`backward`] where the fp32 path (and AMX, below AVX-512) runs at `isa`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_at<T: InputElem>(
+    isa: CpuIsa,
+    g: &ConvGeom,
+    x: &[T],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+) -> ConvGrads {
+    if !(isa >= CpuIsa::Avx512 && supports(g)) {
+        return fp32_backward(isa, g, x, w, y, dy, relu, need);
     }
     if g.stride == 2 {
         let mut grads = backward_s2(g, x, y, dy, relu, need);
@@ -833,7 +845,7 @@ pub(crate) fn backward<T: InputElem>(
                 dw: false,
                 db: false,
             };
-            grads.dx = fp32_backward(g, x, w, y, dy, relu, dx_only).dx;
+            grads.dx = fp32_backward(isa, g, x, w, y, dy, relu, dx_only).dx;
         }
         return grads;
     }
@@ -847,6 +859,7 @@ pub(crate) fn backward<T: InputElem>(
 /// is where they can).
 #[allow(clippy::too_many_arguments)]
 fn fp32_backward<T: InputElem>(
+    isa: CpuIsa,
     g: &ConvGeom,
     x: &[T],
     w: &[f32],
@@ -856,11 +869,13 @@ fn fp32_backward<T: InputElem>(
     need: GradMask,
 ) -> ConvGrads {
     match T::as_f32(x) {
-        Some(x) => super::conv_cpu::backward(g, x, w, y, dy, relu, need),
-        None if super::direct::supports(g) && !need.dx => {
-            super::direct::backward(g, x, w, y, dy, relu, need)
+        Some(x) => super::conv_cpu::backward(isa, g, x, w, y, dy, relu, need),
+        None if super::direct::supports(g, isa) && !need.dx => {
+            super::direct::backward(isa, g, x, w, y, dy, relu, need).unwrap_or_else(|| {
+                super::conv_cpu::backward(isa, g, &to_f32(x), w, y, dy, relu, need)
+            })
         }
-        None => super::conv_cpu::backward(g, &to_f32(x), w, y, dy, relu, need),
+        None => super::conv_cpu::backward(isa, g, &to_f32(x), w, y, dy, relu, need),
     }
 }
 
@@ -1276,7 +1291,7 @@ fn forward_s2<T: InputElem>(g: &ConvGeom, x: &[T], w: &[f32], b: &[f32], relu: b
                 // SAFETY: `supports` checked AMX.
                 let _tiles = unsafe { Tiles::load() };
                 for (y_b, x_b) in ys.chunks_mut(out_len).zip(xs.chunks(in_len)) {
-                    let phases = super::direct::staged_sample(g, x_b, &mut staged);
+                    let phases = super::direct::staged_sample(CpuIsa::Avx512, g, x_b, &mut staged);
                     pack_channel_pairs(phases, g.c_in, ph.plen, &mut pairs, ph.slen, 0);
                     ph.shifted_rows(&pairs, ph.c2 / 2, &mut xb);
                     let op = TapGemm {
@@ -1342,7 +1357,7 @@ fn backward_s2<T: InputElem>(
             unsafe { build_grad(g, d, dy_b, y_b, relu, &mut s, need) };
             if need.dw {
                 let x_b = &x[smp * in_len..(smp + 1) * in_len];
-                let phases = super::direct::staged_sample(g, x_b, &mut staged);
+                let phases = super::direct::staged_sample(CpuIsa::Avx512, g, x_b, &mut staged);
                 for (c, row) in phases.chunks(ph.plen).enumerate() {
                     to_bf16(row, &mut rows[c * ph.slen..c * ph.slen + ph.plen]);
                 }
@@ -1519,10 +1534,26 @@ mod tests {
             // as `conv_cpu` computes, and at fp32 accuracy.
             assert_eq!(
                 y,
-                super::super::conv_cpu::forward(&g, &x, &wt, &b, relu),
+                super::super::conv_cpu::forward(
+                    super::super::isa::vector_isa(),
+                    &g,
+                    &x,
+                    &wt,
+                    &b,
+                    relu
+                ),
                 "{shape}"
             );
-            let f = super::super::conv_cpu::backward(&g, &x, &wt, &y32, &dy, relu, need);
+            let f = super::super::conv_cpu::backward(
+                super::super::isa::vector_isa(),
+                &g,
+                &x,
+                &wt,
+                &y32,
+                &dy,
+                relu,
+                need,
+            );
             assert_eq!(f.dx.as_deref(), Some(dx.as_slice()), "dx {shape}");
             assert_eq!(f.dw.as_deref(), Some(dw.as_slice()), "dw {shape}");
             assert_eq!(f.db.as_deref(), Some(db.as_slice()), "db {shape}");
@@ -1642,7 +1673,10 @@ mod tests {
         let w = random(&mut rng, 10 * 3 * 9);
         let b = random(&mut rng, 10);
         let y = forward(&g, &xf, &w, &b, true);
-        assert_eq!(y, super::super::conv_cpu::forward(&g, &xf, &w, &b, true));
+        assert_eq!(
+            y,
+            super::super::conv_cpu::forward(super::super::isa::vector_isa(), &g, &xf, &w, &b, true)
+        );
         assert_eq!(forward(&g, &px, &w, &b, true), y);
     }
 
@@ -1688,7 +1722,8 @@ mod tests {
         let w = random(&mut rng, 4 * 3 * 9);
         let b = random(&mut rng, 4);
         let y = forward(&g, &x, &w, &b, false);
-        let y_ref = super::super::conv_cpu::forward(&g, &x, &w, &b, false);
+        let y_ref =
+            super::super::conv_cpu::forward(super::super::isa::vector_isa(), &g, &x, &w, &b, false);
         assert_eq!(y, y_ref);
     }
 }

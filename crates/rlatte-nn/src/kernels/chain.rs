@@ -66,6 +66,7 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
         return if flat { y.flatten_from(1) } else { Ok(y) };
     };
     let precision = conv_precision();
+    let isa = super::isa::vector_isa();
     let convs: Vec<FastConv2d> = geoms
         .iter()
         .zip(layers)
@@ -75,6 +76,7 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
             relu: l.params.relu,
             input_grad: i > 0 || l.params.input_grad,
             precision,
+            isa,
         })
         .collect();
     // one packed parameter vector: [w0, b0, w1, b1, …]

@@ -10,6 +10,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::im2col::{col2im, im2col, ConvGeom};
+use super::isa::CpuIsa;
 use super::sgemm::{sgemm, MatRef};
 
 thread_local! {
@@ -74,10 +75,20 @@ fn split(batch: usize) -> (usize, Parallelism) {
 }
 
 /// `relu?(conv(x, w) + b)` for a whole batch; returns `[batch, c_out, oh, ow]`.
-pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
+/// The direct kernels of `isa` take the geometries they support.
+pub(crate) fn forward(
+    isa: CpuIsa,
+    g: &ConvGeom,
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    relu: bool,
+) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
-    if super::direct::supports(g) {
-        return super::direct::forward(g, x, w, b, relu);
+    if super::direct::supports(g, isa) {
+        if let Some(y) = super::direct::forward(isa, g, x, w, b, relu) {
+            return y;
+        }
     }
     let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
     let mut y = super::par_filled(g.batch * out_len, 0.0f32);
@@ -116,8 +127,11 @@ pub(crate) fn forward(g: &ConvGeom, x: &[f32], w: &[f32], b: &[f32], relu: bool)
 }
 
 /// Gradients of `relu?(conv(x, w) + b)` given its output `y` and the output
-/// gradient `dy`. With ReLU the gradient passes where `y > 0`.
+/// gradient `dy`. With ReLU the gradient passes where `y > 0`. The direct
+/// kernels of `isa` take the geometries they support.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn backward(
+    isa: CpuIsa,
     g: &ConvGeom,
     x: &[f32],
     w: &[f32],
@@ -127,22 +141,28 @@ pub(crate) fn backward(
     need: GradMask,
 ) -> ConvGrads {
     #[cfg(target_arch = "x86_64")]
-    if super::direct::supports(g) {
+    if super::direct::supports(g, isa) {
         if g.stride == 1 || !need.dx {
-            return super::direct::backward(g, x, w, y, dy, relu, need);
+            if let Some(grads) = super::direct::backward(isa, g, x, w, y, dy, relu, need) {
+                return grads;
+            }
+        } else {
+            // stride 2 with an input gradient: the weight and bias gradients
+            // from the direct kernels (the same values as without one), the
+            // input gradient from im2col + col2im
+            let weights_only = GradMask { dx: false, ..need };
+            if let Some(mut grads) =
+                super::direct::backward(isa, g, x, w, y, dy, relu, weights_only)
+            {
+                let dx_only = GradMask {
+                    dx: true,
+                    dw: false,
+                    db: false,
+                };
+                grads.dx = im2col_backward(g, x, w, y, dy, relu, dx_only).dx;
+                return grads;
+            }
         }
-        // stride 2 with an input gradient: the weight and bias gradients
-        // from the direct kernels (the same values as without one), the input
-        // gradient from im2col + col2im
-        let weights_only = GradMask { dx: false, ..need };
-        let mut grads = super::direct::backward(g, x, w, y, dy, relu, weights_only);
-        let dx_only = GradMask {
-            dx: true,
-            dw: false,
-            db: false,
-        };
-        grads.dx = im2col_backward(g, x, w, y, dy, relu, dx_only).dx;
-        return grads;
     }
     im2col_backward(g, x, w, y, dy, relu, need)
 }

@@ -5,6 +5,7 @@ use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Storage, 
 
 use super::conv_cpu::{backward, forward, ConvGrads, GradMask};
 use super::im2col::ConvGeom;
+use super::isa::CpuIsa;
 use super::ConvPrecision;
 
 /// The custom op: geometry fixed at construction, ReLU optionally fused.
@@ -15,6 +16,9 @@ pub(crate) struct FastConv2d {
     pub input_grad: bool,
     /// Fixed when the op is built, so forward and backward agree.
     pub precision: ConvPrecision,
+    /// The instruction-set level of the fp32 kernels ([`super::isa`]),
+    /// fixed when the op is built like `precision`.
+    pub isa: CpuIsa,
 }
 
 /// The input of the op: f32, or raw u8 pixels (only built by
@@ -46,19 +50,31 @@ impl FastConv2d {
             Input::U8(x) => {
                 #[cfg(target_arch = "x86_64")]
                 if self.precision == ConvPrecision::Bf16 {
-                    return Ok(super::amx::forward(&self.geom, x, w, b, self.relu));
+                    return Ok(super::amx::forward_at(
+                        self.isa, &self.geom, x, w, b, self.relu,
+                    ));
                 }
                 #[cfg(target_arch = "x86_64")]
-                return Ok(super::direct::forward(&self.geom, x, w, b, self.relu));
-                #[cfg(not(target_arch = "x86_64"))]
-                return Err(u8_unsupported(x));
+                if super::direct::supports(&self.geom, self.isa) {
+                    if let Some(y) =
+                        super::direct::forward(self.isa, &self.geom, x, w, b, self.relu)
+                    {
+                        return Ok(y);
+                    }
+                }
+                // (not built this way below AVX2, see `super::conv2d`; the
+                // conversion is there for a cap lowered in between)
+                let x: Vec<f32> = x.iter().map(|&v| f32::from(v)).collect();
+                return Ok(forward(self.isa, &self.geom, &x, w, b, self.relu));
             }
         };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return Ok(super::amx::forward(&self.geom, x, w, b, self.relu));
+            return Ok(super::amx::forward_at(
+                self.isa, &self.geom, x, w, b, self.relu,
+            ));
         }
-        Ok(forward(&self.geom, x, w, b, self.relu))
+        Ok(forward(self.isa, &self.geom, x, w, b, self.relu))
     }
 
     pub(crate) fn backward(
@@ -75,33 +91,32 @@ impl FastConv2d {
                 let need = GradMask { dx: false, ..need };
                 #[cfg(target_arch = "x86_64")]
                 if self.precision == ConvPrecision::Bf16 {
-                    return Ok(super::amx::backward(
-                        &self.geom, x, w, y, dy, self.relu, need,
+                    return Ok(super::amx::backward_at(
+                        self.isa, &self.geom, x, w, y, dy, self.relu, need,
                     ));
                 }
                 #[cfg(target_arch = "x86_64")]
-                return Ok(super::direct::backward(
-                    &self.geom, x, w, y, dy, self.relu, need,
+                if super::direct::supports(&self.geom, self.isa) {
+                    if let Some(grads) =
+                        super::direct::backward(self.isa, &self.geom, x, w, y, dy, self.relu, need)
+                    {
+                        return Ok(grads);
+                    }
+                }
+                let x: Vec<f32> = x.iter().map(|&v| f32::from(v)).collect();
+                return Ok(backward(
+                    self.isa, &self.geom, &x, w, y, dy, self.relu, need,
                 ));
-                #[cfg(not(target_arch = "x86_64"))]
-                return Err(u8_unsupported((x, need)));
             }
         };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return Ok(super::amx::backward(
-                &self.geom, x, w, y, dy, self.relu, need,
+            return Ok(super::amx::backward_at(
+                self.isa, &self.geom, x, w, y, dy, self.relu, need,
             ));
         }
-        Ok(backward(&self.geom, x, w, y, dy, self.relu, need))
+        Ok(backward(self.isa, &self.geom, x, w, y, dy, self.relu, need))
     }
-}
-
-/// The error for a u8 input off x86-64, where [`super::conv2d`] never builds
-/// a u8 op (the direct kernels are x86-64 only).
-#[cfg(not(target_arch = "x86_64"))]
-fn u8_unsupported<T>(_: T) -> Error {
-    Error::Msg("fast conv2d: u8 input needs the direct kernels".into())
 }
 
 /// The contiguous f32 or u8 data of one op input.

@@ -21,6 +21,7 @@ use rayon::prelude::*;
 
 use super::conv_op::with_cpu_f32;
 use super::sgemm::{sgemm, sgemm_into, sgemm_into_column_blocks, MatRef};
+use super::CpuIsa;
 
 /// Batches up to this many rows use dot products instead of a GEMM.
 pub(crate) const DOT_ROWS: usize = 4;
@@ -75,14 +76,29 @@ fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
     dot_body(a, b)
 }
 
-/// [`dot_body`] compiled for AVX-512F when the CPU has it (the baseline
-/// build only vectorises it with SSE).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    dot_body(a, b)
+}
+
+/// [`dot_body`] compiled for the current instruction-set level (the
+/// baseline build only vectorises it with SSE).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
+    dot_at(super::vector_isa(), a, b)
+}
+
+/// [`dot`] at `isa` (lowered to what the CPU has).
+fn dot_at(isa: CpuIsa, a: &[f32], b: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if super::avx512f_available() {
-        // SAFETY: the CPU has AVX-512F (checked at run time)
-        return unsafe { dot_avx512(a, b) };
+    match isa.min(super::detected_cpu_isa()) {
+        // SAFETY (both): the CPU has the features (the level is lowered to
+        // the detected one above)
+        CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { dot_avx512(a, b) },
+        CpuIsa::Avx2 => return unsafe { dot_avx2(a, b) },
+        CpuIsa::Portable => {}
     }
+    let _ = isa;
     dot_body(a, b)
 }
 
@@ -283,5 +299,39 @@ impl CustomOp3 for Dense {
             dw.map(|v| Tensor::from_vec(v, (n, k), dev)).transpose()?,
             db.map(|v| Tensor::from_vec(v, n, dev)).transpose()?,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{dot_at, dot_body, CpuIsa};
+
+    /// Every level's dot product is close to the f64 one (the lane order
+    /// is the same, the instructions differ), including a level the CPU
+    /// lacks, which runs as the one it has.
+    #[test]
+    fn dot_of_every_level_matches_f64() {
+        for n in [0usize, 1, 15, 16, 17, 100, 39_200] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919) % 113) as f32 / 56.0 - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..n)
+                .map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0)
+                .collect();
+            let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let norm: f64 = a
+                .iter()
+                .zip(&b)
+                .map(|(&x, &y)| (x as f64 * y as f64).abs())
+                .sum();
+            for isa in CpuIsa::ALL {
+                let got = dot_at(isa, &a, &b) as f64;
+                assert!(
+                    (got - want).abs() <= 1e-6 * norm.max(1.0),
+                    "{isa} n = {n}: {got} vs {want}"
+                );
+            }
+            assert_eq!(dot_at(CpuIsa::Portable, &a, &b), dot_body(&a, &b));
+        }
     }
 }

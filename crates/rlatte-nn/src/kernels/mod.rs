@@ -11,13 +11,20 @@
 //! forward pass on the rayon pool, so its many short parallel regions fork
 //! from a worker.
 //!
-//! Stride-1 unpadded convolutions (every 3×3 and 1×1 layer after the first)
-//! run the direct AVX-512 kernels of `direct` instead when the CPU has
-//! AVX-512F: no im2col, no col2im.
+//! Unpadded K×K convolutions of stride 1 and 2 (K > 1) run the direct
+//! kernels of `direct` instead, in AVX-512 or AVX2 + FMA: no im2col, no
+//! col2im.
+//!
+//! Every kernel picks its instruction set at run time through `isa`
+//! ([`cpu_isa`]), which the environment variable `RLATTE_CPU_ISA`
+//! (`avx2`, `avx512`, `amx`, `portable`) and [`set_cpu_isa_cap`] can cap
+//! below what the CPU has, to run and measure the AVX2 kernels on an AVX-512
+//! machine.
 //!
 //! The sgemm comes from the `gemm` crate with its `x86-v4` feature: AVX-512
 //! micro-kernels chosen at run time when the CPU has them, AVX2/FMA or
-//! portable code otherwise. Nothing here needs `target-cpu=native`.
+//! portable code otherwise; its choice follows the CPU, not the cap (see
+//! `sgemm`). Nothing here needs `target-cpu=native`.
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -27,6 +34,7 @@ mod conv_op;
 mod dense;
 mod direct;
 mod im2col;
+mod isa;
 mod optim;
 pub(crate) mod sgemm;
 mod workers;
@@ -37,10 +45,13 @@ use candle_core::{DType, Result, Tensor};
 
 pub use chain::{conv_chain, ChainLayer};
 use conv_op::FastConv2d;
-pub(crate) use direct::available as avx512f_available;
 pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
+pub(crate) use isa::vector_isa;
+pub use isa::{
+    cpu_isa, cpu_isa_cap, cpu_isa_env_cap, detected_cpu_isa, set_cpu_isa_cap, CpuIsa, CPU_ISA_ENV,
+};
 pub use optim::{adam_step, adam_step_tensors, polyak, polyak_tensors, AdamStep, LengthMismatch};
 pub use workers::on_workers;
 
@@ -88,19 +99,6 @@ impl InputElem for u8 {
     }
 }
 
-/// Whether the CPU has AVX-512BW (byte and word lanes; checked once).
-pub(crate) fn avx512bw_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx512bw"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// Static parameters of one 2-D convolution (square kernel, NCHW layout).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConvParams {
@@ -127,16 +125,30 @@ pub struct ConvParams {
 /// they read it; everywhere else it is converted to `w`'s dtype first. The
 /// values are the same either way.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
-    if x.dtype() == DType::U8 && !accepts_u8_input(x, w, b, p) {
-        return conv2d(&u8_converted(x, w)?, w, b, p);
+    conv2d_at(vector_isa(), x, w, b, p)
+}
+
+/// [`conv2d`] with the fp32 kernels of `isa` (lowered to what the CPU has):
+/// one level for the u8 decision and the op.
+fn conv2d_at(
+    isa: CpuIsa,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    p: ConvParams,
+) -> Result<Tensor> {
+    let geometry = fast_geometry(x, w, b, p, isa);
+    if x.dtype() == DType::U8 && geometry.is_none() {
+        return conv2d_at(isa, &u8_converted(x, w)?, w, b, p);
     }
-    match fast_geometry(x, w, b, p) {
+    match geometry {
         Some(geom) => {
             let op = FastConv2d {
                 geom,
                 relu: p.relu,
                 input_grad: p.input_grad,
                 precision: conv_precision(),
+                isa,
             };
             let x = if p.input_grad {
                 x.contiguous()?
@@ -256,6 +268,8 @@ pub enum ConvIsa {
     Amx,
     /// The AVX-512 direct kernels (fp32).
     Avx512,
+    /// The AVX2 + FMA direct kernels (fp32).
+    Avx2,
     /// im2col and the `gemm` crate's own runtime-dispatched GEMM.
     Im2colGemm,
 }
@@ -265,6 +279,7 @@ impl std::fmt::Display for ConvIsa {
         f.write_str(match self {
             ConvIsa::Amx => "amx",
             ConvIsa::Avx512 => "avx512",
+            ConvIsa::Avx2 => "avx2",
             ConvIsa::Im2colGemm => "im2col-gemm",
         })
     }
@@ -277,7 +292,11 @@ pub fn kernels_in_use() -> KernelsInUse {
     let isa = if bf16 {
         ConvIsa::Amx
     } else if direct_kernels_active() {
-        ConvIsa::Avx512
+        if vector_isa() >= CpuIsa::Avx512 {
+            ConvIsa::Avx512
+        } else {
+            ConvIsa::Avx2
+        }
     } else {
         ConvIsa::Im2colGemm
     };
@@ -385,8 +404,15 @@ pub fn fast_path_enabled() -> bool {
     FAST_PATH.load(Ordering::Relaxed)
 }
 
-/// Whether [`conv2d`] takes the fast path for these operands, and its geometry.
-fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> Option<ConvGeom> {
+/// Whether [`conv2d`] takes the fast path for these operands at `isa`, and
+/// its geometry.
+fn fast_geometry(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    p: ConvParams,
+    isa: CpuIsa,
+) -> Option<ConvGeom> {
     if !fast_path_enabled() {
         return None;
     }
@@ -407,7 +433,7 @@ fn fast_geometry(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> O
         }
     }
     let geom = ConvGeom::new(batch, c_in, h, wd, c_out, kh, p.stride, p.padding)?;
-    (x.dtype() == DType::F32 || u8_geometry(&geom, p)).then_some(geom)
+    (x.dtype() == DType::F32 || u8_geometry(&geom, p, isa)).then_some(geom)
 }
 
 /// A u8 input `x` converted for weights `w`: to their dtype, or to f32 when
@@ -423,31 +449,23 @@ pub(crate) fn u8_converted(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 
 /// Whether the direct kernels take a u8 input of this geometry: stride 2
 /// (the input is phase-split, and converted, sample by sample anyway) and no
-/// input gradient.
-fn u8_geometry(g: &ConvGeom, p: ConvParams) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        !p.input_grad && g.stride == 2 && direct::supports(g)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (g, p);
-        false
-    }
+/// input gradient, at `isa` (AVX2 or better).
+fn u8_geometry(g: &ConvGeom, p: ConvParams, isa: CpuIsa) -> bool {
+    !p.input_grad && g.stride == 2 && direct::supports(g, isa)
 }
 
 /// Whether [`conv2d`] runs a `u8` input `x` as it is (the direct kernels,
 /// converting each sample as they read it) rather than converting the whole
 /// tensor to f32 first: CPU, fast path on, stride 2, no input gradient,
-/// AVX-512F. Either way the result is the same.
+/// AVX2 + FMA or better ([`cpu_isa`]). Either way the result is the same.
 pub fn accepts_u8_input(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> bool {
-    x.dtype() == DType::U8 && fast_geometry(x, w, b, p).is_some()
+    x.dtype() == DType::U8 && fast_geometry(x, w, b, p, vector_isa()).is_some()
 }
 
 /// Whether [`conv2d`] would run the fast CPU kernels for these operands
 /// (rather than fall back to [`reference_conv2d`]).
 pub fn uses_fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> bool {
-    fast_geometry(x, w, b, p).is_some()
+    fast_geometry(x, w, b, p, vector_isa()).is_some()
 }
 
 /// FLOPs of the forward pass of a convolution (multiply-add = 2, bias and
