@@ -8,7 +8,9 @@
 //! forward FLOPs when the input gradient is computed and 2× when it is not.
 //!
 //! Run: `cargo bench -p rlatte-benches --bench kernels` (filter e.g. with
-//! `-- conv_fwd/pixel_l2`). Set `RAYON_NUM_THREADS` to fix the thread count.
+//! `-- conv_fwd/pixel_l2`). Set `RAYON_NUM_THREADS` to fix the thread count,
+//! and `RLATTE_CPU_ISA=avx2` to run the AVX2 kernels (and the AVX2 FMA
+//! peak) on an AVX-512 machine.
 
 // `criterion_group!` generates an undocumented `pub fn`.
 #![allow(missing_docs)]
@@ -20,7 +22,7 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, Criterion, Throughput};
 use rlatte_nn::kernels::{
     conv2d, conv2d_flops, reference_conv2d, set_conv_precision, set_direct_kernels_enabled,
-    ConvParams, ConvPrecision,
+    ConvParams, ConvPrecision, CpuIsa,
 };
 
 type ConvFn = fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>;
@@ -237,11 +239,13 @@ fn fma_loop_avx2(seed: f32) -> f32 {
 /// An FMA loop: its instruction set, the function, and its FLOPs per call.
 type FmaKernel = (&'static str, fn(f32) -> f32, f64);
 
-/// The widest FMA loop this CPU runs.
+/// The widest FMA loop this CPU runs at the kernels' instruction-set level
+/// (`RLATTE_CPU_ISA` caps it).
 fn fma_kernel() -> Option<FmaKernel> {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") {
+        let level = rlatte_nn::kernels::cpu_isa();
+        if level >= CpuIsa::Avx512 && is_x86_feature_detected!("avx512f") {
             // SAFETY: the feature was detected at run time.
             return Some((
                 "avx512",
@@ -249,7 +253,10 @@ fn fma_kernel() -> Option<FmaKernel> {
                 (FMA_ITERS * 16 * 2) as f64,
             ));
         }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if level >= CpuIsa::Avx2
+            && is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+        {
             // SAFETY: the features were detected at run time.
             return Some((
                 "avx2",
@@ -295,6 +302,16 @@ fn bench_fma_peak(c: &mut Criterion) {
 
 criterion_group!(benches, bench_fma_peak, bench_convs);
 fn main() {
+    if let Err(e) = rlatte_nn::kernels::cpu_isa_env_cap() {
+        eprintln!("{e}");
+        std::process::exit(2);
+    }
+    eprintln!(
+        "instruction set: {} (detected {}), convs: {}",
+        rlatte_nn::kernels::cpu_isa(),
+        rlatte_nn::kernels::detected_cpu_isa(),
+        rlatte_nn::kernels::kernels_in_use().isa
+    );
     // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
     if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {
         rlatte_nn::allocator::keep_freed_memory();

@@ -9,6 +9,8 @@
 //!
 //! Run: `cargo bench -p rlatte-benches --bench sac`; compare side by side with
 //! `scripts/bench_torch.py --sac --no-conv` (see docs/benchmarks.md).
+//! `RLATTE_CPU_ISA=avx2` runs the AVX2 kernels on an AVX-512 machine; the
+//! level and kernels in use are printed first, and a bad value stops it.
 
 // `criterion_group!` generates an undocumented `pub fn`.
 #![allow(missing_docs)]
@@ -175,6 +177,16 @@ fn bench_act(c: &mut Criterion) {
 
 criterion_group!(benches, bench_act, bench_update);
 fn main() {
+    if let Err(e) = rlatte_nn::kernels::cpu_isa_env_cap() {
+        eprintln!("{e}");
+        std::process::exit(2);
+    }
+    eprintln!(
+        "instruction set: {} (detected {}), convs: {}",
+        rlatte_nn::kernels::cpu_isa(),
+        rlatte_nn::kernels::detected_cpu_isa(),
+        rlatte_nn::kernels::kernels_in_use().isa
+    );
     // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
     if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {
         rlatte_nn::allocator::keep_freed_memory();
