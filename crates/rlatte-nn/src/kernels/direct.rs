@@ -164,6 +164,11 @@ mod imp {
         const DW_NO: usize;
         /// (input channel, tap) pairs per weight-gradient tile.
         const DW_NM: usize;
+        /// The weight-gradient loop masks every step (AVX-512: free) rather
+        /// than running whole vectors and one masked tail (AVX2, whose masked
+        /// loads cost more). With 24 accumulators, a separate tail made the
+        /// compiler store them all on every step.
+        const DW_MASK_EVERY_STEP: bool;
         /// All lanes zero.
         unsafe fn zero() -> Self::V;
         /// All lanes `x`.
@@ -219,6 +224,7 @@ mod imp {
         const NU: usize = 3;
         const DW_NO: usize = 4;
         const DW_NM: usize = 6;
+        const DW_MASK_EVERY_STEP: bool = true;
         #[inline(always)]
         unsafe fn zero() -> __m512 {
             _mm512_setzero_ps()
@@ -281,6 +287,7 @@ mod imp {
         const NU: usize = 3;
         const DW_NO: usize = 3;
         const DW_NM: usize = 4;
+        const DW_MASK_EVERY_STEP: bool = false;
         #[inline(always)]
         unsafe fn zero() -> __m256 {
             _mm256_setzero_ps()
@@ -1099,35 +1106,6 @@ mod imp {
         m_total: usize,
     }
 
-    /// One vector of positions at `p` of [`dw_tile`]: masked by `m` unless
-    /// `FULL`.
-    #[inline(always)]
-    unsafe fn dw_step<S: Lanes, const NJ: usize, const NM: usize, const FULL: bool>(
-        gp: &[*const f32; NJ],
-        xp: &[*const f32; NM],
-        p: usize,
-        m: S::Mask,
-        acc: &mut [[S::V; NM]; NJ],
-    ) {
-        let load = |ptr: *const f32| {
-            if FULL {
-                S::load(ptr)
-            } else {
-                S::load_masked(ptr, m)
-            }
-        };
-        let mut gv = [S::zero(); NJ];
-        for j in 0..NJ {
-            gv[j] = load(gp[j].add(p));
-        }
-        for i in 0..NM {
-            let xv = load(xp[i].add(p));
-            for j in 0..NJ {
-                acc[j][i] = S::fmadd(gv[j], xv, acc[j][i]);
-            }
-        }
-    }
-
     /// `dw[o][m] += Σ_p G[o, PAD + p] · x[c(m), p + tap(m)]` for
     /// `o ∈ [o0, o0 + NJ)`, `m ∈ [m0, m0 + NM)`.
     ///
@@ -1145,15 +1123,39 @@ mod imp {
         let xp: [*const f32; NM] = std::array::from_fn(|i| op.x.as_ptr().add(op.entries[m0 + i]));
         let mut acc = [[S::zero(); NM]; NJ];
         let full = op.positions - op.positions % S::N;
-        let all = S::prefix(S::N);
         let mut p = 0;
-        while p < full {
-            dw_step::<S, NJ, NM, true>(&gp, &xp, p, all, &mut acc);
-            p += S::N;
+        // One vector of positions at `p`, loaded with `$load`. Written out
+        // in place (not a helper taking `&mut acc`, which kept the
+        // accumulators in memory: a store per FMA).
+        macro_rules! step {
+            ($load:expr) => {{
+                let mut gv = [S::zero(); NJ];
+                for j in 0..NJ {
+                    gv[j] = $load(gp[j].add(p));
+                }
+                for i in 0..NM {
+                    let xv = $load(xp[i].add(p));
+                    for j in 0..NJ {
+                        acc[j][i] = S::fmadd(gv[j], xv, acc[j][i]);
+                    }
+                }
+            }};
         }
-        if p < op.positions {
-            let m = S::prefix(op.positions - p);
-            dw_step::<S, NJ, NM, false>(&gp, &xp, p, m, &mut acc);
+        if S::DW_MASK_EVERY_STEP {
+            while p < op.positions {
+                let m = S::prefix(op.positions - p);
+                step!(|q: *const f32| S::load_masked(q, m));
+                p += S::N;
+            }
+        } else {
+            while p < full {
+                step!(|q: *const f32| S::load(q));
+                p += S::N;
+            }
+            if p < op.positions {
+                let m = S::prefix(op.positions - p);
+                step!(|q: *const f32| S::load_masked(q, m));
+            }
         }
         for j in 0..NJ {
             for i in 0..NM {
