@@ -30,6 +30,8 @@ pub struct Conv2dConfig {
     /// Gain of the centre tap's orthogonal init (√2 for ReLU layers, RAD's choice
     /// for every conv).
     pub gain: f64,
+    /// How the kernel is initialised (RAD's delta-orthogonal unless chosen otherwise).
+    pub init: init::WeightInit,
 }
 
 impl Default for Conv2dConfig {
@@ -43,6 +45,7 @@ impl Default for Conv2dConfig {
             relu: true,
             input_grad: true,
             gain: init::RELU_GAIN,
+            init: init::WeightInit::Orthogonal,
         }
     }
 }
@@ -82,14 +85,26 @@ impl Conv2d {
         if cfg.stride == 0 {
             return Err(NnError::config("stride", "stride must be at least 1"));
         }
-        let weight = init::delta_orthogonal(
-            &vb,
-            cfg.out_channels,
-            cfg.in_channels,
-            cfg.kernel,
-            "weight",
-            cfg.gain,
-        )?;
+        let weight = match cfg.init {
+            init::WeightInit::Orthogonal => init::delta_orthogonal(
+                &vb,
+                cfg.out_channels,
+                cfg.in_channels,
+                cfg.kernel,
+                "weight",
+                cfg.gain,
+            )?,
+            init::WeightInit::GlorotUniform => {
+                let taps = cfg.kernel * cfg.kernel;
+                init::glorot_uniform(
+                    &vb,
+                    &[cfg.out_channels, cfg.in_channels, cfg.kernel, cfg.kernel],
+                    cfg.in_channels * taps,
+                    cfg.out_channels * taps,
+                    "weight",
+                )?
+            }
+        };
         let bias = init::zeros(&vb, &[cfg.out_channels], "bias")?;
         Ok(Self {
             weight,

@@ -425,6 +425,49 @@ pub fn delta_orthogonal(
     Ok(t)
 }
 
+/// How a layer's weight is initialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum WeightInit {
+    /// RAD's: orthogonal (linear layers) or delta-orthogonal (convolutions),
+    /// times the layer's gain.
+    #[default]
+    Orthogonal,
+    /// Glorot (Xavier) uniform on `±√(6 / (fan_in + fan_out))`, with the
+    /// receptive field counted in both fans: the Keras default that Dreamer's
+    /// reference implementation relies on. The layer's gain is not used.
+    GlorotUniform,
+}
+
+/// Get or create the tensor `name` of shape `shape` with Glorot-uniform values
+/// on `±√(6 / (fan_in + fan_out))` (seeded per name when `vb` comes from a
+/// [`crate::ParamGroup`]).
+pub fn glorot_uniform(
+    vb: &VarBuilder,
+    shape: &[usize],
+    fan_in: usize,
+    fan_out: usize,
+    name: &str,
+) -> Result<Tensor> {
+    if vb.contains_tensor(name) {
+        return Ok(vb.get(shape, name)?);
+    }
+    if fan_in + fan_out == 0 || shape.contains(&0) {
+        return Err(NnError::config(
+            "shape",
+            format!("Glorot init of an empty tensor {shape:?}"),
+        ));
+    }
+    let limit = (6.0 / (fan_in + fan_out) as f64).sqrt();
+    Ok(vb.get_with_hints(
+        shape,
+        name,
+        Init::Uniform {
+            lo: -limit,
+            up: limit,
+        },
+    )?)
+}
+
 /// Get or create the tensor `name` filled with zeros (biases).
 pub fn zeros(vb: &VarBuilder, shape: &[usize], name: &str) -> Result<Tensor> {
     Ok(vb.get_with_hints(shape, name, Init::Const(0.0))?)

@@ -20,6 +20,8 @@ pub struct LinearConfig {
     pub bias: bool,
     /// Gain of the orthogonal weight init (1 for RAD's linear layers).
     pub gain: f64,
+    /// How the weight is initialised (RAD's orthogonal unless chosen otherwise).
+    pub init: init::WeightInit,
 }
 
 impl Default for LinearConfig {
@@ -29,6 +31,7 @@ impl Default for LinearConfig {
             out_features: 1,
             bias: true,
             gain: 1.0,
+            init: init::WeightInit::Orthogonal,
         }
     }
 }
@@ -63,7 +66,18 @@ impl Linear {
                 ),
             ));
         }
-        let weight = init::orthogonal(&vb, cfg.out_features, cfg.in_features, "weight", cfg.gain)?;
+        let weight = match cfg.init {
+            init::WeightInit::Orthogonal => {
+                init::orthogonal(&vb, cfg.out_features, cfg.in_features, "weight", cfg.gain)?
+            }
+            init::WeightInit::GlorotUniform => init::glorot_uniform(
+                &vb,
+                &[cfg.out_features, cfg.in_features],
+                cfg.in_features,
+                cfg.out_features,
+                "weight",
+            )?,
+        };
         let bias = if cfg.bias {
             Some(init::zeros(&vb, &[cfg.out_features], "bias")?)
         } else {

@@ -1,11 +1,13 @@
-//! [`Mlp`]: a stack of [`Linear`] layers with ReLU between them (none after the
-//! last), as RAD's actor and Q networks use.
+//! [`Mlp`]: a stack of [`Linear`] layers with an [`Activation`] between them
+//! (none after the last): ReLU for RAD's actor and Q networks, ELU for
+//! Dreamer's heads.
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
+use crate::init::WeightInit;
 use crate::linear::{Linear, LinearConfig};
 
 /// Configuration of an [`Mlp`].
@@ -18,6 +20,10 @@ pub struct MlpConfig {
     pub hidden_dims: Vec<usize>,
     /// Output features.
     pub output_dim: usize,
+    /// The non-linearity after every hidden layer.
+    pub activation: Activation,
+    /// How every layer's weight is initialised.
+    pub init: WeightInit,
 }
 
 impl Default for MlpConfig {
@@ -26,14 +32,44 @@ impl Default for MlpConfig {
             input_dim: 50,
             hidden_dims: vec![1024, 1024],
             output_dim: 1,
+            activation: Activation::Relu,
+            init: WeightInit::Orthogonal,
         }
     }
 }
 
-/// `Linear → ReLU → … → Linear`; layer `i` is named `fc{i}` under the builder.
+/// An element-wise non-linearity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Activation {
+    /// `max(x, 0)` (RAD).
+    #[default]
+    Relu,
+    /// `x` for `x > 0`, `eˣ − 1` otherwise (Dreamer).
+    Elu,
+}
+
+impl Activation {
+    /// Apply the non-linearity.
+    pub fn apply(self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Activation::Relu => x.relu(),
+            Activation::Elu => elu(x),
+        }
+    }
+}
+
+/// `elu(x) = x` for `x > 0`, `eˣ − 1` otherwise, differentiable in candle:
+/// `relu(x) + exp(min(x, 0)) − 1` (candle's own `elu` has no backward).
+pub fn elu(x: &Tensor) -> candle_core::Result<Tensor> {
+    let neg = x.minimum(0.0)?;
+    (x.relu()? + neg.exp()?)? - 1.0
+}
+
+/// `Linear → act → … → Linear`; layer `i` is named `fc{i}` under the builder.
 #[derive(Debug, Clone)]
 pub struct Mlp {
     layers: Vec<Linear>,
+    activation: Activation,
 }
 
 impl Mlp {
@@ -57,9 +93,18 @@ impl Mlp {
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(i, d)| Linear::new(&LinearConfig::new(d[0], d[1]), vb.pp(format!("fc{i}"))))
+            .map(|(i, d)| {
+                let lin = LinearConfig {
+                    init: cfg.init,
+                    ..LinearConfig::new(d[0], d[1])
+                };
+                Linear::new(&lin, vb.pp(format!("fc{i}")))
+            })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { layers })
+        Ok(Self {
+            layers,
+            activation: cfg.activation,
+        })
     }
 
     /// The layers in order.
@@ -75,7 +120,7 @@ impl Module for Mlp {
         for (i, l) in self.layers.iter().enumerate() {
             h = l.forward(&h)?;
             if i + 1 < n {
-                h = h.relu()?;
+                h = self.activation.apply(&h)?;
             }
         }
         Ok(h)
@@ -96,6 +141,7 @@ mod tests {
             input_dim: 5,
             hidden_dims: vec![8, 8],
             output_dim: 3,
+            ..MlpConfig::default()
         };
         let mlp = Mlp::new(&cfg, g.vb().pp("pi")).unwrap();
         assert_eq!(
@@ -138,5 +184,68 @@ mod tests {
         )
         .is_err());
         let _ = DType::F32;
+    }
+
+    #[test]
+    fn elu_matches_its_definition_and_its_gradient_checks() {
+        let dev = Device::Cpu;
+        let xs = [-3.0f64, -0.5, -1e-3, 0.0, 1e-3, 0.7, 4.0];
+        let x = Tensor::new(&xs, &dev).unwrap();
+        let y = elu(&x).unwrap().to_vec1::<f64>().unwrap();
+        for (v, &x) in y.iter().zip(&xs) {
+            let want = if x > 0.0 { x } else { x.exp() - 1.0 };
+            assert!((v - want).abs() < 1e-15, "elu({x}) = {v}, want {want}");
+        }
+        let var = candle_core::Var::from_tensor(&randn(7, 0f64, 2.0, (5, 6), &dev)).unwrap();
+        let report = crate::gradcheck::check_gradients(
+            std::slice::from_ref(&var),
+            || elu(var.as_tensor())?.sqr()?.sum_all(),
+            1e-6,
+            30,
+        )
+        .unwrap();
+        assert!(report.max_rel_err < 1e-6, "{report:?}");
+        assert!(report.max_abs_grad > 0.1);
+    }
+
+    #[test]
+    fn glorot_mlp_draws_uniform_weights_within_the_limit() {
+        let g = ParamGroup::new(3, &Device::Cpu);
+        let cfg = MlpConfig {
+            input_dim: 30,
+            hidden_dims: vec![50],
+            output_dim: 20,
+            activation: Activation::Elu,
+            init: WeightInit::GlorotUniform,
+        };
+        let mlp = Mlp::new(&cfg, g.vb()).unwrap();
+        let w = mlp.layers()[0]
+            .weight()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let limit = (6.0f32 / 80.0).sqrt();
+        assert!(w.iter().all(|v| v.abs() <= limit));
+        // Uniform on ±limit has variance limit²/3; 1500 draws land close to it.
+        let var = w.iter().map(|v| v * v).sum::<f32>() / w.len() as f32;
+        assert!(
+            (var / (limit * limit / 3.0) - 1.0).abs() < 0.1,
+            "variance {var}"
+        );
+        // ELU between the layers: a negative pre-activation stays above −1.
+        let x = randn(5, 0f32, 3.0, (8, 30), &Device::Cpu);
+        let h = elu(&mlp.layers()[0].forward(&x).unwrap()).unwrap();
+        let want = mlp.layers()[1].forward(&h).unwrap();
+        let got = mlp.forward(&x).unwrap();
+        let d = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
     }
 }

@@ -80,6 +80,7 @@ impl Actor {
                 input_dim: encoder.feature_dim(),
                 hidden_dims: cfg.hidden_dims.clone(),
                 output_dim: 2 * action_dim,
+                ..MlpConfig::default()
             },
             vb.pp("mlp"),
         )?;

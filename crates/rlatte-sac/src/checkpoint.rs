@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{AgentMeta, SacAgent};
 use crate::config::{SacConfig, TrainConfig};
 use crate::error::{Result, SacError};
-use crate::fileio::atomic_write;
+use crate::fileio::{atomic_dir, atomic_write};
 use crate::replay::ReplayBuffer;
 use crate::train::TrainerState;
 
@@ -115,17 +115,7 @@ pub fn write_checkpoint_dir(
     kind: &CheckpointKind,
     dir: &Path,
 ) -> Result<()> {
-    let name = dir
-        .file_name()
-        .ok_or_else(|| SacError::Input(format!("checkpoint path {} has no name", dir.display())))?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
-    }
-    fs::create_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
-    let result = (|| -> Result<()> {
+    atomic_dir(dir, |tmp| {
         let tensors: HashMap<String, Tensor> = ckpt.agent.state_tensors()?.into_iter().collect();
         let agent_path = tmp.join(AGENT_FILE);
         candle_core::safetensors::save(&tensors, &agent_path)?;
@@ -151,20 +141,7 @@ pub fn write_checkpoint_dir(
             r.save(&tmp.join(REPLAY_FILE))?;
         }
         Ok(())
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
-    if dir.exists() {
-        let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
-        fs::rename(dir, &old).map_err(|e| SacError::io(dir, e))?;
-        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
-        let _ = fs::remove_dir_all(&old);
-    } else {
-        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
-    }
-    Ok(())
+    })
 }
 
 /// Read a folder written by [`write_checkpoint_dir`], tensors onto `device`.

@@ -102,6 +102,7 @@ impl Critic {
             input_dim: encoder.feature_dim() + action_dim,
             hidden_dims: cfg.hidden_dims.clone(),
             output_dim: 1,
+            ..MlpConfig::default()
         };
         let q1 = Mlp::new(&q, vb.pp("q1"))?;
         let q2 = Mlp::new(&q, vb.pp("q2"))?;

@@ -1,4 +1,5 @@
-//! Atomic file writing (temporary file in the same folder, fsync, rename) and
+//! Atomic file and folder writing (temporary file or folder in the same
+//! folder, fsync, rename) and
 //! little-endian helpers shared by the replay format and checkpoints.
 
 use std::fs::{self, File};
@@ -38,6 +39,39 @@ pub fn atomic_write(
         }) {
             let _ = d.sync_all();
         }
+    }
+    Ok(())
+}
+
+/// Create folder `dir` atomically: `fill` writes its contents into a
+/// temporary sibling folder, which is renamed to `dir` once complete (an
+/// existing `dir` is replaced; on failure the temporary folder is removed
+/// and `dir` is left as it was). Used for checkpoint folders.
+pub fn atomic_dir<E: From<SacError>>(
+    dir: &Path,
+    fill: impl FnOnce(&Path) -> std::result::Result<(), E>,
+) -> std::result::Result<(), E> {
+    let name = dir
+        .file_name()
+        .ok_or_else(|| SacError::Input(format!("folder path {} has no name", dir.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
+    }
+    fs::create_dir_all(&tmp).map_err(|e| SacError::io(&tmp, e))?;
+    if let Err(e) = fill(&tmp) {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    if dir.exists() {
+        let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
+        fs::rename(dir, &old).map_err(|e| SacError::io(dir, e))?;
+        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
+        let _ = fs::remove_dir_all(&old);
+    } else {
+        fs::rename(&tmp, dir).map_err(|e| SacError::io(dir, e))?;
     }
     Ok(())
 }

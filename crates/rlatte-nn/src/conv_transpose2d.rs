@@ -1,0 +1,257 @@
+//! [`ConvTranspose2d`]: a square-kernel transposed convolution (the adjoint of
+//! a strided convolution, upsampling `H → (H − 1)·s + k` without padding), as
+//! Dreamer's image decoder uses it, with Glorot-uniform or orthogonal init and
+//! an optional ReLU.
+//!
+//! The computation is candle's `conv_transpose2d`, whose backward candle
+//! provides (a convolution for the input gradient, a dilated convolution for
+//! the kernel gradient).
+
+use candle_core::{Module, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::init::{self, WeightInit};
+
+/// Configuration of a [`ConvTranspose2d`] layer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConvTranspose2dConfig {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride in both dimensions.
+    pub stride: usize,
+    /// Apply ReLU after the bias.
+    pub relu: bool,
+    /// How the kernel is initialised ([`WeightInit::Orthogonal`] puts an
+    /// orthogonal `[out, in]` matrix × √2 on the centre tap).
+    pub init: WeightInit,
+}
+
+impl Default for ConvTranspose2dConfig {
+    fn default() -> Self {
+        Self {
+            in_channels: 1,
+            out_channels: 1,
+            kernel: 5,
+            stride: 2,
+            relu: true,
+            init: WeightInit::GlorotUniform,
+        }
+    }
+}
+
+impl ConvTranspose2dConfig {
+    /// Output spatial size for an input of size `input`: `(input − 1)·s + k`.
+    pub fn output_size(&self, input: usize) -> usize {
+        (input.max(1) - 1) * self.stride + self.kernel
+    }
+}
+
+/// A transposed convolution; parameters `weight: [in, out, k, k]` (candle's
+/// layout for transposed kernels) and `bias: [out]`.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose2d {
+    weight: Tensor,
+    bias: Tensor,
+    cfg: ConvTranspose2dConfig,
+}
+
+impl ConvTranspose2d {
+    /// Build (or reuse from `vb`) the parameters `weight` and `bias`.
+    pub fn new(cfg: &ConvTranspose2dConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.in_channels == 0 || cfg.out_channels == 0 {
+            return Err(NnError::config(
+                "in_channels/out_channels",
+                "a transposed conv layer needs at least one channel",
+            ));
+        }
+        if cfg.kernel == 0 || cfg.stride == 0 {
+            return Err(NnError::config(
+                "kernel/stride",
+                "kernel size and stride must be at least 1",
+            ));
+        }
+        let (i, o, k) = (cfg.in_channels, cfg.out_channels, cfg.kernel);
+        let weight = match cfg.init {
+            WeightInit::GlorotUniform => {
+                init::glorot_uniform(&vb, &[i, o, k, k], o * k * k, i * k * k, "weight")?
+            }
+            WeightInit::Orthogonal => {
+                // The same delta-orthogonal kernel as a conv from `out` to
+                // `in` channels, which is the layout of a transposed kernel.
+                init::delta_orthogonal(&vb, i, o, k, "weight", init::RELU_GAIN)?
+            }
+        };
+        let bias = init::zeros(&vb, &[o], "bias")?;
+        Ok(Self {
+            weight,
+            bias,
+            cfg: *cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ConvTranspose2dConfig {
+        &self.cfg
+    }
+
+    /// The kernel `[in, out, k, k]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias `[out]`.
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+}
+
+impl Module for ConvTranspose2d {
+    /// `x: [B, in, H, W] → [B, out, (H−1)s+k, (W−1)s+k]`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let y = x.conv_transpose2d(&self.weight, 0, 0, self.cfg.stride, 1)?;
+        let y = y.broadcast_add(&self.bias.reshape((1, self.cfg.out_channels, 1, 1))?)?;
+        if self.cfg.relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamGroup;
+    use crate::test_util::randn;
+    use candle_core::{DType, Device, Var};
+
+    /// `out[b,o,y·s+ky,x·s+kx] += in[b,i,y,x] · w[i,o,ky,kx]`, in f64 loops.
+    fn by_definition(x: &Tensor, w: &Tensor, bias: &Tensor, s: usize) -> Vec<f64> {
+        let (b, ci, h, wd) = x.dims4().unwrap();
+        let (_, co, k, _) = w.dims4().unwrap();
+        let xv = x.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let wv = w.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let bv = bias.to_vec1::<f64>().unwrap();
+        let (oh, ow) = ((h - 1) * s + k, (wd - 1) * s + k);
+        let mut out = vec![0.0; b * co * oh * ow];
+        for n in 0..b {
+            for o in 0..co {
+                for p in 0..oh * ow {
+                    out[(n * co + o) * oh * ow + p] = bv[o];
+                }
+                for i in 0..ci {
+                    for y in 0..h {
+                        for xx in 0..wd {
+                            let v = xv[((n * ci + i) * h + y) * wd + xx];
+                            for ky in 0..k {
+                                for kx in 0..k {
+                                    let wt = wv[((i * co + o) * k + ky) * k + kx];
+                                    out[((n * co + o) * oh + y * s + ky) * ow + xx * s + kx] +=
+                                        v * wt;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn forward_equals_the_definition_and_sizes_follow_dreamers_decoder() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::with_dtype(2, DType::F64, &dev);
+        let cfg = ConvTranspose2dConfig {
+            in_channels: 3,
+            out_channels: 2,
+            kernel: 5,
+            stride: 2,
+            relu: false,
+            init: WeightInit::GlorotUniform,
+        };
+        let layer = ConvTranspose2d::new(&cfg, g.vb()).unwrap();
+        g.get("bias")
+            .unwrap()
+            .set(&Tensor::new(&[0.3f64, -0.2], &dev).unwrap())
+            .unwrap();
+        let x = randn(9, 0f64, 1.0, (2, 3, 4, 3), &dev);
+        let y = layer.forward(&x).unwrap();
+        assert_eq!(y.dims(), &[2, 2, 11, 9]);
+        let want = by_definition(&x, layer.weight(), layer.bias(), 2);
+        let got = y.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-12, "max error {err}");
+        // Dreamer's decoder: 1 → 5 → 13 → 30 → 64 with kernels 5, 5, 6, 6.
+        let mut size = 1;
+        for k in [5, 5, 6, 6] {
+            size = ConvTranspose2dConfig { kernel: k, ..cfg }.output_size(size);
+        }
+        assert_eq!(size, 64);
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::with_dtype(4, DType::F64, &dev);
+        let cfg = ConvTranspose2dConfig {
+            in_channels: 3,
+            out_channels: 2,
+            kernel: 4,
+            stride: 2,
+            relu: true,
+            init: WeightInit::GlorotUniform,
+        };
+        let layer = ConvTranspose2d::new(&cfg, g.vb()).unwrap();
+        g.get("bias")
+            .unwrap()
+            .set(&Tensor::new(&[0.1f64, -0.1], &dev).unwrap())
+            .unwrap();
+        let x = Var::from_tensor(&randn(8, 0f64, 1.0, (2, 3, 3, 5), &dev)).unwrap();
+        let target = randn(10, 0f64, 1.0, (2, 2, 8, 12), &dev);
+        let mut vars = vec![x.clone()];
+        vars.extend(g.vars());
+        let report = crate::gradcheck::check_gradients(
+            &vars,
+            || (layer.forward(x.as_tensor())? - &target)?.sqr()?.sum_all(),
+            1e-6,
+            60,
+        )
+        .unwrap();
+        assert!(report.max_rel_err < 1e-6, "{report:?}");
+        assert!(report.max_abs_grad > 0.1, "{report:?}");
+    }
+
+    #[test]
+    fn glorot_limit_counts_the_receptive_field_and_bad_sizes_are_errors() {
+        let g = ParamGroup::new(1, &Device::Cpu);
+        let cfg = ConvTranspose2dConfig {
+            in_channels: 32,
+            out_channels: 3,
+            kernel: 6,
+            ..ConvTranspose2dConfig::default()
+        };
+        let layer = ConvTranspose2d::new(&cfg, g.vb()).unwrap();
+        let w = layer
+            .weight()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let limit = (6.0f32 / (35.0 * 36.0)).sqrt();
+        assert!(w.iter().all(|v| v.abs() <= limit));
+        assert!(w.iter().any(|v| v.abs() > 0.9 * limit));
+        assert!(ConvTranspose2d::new(&ConvTranspose2dConfig { stride: 0, ..cfg }, g.vb()).is_err());
+    }
+}
