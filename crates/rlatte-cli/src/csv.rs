@@ -1,5 +1,6 @@
-//! Typed CSV files of a run: `eval.csv` (the learning curve) and `train.csv`
-//! (per-episode and per-update metrics), written row by row, appended on
+//! Typed CSV files of a run: `eval.csv` (the learning curve), `train.csv`
+//! (per-episode and per-update metrics) and, for Dreamer, `dreamer.csv`
+//! (per-training-step metrics), written row by row, appended on
 //! resume, and read back by `plot` and `sweep`.
 
 use anyhow::{bail, Context, Result};
@@ -175,6 +176,74 @@ impl CsvRow for TrainRow {
             (_, Some(s)) => s < at,
             _ => false,
         }
+    }
+}
+
+/// One Dreamer training step of `dreamer.csv` (every `log.update_every` steps).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct DreamerStepRow {
+    /// Env steps when the step ran.
+    pub env_step: u64,
+    /// 0-based training step.
+    pub train_step: u64,
+    /// World-model loss.
+    pub model_loss: f32,
+    /// Mean image log-likelihood per frame.
+    pub image_log_lik: f32,
+    /// Mean reward log-likelihood per step.
+    pub reward_log_lik: f32,
+    /// Mean KL(posterior ‖ prior), before the free-nats floor.
+    pub kl: f32,
+    /// Actor loss (−λ-return).
+    pub actor_loss: f32,
+    /// Value loss.
+    pub value_loss: f32,
+    /// Mean imagined reward.
+    pub imagined_reward: f32,
+    /// Mean std of the actor's pre-tanh Gaussian.
+    pub actor_std: f32,
+    /// Gradient norms before clipping: model, actor, value.
+    pub grad_norms: [f32; 3],
+    /// Wall-clock seconds since the (re)start of the process.
+    pub wall_s: f64,
+}
+
+impl CsvRow for DreamerStepRow {
+    const HEADER: &'static [&'static str] = &[
+        "env_step",
+        "train_step",
+        "model_loss",
+        "image_log_lik",
+        "reward_log_lik",
+        "kl",
+        "actor_loss",
+        "value_loss",
+        "imagined_reward",
+        "actor_std",
+        "model_grad_norm",
+        "actor_grad_norm",
+        "value_grad_norm",
+        "wall_s",
+    ];
+    fn cells(&self) -> Vec<String> {
+        let mut v = vec![self.env_step.to_string(), self.train_step.to_string()];
+        for x in [
+            self.model_loss,
+            self.image_log_lik,
+            self.reward_log_lik,
+            self.kl,
+            self.actor_loss,
+            self.value_loss,
+            self.imagined_reward,
+            self.actor_std,
+            self.grad_norms[0],
+            self.grad_norms[1],
+            self.grad_norms[2],
+        ] {
+            v.push(x.to_string());
+        }
+        v.push(format!("{:.3}", self.wall_s));
+        v
     }
 }
 

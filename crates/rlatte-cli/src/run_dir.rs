@@ -16,6 +16,8 @@ pub mod files {
     pub const EVAL_CSV: &str = "eval.csv";
     /// Per-episode and per-update training metrics.
     pub const TRAIN_CSV: &str = "train.csv";
+    /// Dreamer's per-training-step metrics.
+    pub const DREAMER_CSV: &str = "dreamer.csv";
     /// Folder of checkpoints.
     pub const CHECKPOINTS: &str = "checkpoints";
     /// Written when the run reached its env-step budget.

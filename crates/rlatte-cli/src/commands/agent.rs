@@ -32,6 +32,13 @@ pub struct LoadedAgent {
 /// (rendering even for a state agent when `render` is set, e.g. for a video).
 pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, Box<dyn Env>)> {
     let run = RunDir::open(dir)?;
+    if crate::config::dreamer::is_dreamer_run(&run.file(files::CONFIG)) {
+        anyhow::bail!(
+            "{} is a Dreamer run: `eval`, `attention` and `collect` take SAC runs only for now \
+             (its eval.csv holds the evaluations made during training)",
+            dir.display()
+        );
+    }
     let cfg = load_run_config(&run.file(files::CONFIG))?;
     let ckpt = DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
         format!(

@@ -5,6 +5,7 @@
 
 pub mod agent;
 pub mod common;
+pub mod dreamer;
 pub mod grid;
 pub mod slurm;
 

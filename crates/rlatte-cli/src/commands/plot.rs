@@ -3,7 +3,7 @@
 //! final-value table as Markdown and CSV). The kind of figure follows from
 //! the folders given.
 
-use crate::config::load_run_config;
+use crate::config::run_identity;
 use crate::csv::{read_eval, read_update_metric};
 use crate::plot::{plot, plot_train_metrics, table_at, Curve, MetricSeries, Reference};
 use crate::plot_bc::{dedup_labels, is_bc_folder, load_bc_folder, plot_bc};
@@ -143,13 +143,13 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from("curves.png"));
     let mut curves = Vec::new();
     for d in &found.runs {
-        let cfg = load_run_config(&d.join(files::CONFIG))
+        let id = run_identity(&d.join(files::CONFIG))
             .with_context(|| format!("run folder {}", d.display()))?;
         let rows = read_eval(&d.join(files::EVAL_CSV))?;
         curves.push(Curve {
-            task: cfg.env.task.name().to_string(),
-            label: cfg.label(),
-            seed: cfg.train.seed,
+            task: id.task.name().to_string(),
+            label: id.label,
+            seed: id.seed,
             rows,
         });
     }

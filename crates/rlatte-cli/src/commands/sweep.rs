@@ -49,6 +49,9 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>
         "pixel" => Ok(sac((EncoderKind::Pixel, None))),
         "state" => Ok(sac((EncoderKind::State, None))),
         "drq" => Ok((AgentKind::Drq, EncoderKind::Pixel, None)),
+        "dreamer" => Err(anyhow!(
+            "sweeps do not run Dreamer yet: start each seed with `rlatte train --agent dreamer --seed N`"
+        )),
         _ => {
             let v = s.strip_prefix("rlatte-").ok_or_else(|| {
                 anyhow!("unknown encoder `{s}`: use rlatte, pixel, state, drq or rlatte-<variant>")

@@ -1,12 +1,13 @@
 //! `rlatte train`: compose and check the configuration, build the environment
 //! stack and the trainer, create the run folder (config.ron and the git commit
 //! first), then train with a progress bar, CSV logs and checkpoints; or resume
-//! a run folder from its latest checkpoint. SIGTERM or SIGINT stops a run
+//! a run folder from its latest checkpoint. `--agent dreamer` runs Dreamer
+//! instead (`commands/dreamer.rs`), in the same kind of run folder. SIGTERM or SIGINT stops a run
 //! cleanly: checkpoint at the next agent step, exit status 75. A run holds its
 //! folder's lock (`run_lock.rs`) while it writes there.
 
 use super::common::ExperimentFlags;
-use crate::config::{load_run_config, ExperimentConfig};
+use crate::config::{load_run_config, AgentKind, ExperimentConfig};
 use crate::csv::{CsvWriter, EvalRow, TrainRow, TrainRowKind};
 use crate::envs;
 use crate::progress::TrainProgress;
@@ -266,7 +267,37 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let stop = crate::signals::stop_on_signals()?;
     let device = Device::Cpu;
     match &args.resume {
+        Some(dir) if crate::config::dreamer::is_dreamer_run(&dir.join(files::CONFIG)) => {
+            let f = &args.flags;
+            if f.task.is_some()
+                || f.agent.is_some_and(|a| a != AgentKind::Dreamer)
+                || f.encoder.is_some()
+                || f.variant.is_some()
+                || f.aug.is_some()
+                || f.seed.is_some()
+                || f.conv_precision.is_some()
+                || f.config.is_some()
+            {
+                bail!("a resumed run keeps its config.ron; only --env-steps may be given with --resume");
+            }
+            super::dreamer::resume(dir, f.env_steps, &device, stop)
+        }
         Some(dir) => resume(args, dir, &device, stop),
+        None if args.flags.agent == Some(AgentKind::Dreamer) => {
+            let f = &args.flags;
+            if f.encoder.is_some() || f.variant.is_some() || f.aug.is_some() || f.conv_precision.is_some() {
+                bail!("--agent dreamer has its own networks: drop --encoder, --variant, --aug and --conv-precision");
+            }
+            if args.stop_after_checkpoints.is_some() || args.restart_attempt {
+                bail!("--agent dreamer does not take --stop-after-checkpoints or --restart-attempt");
+            }
+            let cfg = crate::config::dreamer::compose(&f.request()?)?;
+            let dir = args
+                .run_dir
+                .clone()
+                .unwrap_or_else(|| super::dreamer::default_run_dir(&args.runs_root, &cfg));
+            super::dreamer::fresh(&cfg, &dir, &device, stop)
+        }
         None => {
             let cfg = args.flags.resolve()?;
             let dir = args

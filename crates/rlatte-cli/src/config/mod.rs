@@ -5,6 +5,7 @@
 //! [`ExperimentConfig::validate`] rejects impossible values with the file, line
 //! and column that set them.
 
+pub mod dreamer;
 pub mod layers;
 
 use anyhow::Result;
@@ -64,6 +65,10 @@ pub enum AgentKind {
     /// DrQ: SAC-AE encoder, random shifts, K = 2 target and M = 2 critic copies
     /// (configs/agents/drq.ron).
     Drq,
+    /// Dreamer, the model-based baseline (rlatte-dreamer): its own
+    /// configuration (configs/agents/dreamer.ron, [`dreamer::DreamerExperiment`]),
+    /// not a layer over SAC's.
+    Dreamer,
 }
 
 impl AgentKind {
@@ -72,13 +77,15 @@ impl AgentKind {
         match self {
             AgentKind::Sac => "sac",
             AgentKind::Drq => "drq",
+            AgentKind::Dreamer => "dreamer",
         }
     }
 
-    /// The embedded layer of this agent (`sac` has none: it is the base).
+    /// The embedded layer of this agent over SAC's base (`sac` has none: it
+    /// is the base; `dreamer` has none: it is not a SAC agent).
     pub fn layer_ron(self) -> Option<(&'static str, &'static str)> {
         match self {
-            AgentKind::Sac => None,
+            AgentKind::Sac | AgentKind::Dreamer => None,
             AgentKind::Drq => Some((
                 "configs/agents/drq.ron",
                 include_str!("../../../../configs/agents/drq.ron"),
@@ -535,6 +542,18 @@ pub struct Request {
 /// The task is the one named by `--task`, else by the `--config` file, else the base's.
 pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
     let wrap = |e: LocatedError| ConfigErrors(vec![e]);
+    if req.agent == Some(AgentKind::Dreamer) {
+        return Err(wrap(LocatedError {
+            origin: layers::Origin {
+                file: "command line (--agent)".into(),
+                line: 1,
+                col: 1,
+            },
+            message: "Dreamer is not a SAC agent: its runs are composed by `dreamer::compose` \
+                      (`rlatte train --agent dreamer`)"
+                .into(),
+        }));
+    }
     let mut layers = Layers::parse(BASE_RON, "configs/base.ron").map_err(wrap)?;
     let user = match &req.config_file {
         Some(p) => {
@@ -619,6 +638,35 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
         layers.overlay(f);
     }
     finish(layers)
+}
+
+/// What `plot` needs of any run folder's `config.ron`, SAC's or Dreamer's.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunIdentity {
+    /// The task.
+    pub task: Task,
+    /// The agent's label (as in run-folder names).
+    pub label: String,
+    /// The seed.
+    pub seed: u64,
+}
+
+/// Read the task, label and seed of the run whose `config.ron` is `path`.
+pub fn run_identity(path: &Path) -> Result<RunIdentity, ConfigErrors> {
+    if dreamer::is_dreamer_run(path) {
+        let c = dreamer::load_run_config(path)?;
+        return Ok(RunIdentity {
+            task: c.env.task,
+            label: c.label().to_string(),
+            seed: c.train.seed,
+        });
+    }
+    let c = load_run_config(path)?;
+    Ok(RunIdentity {
+        task: c.env.task,
+        label: c.label(),
+        seed: c.train.seed,
+    })
 }
 
 /// Load a run folder's `config.ron` (no overlays).

@@ -1,0 +1,375 @@
+//! `rlatte train --agent dreamer`: a Dreamer run (rlatte-dreamer) in a run
+//! folder like SAC's: `config.ron` (a [`DreamerExperiment`]), the git commit,
+//! `machine.csv`, `eval.csv` (the learning curve, as SAC's, so `plot` reads
+//! it), `train.csv` (episode rows), `dreamer.csv` (training-step metrics),
+//! TensorBoard events, and `checkpoints/` (the newest periodic one and
+//! `final`, with a `latest` pointer); `train --resume DIR` continues it. The
+//! run holds the folder's lock; SIGTERM/SIGINT checkpoint and exit 75.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use rlatte_dreamer::{
+    read_dreamer_checkpoint, write_dreamer_checkpoint, DreamerCheckpoint, DreamerCheckpointKind,
+    DreamerCheckpointSink, DreamerObserver, DreamerTrainer, TrainStepMetrics,
+};
+use rlatte_sac::{EpisodeMetrics, EvalMetrics, StepCounter, StopFlag};
+
+use crate::config::dreamer::{self as config, DreamerExperiment};
+use crate::csv::{CsvWriter, DreamerStepRow, EvalRow, TrainRow, TrainRowKind};
+use crate::progress::TrainProgress;
+use crate::run_dir::{self, files, RunDir};
+use crate::run_lock::RunLock;
+use crate::tensorboard::TensorBoard;
+
+/// `<runs-root>/<task>__dreamer__s<seed>__<time>`.
+pub fn default_run_dir(root: &Path, cfg: &DreamerExperiment) -> PathBuf {
+    root.join(run_dir::run_name(
+        cfg.env.task.name(),
+        cfg.label(),
+        cfg.train.seed,
+        &run_dir::timestamp(),
+    ))
+}
+
+/// Start a Dreamer run with the resolved `cfg` in `dir`.
+pub fn fresh(cfg: &DreamerExperiment, dir: &Path, device: &Device, stop: StopFlag) -> Result<()> {
+    if dir.join(files::CONFIG).exists() {
+        bail!(
+            "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
+            dir.display(),
+            dir.display()
+        );
+    }
+    let mut env = crate::envs::dreamer(cfg)?;
+    let mut eval_env = crate::envs::dreamer(cfg)?;
+    let mut trainer = DreamerTrainer::new(&cfg.dreamer, &cfg.train, env.spec(), device)
+        .context("the configuration does not fit the environment")?;
+    let run = RunDir::create(dir)?;
+    let _lock = RunLock::acquire(run.path())?;
+    if run.file(files::CONFIG).exists() {
+        bail!("{} was started by another run meanwhile", dir.display());
+    }
+    std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)
+        .with_context(|| format!("cannot write {}", run.file(files::CONFIG).display()))?;
+    run.write_git_commit()?;
+    tracing::info!(
+        "training dreamer on {} (seed {}, {} env steps) in {}",
+        cfg.env.task,
+        cfg.train.seed,
+        cfg.train.env_steps,
+        run.path().display()
+    );
+    drive(
+        cfg,
+        &run,
+        &mut trainer,
+        &mut *env,
+        &mut *eval_env,
+        None,
+        stop,
+    )
+}
+
+/// Continue the Dreamer run in `dir` from its latest checkpoint, to
+/// `env_steps` when given (a larger budget extends a finished run).
+pub fn resume(dir: &Path, env_steps: Option<u64>, device: &Device, stop: StopFlag) -> Result<()> {
+    let run = RunDir::open(dir)?;
+    let _lock = RunLock::acquire(run.path())?;
+    let mut cfg = config::load_run_config(&run.file(files::CONFIG))?;
+    let latest = rlatte_sac::DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
+        format!(
+            "{} has no checkpoint yet; delete the folder and start again with `train --agent dreamer --run-dir {}`",
+            dir.display(),
+            dir.display()
+        )
+    })?;
+    let ckpt = read_dreamer_checkpoint(&latest, device, true)
+        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    let start = ckpt.meta.state.counter.env_steps();
+    // A checkpoint at an episode end precedes the evaluation at its step,
+    // unless that evaluation was done (the final checkpoint follows it).
+    let eval_done = ckpt.meta.state.next_eval_at > start;
+    let budget = env_steps.unwrap_or(cfg.train.env_steps);
+    if start >= budget {
+        bail!(
+            "{} already reached {start} env steps (budget {budget}); pass a larger --env-steps to extend it",
+            dir.display()
+        );
+    }
+    if let Some(steps) = env_steps {
+        cfg.train.env_steps = steps;
+        std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)?;
+    }
+    if run.file(files::DONE).exists() {
+        std::fs::remove_file(run.file(files::DONE))?;
+    }
+    let mut env = crate::envs::dreamer(&cfg)?;
+    let mut eval_env = crate::envs::dreamer(&cfg)?;
+    let mut trainer =
+        DreamerTrainer::resume(ckpt, device).context("the checkpoint cannot be resumed")?;
+    trainer.set_env_steps(cfg.train.env_steps);
+    tracing::info!(
+        "resuming {} from {} at env step {start}",
+        run.path().display(),
+        latest.display()
+    );
+    drive(
+        &cfg,
+        &run,
+        &mut trainer,
+        &mut *env,
+        &mut *eval_env,
+        Some((start, eval_done)),
+        stop,
+    )
+}
+
+/// Keeps the newest periodic checkpoint and `final`, with a `latest` pointer.
+struct Sink {
+    root: PathBuf,
+}
+
+impl DreamerCheckpointSink for Sink {
+    fn save(
+        &mut self,
+        ckpt: &DreamerCheckpoint<'_>,
+        kind: DreamerCheckpointKind,
+    ) -> rlatte_dreamer::Result<()> {
+        let name = match kind {
+            DreamerCheckpointKind::Final => "final".to_string(),
+            _ => format!("step-{:010}", ckpt.state.counter.env_steps()),
+        };
+        let dir = self.root.join(&name);
+        write_dreamer_checkpoint(ckpt, kind, &dir)?;
+        rlatte_sac::fileio::atomic_write(&self.root.join("latest"), |w| {
+            std::io::Write::write_all(w, name.as_bytes())
+        })?;
+        if let Ok(entries) = std::fs::read_dir(&self.root) {
+            for e in entries.flatten() {
+                let old = e.file_name().to_string_lossy().starts_with("step-");
+                if old && e.path() != dir && e.path().is_dir() {
+                    if let Err(err) = std::fs::remove_dir_all(e.path()) {
+                        tracing::warn!(
+                            "cannot remove old checkpoint {}: {err}",
+                            e.path().display()
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Writes metrics to the CSV files, TensorBoard, the progress bar and the log.
+struct Observer {
+    eval: CsvWriter<EvalRow>,
+    train: CsvWriter<TrainRow>,
+    steps: CsvWriter<DreamerStepRow>,
+    progress: TrainProgress,
+    started: Instant,
+    update_every: u64,
+    tensorboard: Option<TensorBoard>,
+    error: Option<anyhow::Error>,
+}
+
+impl Observer {
+    fn record<T>(&mut self, r: Result<T>) {
+        if let (Err(e), true) = (r, self.error.is_none()) {
+            self.error = Some(e);
+        }
+    }
+
+    fn scalars(&mut self, step: u64, values: &[(&str, f64)], flush: bool) {
+        let Some(tb) = self.tensorboard.as_mut() else {
+            return;
+        };
+        let mut r = Ok(());
+        for (tag, v) in values {
+            if r.is_ok() {
+                r = tb.scalar(tag, step, *v);
+            }
+        }
+        if flush && r.is_ok() {
+            r = tb.flush();
+        }
+        self.record(r);
+    }
+}
+
+impl DreamerObserver for Observer {
+    fn on_episode(&mut self, m: &EpisodeMetrics) {
+        self.progress.episode(m.episode_return);
+        let row = TrainRow {
+            kind: Some(TrainRowKind::Episode),
+            env_step: m.total_env_steps,
+            episode: Some(m.episode),
+            episode_return: Some(m.episode_return),
+            episode_length: Some(m.agent_steps),
+            agent_steps_per_sec: Some(m.agent_steps_per_sec),
+            wall_s: self.started.elapsed().as_secs_f64(),
+            ..TrainRow::default()
+        };
+        let r = self.train.write(&row);
+        self.record(r);
+        self.scalars(
+            m.total_env_steps,
+            &[
+                ("train/episode_return", m.episode_return),
+                ("train/agent_steps_per_sec", m.agent_steps_per_sec),
+            ],
+            true,
+        );
+        self.progress.update(m.total_env_steps, None);
+    }
+
+    fn on_train_step(&mut self, m: &TrainStepMetrics, at: &StepCounter) {
+        let env_step = at.env_steps();
+        self.progress.update(env_step, Some(m.train_step + 1));
+        if m.train_step % self.update_every != 0 {
+            return;
+        }
+        let row = DreamerStepRow {
+            env_step,
+            train_step: m.train_step,
+            model_loss: m.model_loss,
+            image_log_lik: m.image_log_lik,
+            reward_log_lik: m.reward_log_lik,
+            kl: m.kl,
+            actor_loss: m.actor_loss,
+            value_loss: m.value_loss,
+            imagined_reward: m.imagined_reward,
+            actor_std: m.actor_std,
+            grad_norms: m.grad_norms,
+            wall_s: self.started.elapsed().as_secs_f64(),
+        };
+        let r = self.steps.write(&row);
+        self.record(r);
+        let f = f64::from;
+        self.scalars(
+            env_step,
+            &[
+                ("dreamer/model_loss", f(m.model_loss)),
+                ("dreamer/image_log_lik", f(m.image_log_lik)),
+                ("dreamer/reward_log_lik", f(m.reward_log_lik)),
+                ("dreamer/kl", f(m.kl)),
+                ("dreamer/actor_loss", f(m.actor_loss)),
+                ("dreamer/value_loss", f(m.value_loss)),
+                ("dreamer/imagined_reward", f(m.imagined_reward)),
+                ("dreamer/actor_std", f(m.actor_std)),
+            ],
+            false,
+        );
+    }
+
+    fn on_eval(&mut self, m: &EvalMetrics) {
+        let n = m.returns.len();
+        let std = (m
+            .returns
+            .iter()
+            .map(|r| (r - m.mean_return).powi(2))
+            .sum::<f64>()
+            / n.max(1) as f64)
+            .sqrt();
+        tracing::info!(
+            "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
+            m.env_steps,
+            m.mean_return,
+            std,
+            n
+        );
+        let row = EvalRow {
+            env_step: m.env_steps,
+            mean_return: m.mean_return,
+            std_return: std,
+            episodes: n,
+        };
+        let r = self.eval.write(&row);
+        self.record(r);
+        self.scalars(
+            m.env_steps,
+            &[
+                ("eval/mean_return", m.mean_return),
+                ("eval/std_return", std),
+            ],
+            true,
+        );
+    }
+}
+
+fn drive(
+    cfg: &DreamerExperiment,
+    run: &RunDir,
+    trainer: &mut DreamerTrainer,
+    env: &mut dyn rlatte_envs::Env,
+    eval_env: &mut dyn rlatte_envs::Env,
+    resumed: Option<(u64, bool)>,
+    stop: StopFlag,
+) -> Result<()> {
+    // On resume, drop what was logged after the checkpoint: it is logged again.
+    let start = resumed.map_or(0, |r| r.0);
+    let eval_keep = resumed.map(|(s, done)| s + u64::from(done));
+    let keep = resumed.map(|r| r.0);
+    let tensorboard = if cfg.log.tensorboard {
+        Some(TensorBoard::create(run.path(), keep)?)
+    } else {
+        None
+    };
+    let mut obs = Observer {
+        eval: CsvWriter::open(&run.file(files::EVAL_CSV), eval_keep)?,
+        train: CsvWriter::open(&run.file(files::TRAIN_CSV), keep)?,
+        steps: CsvWriter::open(&run.file(files::DREAMER_CSV), keep)?,
+        progress: TrainProgress::new(start, cfg.train.env_steps, trainer.agent().train_steps()),
+        started: Instant::now(),
+        update_every: cfg.log.update_every.max(1),
+        tensorboard,
+        error: None,
+    };
+    run.record_machine(start)?;
+    let mut sink = Sink {
+        root: run.checkpoints(),
+    };
+    std::fs::create_dir_all(&sink.root)
+        .with_context(|| format!("cannot create {}", sink.root.display()))?;
+    trainer.set_stop_flag(stop);
+    let result = trainer.run(env, eval_env, &mut obs, &mut sink);
+    let Observer {
+        progress,
+        mut error,
+        tensorboard,
+        ..
+    } = obs;
+    if let Some(mut tb) = tensorboard {
+        if let (Err(e), None) = (tb.flush(), &error) {
+            error = Some(e);
+        }
+    }
+    progress.finish();
+    let summary = result.context("training failed")?;
+    if let Some(e) = error {
+        return Err(e.context("writing the run's CSV or TensorBoard files failed"));
+    }
+    if summary.interrupted {
+        return Err(crate::signals::Interrupted(format!(
+            "signal received; checkpoint written at env step {} in {}; continue with `rlatte train --resume {}`",
+            summary.env_steps,
+            run.checkpoints().display(),
+            run.path().display()
+        ))
+        .into());
+    }
+    run.mark_finished(summary.env_steps)?;
+    tracing::info!(
+        "done: {} env steps{}; run folder {}",
+        summary.env_steps,
+        summary
+            .last_eval
+            .map(|e| format!(", last eval return {:.2}", e.mean_return))
+            .unwrap_or_default(),
+        run.path().display()
+    );
+    Ok(())
+}

@@ -1,0 +1,189 @@
+//! End-to-end tests of `rlatte train --agent dreamer`: a tiny Dreamer on
+//! cartpole (64×64 fast renders, small networks, 2,000 env steps at action
+//! repeat 2) writes a run folder like SAC's, resumes to a larger budget, and
+//! refuses flags and values that do not apply, with file, line and column.
+//! They need MuJoCo (rpath from .cargo/config.toml).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const TINY: &str = r#"// tiny Dreamer
+(
+    env: (render: (mode: Fast)),
+    dreamer: (cnn_depth: 2, deter_size: 8, stoch_size: 4, hidden_size: 8, units: 8,
+              horizon: 3, actor_mode_samples: 3),
+    train: (prefill_env_steps: 1000, train_every_env_steps: 500, train_steps: 2,
+            batch_size: 2, batch_length: 8, eval_every_env_steps: 1000, eval_episodes: 1,
+            checkpoint_every_env_steps: 1000),
+    log: (update_every: 1),
+)
+"#;
+
+fn rlatte(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rlatte"))
+        .args(args)
+        .current_dir(dir)
+        .env("RUST_LOG", "info")
+        .output()
+        .expect("the rlatte binary runs")
+}
+
+fn ok(dir: &Path, args: &[&str]) {
+    let out = rlatte(dir, args);
+    assert!(
+        out.status.success(),
+        "rlatte {args:?} failed:\nstdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn fails(dir: &Path, args: &[&str]) -> String {
+    let out = rlatte(dir, args);
+    assert!(!out.status.success(), "rlatte {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+fn column(run: &Path, file: &str, name: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(run.join(file)).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let i = header.iter().position(|h| *h == name).unwrap();
+    lines
+        .map(|l| l.split(',').nth(i).unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn dreamer_trains_in_a_run_folder_and_resumes_to_a_larger_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = dir.path().join("tiny.ron");
+    std::fs::write(&tiny, TINY).unwrap();
+    let tiny = tiny.to_str().unwrap();
+    ok(
+        dir.path(),
+        &[
+            "train",
+            "--agent",
+            "dreamer",
+            "--config",
+            tiny,
+            "--env-steps",
+            "2000",
+            "--seed",
+            "2",
+            "--runs-root",
+            "runs",
+        ],
+    );
+    let runs: Vec<PathBuf> = std::fs::read_dir(dir.path().join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(runs.len(), 1);
+    let run = &runs[0];
+    let name = run.file_name().unwrap().to_string_lossy().to_string();
+    assert!(
+        name.starts_with("cartpole_swingup__dreamer__s2__"),
+        "{name}"
+    );
+    assert_eq!(column(run, "eval.csv", "env_step"), ["0", "1000", "2000"]);
+    // Two episodes of 500 agent steps.
+    let kinds = column(run, "train.csv", "kind");
+    assert_eq!(kinds, ["episode", "episode"]);
+    assert_eq!(column(run, "train.csv", "env_step"), ["1000", "2000"]);
+    // Training rounds at 1000 and 1500 env steps, two steps each.
+    assert_eq!(
+        column(run, "dreamer.csv", "env_step"),
+        ["1000", "1000", "1500", "1500"]
+    );
+    for v in column(run, "dreamer.csv", "model_loss") {
+        assert!(v.parse::<f32>().unwrap().is_finite(), "{v}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(run.join("checkpoints/latest")).unwrap(),
+        "final"
+    );
+    assert!(run.join("DONE").exists());
+    assert!(run.join("tensorboard").is_dir());
+    let config = std::fs::read_to_string(run.join("config.ron")).unwrap();
+    assert!(
+        config.contains("dreamer:") && config.contains("batch_length: 8"),
+        "{config}"
+    );
+
+    // Extend it: the final checkpoint followed the evaluation at 2000.
+    let r = run.to_str().unwrap();
+    let e = fails(dir.path(), &["train", "--resume", r, "--seed", "3"]);
+    assert!(e.contains("only --env-steps"), "{e}");
+    let e = fails(dir.path(), &["train", "--resume", r]);
+    assert!(e.contains("already reached 2000"), "{e}");
+    ok(dir.path(), &["train", "--resume", r, "--env-steps", "3000"]);
+    assert_eq!(
+        column(run, "eval.csv", "env_step"),
+        ["0", "1000", "2000", "3000"]
+    );
+    assert_eq!(
+        column(run, "train.csv", "env_step"),
+        ["1000", "2000", "3000"]
+    );
+    let steps: Vec<u64> = column(run, "dreamer.csv", "train_step")
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert_eq!(steps, (0..8).collect::<Vec<_>>());
+    // `plot` reads the Dreamer run like any other.
+    let png = dir.path().join("curve.png");
+    ok(
+        dir.path(),
+        &[
+            "plot",
+            dir.path().join("runs").to_str().unwrap(),
+            "--out",
+            png.to_str().unwrap(),
+        ],
+    );
+    assert!(std::fs::metadata(&png).unwrap().len() > 0);
+    let e = fails(dir.path(), &["eval", "--run-dir", r]);
+    assert!(e.contains("is a Dreamer run"), "{e}");
+}
+
+#[test]
+fn dreamer_refuses_sac_flags_and_locates_bad_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = fails(
+        dir.path(),
+        &["train", "--agent", "dreamer", "--encoder", "pixel"],
+    );
+    assert!(e.contains("--agent dreamer has its own networks"), "{e}");
+    let bad = dir.path().join("bad.ron");
+    std::fs::write(&bad, "(\n    dreamer: (horizon: 1),\n)\n").unwrap();
+    let e = fails(
+        dir.path(),
+        &[
+            "train",
+            "--agent",
+            "dreamer",
+            "--config",
+            bad.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        e.contains("bad.ron:2:") && e.contains("dreamer.horizon"),
+        "{e}"
+    );
+    std::fs::write(&bad, "(env: (render: (width: 84, height: 84)))").unwrap();
+    let e = fails(
+        dir.path(),
+        &[
+            "train",
+            "--agent",
+            "dreamer",
+            "--config",
+            bad.to_str().unwrap(),
+        ],
+    );
+    assert!(e.contains("bad.ron:1:") && e.contains("env.render"), "{e}");
+    let e = fails(dir.path(), &["sweep", "--encoders", "dreamer"]);
+    assert!(e.contains("sweeps do not run Dreamer yet"), "{e}");
+}
