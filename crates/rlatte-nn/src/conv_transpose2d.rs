@@ -3,9 +3,9 @@
 //! Dreamer's image decoder uses it, with Glorot-uniform or orthogonal init and
 //! an optional ReLU.
 //!
-//! The computation is candle's `conv_transpose2d`, whose backward candle
-//! provides (a convolution for the input gradient, a dilated convolution for
-//! the kernel gradient).
+//! The computation is [`crate::kernels::conv_transpose2d`] (im2col / col2im
+//! and GEMMs, with backward) for f32 CPU tensors, candle's own
+//! `conv_transpose2d` otherwise.
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
@@ -115,7 +115,7 @@ impl ConvTranspose2d {
 impl Module for ConvTranspose2d {
     /// `x: [B, in, H, W] → [B, out, (H−1)s+k, (W−1)s+k]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = x.conv_transpose2d(&self.weight, 0, 0, self.cfg.stride, 1)?;
+        let y = crate::kernels::conv_transpose2d(x, &self.weight, self.cfg.stride)?;
         let y = y.broadcast_add(&self.bias.reshape((1, self.cfg.out_channels, 1, 1))?)?;
         if self.cfg.relu {
             y.relu()
@@ -253,5 +253,62 @@ mod tests {
         assert!(w.iter().all(|v| v.abs() <= limit));
         assert!(w.iter().any(|v| v.abs() > 0.9 * limit));
         assert!(ConvTranspose2d::new(&ConvTranspose2dConfig { stride: 0, ..cfg }, g.vb()).is_err());
+    }
+
+    #[test]
+    fn the_fast_f32_op_matches_candles_forward_and_gradients() {
+        let dev = Device::Cpu;
+        // (batch, in, out, k, stride, h, w): the decoder's 1×1 first layer,
+        // batch 1, odd sizes.
+        for (n, (b, i, o, k, s, h, w)) in [
+            (5, 16, 8, 5, 2, 1, 1),
+            (1, 3, 2, 6, 2, 5, 4),
+            (3, 7, 5, 4, 3, 3, 6),
+            (2, 4, 3, 5, 1, 2, 3),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let x = Var::from_tensor(&randn(n as u64, 0f32, 1.0, (b, i, h, w), &dev)).unwrap();
+            let wt =
+                Var::from_tensor(&randn(50 + n as u64, 0f32, 0.3, (i, o, k, k), &dev)).unwrap();
+            let fast = crate::kernels::conv_transpose2d(x.as_tensor(), wt.as_tensor(), s).unwrap();
+            let slow = x
+                .as_tensor()
+                .conv_transpose2d(wt.as_tensor(), 0, 0, s, 1)
+                .unwrap();
+            assert_eq!(fast.dims(), slow.dims());
+            let target = randn(99, 0f32, 1.0, fast.dims(), &dev);
+            let close = |a: &Tensor, b: &Tensor, what: &str| {
+                let scale = b
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    .max(1.0);
+                let d = (a - b)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(d <= 1e-4 * scale, "case {n} {what}: {d} (scale {scale})");
+            };
+            close(&fast, &slow, "forward");
+            let loss = |y: &Tensor| (y * &target).unwrap().sum_all().unwrap();
+            let gf = loss(&fast).backward().unwrap();
+            let gs = loss(&slow).backward().unwrap();
+            for (v, what) in [(&x, "input gradient"), (&wt, "kernel gradient")] {
+                close(
+                    gf.get(v.as_tensor()).unwrap(),
+                    gs.get(v.as_tensor()).unwrap(),
+                    what,
+                );
+            }
+        }
     }
 }

@@ -24,6 +24,7 @@ mod amx;
 mod chain;
 mod conv_cpu;
 mod conv_op;
+mod conv_transpose;
 mod dense;
 mod direct;
 mod im2col;
@@ -37,6 +38,7 @@ use candle_core::{DType, Result, Tensor};
 
 pub use chain::{conv_chain, ChainLayer};
 use conv_op::FastConv2d;
+pub use conv_transpose::conv_transpose2d;
 pub(crate) use direct::available as avx512f_available;
 pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};

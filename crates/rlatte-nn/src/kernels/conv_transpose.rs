@@ -1,0 +1,248 @@
+//! The CPU transposed convolution behind [`crate::ConvTranspose2d`]:
+//! [`conv_transpose2d`], a candle custom op with backward, for contiguous
+//! f32 tensors on the CPU (anything else runs candle's own
+//! `conv_transpose2d`).
+//!
+//! A transposed convolution of `x: [B, I, H, W]` with `w: [I, O, K, K]` and
+//! stride `s` is the input gradient of the convolution whose input is the
+//! `[O, (H−1)s+K, (W−1)s+K]` output and whose kernel is `w` read as
+//! `[I (out), O (in), K, K]`. So, per sample, with that convolution's
+//! geometry `g` (`kdim = O·K·K`):
+//!
+//! - forward: `cols = wᵀ · x` (`[kdim, H·W]`), then `col2im(g, cols)`;
+//! - input gradient: `w · im2col(g, dy)` (the convolution's forward);
+//! - kernel gradient: `Σ_b x_b · im2col(g, dy_b)ᵀ`.
+//!
+//! The GEMMs are the `gemm` crate's; samples run in parallel over rayon. A
+//! 1×1 input (the decoder's first layer) is one GEMM over the whole batch.
+
+use candle_core::{CpuStorage, CustomOp2, Error, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::conv_op::{f32_slice, with_cpu_f32};
+use super::im2col::{col2im, im2col, ConvGeom};
+use super::sgemm::{sgemm, MatRef};
+
+/// `x.conv_transpose2d(w, padding 0, output padding 0, stride, dilation 1)`.
+pub fn conv_transpose2d(x: &Tensor, w: &Tensor, stride: usize) -> Result<Tensor> {
+    let fast = x.device().is_cpu()
+        && x.dtype() == candle_core::DType::F32
+        && w.dtype() == candle_core::DType::F32;
+    if !fast {
+        return x.conv_transpose2d(w, 0, 0, stride, 1);
+    }
+    let (b, i, h, wd) = x.dims4()?;
+    let (wi, o, k, k2) = w.dims4()?;
+    if wi != i || k != k2 {
+        candle_core::bail!(
+            "conv_transpose2d: input {:?} and kernel {:?} do not match",
+            x.dims(),
+            w.dims()
+        );
+    }
+    let (oh, ow) = ((h.max(1) - 1) * stride + k, (wd.max(1) - 1) * stride + k);
+    let geom = ConvGeom::new(b, o, oh, ow, i, k, stride, 0)
+        .filter(|g| g.oh == h && g.ow == wd)
+        .ok_or_else(|| Error::Msg("conv_transpose2d: invalid geometry".into()))?;
+    x.contiguous()?
+        .apply_op2(&w.contiguous()?, ConvTranspose { geom })
+}
+
+/// The op; `geom` is the adjoint convolution's (see the module docs).
+struct ConvTranspose {
+    geom: ConvGeom,
+}
+
+impl ConvTranspose {
+    fn forward(&self, x: &[f32], w: &[f32]) -> Vec<f32> {
+        let g = &self.geom;
+        let (i, hw, kdim, out_len) = (g.c_out, g.out_hw(), g.kdim(), g.in_len());
+        let mut y = vec![0.0f32; g.batch * out_len];
+        let wt = MatRef::row_major(w, i, kdim).t(); // [kdim, I]
+        if hw == 1 {
+            // cols for every sample at once: [B, kdim] = x [B, I] · w [I, kdim]
+            let mut cols = vec![0.0f32; g.batch * kdim];
+            let xm = MatRef::row_major(x, g.batch, i);
+            sgemm(
+                &mut cols,
+                xm,
+                MatRef::row_major(w, i, kdim),
+                false,
+                Parallelism::Rayon(0),
+            );
+            y.par_chunks_mut(out_len)
+                .zip(cols.par_chunks(kdim))
+                .for_each(|(yb, cb)| col2im(g, cb, yb));
+            return y;
+        }
+        y.par_chunks_mut(out_len)
+            .zip(x.par_chunks(i * hw))
+            .for_each_init(
+                || vec![0.0f32; kdim * hw],
+                |cols, (yb, xb)| {
+                    sgemm(
+                        cols,
+                        wt,
+                        MatRef::row_major(xb, i, hw),
+                        false,
+                        Parallelism::None,
+                    );
+                    col2im(g, cols, yb);
+                },
+            );
+        y
+    }
+
+    /// `(dx, dw)` for the output gradient `dy`.
+    fn backward(
+        &self,
+        x: &[f32],
+        w: &[f32],
+        dy: &[f32],
+        need_dx: bool,
+        need_dw: bool,
+    ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+        let g = &self.geom;
+        let (i, hw, kdim, out_len) = (g.c_out, g.out_hw(), g.kdim(), g.in_len());
+        let wm = MatRef::row_major(w, i, kdim);
+        if hw == 1 {
+            let mut gcols = vec![0.0f32; g.batch * kdim];
+            gcols
+                .par_chunks_mut(kdim)
+                .zip(dy.par_chunks(out_len))
+                .for_each(|(c, d)| im2col(g, d, c));
+            let gm = MatRef::row_major(&gcols, g.batch, kdim);
+            let dx = need_dx.then(|| {
+                let mut dx = vec![0.0f32; g.batch * i];
+                sgemm(&mut dx, gm, wm.t(), false, Parallelism::Rayon(0));
+                dx
+            });
+            let dw = need_dw.then(|| {
+                let mut dw = vec![0.0f32; i * kdim];
+                let xt = MatRef::row_major(x, g.batch, i).t();
+                sgemm(&mut dw, xt, gm, false, Parallelism::Rayon(0));
+                dw
+            });
+            return (dx, dw);
+        }
+        let mut dx = vec![0.0f32; if need_dx { g.batch * i * hw } else { 0 }];
+        // Per rayon chunk of samples: its own kernel-gradient accumulator.
+        let chunk = g
+            .batch
+            .div_ceil(rayon::current_num_threads().max(1) * 4)
+            .max(1);
+        let dx_chunks: Vec<&mut [f32]> = if need_dx {
+            dx.chunks_mut(chunk * i * hw).collect()
+        } else {
+            Vec::new()
+        };
+        let work: Vec<(usize, Option<&mut [f32]>)> = if need_dx {
+            dx_chunks
+                .into_iter()
+                .enumerate()
+                .map(|(c, d)| (c, Some(d)))
+                .collect()
+        } else {
+            (0..g.batch.div_ceil(chunk)).map(|c| (c, None)).collect()
+        };
+        let partial: Vec<Vec<f32>> = work
+            .into_par_iter()
+            .map(|(c, mut dxc)| {
+                let mut gcols = vec![0.0f32; kdim * hw];
+                let mut dw = vec![0.0f32; if need_dw { i * kdim } else { 0 }];
+                let (b0, b1) = (c * chunk, ((c + 1) * chunk).min(g.batch));
+                for (j, s) in (b0..b1).enumerate() {
+                    im2col(g, &dy[s * out_len..(s + 1) * out_len], &mut gcols);
+                    let gm = MatRef::row_major(&gcols, kdim, hw);
+                    if let Some(d) = dxc.as_deref_mut() {
+                        sgemm(
+                            &mut d[j * i * hw..(j + 1) * i * hw],
+                            wm,
+                            gm,
+                            false,
+                            Parallelism::None,
+                        );
+                    }
+                    if need_dw {
+                        let xb = MatRef::row_major(&x[s * i * hw..(s + 1) * i * hw], i, hw);
+                        sgemm(&mut dw, xb, gm.t(), true, Parallelism::None);
+                    }
+                }
+                dw
+            })
+            .collect();
+        let dw = need_dw.then(|| {
+            let mut dw = vec![0.0f32; i * kdim];
+            for p in &partial {
+                for (a, b) in dw.iter_mut().zip(p) {
+                    *a += b;
+                }
+            }
+            dw
+        });
+        (need_dx.then_some(dx), dw)
+    }
+}
+
+impl CustomOp2 for ConvTranspose {
+    fn name(&self) -> &'static str {
+        "rlatte-conv-transpose2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = &self.geom;
+        let x = f32_slice(s1, l1, "input")?;
+        let w = f32_slice(s2, l2, "weight")?;
+        if x.len() != g.batch * g.c_out * g.out_hw() || w.len() != g.c_out * g.kdim() {
+            return Err(Error::Msg(
+                "conv_transpose2d: operand sizes do not match the geometry".into(),
+            ));
+        }
+        Ok((
+            CpuStorage::F32(self.forward(x, w)),
+            Shape::from((g.batch, g.c_in, g.h, g.w)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = &self.geom;
+        let (need_dx, need_dw) = (x.track_op(), w.track_op());
+        if !(need_dx || need_dw) {
+            return Ok((None, None));
+        }
+        let grad = grad.contiguous()?;
+        let (dx, dw) = with_cpu_f32(x, "input", |xs| {
+            with_cpu_f32(w, "weight", |ws| {
+                with_cpu_f32(&grad, "output gradient", |dys| {
+                    if dys.len() != g.batch * g.in_len() {
+                        return Err(Error::Msg(
+                            "conv_transpose2d: gradient size does not match the output".into(),
+                        ));
+                    }
+                    Ok(self.backward(xs, ws, dys, need_dx, need_dw))
+                })
+            })
+        })?;
+        let dev = x.device();
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, (g.batch, g.c_out, g.oh, g.ow), dev))
+            .transpose()?;
+        let dw = dw
+            .map(|v| Tensor::from_vec(v, (g.c_out, g.c_in, g.k, g.k), dev))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
