@@ -31,6 +31,7 @@ mod amx;
 mod chain;
 mod conv_cpu;
 mod conv_op;
+mod conv_transpose;
 mod dense;
 mod direct;
 mod im2col;
@@ -45,6 +46,7 @@ use candle_core::{DType, Result, Tensor};
 
 pub use chain::{conv_chain, ChainLayer};
 use conv_op::FastConv2d;
+pub use conv_transpose::conv_transpose2d;
 pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 use im2col::ConvGeom;
