@@ -229,7 +229,7 @@ impl DreamerObserver for Observer {
     fn on_train_step(&mut self, m: &TrainStepMetrics, at: &StepCounter) {
         let env_step = at.env_steps();
         self.progress.update(env_step, Some(m.train_step + 1));
-        if m.train_step % self.update_every != 0 {
+        if !m.train_step.is_multiple_of(self.update_every) {
             return;
         }
         let row = DreamerStepRow {
