@@ -4,6 +4,9 @@
 //! column, resuming an interrupted run from its checkpoint, and `sweep`
 //! skipping finished runs. They need MuJoCo (rpath from .cargo/config.toml).
 
+mod common;
+
+use common::tensorboard_scalars;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -761,38 +764,6 @@ fn sigterm_checkpoints_and_the_resumed_run_logs_nothing_twice() {
 /// The event files of a run (their number) and the `tag` scalars TensorBoard
 /// shows from them: a file's `SessionLog.START` at step s drops the earlier
 /// files' events from step s on.
-fn tensorboard_scalars(run: &Path, tag: &str) -> (usize, Vec<(i64, f32)>) {
-    use tfrecord::protobuf::{event::What, session_log::SessionStatus, summary};
-    let mut files: Vec<PathBuf> = std::fs::read_dir(run.join("tensorboard"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .collect();
-    files.sort();
-    let mut shown: Vec<(i64, f32)> = Vec::new();
-    for f in &files {
-        let events = tfrecord::EventIter::open(f, Default::default()).unwrap();
-        for ev in events {
-            let ev = ev.unwrap();
-            match ev.what {
-                Some(What::SessionLog(s)) if s.status == SessionStatus::Start as i32 => {
-                    shown.retain(|(step, _)| *step < ev.step)
-                }
-                Some(What::Summary(s)) => {
-                    for v in s.value {
-                        if let (true, Some(summary::value::Value::SimpleValue(x))) =
-                            (v.tag == tag, v.value)
-                        {
-                            shown.push((ev.step, x));
-                        }
-                    }
-                }
-                _ => {}
-            }
-        }
-    }
-    (files.len(), shown)
-}
 
 #[test]
 fn drq_is_a_whole_agent_for_train_and_sweep() {

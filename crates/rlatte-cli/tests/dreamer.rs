@@ -4,6 +4,8 @@
 //! refuses flags and values that do not apply, with file, line and column.
 //! They need MuJoCo (rpath from .cargo/config.toml).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -127,6 +129,11 @@ fn dreamer_trains_in_a_run_folder_and_resumes_to_a_larger_budget() {
         column(run, "train.csv", "env_step"),
         ["1000", "2000", "3000"]
     );
+    // TensorBoard shows every evaluation once, the one at 2000 kept across the restart.
+    let (files, shown) = common::tensorboard_scalars(run, "eval/mean_return");
+    assert_eq!(files, 2);
+    let at: Vec<i64> = shown.iter().map(|p| p.0).collect();
+    assert_eq!(at, vec![0, 1000, 2000, 3000]);
     let steps: Vec<u64> = column(run, "dreamer.csv", "train_step")
         .iter()
         .map(|s| s.parse().unwrap())

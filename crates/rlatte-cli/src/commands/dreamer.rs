@@ -313,14 +313,18 @@ fn drive(
     let start = resumed.map_or(0, |r| r.0);
     let eval_keep = resumed.map(|(s, done)| s + u64::from(done));
     let keep = resumed.map(|r| r.0);
+    // The CSV files are trimmed first, so the rows at the resume step that
+    // they keep are the ones written to TensorBoard again after its marker.
+    let eval = CsvWriter::open(&run.file(files::EVAL_CSV), eval_keep)?;
+    let train = CsvWriter::open(&run.file(files::TRAIN_CSV), keep)?;
     let tensorboard = if cfg.log.tensorboard {
-        Some(TensorBoard::create(run.path(), keep)?)
+        Some(super::train::open_tensorboard(run, keep)?)
     } else {
         None
     };
     let mut obs = Observer {
-        eval: CsvWriter::open(&run.file(files::EVAL_CSV), eval_keep)?,
-        train: CsvWriter::open(&run.file(files::TRAIN_CSV), keep)?,
+        eval,
+        train,
         steps: CsvWriter::open(&run.file(files::DREAMER_CSV), keep)?,
         progress: TrainProgress::new(start, cfg.train.env_steps, trainer.agent().train_steps()),
         started: Instant::now(),

@@ -451,19 +451,19 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
 /// the earlier files from the checkpoint's env step on; the rows at that
 /// very step that the CSV files keep (an evaluation done before the
 /// checkpoint, the episode that ended there) are logged again after it.
-fn open_tensorboard(run: &RunDir, resumed: Option<Resumed>) -> Result<TensorBoard> {
-    let Some(r) = resumed else {
+pub(crate) fn open_tensorboard(run: &RunDir, resumed_at: Option<u64>) -> Result<TensorBoard> {
+    let Some(at) = resumed_at else {
         return TensorBoard::create(run.path(), None);
     };
-    let mut tb = TensorBoard::create(run.path(), Some(r.env_step))?;
+    let mut tb = TensorBoard::create(run.path(), Some(at))?;
     for row in crate::csv::read_eval(&run.file(files::EVAL_CSV))? {
-        if row.env_step >= r.env_step {
+        if row.env_step >= at {
             tb.scalar("eval/mean_return", row.env_step, row.mean_return)?;
             tb.scalar("eval/std_return", row.env_step, row.std_return)?;
         }
     }
     for (step, ret, sps) in crate::csv::read_episodes(&run.file(files::TRAIN_CSV))? {
-        if step >= r.env_step {
+        if step >= at {
             tb.scalar("train/episode_return", step, ret)?;
             tb.scalar("train/agent_steps_per_sec", step, sps)?;
         }
@@ -498,7 +498,7 @@ fn drive(
     run.record_machine(start)?;
     let updates = trainer.agent().updates();
     let tensorboard = if cfg.log.tensorboard {
-        Some(open_tensorboard(run, resumed)?)
+        Some(open_tensorboard(run, resumed.map(|r| r.env_step))?)
     } else {
         None
     };

@@ -1,0 +1,40 @@
+//! Helpers shared by the CLI's integration tests: reading back the
+//! TensorBoard scalars of a run folder as TensorBoard shows them.
+
+use std::path::{Path, PathBuf};
+
+/// The number of event files in `<run>/tensorboard/` and the `(step, value)`
+/// points of `tag` that TensorBoard shows: a `SessionLog.START` at step `s`
+/// drops the points from `s` on that earlier files logged.
+pub fn tensorboard_scalars(run: &Path, tag: &str) -> (usize, Vec<(i64, f32)>) {
+    use tfrecord::protobuf::{event::What, session_log::SessionStatus, summary};
+    let mut files: Vec<PathBuf> = std::fs::read_dir(run.join("tensorboard"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    files.sort();
+    let mut shown: Vec<(i64, f32)> = Vec::new();
+    for f in &files {
+        let events = tfrecord::EventIter::open(f, Default::default()).unwrap();
+        for ev in events {
+            let ev = ev.unwrap();
+            match ev.what {
+                Some(What::SessionLog(s)) if s.status == SessionStatus::Start as i32 => {
+                    shown.retain(|(step, _)| *step < ev.step)
+                }
+                Some(What::Summary(s)) => {
+                    for v in s.value {
+                        if let (true, Some(summary::value::Value::SimpleValue(x))) =
+                            (v.tag == tag, v.value)
+                        {
+                            shown.push((ev.step, x));
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    (files.len(), shown)
+}
