@@ -259,12 +259,16 @@ mod tests {
     fn the_fast_f32_op_matches_candles_forward_and_gradients() {
         let dev = Device::Cpu;
         // (batch, in, out, k, stride, h, w): the decoder's 1×1 first layer,
-        // batch 1, odd sizes.
+        // batch 1, odd sizes; batches of 23 and 37 put several samples into
+        // each GEMM (inputs of 25 and 12 positions), the last group short,
+        // on one thread as on several.
         for (n, (b, i, o, k, s, h, w)) in [
             (5, 16, 8, 5, 2, 1, 1),
             (1, 3, 2, 6, 2, 5, 4),
             (3, 7, 5, 4, 3, 3, 6),
             (2, 4, 3, 5, 1, 2, 3),
+            (23, 6, 4, 5, 2, 5, 5),
+            (37, 5, 3, 6, 2, 3, 4),
         ]
         .into_iter()
         .enumerate()

@@ -203,6 +203,54 @@ fn encoder_like_shapes_match_candle() {
     }
 }
 
+/// Dreamer's deep encoder layers (few output positions over long patches:
+/// the im2col path, several samples per GEMM, see `direct::prefers_gemm`),
+/// and padded small layers, at batch sizes that leave a short last group.
+#[test]
+fn few_position_layers_share_gemms_and_match_candle() {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let base = Case {
+        batch: 13,
+        c_in: 64,
+        h: 6,
+        w: 6,
+        c_out: 9,
+        k: 4,
+        stride: 2,
+        padding: 0,
+        relu: true,
+        bias: true,
+        input_grad: true,
+    };
+    let cases = [
+        base, // 2×2 outputs over 1,024-long patches
+        Case { batch: 1, ..base },
+        Case {
+            batch: 29,
+            c_in: 65,
+            h: 14,
+            w: 14,
+            c_out: 5,
+            relu: false,
+            ..base
+        }, // 6×6 outputs
+        Case {
+            batch: 37,
+            c_in: 3,
+            h: 7,
+            w: 7,
+            c_out: 4,
+            k: 3,
+            padding: 1,
+            input_grad: false,
+            ..base
+        }, // padded, 4×4 outputs
+    ];
+    for c in &cases {
+        check(c, &mut rng);
+    }
+}
+
 #[test]
 fn random_shapes_strides_paddings_match_candle() {
     let mut rng = ChaCha8Rng::seed_from_u64(2024);

@@ -2,14 +2,17 @@
 //! per-sample im2col + one sgemm per sample, bias and ReLU fused into the
 //! output pass, rayon over the batch, per-thread partial sums for the weight
 //! and bias gradients. A 1×1 stride-1 unpadded convolution skips im2col (the
-//! input already is the patch matrix).
+//! input already is the patch matrix). Where a sample has few output
+//! positions (Dreamer's encoder: 14×14, 6×6, 2×2), the patches of several
+//! samples sit side by side in one matrix, so each sgemm gets at least
+//! [`GROUP_COLUMNS`] columns instead of a handful.
 
 use std::cell::RefCell;
 
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::im2col::{col2im, im2col, ConvGeom};
+use super::im2col::{col2im, col2im_ld, im2col, im2col_ld, ConvGeom};
 use super::isa::CpuIsa;
 use super::sgemm::{sgemm, MatRef};
 
@@ -74,6 +77,23 @@ fn split(batch: usize) -> (usize, Parallelism) {
     }
 }
 
+/// Output positions (GEMM columns) below which the im2col path puts several
+/// samples into one sgemm: a product with 4 or 36 columns runs at a small
+/// fraction of the machine's speed.
+pub(crate) const GROUP_COLUMNS: usize = 512;
+
+/// Samples per sgemm on the im2col path, for tasks of `per` samples: 1 (one
+/// product per sample, the layout every other kernel here shares) unless a
+/// sample has fewer than [`GROUP_COLUMNS`] output positions.
+fn group_size(g: &ConvGeom, per: usize) -> usize {
+    let ohw = g.out_hw();
+    if g.is_pointwise() || ohw == 0 || ohw >= GROUP_COLUMNS {
+        1
+    } else {
+        (GROUP_COLUMNS / ohw).clamp(1, per.max(1))
+    }
+}
+
 /// `relu?(conv(x, w) + b)` for a whole batch; returns `[batch, c_out, oh, ow]`.
 /// The direct kernels of `isa` take the geometries they support.
 pub(crate) fn forward(
@@ -97,6 +117,41 @@ pub(crate) fn forward(
     }
     let (per, par) = split(g.batch);
     let wm = MatRef::row_major(w, g.c_out, kdim);
+    let group = group_size(g, per);
+    if group > 1 {
+        y.par_chunks_mut(per * out_len)
+            .zip(x.par_chunks(per * in_len))
+            .for_each(|(ys, xs)| {
+                let mut col = take_scratch(kdim * group * ohw);
+                let mut prod = take_scratch(g.c_out * group * ohw);
+                for (yg, xg) in ys
+                    .chunks_mut(group * out_len)
+                    .zip(xs.chunks(group * in_len))
+                {
+                    let cols = (xg.len() / in_len) * ohw;
+                    for (j, x_b) in xg.chunks(in_len).enumerate() {
+                        im2col_ld(g, x_b, &mut col[j * ohw..], cols);
+                    }
+                    let rhs = MatRef::row_major(&col[..kdim * cols], kdim, cols);
+                    sgemm(&mut prod[..g.c_out * cols], wm, rhs, false, par);
+                    for (j, y_b) in yg.chunks_mut(out_len).enumerate() {
+                        for (c, (row, &bc)) in y_b.chunks_mut(ohw).zip(b).enumerate() {
+                            let src = &prod[c * cols + j * ohw..c * cols + (j + 1) * ohw];
+                            if relu {
+                                row.iter_mut()
+                                    .zip(src)
+                                    .for_each(|(v, &p)| *v = (p + bc).max(0.0));
+                            } else {
+                                row.iter_mut().zip(src).for_each(|(v, &p)| *v = p + bc);
+                            }
+                        }
+                    }
+                }
+                put_scratch(col);
+                put_scratch(prod);
+            });
+        return y;
+    }
     y.par_chunks_mut(per * out_len)
         .zip(x.par_chunks(per * in_len))
         .for_each(|(ys, xs)| {
@@ -182,6 +237,10 @@ fn im2col_backward(
     let wt = MatRef::row_major(w, g.c_out, kdim).t();
     let dw_len = if need.dw { g.c_out * kdim } else { 0 };
     let db_len = if need.db { g.c_out } else { 0 };
+    let group = group_size(g, per);
+    if group > 1 {
+        return grouped_backward(g, x, w, y, dy, relu, need, group);
+    }
 
     // Processes samples [first, first + n) and returns (dw, db) partial sums.
     let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
@@ -246,6 +305,101 @@ fn im2col_backward(
         (dw, db)
     };
 
+    let mut dx = need.dx.then(|| super::par_filled(g.batch * in_len, 0.0f32));
+    let partials = per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
+    let (dw, db) = sum_partials(&partials, need, dw_len, db_len);
+    ConvGrads { dx, dw, db }
+}
+
+/// [`im2col_backward`] with `group` samples per sgemm (see [`group_size`]):
+/// the masked output gradients and the patches of a group side by side.
+#[allow(clippy::too_many_arguments)]
+fn grouped_backward(
+    g: &ConvGeom,
+    x: &[f32],
+    w: &[f32],
+    y: &[f32],
+    dy: &[f32],
+    relu: bool,
+    need: GradMask,
+    group: usize,
+) -> ConvGrads {
+    let (in_len, out_len, ohw, kdim) = (g.in_len(), g.out_len(), g.out_hw(), g.kdim());
+    let (per, par) = split(g.batch);
+    let wt = MatRef::row_major(w, g.c_out, kdim).t();
+    let dw_len = if need.dw { g.c_out * kdim } else { 0 };
+    let db_len = if need.db { g.c_out } else { 0 };
+    let work = |first: usize, dx_chunk: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+        let end = first + per.min(g.batch - first);
+        let mut dw = vec![0.0f32; dw_len];
+        let mut db = vec![0.0f32; db_len];
+        let mut gm = take_scratch(g.c_out * group * ohw);
+        let mut col = if need.dw {
+            take_scratch(kdim * group * ohw)
+        } else {
+            Vec::new()
+        };
+        let mut dcol = if need.dx {
+            take_scratch(kdim * group * ohw)
+        } else {
+            Vec::new()
+        };
+        let mut dx_groups = dx_chunk.map(|d| d.chunks_mut(group * in_len));
+        let mut s0 = first;
+        while s0 < end {
+            let gn = group.min(end - s0);
+            let cols = gn * ohw;
+            for j in 0..gn {
+                let s = s0 + j;
+                let (dy_b, y_b) = (
+                    &dy[s * out_len..(s + 1) * out_len],
+                    &y[s * out_len..(s + 1) * out_len],
+                );
+                for c in 0..g.c_out {
+                    let dst = &mut gm[c * cols + j * ohw..c * cols + (j + 1) * ohw];
+                    let src = &dy_b[c * ohw..(c + 1) * ohw];
+                    if relu {
+                        let out = &y_b[c * ohw..(c + 1) * ohw];
+                        for ((o, &d), &v) in dst.iter_mut().zip(src).zip(out) {
+                            *o = if v > 0.0 { d } else { 0.0 };
+                        }
+                    } else {
+                        dst.copy_from_slice(src);
+                    }
+                }
+            }
+            let gmat = MatRef::row_major(&gm[..g.c_out * cols], g.c_out, cols);
+            if need.db {
+                for (acc, row) in db.iter_mut().zip(gm[..g.c_out * cols].chunks(cols)) {
+                    *acc += sum_f32(row);
+                }
+            }
+            if need.dw {
+                for j in 0..gn {
+                    let s = s0 + j;
+                    im2col_ld(
+                        g,
+                        &x[s * in_len..(s + 1) * in_len],
+                        &mut col[j * ohw..],
+                        cols,
+                    );
+                }
+                let colm = MatRef::row_major(&col[..kdim * cols], kdim, cols);
+                sgemm(&mut dw, gmat, colm.t(), true, par);
+            }
+            if let Some(dx_g) = dx_groups.as_mut().and_then(|it| it.next()) {
+                sgemm(&mut dcol[..kdim * cols], wt, gmat, false, par);
+                for (j, dx_b) in dx_g.chunks_mut(in_len).enumerate() {
+                    col2im_ld(g, &dcol[j * ohw..], dx_b, cols);
+                }
+            }
+            s0 += gn;
+        }
+        put_scratch(gm);
+        put_scratch(col);
+        put_scratch(dcol);
+        (dw, db)
+    };
     let mut dx = need.dx.then(|| super::par_filled(g.batch * in_len, 0.0f32));
     let partials = per_task(g.batch, per, in_len, dx.as_deref_mut(), work);
     let (dw, db) = sum_partials(&partials, need, dw_len, db_len);

@@ -14,14 +14,17 @@
 //! - kernel gradient: `Σ_b x_b · im2col(g, dy_b)ᵀ`.
 //!
 //! The GEMMs are the `gemm` crate's; samples run in parallel over rayon. A
-//! 1×1 input (the decoder's first layer) is one GEMM over the whole batch.
+//! 1×1 input (the decoder's first layer) is one GEMM over the whole batch;
+//! other small inputs (5×5, 13×13) put several samples side by side in one
+//! GEMM, so it has at least `GROUP_COLUMNS` columns.
 
 use candle_core::{CpuStorage, CustomOp2, Error, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::conv_cpu::GROUP_COLUMNS;
 use super::conv_op::{f32_slice, with_cpu_f32};
-use super::im2col::{col2im, im2col, ConvGeom};
+use super::im2col::{col2im, col2im_ld, im2col, im2col_ld, ConvGeom};
 use super::sgemm::{sgemm, MatRef};
 
 /// `x.conv_transpose2d(w, padding 0, output padding 0, stride, dilation 1)`.
@@ -76,19 +79,24 @@ impl ConvTranspose {
                 .for_each(|(yb, cb)| col2im(g, cb, yb));
             return y;
         }
-        y.par_chunks_mut(out_len)
-            .zip(x.par_chunks(i * hw))
+        let group = group_size(hw, g.batch);
+        y.par_chunks_mut(group * out_len)
+            .zip(x.par_chunks(group * i * hw))
             .for_each_init(
-                || vec![0.0f32; kdim * hw],
-                |cols, (yb, xb)| {
-                    sgemm(
-                        cols,
-                        wt,
-                        MatRef::row_major(xb, i, hw),
-                        false,
-                        Parallelism::None,
-                    );
-                    col2im(g, cols, yb);
+                || {
+                    (
+                        vec![0.0f32; i * group * hw],
+                        vec![0.0f32; kdim * group * hw],
+                    )
+                },
+                |(xg, cols), (yg, xs)| {
+                    let n = xs.len() / (i * hw);
+                    let ncols = n * hw;
+                    let xm = gather(xs, i, hw, n, xg);
+                    sgemm(&mut cols[..kdim * ncols], wt, xm, false, Parallelism::None);
+                    for (j, yb) in yg.chunks_mut(out_len).enumerate() {
+                        col2im_ld(g, &cols[j * hw..], yb, ncols);
+                    }
                 },
             );
         y
@@ -127,11 +135,13 @@ impl ConvTranspose {
             return (dx, dw);
         }
         let mut dx = vec![0.0f32; if need_dx { g.batch * i * hw } else { 0 }];
-        // Per rayon chunk of samples: its own kernel-gradient accumulator.
+        // Per rayon chunk of samples: its own kernel-gradient accumulator;
+        // inside a chunk, groups of samples share each GEMM.
         let chunk = g
             .batch
             .div_ceil(rayon::current_num_threads().max(1) * 4)
             .max(1);
+        let group = group_size(hw, chunk);
         let dx_chunks: Vec<&mut [f32]> = if need_dx {
             dx.chunks_mut(chunk * i * hw).collect()
         } else {
@@ -149,25 +159,36 @@ impl ConvTranspose {
         let partial: Vec<Vec<f32>> = work
             .into_par_iter()
             .map(|(c, mut dxc)| {
-                let mut gcols = vec![0.0f32; kdim * hw];
+                let mut gcols = vec![0.0f32; kdim * group * hw];
+                let mut xg = vec![0.0f32; if need_dw { i * group * hw } else { 0 }];
+                let mut dxg = vec![0.0f32; if need_dx { i * group * hw } else { 0 }];
                 let mut dw = vec![0.0f32; if need_dw { i * kdim } else { 0 }];
                 let (b0, b1) = (c * chunk, ((c + 1) * chunk).min(g.batch));
-                for (j, s) in (b0..b1).enumerate() {
-                    im2col(g, &dy[s * out_len..(s + 1) * out_len], &mut gcols);
-                    let gm = MatRef::row_major(&gcols, kdim, hw);
-                    if let Some(d) = dxc.as_deref_mut() {
-                        sgemm(
-                            &mut d[j * i * hw..(j + 1) * i * hw],
-                            wm,
-                            gm,
-                            false,
-                            Parallelism::None,
+                let mut s0 = b0;
+                while s0 < b1 {
+                    let n = group.min(b1 - s0);
+                    let ncols = n * hw;
+                    for j in 0..n {
+                        let s = s0 + j;
+                        im2col_ld(
+                            g,
+                            &dy[s * out_len..(s + 1) * out_len],
+                            &mut gcols[j * hw..],
+                            ncols,
                         );
                     }
-                    if need_dw {
-                        let xb = MatRef::row_major(&x[s * i * hw..(s + 1) * i * hw], i, hw);
-                        sgemm(&mut dw, xb, gm.t(), true, Parallelism::None);
+                    let gm = MatRef::row_major(&gcols[..kdim * ncols], kdim, ncols);
+                    if let Some(d) = dxc.as_deref_mut() {
+                        sgemm(&mut dxg[..i * ncols], wm, gm, false, Parallelism::None);
+                        let j0 = s0 - b0;
+                        scatter(&dxg, i, hw, n, &mut d[j0 * i * hw..(j0 + n) * i * hw]);
                     }
+                    if need_dw {
+                        let xs = &x[s0 * i * hw..(s0 + n) * i * hw];
+                        let xm = gather(xs, i, hw, n, &mut xg);
+                        sgemm(&mut dw, xm, gm.t(), true, Parallelism::None);
+                    }
+                    s0 += n;
                 }
                 dw
             })
@@ -182,6 +203,41 @@ impl ConvTranspose {
             dw
         });
         (need_dx.then_some(dx), dw)
+    }
+}
+
+/// Samples per GEMM for inputs of `hw` positions, in chunks of `per`.
+fn group_size(hw: usize, per: usize) -> usize {
+    if hw >= GROUP_COLUMNS {
+        1
+    } else {
+        (GROUP_COLUMNS / hw.max(1)).clamp(1, per.max(1))
+    }
+}
+
+/// `n` samples of `[rows, hw]` (contiguous, `xs`) as one `[rows, n·hw]`
+/// matrix: `xs` itself for one sample, else copied side by side into `buf`.
+fn gather<'a>(xs: &'a [f32], rows: usize, hw: usize, n: usize, buf: &'a mut [f32]) -> MatRef<'a> {
+    if n == 1 {
+        return MatRef::row_major(&xs[..rows * hw], rows, hw);
+    }
+    let ncols = n * hw;
+    for (j, xb) in xs.chunks(rows * hw).take(n).enumerate() {
+        for (r, src) in xb.chunks(hw).enumerate() {
+            buf[r * ncols + j * hw..r * ncols + (j + 1) * hw].copy_from_slice(src);
+        }
+    }
+    MatRef::row_major(&buf[..rows * ncols], rows, ncols)
+}
+
+/// The inverse of [`gather`]: a `[rows, n·hw]` matrix back to `n` samples of
+/// `[rows, hw]` in `out`.
+fn scatter(m: &[f32], rows: usize, hw: usize, n: usize, out: &mut [f32]) {
+    let ncols = n * hw;
+    for (j, ob) in out.chunks_mut(rows * hw).take(n).enumerate() {
+        for (r, dst) in ob.chunks_mut(hw).enumerate() {
+            dst.copy_from_slice(&m[r * ncols + j * hw..r * ncols + (j + 1) * hw]);
+        }
     }
 }
 

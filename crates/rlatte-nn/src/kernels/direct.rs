@@ -116,13 +116,25 @@ fn runs_at(isa: CpuIsa) -> bool {
 /// K > 1, stride 1 or 2, no padding, switched on, and AVX2 + FMA or better.
 /// A 1×1 convolution is already a plain GEMM on the NCHW sample, which the
 /// sgemm path runs faster (measured side by side in
-/// `benches/benches/kernels.rs`).
+/// `benches/benches/kernels.rs`). So is a deep layer with few output
+/// positions ([`prefers_gemm`]).
 pub(crate) fn supports(g: &super::im2col::ConvGeom, isa: CpuIsa) -> bool {
     g.k > 1
         && (g.stride == 1 || g.stride == 2)
         && g.pad == 0
+        && !prefers_gemm(g)
         && ENABLED.load(Ordering::Relaxed)
         && runs_at(isa)
+}
+
+/// A layer the direct kernels are not made for: under 64 output positions
+/// per sample over a patch of at least 1,024 inputs (Dreamer's 64→128 and
+/// 128→256 encoder layers, 6×6 and 2×2 outputs). The tiles of the direct
+/// kernels run along output positions, so with so few of them most of each
+/// tile is idle; the im2col path, with several samples per GEMM, runs such
+/// layers several times faster (docs/benchmarks.md, "Dreamer").
+pub(crate) fn prefers_gemm(g: &super::im2col::ConvGeom) -> bool {
+    g.out_hw() < 64 && g.kdim() >= 1024
 }
 
 // Each kernel is one unsafe region: its `# Safety` section states the

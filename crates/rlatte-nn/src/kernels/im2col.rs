@@ -110,13 +110,22 @@ impl ConvGeom {
 /// Fill `col` (`[kdim, oh·ow]`, row-major) with the patches of one sample `x`
 /// (`[c_in, h, w]`). Out-of-image taps are zero.
 pub(crate) fn im2col(g: &ConvGeom, x: &[f32], col: &mut [f32]) {
+    im2col_ld(g, x, col, g.out_hw());
+}
+
+/// [`im2col`] into a wider matrix: row `r` of this sample's patches is
+/// `col[r·ld .. r·ld + oh·ow]` (`ld ≥ oh·ow`), so several samples' patches
+/// can sit side by side as one `[kdim, ld]` matrix (pass the slice starting
+/// at this sample's first column). The columns in between are not touched.
+pub(crate) fn im2col_ld(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
+    debug_assert!(ld >= ohw);
     for ci in 0..g.c_in {
         let plane = &x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
         for kh in 0..k {
             for kw in 0..k {
                 let r = (ci * k + kh) * k + kw;
-                let row = &mut col[r * ohw..(r + 1) * ohw];
+                let row = &mut col[r * ld..r * ld + ohw];
                 let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
                 for oy in 0..g.oh {
                     let dst = &mut row[oy * g.ow..(oy + 1) * g.ow];
@@ -147,13 +156,20 @@ pub(crate) fn im2col(g: &ConvGeom, x: &[f32], col: &mut [f32]) {
 /// input gradient `dx` of one sample (`[c_in, h, w]`); `dx` must be zero (or
 /// hold what the result is to be added to) on entry.
 pub(crate) fn col2im(g: &ConvGeom, col: &[f32], dx: &mut [f32]) {
+    col2im_ld(g, col, dx, g.out_hw());
+}
+
+/// [`col2im`] from a wider matrix: this sample's row `r` is
+/// `col[r·ld .. r·ld + oh·ow]` (the layout [`im2col_ld`] writes).
+pub(crate) fn col2im_ld(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
+    debug_assert!(ld >= ohw);
     for ci in 0..g.c_in {
         let plane = &mut dx[ci * g.h * g.w..(ci + 1) * g.h * g.w];
         for kh in 0..k {
             for kw in 0..k {
                 let r = (ci * k + kh) * k + kw;
-                let row = &col[r * ohw..(r + 1) * ohw];
+                let row = &col[r * ld..r * ld + ohw];
                 let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
                 if ow_hi <= ow_lo {
                     continue;
