@@ -58,11 +58,10 @@ impl Activation {
     }
 }
 
-/// `elu(x) = x` for `x > 0`, `eˣ − 1` otherwise, differentiable in candle:
-/// `relu(x) + exp(min(x, 0)) − 1` (candle's own `elu` has no backward).
+/// `elu(x) = x` for `x > 0`, `eˣ − 1` otherwise, differentiable (candle's
+/// own `elu` has no backward): the fused op [`crate::kernels::elu`].
 pub fn elu(x: &Tensor) -> candle_core::Result<Tensor> {
-    let neg = x.minimum(0.0)?;
-    (x.relu()? + neg.exp()?)? - 1.0
+    crate::kernels::elu(x)
 }
 
 /// `Linear → act → … → Linear`; layer `i` is named `fc{i}` under the builder.

@@ -34,6 +34,7 @@ mod conv_op;
 mod conv_transpose;
 mod dense;
 mod direct;
+mod elu;
 mod im2col;
 mod isa;
 mod optim;
@@ -49,6 +50,7 @@ use conv_op::FastConv2d;
 pub use conv_transpose::conv_transpose2d;
 pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
+pub use elu::elu;
 use im2col::ConvGeom;
 pub(crate) use isa::vector_isa;
 pub use isa::{
