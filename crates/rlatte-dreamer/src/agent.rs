@@ -18,7 +18,7 @@ use rlatte_nn::{
 use crate::actor::Actor;
 use crate::config::DreamerConfig;
 use crate::decoder::ConvDecoder;
-use crate::distributions::{diag_normal_kl, free_nats, unit_normal_log_prob, HALF_LOG_2PI};
+use crate::distributions::{diag_normal_kl, free_nats, mean_unit_normal_log_prob, HALF_LOG_2PI};
 use crate::encoder::ConvEncoder;
 use crate::error::{DreamerError, Result};
 use crate::lambda_return::lambda_returns;
@@ -295,11 +295,9 @@ impl DreamerAgent {
             deter: stack(&|s| &s.deter)?,
         };
         let feat = post_all.features()?;
-        let image_ll =
-            unit_normal_log_prob(&obs, &self.model.decoder.forward(&feat)?, 3)?.mean_all()?;
+        let image_ll = mean_unit_normal_log_prob(&obs, &self.model.decoder.forward(&feat)?, 3)?;
         let reward_ll =
-            unit_normal_log_prob(&rewards, &self.model.reward.forward(&feat)?.squeeze(1)?, 0)?
-                .mean_all()?;
+            mean_unit_normal_log_prob(&rewards, &self.model.reward.forward(&feat)?.squeeze(1)?, 0)?;
         let kl = Tensor::stack(&kls, 0)?.mean_all()?;
         let model = ((free_nats(&kl, cfg.free_nats)? * cfg.kl_scale)? - (&image_ll + &reward_ll)?)?;
 

@@ -46,6 +46,24 @@ pub fn unit_normal_log_prob(
     Ok(lp)
 }
 
+/// The mean over all leading dimensions of [`unit_normal_log_prob`]:
+/// `−½ Σ (x − μ)² / n − ½ log 2π · e`, with `e` elements per event and `n`
+/// events. The same value as `unit_normal_log_prob(..).mean_all()`, in one
+/// sum over the elements (the image term runs over 2,500 frames of 12,288
+/// values, where every extra pass costs).
+pub fn mean_unit_normal_log_prob(
+    x: &Tensor,
+    mean: &Tensor,
+    event_dims: usize,
+) -> candle_core::Result<Tensor> {
+    let dims = x.dims();
+    let split = dims.len().saturating_sub(event_dims);
+    let event: usize = dims[split..].iter().product();
+    let events = dims[..split].iter().product::<usize>().max(1);
+    let sq = (x - mean)?.sqr()?.sum_all()?;
+    (sq * (-0.5 / events as f64))? - HALF_LOG_2PI * event as f64
+}
+
 /// The actor's Gaussian before the tanh: from the network output `[.., 2A]`
 /// (mean in the first `A` columns, std in the last `A`),
 /// `μ = scale · tanh(m / scale)` and `σ = softplus(s + softplus⁻¹(init_std)) + min_std`.
@@ -143,6 +161,27 @@ mod tests {
         assert_eq!(lp.dims(), &[1]);
         let want = -0.5 * (0.25 + 0.0 + 1.0 + 4.0) - 4.0 * HALF_LOG_2PI;
         assert!((lp.to_vec1::<f64>().unwrap()[0] - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_mean_log_prob_equals_the_mean_of_the_summed_log_probs() {
+        let dev = Device::Cpu;
+        let v = |f: f64| (0..120).map(|i| (i as f64 * f).sin()).collect::<Vec<_>>();
+        let x = Tensor::from_vec(v(0.37), (4, 3, 5, 2), &dev).unwrap();
+        let m = Tensor::from_vec(v(1.91), (4, 3, 5, 2), &dev).unwrap();
+        for event_dims in [0, 1, 3] {
+            let want = unit_normal_log_prob(&x, &m, event_dims)
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            let got = mean_unit_normal_log_prob(&x, &m, event_dims)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            assert!((got - want).abs() < 1e-12, "{event_dims}: {got} vs {want}");
+        }
     }
 
     #[test]

@@ -115,13 +115,13 @@ impl ConvTranspose2d {
 impl Module for ConvTranspose2d {
     /// `x: [B, in, H, W] → [B, out, (H−1)s+k, (W−1)s+k]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = crate::kernels::conv_transpose2d(x, &self.weight, self.cfg.stride)?;
-        let y = y.broadcast_add(&self.bias.reshape((1, self.cfg.out_channels, 1, 1))?)?;
-        if self.cfg.relu {
-            y.relu()
-        } else {
-            Ok(y)
-        }
+        crate::kernels::conv_transpose2d_bias(
+            x,
+            &self.weight,
+            &self.bias,
+            self.cfg.stride,
+            self.cfg.relu,
+        )
     }
 }
 
@@ -314,5 +314,76 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_fused_bias_and_relu_match_candles_ops_forward_and_gradients() {
+        let dev = Device::Cpu;
+        for (n, (b, i, o, k, s, h, w, relu)) in [
+            (
+                5usize, 16usize, 8usize, 5usize, 2usize, 1usize, 1usize, true,
+            ),
+            (3, 7, 5, 4, 3, 3, 6, false),
+            (23, 6, 4, 5, 2, 5, 5, true),
+            (2, 4, 3, 6, 2, 13, 13, false),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let x = Var::from_tensor(&randn(n as u64, 0f32, 1.0, (b, i, h, w), &dev)).unwrap();
+            let wt =
+                Var::from_tensor(&randn(60 + n as u64, 0f32, 0.3, (i, o, k, k), &dev)).unwrap();
+            let bias = Var::from_tensor(&randn(70 + n as u64, 0f32, 0.5, o, &dev)).unwrap();
+            let fused = crate::kernels::conv_transpose2d_bias(
+                x.as_tensor(),
+                wt.as_tensor(),
+                bias.as_tensor(),
+                s,
+                relu,
+            )
+            .unwrap();
+            let plain = x
+                .as_tensor()
+                .conv_transpose2d(wt.as_tensor(), 0, 0, s, 1)
+                .unwrap()
+                .broadcast_add(&bias.as_tensor().reshape((1, o, 1, 1)).unwrap())
+                .unwrap();
+            let plain = if relu { plain.relu().unwrap() } else { plain };
+            let target = randn(98, 0f32, 1.0, fused.dims(), &dev);
+            let max_abs = |t: &Tensor| {
+                t.abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            };
+            let close = |a: &Tensor, b: &Tensor, what: &str| {
+                let d = max_abs(&(a - b).unwrap());
+                let scale = max_abs(b).max(1.0);
+                assert!(d <= 1e-4 * scale, "case {n} {what}: {d} (scale {scale})");
+            };
+            close(&fused, &plain, "forward");
+            if relu {
+                // some outputs clamped, some not
+                let v = fused.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(v.contains(&0.0) && v.iter().any(|&v| v > 0.0));
+            }
+            let loss = |y: &Tensor| (y * &target).unwrap().sum_all().unwrap();
+            let gf = loss(&fused).backward().unwrap();
+            let gp = loss(&plain).backward().unwrap();
+            for (v, what) in [(&x, "input"), (&wt, "kernel"), (&bias, "bias")] {
+                close(
+                    gf.get(v.as_tensor()).unwrap(),
+                    gp.get(v.as_tensor()).unwrap(),
+                    what,
+                );
+            }
+        }
+        // a bias of the wrong length is an error
+        let x = randn(1, 0f32, 1.0, (1, 2, 3, 3), &dev);
+        let wt = randn(2, 0f32, 1.0, (2, 4, 3, 3), &dev);
+        let b = randn(3, 0f32, 1.0, 3, &dev);
+        assert!(crate::kernels::conv_transpose2d_bias(&x, &wt, &b, 2, true).is_err());
     }
 }

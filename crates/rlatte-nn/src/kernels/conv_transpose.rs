@@ -18,7 +18,7 @@
 //! other small inputs (5×5, 13×13) put several samples side by side in one
 //! GEMM, so it has at least `GROUP_COLUMNS` columns.
 
-use candle_core::{CpuStorage, CustomOp2, Error, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -35,6 +35,50 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, stride: usize) -> Result<Tensor>
     if !fast {
         return x.conv_transpose2d(w, 0, 0, stride, 1);
     }
+    x.contiguous()?
+        .apply_op2(&w.contiguous()?, geometry(x, w, stride)?)
+}
+
+/// `relu?(conv_transpose2d(x, w, stride) + b)` with `b: [O]` added per output
+/// channel: on contiguous f32 CPU tensors one op whose output pass adds the
+/// bias and clamps, and whose backward masks the output gradient by the
+/// output's sign, sums it per channel for `b`, and runs the transposed
+/// convolution's backward on it; elsewhere the same in candle ops.
+pub fn conv_transpose2d_bias(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let fast = x.device().is_cpu()
+        && [x.dtype(), w.dtype(), b.dtype()]
+            .iter()
+            .all(|&d| d == candle_core::DType::F32);
+    if !fast {
+        let o = w.dim(1)?;
+        let y = x
+            .conv_transpose2d(w, 0, 0, stride, 1)?
+            .broadcast_add(&b.reshape((1, o, 1, 1))?)?;
+        return if relu { y.relu() } else { Ok(y) };
+    }
+    let inner = geometry(x, w, stride)?;
+    if b.dims() != [inner.geom.c_in] {
+        candle_core::bail!(
+            "conv_transpose2d: bias {:?} for {} output channels",
+            b.dims(),
+            inner.geom.c_in
+        );
+    }
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        BiasedConvTranspose { inner, relu },
+    )
+}
+
+/// The op of [`conv_transpose2d`] for `x` and `w` (checked shapes).
+fn geometry(x: &Tensor, w: &Tensor, stride: usize) -> Result<ConvTranspose> {
     let (b, i, h, wd) = x.dims4()?;
     let (wi, o, k, k2) = w.dims4()?;
     if wi != i || k != k2 {
@@ -48,8 +92,116 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, stride: usize) -> Result<Tensor>
     let geom = ConvGeom::new(b, o, oh, ow, i, k, stride, 0)
         .filter(|g| g.oh == h && g.ow == wd)
         .ok_or_else(|| Error::Msg("conv_transpose2d: invalid geometry".into()))?;
-    x.contiguous()?
-        .apply_op2(&w.contiguous()?, ConvTranspose { geom })
+    Ok(ConvTranspose { geom })
+}
+
+/// [`ConvTranspose`] with the bias and (optionally) ReLU fused.
+struct BiasedConvTranspose {
+    inner: ConvTranspose,
+    relu: bool,
+}
+
+impl CustomOp3 for BiasedConvTranspose {
+    fn name(&self) -> &'static str {
+        "rlatte-conv-transpose2d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = &self.inner.geom;
+        let (x, w) = (f32_slice(s1, l1, "input")?, f32_slice(s2, l2, "weight")?);
+        let b = f32_slice(s3, l3, "bias")?;
+        if x.len() != g.batch * g.c_out * g.out_hw()
+            || w.len() != g.c_out * g.kdim()
+            || b.len() != g.c_in
+        {
+            return Err(Error::Msg(
+                "conv_transpose2d: operand sizes do not match the geometry".into(),
+            ));
+        }
+        let mut y = self.inner.forward(x, w);
+        let plane = g.h * g.w;
+        let relu = self.relu;
+        y.par_chunks_mut(g.in_len()).for_each(|yb| {
+            for (row, &bc) in yb.chunks_mut(plane).zip(b) {
+                if relu {
+                    row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
+                } else {
+                    row.iter_mut().for_each(|v| *v += bc);
+                }
+            }
+        });
+        Ok((CpuStorage::F32(y), Shape::from((g.batch, g.c_in, g.h, g.w))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = &self.inner.geom;
+        let (need_dx, need_dw, need_db) = (x.track_op(), w.track_op(), b.track_op());
+        if !(need_dx || need_dw || need_db) {
+            return Ok((None, None, None));
+        }
+        let grad = grad.contiguous()?;
+        let res = res.contiguous()?;
+        let plane = g.h * g.w;
+        let (dx, dw, db) = with_cpu_f32(x, "input", |xs| {
+            with_cpu_f32(w, "weight", |ws| {
+                with_cpu_f32(&res, "output", |ys| {
+                    with_cpu_f32(&grad, "output gradient", |dys| {
+                        if dys.len() != g.batch * g.in_len() || ys.len() != dys.len() {
+                            return Err(Error::Msg(
+                                "conv_transpose2d: gradient size does not match the output".into(),
+                            ));
+                        }
+                        let masked: Vec<f32>;
+                        let dy = if self.relu {
+                            masked = dys
+                                .par_iter()
+                                .zip(ys)
+                                .map(|(&d, &y)| if y > 0.0 { d } else { 0.0 })
+                                .collect();
+                            &masked[..]
+                        } else {
+                            dys
+                        };
+                        let db = need_db.then(|| {
+                            let mut db = vec![0.0f32; g.c_in];
+                            for yb in dy.chunks(g.in_len()) {
+                                for (acc, row) in db.iter_mut().zip(yb.chunks(plane)) {
+                                    *acc += super::conv_cpu::sum_f32(row);
+                                }
+                            }
+                            db
+                        });
+                        let (dx, dw) = self.inner.backward(xs, ws, dy, need_dx, need_dw);
+                        Ok((dx, dw, db))
+                    })
+                })
+            })
+        })?;
+        let dev = x.device();
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, (g.batch, g.c_out, g.oh, g.ow), dev))
+            .transpose()?;
+        let dw = dw
+            .map(|v| Tensor::from_vec(v, (g.c_out, g.c_in, g.k, g.k), dev))
+            .transpose()?;
+        let db = db.map(|v| Tensor::from_vec(v, g.c_in, dev)).transpose()?;
+        Ok((dx, dw, db))
+    }
 }
 
 /// The op; `geom` is the adjoint convolution's (see the module docs).

@@ -78,16 +78,16 @@ impl CustomOp1 for Elu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let out = match s {
             CpuStorage::F32(v) => {
-                CpuStorage::F32(map(
-                    contiguous(v, l)?,
-                    |x| {
-                        if x > 0.0 {
-                            x
-                        } else {
-                            x.exp_m1()
-                        }
-                    },
-                ))
+                // f32: `exp − 1`, as candle composes it (libm's expf is several
+                // times faster than its expm1f; the absolute error near 0
+                // stays at fp32 rounding); f64 keeps expm1 for gradient checks
+                CpuStorage::F32(map(contiguous(v, l)?, |x| {
+                    if x > 0.0 {
+                        x
+                    } else {
+                        x.exp() - 1.0
+                    }
+                }))
             }
             CpuStorage::F64(v) => {
                 CpuStorage::F64(map(

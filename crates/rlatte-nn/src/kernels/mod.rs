@@ -47,7 +47,7 @@ use candle_core::{DType, Result, Tensor};
 
 pub use chain::{conv_chain, ChainLayer};
 use conv_op::FastConv2d;
-pub use conv_transpose::conv_transpose2d;
+pub use conv_transpose::{conv_transpose2d, conv_transpose2d_bias};
 pub(crate) use direct::pointwise;
 pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 pub use elu::elu;
