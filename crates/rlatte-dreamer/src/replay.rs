@@ -145,6 +145,12 @@ impl EpisodeReplay {
         Ok(())
     }
 
+    /// Whether [`Self::sample`] can cut sequences of `length` observations:
+    /// some stored episode is at least that long.
+    pub fn can_sample(&self, length: usize) -> bool {
+        length > 0 && self.episodes.iter().any(|e| e.len() >= length)
+    }
+
     /// Cut `batch` sequences of `length` observations (see the module docs).
     pub fn sample(&self, batch: usize, length: usize, rng: &mut impl Rng) -> Result<SequenceBatch> {
         let long: Vec<&Episode> = self.episodes.iter().filter(|e| e.len() >= length).collect();

@@ -325,12 +325,17 @@ impl DreamerTrainer {
 
     /// Whether a training round is due at the current env step (Dreamer's
     /// "every": the first call after the prefill, then each `every` env steps).
+    /// The first round also waits until the replay holds an episode of at
+    /// least `batch_length` observations, so a prefill shorter than one
+    /// episode (or ending mid-episode) delays training instead of failing;
+    /// the schedule then counts from that first round.
     fn train_due(&mut self) -> bool {
         let now = self.state.counter.env_steps();
         if now < self.train.prefill_env_steps {
             return false;
         }
         match self.state.last_train_at {
+            None if !self.replay.can_sample(self.train.batch_length) => false,
             None => {
                 self.state.last_train_at = Some(now);
                 true

@@ -129,6 +129,35 @@ fn the_schedule_follows_dreamer_and_a_resumed_run_continues_bit_for_bit() {
     );
 }
 
+/// A prefill shorter than one episode: the first round waits for the first
+/// stored episode (10 steps, at env step 10) instead of failing with
+/// `NotEnoughData`, and the schedule counts from there.
+#[test]
+fn a_prefill_shorter_than_an_episode_delays_the_first_round() {
+    let dev = Device::Cpu;
+    let dir = tempfile::tempdir().unwrap();
+    let train = rlatte_dreamer::DreamerTrainConfig {
+        env_steps: 40,
+        prefill_env_steps: 3,
+        train_every_env_steps: 15,
+        ..common::tiny_train()
+    };
+    let mut env = common::PointEnv::new(10);
+    let mut eval_env = common::PointEnv::new(10);
+    let spec = rlatte_envs::Env::spec(&env).clone();
+    let mut t = DreamerTrainer::new(&common::tiny_config(), &train, &spec, &dev).unwrap();
+    let mut log = Log::default();
+    let mut sink = DirSink(dir.path().to_path_buf(), vec![]);
+    let s = t.run(&mut env, &mut eval_env, &mut log, &mut sink).unwrap();
+    assert_eq!(s.env_steps, 40);
+    let rounds: Vec<u64> = log.train.iter().map(|t| t.1).step_by(2).collect();
+    assert_eq!(rounds, vec![10, 25]);
+    assert_eq!(log.train.len(), 4);
+    // a replay that cannot cut a sequence says so
+    let r = common::point_replay(2, 5);
+    assert!(!r.can_sample(7) && r.can_sample(5) && !r.can_sample(0));
+}
+
 #[test]
 fn a_stop_request_checkpoints_and_the_run_resumes_from_it() {
     let dev = Device::Cpu;
