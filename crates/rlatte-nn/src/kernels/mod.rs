@@ -13,7 +13,12 @@
 //!
 //! Unpadded K×K convolutions of stride 1 and 2 (K > 1) run the direct
 //! kernels of `direct` instead, in AVX-512 or AVX2 + FMA: no im2col, no
-//! col2im.
+//! col2im (except deep layers with few output positions, which the im2col
+//! path runs faster, several samples per GEMM).
+//!
+//! For world models: [`conv_transpose2d`] / [`conv_transpose2d_bias`] (the
+//! transposed convolution as the adjoint convolution's im2col/col2im + sgemm,
+//! bias and ReLU fused) and [`elu`] (one fused pass each way).
 //!
 //! Every kernel picks its instruction set at run time through `isa`
 //! ([`cpu_isa`]), which the environment variable `RLATTE_CPU_ISA`
