@@ -62,6 +62,18 @@ pub struct EvalRow {
     pub episodes: usize,
 }
 
+impl EvalRow {
+    /// The row of one evaluation.
+    pub fn from_metrics(m: &rlatte_sac::EvalMetrics) -> Self {
+        Self {
+            env_step: m.env_steps,
+            mean_return: m.mean_return,
+            std_return: m.std_return(),
+            episodes: m.returns.len(),
+        }
+    }
+}
+
 impl CsvRow for EvalRow {
     const HEADER: &'static [&'static str] = &["env_step", "mean_return", "std_return", "episodes"];
     fn cells(&self) -> Vec<String> {

@@ -110,13 +110,7 @@ pub struct DreamerSummary {
     pub interrupted: bool,
 }
 
-/// A stable mix of a seed, a stream tag and an index (SplitMix64 finaliser).
-pub(crate) fn mix(seed: u64, tag: u64, i: u64) -> u64 {
-    let mut z = seed ^ tag.rotate_left(29) ^ i.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+pub(crate) use rlatte_sac::mix_seed as mix;
 
 /// Dreamer's training loop.
 pub struct DreamerTrainer {

@@ -34,7 +34,7 @@ pub use config::{
 pub use error::{Result, SacError};
 pub use metrics::{EpisodeMetrics, EvalMetrics, UpdateMetrics};
 pub use replay::{ReplayBuffer, ReplayConfig, ReplayLayout, SampleBuffers};
-pub use rng::RngState;
+pub use rng::{mix_seed, RngState};
 pub use train::{
     Budget, CheckpointSink, NoopObserver, StepCounter, StopFlag, TrainObserver, TrainSummary,
     Trainer, TrainerState,

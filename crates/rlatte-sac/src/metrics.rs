@@ -62,3 +62,40 @@ pub struct EvalMetrics {
     /// Mean of `returns`.
     pub mean_return: f64,
 }
+
+impl EvalMetrics {
+    /// Standard deviation of `returns` about `mean_return` (population, as
+    /// eval.csv and TensorBoard report it); 0 without episodes.
+    pub fn std_return(&self) -> f64 {
+        let n = self.returns.len();
+        if n == 0 {
+            return 0.0;
+        }
+        let ss: f64 = self
+            .returns
+            .iter()
+            .map(|r| (r - self.mean_return).powi(2))
+            .sum();
+        (ss / n as f64).sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::EvalMetrics;
+
+    #[test]
+    fn std_return_is_the_population_std_and_zero_without_episodes() {
+        let m = |returns: Vec<f64>| EvalMetrics {
+            agent_steps: 0,
+            env_steps: 0,
+            mean_return: returns.iter().sum::<f64>() / returns.len().max(1) as f64,
+            returns,
+        };
+        assert_eq!(m(vec![1.0, 3.0]).std_return(), 1.0);
+        assert_eq!(m(vec![5.0]).std_return(), 0.0);
+        assert_eq!(m(vec![]).std_return(), 0.0);
+        let s = m(vec![2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).std_return();
+        assert!((s - 2.0).abs() < 1e-12, "{s}");
+    }
+}

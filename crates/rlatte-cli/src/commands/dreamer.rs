@@ -266,27 +266,8 @@ impl DreamerObserver for Observer {
     }
 
     fn on_eval(&mut self, m: &EvalMetrics) {
-        let n = m.returns.len();
-        let std = (m
-            .returns
-            .iter()
-            .map(|r| (r - m.mean_return).powi(2))
-            .sum::<f64>()
-            / n.max(1) as f64)
-            .sqrt();
-        tracing::info!(
-            "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
-            m.env_steps,
-            m.mean_return,
-            std,
-            n
-        );
-        let row = EvalRow {
-            env_step: m.env_steps,
-            mean_return: m.mean_return,
-            std_return: std,
-            episodes: n,
-        };
+        let row = super::train::log_eval(m);
+        let std = row.std_return;
         let r = self.eval.write(&row);
         self.record(r);
         self.scalars(

@@ -211,25 +211,8 @@ impl TrainObserver for Observer {
     }
 
     fn on_eval(&mut self, m: &EvalMetrics) {
-        let n = m.returns.len();
-        let std = if n > 0 {
-            (m.returns.iter().map(|r| (r - m.mean_return).powi(2)).sum::<f64>() / n as f64).sqrt()
-        } else {
-            0.0
-        };
-        tracing::info!(
-            "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
-            m.env_steps,
-            m.mean_return,
-            std,
-            n
-        );
-        let row = EvalRow {
-            env_step: m.env_steps,
-            mean_return: m.mean_return,
-            std_return: std,
-            episodes: n,
-        };
+        let row = log_eval(m);
+        let std = row.std_return;
         let r = self.eval.write(&row);
         self.record(r);
         self.tensorboard(
@@ -241,6 +224,20 @@ impl TrainObserver for Observer {
             true,
         );
     }
+}
+
+/// Log one evaluation (one line, as every agent's runs print it) and return
+/// its eval.csv row.
+pub(crate) fn log_eval(m: &EvalMetrics) -> EvalRow {
+    let row = EvalRow::from_metrics(m);
+    tracing::info!(
+        "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
+        row.env_step,
+        row.mean_return,
+        row.std_return,
+        row.episodes
+    );
+    row
 }
 
 /// Where a resumed run starts.
