@@ -139,9 +139,9 @@ mod tests {
         let t = render(
             &sbatch(),
             12,
-            Path::new("/shared/runs/grid.ron"),
-            Path::new("/shared/bin/rlatte"),
-            Path::new("/shared/runs/logs"),
+            Path::new("/cluster/runs/grid.ron"),
+            Path::new("/cluster/bin/rlatte"),
+            Path::new("/cluster/runs/logs"),
         )
         .unwrap();
         for line in [
@@ -152,9 +152,9 @@ mod tests {
             "#SBATCH --partition=cpu",
             "#SBATCH --requeue",
             "#SBATCH --signal=B:USR1@120",
-            "#SBATCH --output=/shared/runs/logs/cell-%a.log",
+            "#SBATCH --output=/cluster/runs/logs/cell-%a.log",
             "#SBATCH --account=rl",
-            "exec '/shared/bin/rlatte' sweep --grid '/shared/runs/grid.ron' --cell \"$SLURM_ARRAY_TASK_ID\"",
+            "exec '/cluster/bin/rlatte' sweep --grid '/cluster/runs/grid.ron' --cell \"$SLURM_ARRAY_TASK_ID\"",
         ] {
             assert!(t.lines().any(|l| l == line), "missing `{line}` in\n{t}");
         }
