@@ -163,7 +163,10 @@ impl ReplayDataset {
     /// Load `path`; truncated, foreign or wrong-version files are rlatte-sac's
     /// `BadFile` errors, a state-only or empty buffer is a dataset error.
     pub fn load(path: &Path) -> Result<Self> {
-        Self::from_buffer(ReplayBuffer::load(path)?)
+        Self::from_buffer(ReplayBuffer::load(path)?).map_err(|e| match e {
+            BcError::Dataset(m) => BcError::Dataset(format!("{}: {m}", path.display())),
+            e => e,
+        })
     }
 
     /// Wrap a buffer in memory.
@@ -183,20 +186,18 @@ impl ReplayDataset {
             height: stacked.height,
             width: stacked.width,
         };
+        // Actions and episode ends only: no pixel stack is built here, so
+        // reading the dataset allocates no more than the file holds.
         let n = buffer.len();
         let mut episodes = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n * buffer.layout().action_dim);
-        let mut out = SampleBuffers::default();
         let mut episode = 0usize;
-        let positions: Vec<usize> = (0..n).collect();
-        for chunk in positions.chunks(256) {
-            buffer.gather_into(chunk, &mut out)?;
-            actions.extend_from_slice(&out.action);
-            for i in 0..chunk.len() {
-                episodes.push(episode);
-                if out.truncated[i] > 0.5 || out.not_terminated[i] < 0.5 {
-                    episode += 1;
-                }
+        for p in buffer.positions() {
+            actions.extend_from_slice(buffer.action(p)?);
+            episodes.push(episode);
+            let (terminated, truncated) = buffer.ended(p)?;
+            if terminated || truncated {
+                episode += 1;
             }
         }
         Ok(Self {

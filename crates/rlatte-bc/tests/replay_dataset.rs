@@ -1,8 +1,9 @@
 //! Behaviour cloning over rlatte-sac's saved replay files with rlatte-sac's
 //! actor: a round trip of a tiny dataset (stacks, actions, episodes), clear
 //! errors for truncated, wrong-version, foreign and state-only files and for
-//! frames that do not fit the encoder, and a short BC run with the real actor
-//! (pixel and R-LAtte encoders) whose validation NLL falls.
+//! frames that do not fit the encoder, a mutation test of the dataset reader,
+//! and a short BC run with the real actor (pixel and R-LAtte encoders) whose
+//! validation NLL falls.
 
 use std::path::Path;
 
@@ -320,4 +321,76 @@ fn sac_actor_learns_from_a_replay_file() {
             "{encoder:?} {aug:?}: val NLL {start} -> {end}"
         );
     }
+}
+
+/// Every truncation and 512 random 1-3 byte corruptions of a dataset file:
+/// a dataset whose every transition can be read, or an error naming the
+/// file, never a panic.
+#[test]
+fn truncated_and_corrupted_datasets_are_errors_not_panics() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let dir = tempfile::tempdir().unwrap();
+    let (good, _) = saved(dir.path(), 2, 3);
+    let bytes = std::fs::read(&good).unwrap();
+    let path = dir.path().join("mutant.replay");
+    let load = |b: &[u8]| -> Result<bool, String> {
+        // a new file each time: ext4 flushes a truncated-and-rewritten one on close
+        let _ = std::fs::remove_file(&path);
+        std::fs::write(&path, b).unwrap();
+        match ReplayDataset::load(&path) {
+            Ok(d) => {
+                let all: Vec<usize> = (0..d.len()).collect();
+                let (mut obs, mut actions) = (Vec::new(), Vec::new());
+                d.append_batch(&all, &mut obs, &mut actions)
+                    .map_err(|e| e.to_string())?;
+                let s = d.obs_shape();
+                if obs.len() != d.len() * s.channels * s.height * s.width {
+                    return Err(format!(
+                        "{} bytes of stacks for {} transitions",
+                        obs.len(),
+                        d.len()
+                    ));
+                }
+                let _ = d.num_episodes();
+                Ok(true)
+            }
+            Err(e) if e.to_string().contains("mutant.replay") => Ok(false),
+            Err(e) => Err(format!("the error names no file: {e}")),
+        }
+    };
+    for cut in 0..bytes.len() {
+        assert_eq!(load(&bytes[..cut]), Ok(false), "cut at {cut}");
+    }
+    let tried = std::cell::Cell::new(0usize);
+    let read = std::cell::Cell::new(0usize);
+    let config = Config {
+        cases: 512,
+        failure_persistence: None,
+        ..Config::default()
+    };
+    let mut runner =
+        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+    let flips = proptest::collection::vec((0..bytes.len(), any::<u8>()), 1..4);
+    runner
+        .run(&flips, |flips| {
+            tried.set(tried.get() + 1);
+            let mut b = bytes.clone();
+            for (at, v) in flips {
+                b[at] = v;
+            }
+            let ok = load(&b).map_err(TestCaseError::fail)?;
+            read.set(read.get() + ok as usize);
+            Ok(())
+        })
+        .unwrap();
+    println!(
+        "BC dataset ({} bytes): {} truncations, {} corrupted copies ({} still read)",
+        bytes.len(),
+        bytes.len(),
+        tried.get(),
+        read.get()
+    );
+    assert!(bytes.len() > 5000);
+    assert_eq!(tried.get(), 512);
 }

@@ -31,6 +31,11 @@ use crate::fileio::{atomic_write, get_f32s, get_u64, get_u64s, put_f32s, put_u64
 pub const REPLAY_MAGIC: &[u8; 8] = b"RLATREPL";
 /// Version of the replay file format written by this crate.
 pub const REPLAY_FORMAT_VERSION: u64 = 1;
+/// Largest `frame_stack` a buffer accepts (a stack is rebuilt in memory for
+/// every sampled transition, so its size must stay a small multiple of a frame).
+pub const MAX_FRAME_STACK: usize = 64;
+/// Largest replay capacity (transitions) a buffer or a replay file may have.
+pub const MAX_CAPACITY: usize = 1 << 32;
 
 const FLAG_TERMINATED: u8 = 1;
 const FLAG_TRUNCATED: u8 = 2;
@@ -56,6 +61,32 @@ impl Default for ReplayConfig {
             frame_stack: 3,
             frame_headroom: 0.1,
         }
+    }
+}
+
+impl ReplayConfig {
+    /// Check ranges; called by [`ReplayBuffer::new`] and by the training
+    /// loop's configuration check.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=MAX_CAPACITY).contains(&self.capacity) {
+            return Err(SacError::Config(format!(
+                "replay capacity must be in 1..={MAX_CAPACITY}, got {}",
+                self.capacity
+            )));
+        }
+        if self.frame_stack == 0 || self.frame_stack > MAX_FRAME_STACK {
+            return Err(SacError::Config(format!(
+                "replay frame_stack must be in 1..={MAX_FRAME_STACK}, got {}",
+                self.frame_stack
+            )));
+        }
+        if !(self.frame_headroom.is_finite() && (0.0..=16.0).contains(&self.frame_headroom)) {
+            return Err(SacError::Config(format!(
+                "replay frame_headroom must be in [0, 16], got {}",
+                self.frame_headroom
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -137,18 +168,7 @@ pub struct ReplayBuffer {
 impl ReplayBuffer {
     /// An empty buffer; all storage is allocated up front.
     pub fn new(config: &ReplayConfig, layout: ReplayLayout) -> Result<Self> {
-        if config.capacity == 0 {
-            return Err(SacError::Config("replay capacity must be > 0".into()));
-        }
-        if config.frame_stack == 0 {
-            return Err(SacError::Config("replay frame_stack must be >= 1".into()));
-        }
-        if !(config.frame_headroom.is_finite() && config.frame_headroom >= 0.0) {
-            return Err(SacError::Config(format!(
-                "replay frame_headroom must be >= 0, got {}",
-                config.frame_headroom
-            )));
-        }
+        config.validate()?;
         if layout.frame.is_none() && layout.state_dim == 0 {
             return Err(SacError::Config(
                 "replay layout stores neither pixels nor states".into(),
@@ -159,24 +179,38 @@ impl ReplayBuffer {
         }
         let extra = (config.capacity as f64 * config.frame_headroom).ceil() as usize;
         let frame_capacity = config.capacity + extra.max(config.frame_stack + 1);
-        Self::allocate(config.clone(), layout, frame_capacity)
+        let capacity = config.capacity;
+        Self::allocate(
+            config.clone(),
+            layout,
+            frame_capacity,
+            frame_capacity,
+            capacity,
+        )
     }
 
-    /// All storage, zeroed; a size that overflows or that the allocator
-    /// refuses is an error (never an abort).
-    fn allocate(config: ReplayConfig, layout: ReplayLayout, frame_capacity: usize) -> Result<Self> {
-        let c = config.capacity;
-        let frame_bytes = frame_capacity.checked_mul(layout.frame_len());
-        let state_values = frame_capacity.checked_mul(layout.state_dim);
-        let action_values = c.checked_mul(layout.action_dim);
+    /// Storage for `frames` frame slots and `slots` transition slots (the
+    /// whole ring for a new buffer, the data present for a loaded one),
+    /// zeroed; a size that overflows or that the allocator refuses is an
+    /// error (never an abort).
+    fn allocate(
+        config: ReplayConfig,
+        layout: ReplayLayout,
+        frame_capacity: usize,
+        frames: usize,
+        slots: usize,
+    ) -> Result<Self> {
+        let frame_bytes = frames.checked_mul(layout.frame_len());
+        let state_values = frames.checked_mul(layout.state_dim);
+        let action_values = slots.checked_mul(layout.action_dim);
         Ok(Self {
             frames: zeroed(frame_bytes, "frames")?,
             states: zeroed(state_values, "states")?,
             actions: zeroed(action_values, "actions")?,
-            rewards: zeroed(Some(c), "rewards")?,
-            flags: zeroed(Some(c), "flags")?,
-            next_frame: zeroed(Some(c), "frame indices")?,
-            episode_first: zeroed(Some(c), "episode starts")?,
+            rewards: zeroed(Some(slots), "rewards")?,
+            flags: zeroed(Some(slots), "flags")?,
+            next_frame: zeroed(Some(slots), "frame indices")?,
+            episode_first: zeroed(Some(slots), "episode starts")?,
             total_transitions: 0,
             total_frames: 0,
             valid_start: 0,
@@ -223,6 +257,47 @@ impl ReplayBuffer {
     /// Transitions pushed since the buffer was created (including overwritten ones).
     pub fn total_transitions(&self) -> u64 {
         self.total_transitions
+    }
+
+    /// Grow storage that holds less than the whole ring (a loaded buffer holds
+    /// only the data its file had) to the whole ring, before a write. The
+    /// new storage is zeroed as in [`ReplayBuffer::new`], so pages not
+    /// written yet take no memory; a ring the allocator refuses is an error.
+    fn ensure_ring(&mut self) -> Result<()> {
+        fn grow<T: bytemuck::Zeroable + Copy>(
+            v: &mut Vec<T>,
+            len: Option<usize>,
+            what: &str,
+        ) -> Result<()> {
+            if len != Some(v.len()) {
+                let mut full = zeroed::<T>(len, what)?;
+                let have = v.len().min(full.len());
+                full[..have].copy_from_slice(&v[..have]);
+                *v = full;
+            }
+            Ok(())
+        }
+        let (fc, c) = (self.frame_capacity, self.config.capacity);
+        grow(
+            &mut self.frames,
+            fc.checked_mul(self.layout.frame_len()),
+            "frames",
+        )?;
+        grow(
+            &mut self.states,
+            fc.checked_mul(self.layout.state_dim),
+            "states",
+        )?;
+        grow(
+            &mut self.actions,
+            c.checked_mul(self.layout.action_dim),
+            "actions",
+        )?;
+        grow(&mut self.rewards, Some(c), "rewards")?;
+        grow(&mut self.flags, Some(c), "flags")?;
+        grow(&mut self.next_frame, Some(c), "frame indices")?;
+        grow(&mut self.episode_first, Some(c), "episode starts")?;
+        Ok(())
     }
 
     /// Bytes held by the buffer's storage (capacity of every array).
@@ -286,6 +361,7 @@ impl ReplayBuffer {
     /// its stored transitions stay valid).
     pub fn start_episode(&mut self, first: &Observation) -> Result<()> {
         self.check_obs(first)?;
+        self.ensure_ring()?;
         self.open_episode = Some(self.total_frames);
         self.write_frame(first);
         self.advance_valid();
@@ -314,6 +390,7 @@ impl ReplayBuffer {
             )));
         }
         self.check_obs(next)?;
+        self.ensure_ring()?;
         let slot = (self.total_transitions % self.config.capacity as u64) as usize;
         let ad = self.layout.action_dim;
         self.actions[slot * ad..(slot + 1) * ad].copy_from_slice(action);
@@ -479,6 +556,12 @@ impl ReplayBuffer {
         Ok(self.episode_first[self.slot_of(position)?])
     }
 
+    /// How the transition at `position` ended: `(terminated, truncated)`.
+    pub fn ended(&self, position: usize) -> Result<(bool, bool)> {
+        let f = self.flags[self.slot_of(position)?];
+        Ok((f & FLAG_TERMINATED != 0, f & FLAG_TRUNCATED != 0))
+    }
+
     /// The action stored at `position`.
     pub fn action(&self, position: usize) -> Result<&[f32]> {
         let slot = self.slot_of(position)?;
@@ -579,19 +662,24 @@ impl ReplayBuffer {
         let headroom = f64::from_bits(headroom_bits);
         let fl = fc.checked_mul(fh).and_then(|n| n.checked_mul(fw));
         let sane = capacity > 0
-            && capacity <= 1 << 32
+            && capacity <= MAX_CAPACITY as u64
             && frame_stack > 0
-            && frame_stack < 1 << 16
+            && frame_stack <= MAX_FRAME_STACK as u64
             && frame_capacity > capacity
             && frame_capacity <= 1 << 33
             && has_frame <= 1
             && fl.is_some_and(|fl| (has_frame == 1) == (fl > 0) && fl <= 1 << 26)
             && sd <= 1 << 24
+            && (has_frame == 1 || sd > 0)
             && ad > 0
             && ad <= 1 << 16
             && valid_start <= total_t
+            // the valid transitions are among the last `capacity` ones
+            && total_t - valid_start <= capacity
             && total_t <= total_f
             && open <= 1
+            // an open episode started at a frame that was written
+            && (open == 0 || open_first < total_f)
             && headroom.is_finite()
             && headroom >= 0.0
             // the ring size follows from the config, as in `new`
@@ -614,6 +702,7 @@ impl ReplayBuffer {
             frame_stack: frame_stack as usize,
             frame_headroom: headroom,
         };
+        config.validate().map_err(|e| bad(e.to_string()))?;
         let slots = total_t.min(capacity);
         let frames = total_f.min(frame_capacity);
         let fl = fl.unwrap_or(0);
@@ -633,25 +722,23 @@ impl ReplayBuffer {
                 expected.map_or_else(|| "more than 2^64".to_string(), |e| e.to_string())
             )));
         }
-        // The whole ring is allocated (a resumed run keeps filling it); its
-        // size is computed with checked products and allocated fallibly, so
-        // a header asking for more than the machine can give is an error,
-        // not an abort.
-        let mut buf = Self::allocate(config, layout, frame_capacity as usize).map_err(|e| {
-            bad(format!(
-                "header asks for a buffer this machine cannot hold: {e}"
-            ))
-        })?;
+        // Only the data present is allocated (exactly the file's size less
+        // its header); the rest of the ring is allocated, fallibly, by the
+        // first write (`ensure_ring`), so a header claiming a huge ring over
+        // an empty file costs nothing.
         let (slots, frames) = (slots as usize, frames as usize);
+        let mut buf = Self::allocate(config, layout, frame_capacity as usize, frames, slots)
+            .map_err(|e| bad(format!("this machine cannot hold its contents: {e}")))?;
         let read = |e: std::io::Error| SacError::io(path, e);
-        r.read_exact(&mut buf.frames[..frames * fl as usize])
-            .map_err(read)?;
-        get_f32s(&mut r, &mut buf.states[..frames * sd as usize]).map_err(read)?;
-        get_f32s(&mut r, &mut buf.actions[..slots * ad as usize]).map_err(read)?;
-        get_f32s(&mut r, &mut buf.rewards[..slots]).map_err(read)?;
-        r.read_exact(&mut buf.flags[..slots]).map_err(read)?;
-        get_u64s(&mut r, &mut buf.next_frame[..slots]).map_err(read)?;
-        get_u64s(&mut r, &mut buf.episode_first[..slots]).map_err(read)?;
+        r.read_exact(&mut buf.frames).map_err(read)?;
+        get_f32s(&mut r, &mut buf.states).map_err(read)?;
+        get_f32s(&mut r, &mut buf.actions).map_err(read)?;
+        get_f32s(&mut r, &mut buf.rewards).map_err(read)?;
+        r.read_exact(&mut buf.flags).map_err(read)?;
+        get_u64s(&mut r, &mut buf.next_frame).map_err(read)?;
+        get_u64s(&mut r, &mut buf.episode_first).map_err(read)?;
+        // Non-finite rewards are kept: a failure checkpoint's replay holds
+        // the batch that made a loss non-finite.
         buf.total_transitions = total_t;
         buf.total_frames = total_f;
         buf.valid_start = valid_start;
@@ -660,7 +747,10 @@ impl ReplayBuffer {
         for t in valid_start..total_t {
             let slot = (t % capacity) as usize;
             let (j, e) = (buf.next_frame[slot], buf.episode_first[slot]);
-            if j == 0 || j >= total_f || e > j - 1 || buf.oldest_frame(t) + frame_capacity < total_f
+            if j == 0
+                || j >= total_f
+                || e > j - 1
+                || buf.oldest_frame(t).saturating_add(frame_capacity) < total_f
             {
                 return Err(bad(format!("transition {t} points at missing frames")));
             }

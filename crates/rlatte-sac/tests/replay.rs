@@ -377,10 +377,6 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
             0,
             headroom,
         ],
-        // a ring consistent with the config, still far beyond memory
-        [
-            v, cap, 3, ring, 1, 3, 4096, 4096, 0, 1, 0, 0, 0, 0, 0, headroom,
-        ],
         // frame dims whose product wraps around u64
         [
             v,
@@ -400,6 +396,9 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
             0,
             headroom,
         ],
+        // a frame stack far beyond any real one (each sampled stack is
+        // rebuilt in memory: 1000 frames per transition)
+        [v, 10, 1000, 1011, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0, headroom],
         // a headroom so large that the ring size overflows u64
         [
             v,
@@ -420,6 +419,17 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
             1e300f64.to_bits(),
         ],
     ];
+    // A ring consistent with the config, far beyond memory, and nothing
+    // stored: a valid empty buffer that holds no memory until written to.
+    let p = hostile_file(
+        dir.path(),
+        [
+            v, cap, 3, ring, 1, 3, 4096, 4096, 0, 1, 0, 0, 0, 0, 0, headroom,
+        ],
+    );
+    let empty = ReplayBuffer::load(&p).unwrap();
+    assert!(empty.is_empty());
+    assert_eq!(empty.allocated_bytes(), 0);
     for words in cases {
         let p = hostile_file(dir.path(), words);
         assert_eq!(std::fs::metadata(&p).unwrap().len(), 136);
@@ -430,4 +440,132 @@ fn a_header_claiming_a_huge_ring_is_an_error_not_an_abort() {
             "{words:?}: {err}"
         );
     }
+}
+
+/// Everything a caller may do with a loaded buffer: read every transition,
+/// sample, then keep filling it. None of it may panic.
+fn exercise(buf: &mut ReplayBuffer) {
+    let out = gather_all(buf);
+    assert_eq!(out.batch, buf.len());
+    if let Some(shape) = buf.stacked_shape() {
+        let mut stack = vec![0u8; shape.len()];
+        for p in buf.positions() {
+            buf.obs_stack_into(p, &mut stack).unwrap();
+            buf.action(p).unwrap();
+            buf.ended(p).unwrap();
+            buf.episode_id(p).unwrap();
+        }
+    }
+    if !buf.is_empty() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        buf.sample_into(&mut rng, 8, &mut SampleBuffers::default())
+            .unwrap();
+    }
+    // The layout may have been corrupted into another consistent one: then
+    // these are shape errors, never panics.
+    if buf.start_episode(&obs(40, 0)).is_ok() {
+        for s in 1..4 {
+            let _ = buf.push(&[0.5], 1.0, &obs(40, s), false, s == 3);
+        }
+        gather_all(buf);
+    }
+}
+
+/// Every truncation of a replay file (so every section boundary), huge and
+/// odd values in each header word, and 2048 random 1-3 byte corruptions:
+/// each is a `BadFile` error naming the file, or a buffer that holds no more
+/// memory than the file's data and that every reader and writer handles.
+#[test]
+fn truncated_corrupted_and_huge_replay_files_are_errors_not_panics() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("replay.bin");
+    let mut buf = ReplayBuffer::new(&cfg(20, 0.1), layout()).unwrap();
+    for ep in 0..7u8 {
+        run_episode(&mut buf, ep, 4, ep == 3);
+    }
+    buf.start_episode(&obs(9, 0)).unwrap();
+    buf.save(&good).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    let n = bytes.len();
+    let path = dir.path().join("mutant.bin");
+    let named = |e: &SacError| e.to_string().contains("mutant.bin");
+    let load = |b: &[u8]| {
+        // a new file each time: ext4 flushes a truncated-and-rewritten one on close
+        let _ = std::fs::remove_file(&path);
+        std::fs::write(&path, b).unwrap();
+        ReplayBuffer::load(&path)
+    };
+
+    for cut in 0..n {
+        let e = load(&bytes[..cut]).unwrap_err();
+        assert!(
+            matches!(e, SacError::BadFile { .. }) && named(&e),
+            "{cut}: {e}"
+        );
+    }
+    let mut words = 0;
+    for w in 0..16 {
+        let at = 8 + 8 * w;
+        let old = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap());
+        for v in [
+            0,
+            1,
+            old.wrapping_add(1),
+            old.wrapping_sub(1),
+            1 << 32,
+            1 << 33,
+            1 << 62,
+            u64::MAX,
+        ] {
+            let mut b = bytes.clone();
+            b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+            match load(&b) {
+                Ok(mut loaded) => {
+                    assert!(loaded.allocated_bytes() <= n, "word {w} = {v}");
+                    exercise(&mut loaded);
+                }
+                Err(e) => assert!(named(&e), "{e}"),
+            }
+            words += 1;
+        }
+    }
+
+    let tried = std::cell::Cell::new(0usize);
+    let loaded = std::cell::Cell::new(0usize);
+    let config = Config {
+        cases: 2048,
+        failure_persistence: None,
+        ..Config::default()
+    };
+    let mut runner =
+        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+    let flips = proptest::collection::vec((0..n, any::<u8>()), 1..4);
+    runner
+        .run(&flips, |flips| {
+            tried.set(tried.get() + 1);
+            let mut b = bytes.clone();
+            for (at, v) in flips {
+                b[at] = v;
+            }
+            match load(&b) {
+                Ok(mut buf) => {
+                    loaded.set(loaded.get() + 1);
+                    prop_assert!(buf.allocated_bytes() <= n);
+                    exercise(&mut buf);
+                }
+                Err(e) => prop_assert!(named(&e), "{}", e),
+            }
+            Ok(())
+        })
+        .unwrap();
+    println!(
+        "replay.bin ({n} bytes): {n} truncations, {words} header values, {} corrupted copies ({} still loadable)",
+        tried.get(),
+        loaded.get()
+    );
+    assert!(n > 500);
+    assert_eq!(words, 128);
+    assert_eq!(tried.get(), 2048);
 }
