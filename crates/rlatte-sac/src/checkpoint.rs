@@ -95,6 +95,8 @@ pub struct CheckpointMeta {
 /// A checkpoint read back from a folder.
 #[derive(Debug)]
 pub struct LoadedCheckpoint {
+    /// The folder it was read from (for errors that name its files).
+    pub dir: PathBuf,
     /// `state.ron`.
     pub meta: CheckpointMeta,
     /// `agent.safetensors`.
@@ -103,9 +105,12 @@ pub struct LoadedCheckpoint {
     pub replay: Option<ReplayBuffer>,
 }
 
-const AGENT_FILE: &str = "agent.safetensors";
+pub(crate) const AGENT_FILE: &str = "agent.safetensors";
 const STATE_FILE: &str = "state.ron";
-const REPLAY_FILE: &str = "replay.bin";
+pub(crate) const REPLAY_FILE: &str = "replay.bin";
+/// Largest `state.ron` read: configs, counters and a failure report's batch
+/// positions take kilobytes; anything larger is refused before it is read.
+const MAX_STATE_BYTES: u64 = 16 << 20;
 
 /// Write `ckpt` as folder `dir`, atomically: everything goes to a temporary
 /// sibling folder which is renamed to `dir` once complete (an existing `dir`
@@ -158,26 +163,47 @@ pub fn read_checkpoint_agent(dir: &Path, device: &Device) -> Result<LoadedCheckp
 
 fn read_checkpoint(dir: &Path, device: &Device, with_replay: bool) -> Result<LoadedCheckpoint> {
     let state_path = dir.join(STATE_FILE);
-    let text = fs::read_to_string(&state_path).map_err(|e| SacError::io(&state_path, e))?;
-    let meta: CheckpointMeta = ron::from_str(&text).map_err(|e| SacError::BadFile {
-        path: state_path.clone(),
-        reason: format!("not a checkpoint state of this version: {e}"),
+    let bad = |path: &Path, reason: String| SacError::BadFile {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let len = fs::metadata(&state_path)
+        .map_err(|e| SacError::io(&state_path, e))?
+        .len();
+    if len > MAX_STATE_BYTES {
+        return Err(bad(
+            &state_path,
+            format!("{len} bytes, more than any checkpoint state ({MAX_STATE_BYTES} at most)"),
+        ));
+    }
+    let text = fs::read_to_string(&state_path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::InvalidData => bad(&state_path, "not UTF-8 text".into()),
+        _ => SacError::io(&state_path, e),
+    })?;
+    let meta: CheckpointMeta = ron::from_str(&text).map_err(|e| {
+        bad(
+            &state_path,
+            format!("not a checkpoint state of this version: {e}"),
+        )
     })?;
     if meta.format_version != CHECKPOINT_FORMAT_VERSION {
-        return Err(SacError::BadFile {
-            path: state_path,
-            reason: format!(
+        return Err(bad(
+            &state_path,
+            format!(
                 "checkpoint format version {}; this build reads {CHECKPOINT_FORMAT_VERSION}",
                 meta.format_version
             ),
-        });
+        ));
     }
+    // Out-of-range settings (a network or a replay too large to allocate)
+    // are this file's fault, reported before anything is built from them.
+    meta.sac
+        .validate()
+        .and_then(|()| meta.train.validate())
+        .map_err(|e| bad(&state_path, e.to_string()))?;
     let agent_path = dir.join(AGENT_FILE);
     let tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(&agent_path, device)
-        .map_err(|e| SacError::BadFile {
-            path: agent_path.clone(),
-            reason: e.to_string(),
-        })?
+        .map_err(|e| bad(&agent_path, e.to_string()))?
         .into_iter()
         .collect();
     let replay = if meta.has_replay && with_replay {
@@ -186,6 +212,7 @@ fn read_checkpoint(dir: &Path, device: &Device, with_replay: bool) -> Result<Loa
         None
     };
     Ok(LoadedCheckpoint {
+        dir: dir.to_path_buf(),
         meta,
         tensors,
         replay,

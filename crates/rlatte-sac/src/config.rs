@@ -56,6 +56,15 @@ pub enum TargetEntropy {
 /// memory; DrQ itself uses 2.
 pub const MAX_AUGMENTED_COPIES: usize = 8;
 
+/// Largest width of a hidden layer, a feature vector or a convolution's
+/// filter count (the paper uses 1024, 50 and 32): a configuration read from
+/// a file must not ask for networks that cannot be allocated.
+pub const MAX_LAYER_WIDTH: usize = 8192;
+/// Most hidden layers of an MLP or convolutions of an encoder.
+pub const MAX_LAYERS: usize = 16;
+/// Largest batch size (sampled batches are held in memory, several copies).
+pub const MAX_BATCH_SIZE: usize = 1 << 14;
+
 /// DrQ's augmented copies (K target copies, M critic copies); 1 and 1 is plain SAC / RAD.
 ///
 /// With K target copies the bootstrap target is the mean over K independently
@@ -269,11 +278,39 @@ impl SacConfig {
         if self.actor_update_every == 0 || self.target_update_every == 0 {
             return bad("actor_update_every and target_update_every must be >= 1".into());
         }
-        if self.batch_size == 0 {
-            return bad("batch_size must be >= 1".into());
+        if !(1..=MAX_BATCH_SIZE).contains(&self.batch_size) {
+            return bad(format!(
+                "batch_size must be in 1..={MAX_BATCH_SIZE}, got {}",
+                self.batch_size
+            ));
         }
         if self.hidden_dims.contains(&0) {
             return bad("hidden_dims must not contain 0".into());
+        }
+        if self.hidden_dims.len() > MAX_LAYERS
+            || self.hidden_dims.iter().any(|&d| d > MAX_LAYER_WIDTH)
+        {
+            return bad(format!(
+                "hidden_dims must hold at most {MAX_LAYERS} widths of at most {MAX_LAYER_WIDTH}, got {:?}",
+                self.hidden_dims
+            ));
+        }
+        if let ObservationConfig::Pixels(p) = &self.observation {
+            let (widths, layers) = match p.encoder {
+                EncoderConfig::Pixel(c) => ([c.num_filters, c.feature_dim, 1], c.num_layers),
+                EncoderConfig::RLatte(c) => (
+                    [c.num_filters, c.feature_dim, c.frame_filters],
+                    c.num_layers,
+                ),
+            };
+            // zeros are the encoder's to report
+            if widths.iter().any(|&w| w > MAX_LAYER_WIDTH) || layers > MAX_LAYERS {
+                return bad(format!(
+                    "encoder {:?}: filters and feature_dim must be at most {MAX_LAYER_WIDTH}, \
+                     num_layers at most {MAX_LAYERS}",
+                    p.encoder
+                ));
+            }
         }
         self.validate_copies()
     }
@@ -374,6 +411,6 @@ impl TrainConfig {
         if self.checkpoint_every_agent_steps == Some(0) {
             return bad("checkpoint_every_agent_steps must be >= 1");
         }
-        Ok(())
+        self.replay.validate()
     }
 }

@@ -345,14 +345,26 @@ impl Trainer {
     /// a replay in the checkpoint the replay restarts empty (not exact).
     pub fn resume(ckpt: LoadedCheckpoint, spec: &EnvSpec, device: &Device) -> Result<Self> {
         let mut t = Self::new(&ckpt.meta.sac, &ckpt.meta.train, spec, device)?;
-        t.agent.load_state(&ckpt.tensors, &ckpt.meta.agent)?;
+        t.agent
+            .load_state(&ckpt.tensors, &ckpt.meta.agent)
+            .map_err(|e| SacError::BadFile {
+                path: ckpt.dir.join(crate::checkpoint::AGENT_FILE),
+                reason: format!("does not hold the agent its state.ron describes: {e}"),
+            })?;
         if let Some(r) = ckpt.replay {
             if r.layout() != t.replay.layout()
                 || r.config().frame_stack != t.train.replay.frame_stack
             {
-                return Err(SacError::Config(
-                    "checkpoint replay layout does not match the env".into(),
-                ));
+                return Err(SacError::BadFile {
+                    path: ckpt.dir.join(crate::checkpoint::REPLAY_FILE),
+                    reason: format!(
+                        "holds {:?} with frame_stack {}; the checkpoint's agent and env need {:?} with frame_stack {} (the checkpoint replay layout does not match the env)",
+                        r.layout(),
+                        r.config().frame_stack,
+                        t.replay.layout(),
+                        t.train.replay.frame_stack
+                    ),
+                });
             }
             t.replay = r;
         }

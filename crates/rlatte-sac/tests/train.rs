@@ -1,7 +1,9 @@
 //! Training-loop tests on a fake point-mass env: SAC:State learns (a threshold
 //! random actions never reach), step accounting in env steps, a pixel run with
 //! crop augmentation and a replay checkpoint, exact resume from a checkpoint,
-//! and a NaN reward stopping the run with a failure checkpoint.
+//! a NaN reward stopping the run with a failure checkpoint, and mutated
+//! checkpoint folders (state.ron, agent.safetensors, replay.bin) refused with
+//! an error naming the file.
 
 mod common;
 
@@ -332,4 +334,192 @@ fn nan_reward_stops_the_run_with_a_failure_checkpoint() {
         }
         k => panic!("expected a failure checkpoint, got {k:?}"),
     }
+}
+
+/// A sink that keeps nothing (the mutation test resumes runs it throws away).
+struct Discard;
+
+impl rlatte_sac::CheckpointSink for Discard {
+    fn save(&mut self, _: &rlatte_sac::Checkpoint<'_>, _: &CheckpointKind) -> Result<(), SacError> {
+        Ok(())
+    }
+}
+
+/// Every truncation of `state.ron` and `agent.safetensors` (so every section
+/// boundary: RON fields, the safetensors length word, JSON header and tensor
+/// data), huge counts and a wrong version in `state.ron`, a huge safetensors
+/// header length, and random 1-3 byte corruptions of all three files.
+/// Reading is an error naming the file, or a checkpoint that resumes (or is
+/// refused by `Trainer::resume` with an error naming a file) and then trains
+/// for a few steps; never a panic or an abort.
+#[test]
+fn truncated_corrupted_and_huge_checkpoint_files_are_errors_not_panics() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let sac = SacConfig {
+        hidden_dims: vec![8],
+        batch_size: 8,
+        ..SacConfig::state()
+    };
+    let train = TrainConfig {
+        total_env_steps: 30,
+        init_steps: 10,
+        eval_every_agent_steps: 1000,
+        eval_episodes: 1,
+        replay: ReplayConfig {
+            capacity: 40,
+            frame_stack: 1,
+            frame_headroom: 0.1,
+        },
+        ..TrainConfig::default()
+    };
+    let (mut env, mut eval_env) = (PointMass::new(10, false), PointMass::new(10, false));
+    let spec = env_spec(&env).clone();
+    let mut trainer = Trainer::new(&sac, &train, &spec, &Device::Cpu).unwrap();
+    let root = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(root.path()).unwrap();
+    trainer
+        .run(&mut env, &mut eval_env, &mut NoopObserver, &mut sink)
+        .unwrap();
+    let good = root.path().join("final");
+    let files = ["state.ron", "agent.safetensors", "replay.bin"];
+    let originals: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(good.join(f)).unwrap())
+        .collect();
+    let mutant = root.path().join("mutant");
+    std::fs::create_dir_all(&mutant).unwrap();
+    // New files each time: ext4 flushes a truncated-and-rewritten file on
+    // close, which would make thousands of rewrites take seconds.
+    let put = |f: &str, b: &[u8]| {
+        let _ = std::fs::remove_file(mutant.join(f));
+        std::fs::write(mutant.join(f), b).unwrap();
+    };
+    let reset = || {
+        for (f, b) in files.iter().zip(&originals) {
+            put(f, b);
+        }
+    };
+    let loaded = std::cell::Cell::new(0usize);
+    // Read the mutant folder and, if that works, resume and train 10 more
+    // agent steps; an error must name one of the checkpoint's files.
+    let check = |file: &str, bytes: &[u8]| -> Result<(), String> {
+        put(file, bytes);
+        let named = |e: &SacError| {
+            let m = e.to_string();
+            if files.iter().any(|f| m.contains(&format!("mutant/{f}"))) {
+                Ok(())
+            } else {
+                Err(format!("{file}: the error names no file: {m}"))
+            }
+        };
+        let result = match read_checkpoint_dir(&mutant, &Device::Cpu) {
+            Err(e) => named(&e),
+            Ok(ckpt) => match Trainer::resume(ckpt, &spec, &Device::Cpu) {
+                Err(e) => named(&e),
+                Ok(mut t) => {
+                    loaded.set(loaded.get() + 1);
+                    let steps = t.state().counter.env_steps();
+                    t.set_total_env_steps(steps + 10);
+                    let (mut env, mut eval_env) =
+                        (PointMass::new(10, false), PointMass::new(10, false));
+                    // non-finite losses from corrupted weights are errors too
+                    let _ = t.run(&mut env, &mut eval_env, &mut NoopObserver, &mut Discard);
+                    Ok(())
+                }
+            },
+        };
+        reset();
+        result
+    };
+    reset();
+    check("state.ron", &originals[0]).unwrap();
+    assert_eq!(loaded.get(), 1);
+
+    let mut truncations = 0;
+    for (f, b) in files.iter().zip(&originals).take(2) {
+        for cut in 0..b.len() {
+            check(f, &b[..cut]).unwrap();
+            truncations += 1;
+        }
+    }
+    assert_eq!(loaded.get(), 1, "a truncated checkpoint was read");
+
+    // Huge counts, sizes and a wrong version in state.ron.
+    let state = String::from_utf8(originals[0].clone()).unwrap();
+    let mut edits = 0;
+    for (from, to) in [
+        ("format_version: 1", "format_version: 2"),
+        ("hidden_dims: [\n", "hidden_dims: [1099511627776,\n"),
+        ("batch_size: 8", "batch_size: 1099511627776"),
+        ("capacity: 40", "capacity: 1099511627776"),
+        ("capacity: 40", "capacity: 0"),
+        ("frame_stack: 1", "frame_stack: 100000"),
+        ("frame_headroom: 0.1", "frame_headroom: 1e300"),
+        ("eval_episodes: 1", "eval_episodes: 99999999999999999999999"),
+    ] {
+        assert!(state.contains(from), "{from} not in\n{state}");
+        let e = check("state.ron", state.replacen(from, to, 1).as_bytes());
+        assert!(e.is_ok(), "{to}: {e:?}");
+        edits += 1;
+    }
+    std::fs::write(
+        mutant.join("state.ron"),
+        state.replacen("format_version: 1", "format_version: 2", 1),
+    )
+    .unwrap();
+    let e = read_checkpoint_dir(&mutant, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("version 2") && e.contains("state.ron"), "{e}");
+    reset();
+    // A safetensors header length far beyond the file.
+    for len in [u64::MAX, 1 << 40, originals[1].len() as u64] {
+        let mut b = originals[1].clone();
+        b[..8].copy_from_slice(&len.to_le_bytes());
+        check("agent.safetensors", &b).unwrap();
+        edits += 1;
+    }
+    // An oversized state.ron is refused before it is read.
+    let f = std::fs::File::create(mutant.join("state.ron")).unwrap();
+    f.set_len(1 << 30).unwrap(); // sparse
+    let e = read_checkpoint_dir(&mutant, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("state.ron") && e.contains("bytes"), "{e}");
+    reset();
+
+    let tried = [0usize; 3].map(std::cell::Cell::new);
+    for (i, (f, b)) in files.iter().zip(&originals).enumerate() {
+        let config = Config {
+            cases: 256,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        let mut runner =
+            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+        let flips = proptest::collection::vec((0..b.len(), any::<u8>()), 1..4);
+        runner
+            .run(&flips, |flips| {
+                tried[i].set(tried[i].get() + 1);
+                let mut m = b.clone();
+                for (at, v) in flips {
+                    m[at] = v;
+                }
+                check(f, &m).map_err(TestCaseError::fail)
+            })
+            .unwrap();
+    }
+    let tried = tried.map(|c| c.get());
+    println!(
+        "checkpoint ({} + {} + {} bytes): {truncations} truncations, {edits} hostile values, \
+         {tried:?} corrupted state.ron / agent.safetensors / replay.bin ({} resumed and trained)",
+        originals[0].len(),
+        originals[1].len(),
+        originals[2].len(),
+        loaded.get()
+    );
+    assert!(truncations > 2000, "{truncations}");
+    assert_eq!(edits, 11);
+    assert_eq!(tried, [256; 3]);
 }
