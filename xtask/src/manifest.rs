@@ -17,6 +17,9 @@ use crate::error::{Result, SetupError};
 use crate::fsutil;
 
 const HEADER: &str = "rlatte-setup-manifest 1";
+/// Largest manifest read: it lists about a hundred files; anything larger is
+/// refused before it is read.
+const MAX_BYTES: u64 = 4 << 20;
 
 /// What was installed from one wheel.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -41,12 +44,27 @@ pub struct Manifest {
 impl Manifest {
     /// Reads the manifest at `path`; a missing file is an empty manifest.
     pub fn load(path: &Path) -> Result<Manifest> {
+        if let Ok(meta) = std::fs::metadata(path) {
+            if meta.len() > MAX_BYTES {
+                return Err(SetupError::Manifest {
+                    path: path.to_path_buf(),
+                    detail: format!(
+                        "{} bytes, not a manifest (at most {MAX_BYTES} bytes)",
+                        meta.len()
+                    ),
+                });
+            }
+        }
         match std::fs::read_to_string(path) {
             Ok(text) => Manifest::parse(&text).map_err(|detail| SetupError::Manifest {
                 path: path.to_path_buf(),
                 detail,
             }),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Manifest::default()),
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidData => Err(SetupError::Manifest {
+                path: path.to_path_buf(),
+                detail: "not UTF-8 text".into(),
+            }),
             Err(e) => Err(SetupError::io("read", path, e)),
         }
     }
@@ -85,6 +103,23 @@ impl Manifest {
                 [kind @ ("wheel" | "file"), name, sha] => {
                     if !is_sha256_hex(sha) {
                         return Err(format!("line {n}: `{sha}` is not a sha256 (64 hex digits)"));
+                    }
+                    // set-up reads (hashes) every listed file: only paths
+                    // inside `.mujoco`, and a wheel is a plain file name
+                    let inside = if *kind == "wheel" {
+                        !name.contains('/') && *name != ".." && *name != "."
+                    } else {
+                        is_relative_inside(name)
+                    };
+                    if !inside {
+                        return Err(format!(
+                            "line {n}: `{name}` is not a {} inside the set-up folder",
+                            if *kind == "wheel" {
+                                "file name"
+                            } else {
+                                "relative path"
+                            }
+                        ));
                     }
                     let Some(comp) = current
                         .as_ref()
@@ -137,6 +172,15 @@ impl Manifest {
     }
 }
 
+/// A relative path with only normal components (no `/` at the start, no
+/// `.` or `..`), so that it names something inside the folder it is joined to.
+fn is_relative_inside(p: &str) -> bool {
+    !p.is_empty()
+        && Path::new(p)
+            .components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)))
+}
+
 fn is_sha256_hex(s: &str) -> bool {
     s.len() == 64
         && s.bytes()
@@ -187,5 +231,91 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let m = Manifest::load(&dir.path().join("manifest")).unwrap();
         assert!(m.components.is_empty());
+    }
+
+    /// Every truncation and 1024 random 1-3 byte corruptions of a manifest,
+    /// paths outside the set-up folder, a file that is not UTF-8 and an
+    /// oversized one: a manifest whose every file lies inside the folder, or
+    /// an error naming the manifest, never a panic.
+    #[test]
+    fn truncated_corrupted_and_hostile_manifests_are_errors_not_panics() {
+        use proptest::prelude::*;
+        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("manifest");
+        let mut m = sample();
+        let mut dmc = m.components["mujoco"].clone();
+        dmc.version = "1.0.28".into();
+        dmc.wheel = "dm_control-1.0.28-py3-none-any.whl".into();
+        dmc.files = (0..8)
+            .map(|i| (format!("dmc/suite/m{i}.xml"), format!("{i:x}").repeat(64)))
+            .collect();
+        m.components.insert("dm-control".into(), dmc);
+        let good = m.render().into_bytes();
+        let load = |b: &[u8]| -> std::result::Result<(), TestCaseError> {
+            // a new file each time: ext4 flushes a truncated-and-rewritten one on close
+            let _ = std::fs::remove_file(&path);
+            std::fs::write(&path, b).unwrap();
+            match Manifest::load(&path) {
+                Ok(m) => {
+                    for c in m.components.values() {
+                        prop_assert!(c.files.keys().all(|f| is_relative_inside(f)));
+                    }
+                }
+                Err(e) => {
+                    let e = e.to_string();
+                    prop_assert!(e.contains(&path.display().to_string()), "{}", e);
+                }
+            }
+            Ok(())
+        };
+        for cut in 0..good.len() {
+            load(&good[..cut]).unwrap();
+        }
+        let tried = std::cell::Cell::new(0usize);
+        let config = Config {
+            cases: 1024,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        let mut runner =
+            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+        let flips = proptest::collection::vec((0..good.len(), any::<u8>()), 1..4);
+        runner
+            .run(&flips, |flips| {
+                tried.set(tried.get() + 1);
+                let mut b = good.clone();
+                for (at, v) in flips {
+                    b[at] = v;
+                }
+                load(&b)
+            })
+            .unwrap();
+        println!(
+            "manifest: {} truncations, {} corrupted copies",
+            good.len(),
+            tried.get()
+        );
+        assert!(good.len() > 1000);
+        assert_eq!(tried.get(), 1024);
+
+        let text = String::from_utf8(good).unwrap();
+        for hostile in ["/dev/zero", "../../outside", "dmc/../../x", "./lib", ""] {
+            let t = text.replacen("dmc/suite/m0.xml", hostile, 1);
+            let e = Manifest::parse(&t).unwrap_err();
+            assert!(
+                e.contains("inside the set-up folder") || e.contains("cannot parse"),
+                "{hostile}: {e}"
+            );
+        }
+        let t = text.replacen("mujoco-3.17.0-py3-none-any.whl", "../w.whl", 1);
+        assert!(Manifest::parse(&t).unwrap_err().contains("file name"));
+        std::fs::write(&path, b"rlatte-setup-manifest 1\n\xff\n").unwrap();
+        let e = Manifest::load(&path).unwrap_err().to_string();
+        assert!(e.contains("not UTF-8"), "{e}");
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(1 << 30).unwrap(); // sparse
+        let e = Manifest::load(&path).unwrap_err().to_string();
+        assert!(e.contains("not a manifest"), "{e}");
     }
 }
