@@ -9,6 +9,8 @@ mod commands;
 mod config;
 mod csv;
 mod envs;
+#[cfg(test)]
+mod mutation;
 mod plot;
 mod plot_bc;
 mod progress;

@@ -10,7 +10,7 @@ use anyhow::Result;
 use rlatte_dreamer::{DreamerConfig, DreamerTrainConfig};
 use serde::{Deserialize, Serialize};
 
-use super::layers::{Layers, LocatedError, Origin};
+use super::layers::{read_config_file, Layers, LocatedError, Origin};
 use super::{ConfigErrors, EnvSection, LogSection, Request};
 
 /// `configs/agents/dreamer.ron`.
@@ -111,16 +111,7 @@ pub fn compose(req: &Request) -> Result<DreamerExperiment, ConfigErrors> {
     let wrap = |e: LocatedError| ConfigErrors(vec![e]);
     let mut layers = Layers::parse(DREAMER_RON, DREAMER_FILE).map_err(wrap)?;
     if let Some(p) = &req.config_file {
-        let text = std::fs::read_to_string(p).map_err(|e| {
-            wrap(LocatedError {
-                origin: Origin {
-                    file: p.display().to_string().into(),
-                    line: 1,
-                    col: 1,
-                },
-                message: format!("cannot read the config file: {e}"),
-            })
-        })?;
+        let text = read_config_file(p).map_err(wrap)?;
         layers.overlay(Layers::parse(&text, &p.display().to_string()).map_err(wrap)?);
     }
     for (flag, path, value) in &req.flags.items {
@@ -136,7 +127,7 @@ pub fn compose(req: &Request) -> Result<DreamerExperiment, ConfigErrors> {
 
 /// Whether the run folder's `config.ron` at `path` is a Dreamer run's.
 pub fn is_dreamer_run(path: &Path) -> bool {
-    std::fs::read_to_string(path)
+    read_config_file(path)
         .ok()
         .and_then(|t| Layers::parse(&t, "config.ron").ok())
         .is_some_and(|l| l.origin_of("dreamer").is_some())
@@ -145,16 +136,7 @@ pub fn is_dreamer_run(path: &Path) -> bool {
 /// Load a Dreamer run folder's `config.ron`.
 pub fn load_run_config(path: &Path) -> Result<DreamerExperiment, ConfigErrors> {
     let wrap = |e: LocatedError| ConfigErrors(vec![e]);
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        wrap(LocatedError {
-            origin: Origin {
-                file: path.display().to_string().into(),
-                line: 1,
-                col: 1,
-            },
-            message: format!("cannot read: {e}"),
-        })
-    })?;
+    let text = read_config_file(path).map_err(wrap)?;
     finish(Layers::parse(&text, &path.display().to_string()).map_err(wrap)?)
 }
 

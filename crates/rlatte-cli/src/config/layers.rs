@@ -47,6 +47,32 @@ impl fmt::Display for LocatedError {
 
 impl std::error::Error for LocatedError {}
 
+/// Largest config file read: configs take kilobytes; anything larger is
+/// refused before it is read.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The text of the config file at `path`, or an error located at its start
+/// (missing, unreadable, not UTF-8, or larger than [`MAX_CONFIG_BYTES`]).
+pub fn read_config_file(path: &std::path::Path) -> Result<String, LocatedError> {
+    let err = |message: String| LocatedError {
+        origin: Origin {
+            file: path.display().to_string().into(),
+            line: 1,
+            col: 1,
+        },
+        message,
+    };
+    let len = std::fs::metadata(path)
+        .map_err(|e| err(format!("cannot read the config file: {e}")))?
+        .len();
+    if len > MAX_CONFIG_BYTES {
+        return Err(err(format!(
+            "{len} bytes: not a config file (at most {MAX_CONFIG_BYTES} bytes)"
+        )));
+    }
+    std::fs::read_to_string(path).map_err(|e| err(format!("cannot read the config file: {e}")))
+}
+
 #[derive(Debug, Clone, PartialEq)]
 struct Token {
     text: String,
@@ -321,6 +347,8 @@ impl Parser {
             let open = self.tokens[self.pos].origin.clone();
             self.pos += 1;
             let mut fields: Vec<(Token, Node)> = Vec::new();
+            // field name -> line first set (a set: no quadratic scan of `fields`)
+            let mut seen: std::collections::HashMap<String, usize> = Default::default();
             loop {
                 if self.is(0, ")") {
                     self.pos += 1;
@@ -336,12 +364,12 @@ impl Parser {
                 }
                 self.pos += 1;
                 let value = self.value()?;
-                if let Some(prev) = fields.iter().find(|(k, _)| k.text == key.text) {
+                if let Some(first) = seen.insert(key.text.clone(), key.origin.line) {
                     return Err(LocatedError {
                         origin: key.origin.clone(),
                         message: format!(
-                            "field `{}` is set twice (first at line {}); remove one",
-                            key.text, prev.0.origin.line
+                            "field `{}` is set twice (first at line {first}); remove one",
+                            key.text
                         ),
                     });
                 }
@@ -580,8 +608,10 @@ fn merge(base: &mut Node, over: Node) {
                 return;
             }
             if o.name.is_some() {
+                // the overlay names the struct: errors about it are the overlay's
                 b.name = o.name;
                 b.newtype = o.newtype;
+                b.open = o.open;
             }
             for (k, v) in o.fields {
                 if let Some((bk, bv)) = b.fields.iter_mut().find(|(bk, _)| bk.text == k.text) {

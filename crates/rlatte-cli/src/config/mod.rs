@@ -9,7 +9,7 @@ pub mod dreamer;
 pub mod layers;
 
 use anyhow::Result;
-use layers::{Layers, LocatedError};
+use layers::{read_config_file, Layers, LocatedError};
 use rlatte_encoder::{EncoderConfig, Variant};
 use rlatte_envs::render::RenderConfig;
 use rlatte_envs::task::Task;
@@ -227,6 +227,9 @@ fn check(out: &mut Vec<Invalid>, ok: bool, path: &'static str, message: impl Int
     }
 }
 
+/// Largest render width or height (a frame is allocated per step).
+pub const MAX_RENDER_SIDE: usize = 4096;
+
 impl ExperimentConfig {
     /// Values no run can use, each with the field that holds it.
     pub fn validate(&self) -> Vec<Invalid> {
@@ -383,6 +386,22 @@ impl ExperimentConfig {
                     format!("shift pad {pad} must be below env.image_size"),
                 ),
                 Augmentation::None => {}
+            }
+        }
+        let (w, h) = (self.env.render.width, self.env.render.height);
+        check(
+            &mut v,
+            w <= MAX_RENDER_SIDE && h <= MAX_RENDER_SIDE,
+            "env.render",
+            format!("width and height must be at most {MAX_RENDER_SIDE}, got {w}x{h}"),
+        );
+        // What the checks above do not cover (sizes too large to allocate,
+        // augmented copies) the agent's and the loop's own checks report.
+        if v.is_empty() {
+            for (path, r) in [("sac", self.sac.validate()), ("train", t.validate())] {
+                if let Err(e) = r {
+                    check(&mut v, false, path, e.to_string());
+                }
             }
         }
         v
@@ -557,16 +576,7 @@ pub fn compose(req: &Request) -> Result<(ExperimentConfig, Layers), ConfigErrors
     let mut layers = Layers::parse(BASE_RON, "configs/base.ron").map_err(wrap)?;
     let user = match &req.config_file {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| {
-                wrap(LocatedError {
-                    origin: layers::Origin {
-                        file: p.display().to_string().into(),
-                        line: 1,
-                        col: 1,
-                    },
-                    message: format!("cannot read the config file: {e}"),
-                })
-            })?;
+            let text = read_config_file(p).map_err(wrap)?;
             Some(Layers::parse(&text, &p.display().to_string()).map_err(wrap)?)
         }
         None => None,
@@ -672,16 +682,7 @@ pub fn run_identity(path: &Path) -> Result<RunIdentity, ConfigErrors> {
 /// Load a run folder's `config.ron` (no overlays).
 pub fn load_run_config(path: &Path) -> Result<ExperimentConfig, ConfigErrors> {
     let wrap = |e: LocatedError| ConfigErrors(vec![e]);
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        wrap(LocatedError {
-            origin: layers::Origin {
-                file: path.display().to_string().into(),
-                line: 1,
-                col: 1,
-            },
-            message: format!("cannot read: {e}"),
-        })
-    })?;
+    let text = read_config_file(path).map_err(wrap)?;
     let layers = Layers::parse(&text, &path.display().to_string()).map_err(wrap)?;
     finish(layers).map(|(c, _)| c)
 }
@@ -810,5 +811,71 @@ mod tests {
         let old = load_run_config(&p).unwrap();
         assert_eq!(old.compute.conv_precision, ConvPrecision::F32);
         assert_eq!(old.sac, c.sac);
+    }
+
+    /// Every truncation and 512 random corruptions of a SAC run's config.ron,
+    /// of a Dreamer run's and of a `--config` overlay: a config or an error
+    /// naming the file, never a panic; hostile sizes are refused by
+    /// validation, a huge file before it is read, and a long flat file is
+    /// parsed in linear time.
+    #[test]
+    fn truncated_corrupted_and_huge_config_files_are_errors_not_panics() {
+        use crate::mutation::mutate;
+        let dir = tempfile::tempdir().unwrap();
+        let sac = compose(&Request::default()).unwrap().0;
+        let p = dir.path().join("config.ron");
+        let s = mutate(&p, sac.to_ron().unwrap().as_bytes(), 512, false, |p| {
+            run_identity(p)?;
+            Ok(())
+        });
+        let dreamer = dreamer::compose(&Request::default()).unwrap();
+        let d = mutate(&p, dreamer.to_ron().unwrap().as_bytes(), 512, false, |p| {
+            run_identity(p)?;
+            Ok(())
+        });
+        let over = dir.path().join("over.ron");
+        let text = "(\n  env: (task: walker_walk, image_size: 84),\n  train: (seed: 3, replay: (capacity: 1000)),\n  sac: (batch_size: 128, hidden_dims: [256, 256]),\n)\n";
+        let o = mutate(&over, text.as_bytes(), 512, false, |p| {
+            let req = Request {
+                config_file: Some(p.to_path_buf()),
+                ..Request::default()
+            };
+            compose(&req)?;
+            dreamer::compose(&req).map(drop).or_else(|e| {
+                // a SAC overlay is not a Dreamer one: any error must still be located
+                anyhow::ensure!(e.to_string().contains("over.ron"), "{e}");
+                Ok(())
+            })
+        });
+        assert!(s.total() > 2000 && d.total() > 1500 && o.total() > 600);
+
+        for (field, value) in [
+            ("sac.hidden_dims", "[1099511627776]"),
+            ("sac.batch_size", "1099511627776"),
+            ("train.replay.capacity", "1099511627776"),
+            ("train.replay.frame_stack", "100000"),
+            ("env.render", "(width: 1000000, height: 1000000)"),
+        ] {
+            let mut req = Request::default();
+            req.flags.set("--x", field, value.into());
+            let e = compose(&req).unwrap_err().to_string();
+            assert!(e.contains(field.split('.').next().unwrap()), "{field}: {e}");
+        }
+        let f = std::fs::File::create(&p).unwrap();
+        f.set_len(1 << 30).unwrap(); // sparse
+        let e = load_run_config(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("config.ron") && e.contains("not a config file"),
+            "{e}"
+        );
+        // 50,000 fields in one struct: quadratic duplicate checks would take minutes
+        let mut flat = String::from("(");
+        for i in 0..50_000 {
+            flat.push_str(&format!("f{i}: {i}, "));
+        }
+        flat.push(')');
+        std::fs::write(&p, flat).unwrap();
+        let e = load_run_config(&p).unwrap_err().to_string();
+        assert!(e.contains("config.ron"), "{e}");
     }
 }
