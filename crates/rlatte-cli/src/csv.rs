@@ -579,4 +579,76 @@ mod tests {
         assert!(CsvWriter::<EvalRow>::open(&p, None).is_err());
         assert!(read_eval(&p).is_err());
     }
+
+    /// Every truncation and 512 random corruptions of an eval.csv and of a
+    /// train.csv, through every reader `plot` uses and through the resume
+    /// rewrite of `CsvWriter::open`: rows or an error naming the file, never
+    /// a panic.
+    #[test]
+    fn truncated_and_corrupted_csv_files_are_errors_not_panics() {
+        use crate::mutation::mutate;
+        let dir = tempfile::tempdir().unwrap();
+        let eval = dir.path().join("eval.csv");
+        let mut w = CsvWriter::<EvalRow>::open(&eval, None).unwrap();
+        for s in 0..6u64 {
+            w.write(&EvalRow {
+                env_step: s * 10_000,
+                mean_return: s as f64 * 101.25 - 3.5,
+                std_return: 12.75,
+                episodes: 10,
+            })
+            .unwrap();
+        }
+        drop(w);
+        let train = dir.path().join("train.csv");
+        let mut w = CsvWriter::<TrainRow>::open(&train, None).unwrap();
+        for s in 0..4u64 {
+            w.write(&TrainRow {
+                kind: Some(TrainRowKind::Episode),
+                env_step: s * 1000,
+                episode: Some(s),
+                episode_return: Some(s as f64 * 7.5),
+                episode_length: Some(1000),
+                agent_steps_per_sec: Some(123.5),
+                wall_s: s as f64,
+                ..TrainRow::default()
+            })
+            .unwrap();
+            w.write(&TrainRow {
+                kind: Some(TrainRowKind::Update),
+                env_step: s * 1000 + 500,
+                update: Some(s * 10),
+                critic_loss: Some(0.5),
+                q1_mean: Some(1.5),
+                target_q_mean: Some(1.25),
+                actor_loss: Some(-2.0),
+                alpha_loss: Some(0.125),
+                alpha: Some(0.1),
+                entropy: Some(-1.0),
+                sigma_abs_mean: Some(0.75),
+                wall_s: s as f64 + 0.5,
+                ..TrainRow::default()
+            })
+            .unwrap();
+        }
+        drop(w);
+        let good_eval = std::fs::read(&eval).unwrap();
+        let good_train = std::fs::read(&train).unwrap();
+        let e = mutate(&eval, &good_eval, 512, false, |p| {
+            read_eval(p)?;
+            // a resumed run rewrites the file it reads
+            CsvWriter::<EvalRow>::open(p, Some(25_000)).map(drop)
+        });
+        let t = mutate(&train, &good_train, 512, false, |p| {
+            read_episodes(p)?;
+            for m in UPDATE_METRICS {
+                read_update_metric(p, m)?;
+            }
+            CsvWriter::<TrainRow>::open(p, Some(2500)).map(drop)
+        });
+        assert!(e.total() > 600 && t.total() > 1000, "{e:?} {t:?}");
+        // the unchanged files still read
+        std::fs::write(&eval, &good_eval).unwrap();
+        assert_eq!(read_eval(&eval).unwrap().len(), 6);
+    }
 }

@@ -287,11 +287,12 @@ where
         }
     }
     for (area, panel) in panels.iter().zip(panels_data) {
-        // Points with a non-finite mean (a diverged run) are not drawn.
+        // Points with a non-finite mean (a diverged run), or whose band
+        // overflows, are not drawn.
         let finite = |pts: &[Point]| -> Vec<Point> {
             pts.iter()
                 .copied()
-                .filter(|p| p.mean.is_finite() && p.std.is_finite())
+                .filter(|p| (p.mean - p.std).is_finite() && (p.mean + p.std).is_finite())
                 .collect()
         };
         let lines: Vec<(&String, Vec<Point>)> =
@@ -317,6 +318,10 @@ where
         }
         if y_max - y_min < 1e-9 {
             y_max = y_min + 1.0;
+        }
+        if !(y_max - y_min).is_finite() {
+            // huge values of both signs: keep the span and its padding finite
+            (y_min, y_max) = (y_min.max(f64::MIN / 4.0), y_max.min(f64::MAX / 4.0));
         }
         let pad = 0.05 * (y_max - y_min);
         let mut b = ChartBuilder::on(area);
@@ -637,5 +642,47 @@ mod tests {
             t.contains("| t | rlatte | 2 | 20.0 ± 10.0 | s1: 10.0, s2: 30.0 | s3 (50) |"),
             "{t}"
         );
+    }
+
+    /// Values an eval.csv may hold after a diverged run or a corruption
+    /// (non-finite, huge of either sign, denormal, env steps near u64::MAX):
+    /// the figure is drawn or refused with an error, never a panic or a hang.
+    #[test]
+    fn hostile_values_in_eval_rows_still_draw() {
+        let dir = tempfile::tempdir().unwrap();
+        let values = [
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e308,
+            -1e308,
+            f64::MAX,
+            f64::MIN,
+            1e-320,
+        ];
+        let mut drawn = 0;
+        for (i, &v) in values.iter().enumerate() {
+            let rows = vec![
+                EvalRow {
+                    env_step: 0,
+                    mean_return: v,
+                    std_return: v.abs(),
+                    episodes: 1,
+                },
+                row(u64::MAX, -v),
+                row(u64::MAX / 2, 1.0),
+            ];
+            let curves = vec![Curve {
+                task: "t".into(),
+                label: "x".into(),
+                seed: 1,
+                rows,
+            }];
+            if plot(&curves, &[], &dir.path().join(format!("h{i}.png"))).is_ok() {
+                drawn += 1;
+            }
+            let _ = table_at(&curves, &[], 0);
+        }
+        assert_eq!(drawn, values.len());
     }
 }

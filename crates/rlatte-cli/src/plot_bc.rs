@@ -126,6 +126,8 @@ pub fn read_bc_csv(path: &Path) -> Result<Vec<BcRow>> {
         ),
     }
     let mut rows: Vec<BcRow> = Vec::new();
+    // a set, not a scan of `rows`: a long hostile file must not take n² time
+    let mut epochs = std::collections::HashSet::new();
     for (i, l) in lines.enumerate() {
         let line = i + 2;
         if l.trim().is_empty() {
@@ -189,7 +191,7 @@ pub fn read_bc_csv(path: &Path) -> Result<Vec<BcRow>> {
                 );
             }
         }
-        if rows.iter().any(|r| r.epoch == row.epoch) {
+        if !epochs.insert(row.epoch) {
             bail!("{}: epoch {} appears twice", at(), row.epoch);
         }
         rows.push(row);
@@ -803,5 +805,69 @@ mod tests {
         );
         assert_eq!(f.csv, t.path().join("fig/fig4.csv"));
         assert_eq!(std::fs::read_to_string(&f.csv).unwrap().lines().count(), 3);
+    }
+
+    /// Every truncation and 512 random corruptions of a bc.csv and of a
+    /// summary.json: rows or an error naming the file, never a panic; what
+    /// reads is loaded as a folder too. Huge and non-finite values in a
+    /// bc.csv still draw (or are refused); a long file is read in linear time.
+    #[test]
+    fn truncated_corrupted_and_hostile_bc_files_are_errors_not_panics() {
+        use crate::mutation::mutate;
+        let t = tempfile::tempdir().unwrap();
+        let d = t.path().join("pixel32");
+        run(
+            &d,
+            3e-4,
+            0,
+            &[
+                (0, 2.5, 1.25, Some(10.0)),
+                (1, 1.5, 0.75, None),
+                (2, 1.25, 0.5, Some(120.5)),
+            ],
+        );
+        run(&d, 3e-4, 1, &[(0, 2.0, 1.0, None), (1, 1.0, 0.5, None)]);
+        summary(&d, 3e-4, "pixel32", "crop");
+        let csv = d.join("lr3e-4_seed0").join(BC_CSV);
+        let good_csv = std::fs::read(&csv).unwrap();
+        let c = mutate(&csv, &good_csv, 512, false, |p| {
+            read_bc_csv(p)?;
+            let _ = load_bc_folder(&d);
+            Ok(())
+        });
+        std::fs::write(&csv, &good_csv).unwrap();
+        let json = d.join(SUMMARY_JSON);
+        let good_json = std::fs::read(&json).unwrap();
+        let j = mutate(&json, &good_json, 512, false, |p| {
+            read_summary(p)?;
+            let _ = load_bc_folder(&d);
+            Ok(())
+        });
+        std::fs::write(&json, &good_json).unwrap();
+        assert!(c.total() > 600 && j.total() > 550, "{c:?} {j:?}");
+
+        for (i, cell) in ["inf", "-inf", "NaN", "1e308", "-1e308", "1e-320"]
+            .iter()
+            .enumerate()
+        {
+            let e = t.path().join(format!("hostile{i}"));
+            let rows = format!("0,3e-4,0,,{cell},{cell},{cell}\n1,3e-4,0,{cell},1,{cell},{cell}\n");
+            std::fs::create_dir_all(e.join("lr3e-4_seed0")).unwrap();
+            std::fs::write(
+                e.join("lr3e-4_seed0").join(BC_CSV),
+                format!("{HEADER}{rows}"),
+            )
+            .unwrap();
+            if let Ok(s) = load_bc_folder(&e) {
+                let _ = plot_bc(&[s], &t.path().join(format!("fig{i}.png")));
+            }
+        }
+        // 200,000 rows: quadratic duplicate checks would take minutes
+        let mut long = HEADER.to_string();
+        for e in 0..200_000u64 {
+            long.push_str(&format!("{e},3e-4,0,1,1,1,\n"));
+        }
+        std::fs::write(&csv, long).unwrap();
+        assert_eq!(read_bc_csv(&csv).unwrap().len(), 200_000);
     }
 }
