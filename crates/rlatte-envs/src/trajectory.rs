@@ -72,20 +72,29 @@ pub struct RolloutSummary {
     pub truncated: bool,
 }
 
-/// Read actions, one JSON array of numbers per line (blank lines skipped).
-pub fn read_actions(reader: impl BufRead) -> Result<Vec<Vec<f32>>, EnvError> {
+/// Read up to `max` actions, one JSON array of finite numbers per line
+/// (blank lines skipped; lines after the `max`-th action are not read, so
+/// memory follows what a rollout of `max` steps needs). Errors name the line.
+pub fn read_actions(reader: impl BufRead, max: usize) -> Result<Vec<Vec<f32>>, EnvError> {
     let mut out = Vec::new();
     for (i, line) in reader.lines().enumerate() {
-        let line = line?;
+        if out.len() == max {
+            break;
+        }
+        let bad =
+            |what: String| EnvError::InvalidArgument(format!("actions line {}: {what}", i + 1));
+        let line = line.map_err(|e| bad(format!("cannot read it: {e}")))?;
         if line.trim().is_empty() {
             continue;
         }
-        let a: Vec<f32> = serde_json::from_str(&line).map_err(|e| {
-            EnvError::InvalidArgument(format!(
-                "actions line {}: expected a JSON array of numbers: {e}",
-                i + 1
-            ))
-        })?;
+        let a: Vec<f32> = serde_json::from_str(&line)
+            .map_err(|e| bad(format!("expected a JSON array of numbers: {e}")))?;
+        if a.is_empty() {
+            return Err(bad("an empty action".into()));
+        }
+        if let Some(x) = a.iter().find(|x| !x.is_finite()) {
+            return Err(bad(format!("{x} is not a finite f32")));
+        }
         out.push(a);
     }
     Ok(out)
@@ -228,10 +237,67 @@ mod tests {
     #[test]
     fn read_actions_parses_lines_and_reports_bad_ones() {
         let text = "[0.5, -1]\n\n[1e-3,2]\n";
-        let a = read_actions(text.as_bytes()).unwrap();
+        let a = read_actions(text.as_bytes(), 10).unwrap();
         assert_eq!(a, vec![vec![0.5, -1.0], vec![1e-3, 2.0]]);
-        let err = read_actions("[0.5]\n{\"a\":1}\n".as_bytes()).unwrap_err();
+        assert_eq!(read_actions(text.as_bytes(), 1).unwrap().len(), 1);
+        let err = read_actions("[0.5]\n{\"a\":1}\n".as_bytes(), 10).unwrap_err();
         assert!(err.to_string().contains("line 2"), "{err}");
+        for bad in ["[1e39]", "[]", "[0.5, \"x\"]"] {
+            let err = read_actions(format!("[0]\n{bad}\n").as_bytes(), 10).unwrap_err();
+            assert!(err.to_string().contains("actions line 2: "), "{bad}: {err}");
+        }
+    }
+
+    /// Every truncation and 1024 random 1-3 byte corruptions of an actions
+    /// file, as bytes (so also invalid UTF-8): actions, or an error naming
+    /// the line, never a panic; at most `max` actions are kept.
+    #[test]
+    fn truncated_and_corrupted_actions_are_errors_not_panics() {
+        use proptest::prelude::*;
+        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+        let text: String = (0..40)
+            .map(|i| format!("[{}, -0.25, 1e-3]\n", i as f32 / 40.0))
+            .collect();
+        let good = text.as_bytes();
+        let read = |b: &[u8]| -> Result<(), TestCaseError> {
+            match read_actions(b, 32) {
+                Ok(a) => {
+                    prop_assert!(a.len() <= 32);
+                    prop_assert!(a.iter().flatten().all(|x| x.is_finite()));
+                }
+                Err(e) => prop_assert!(e.to_string().contains("actions line "), "{}", e),
+            }
+            Ok(())
+        };
+        for cut in 0..good.len() {
+            read(&good[..cut]).unwrap();
+        }
+        let tried = std::cell::Cell::new(0usize);
+        let config = Config {
+            cases: 1024,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        let mut runner =
+            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
+        let flips = proptest::collection::vec((0..good.len(), any::<u8>()), 1..4);
+        runner
+            .run(&flips, |flips| {
+                tried.set(tried.get() + 1);
+                let mut b = good.to_vec();
+                for (at, v) in flips {
+                    b[at] = v;
+                }
+                read(&b)
+            })
+            .unwrap();
+        println!(
+            "actions JSONL: {} truncations, {} corrupted copies",
+            good.len(),
+            tried.get()
+        );
+        assert!(good.len() > 500);
+        assert_eq!(tried.get(), 1024);
     }
 
     #[test]

@@ -44,7 +44,7 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
             let f = std::fs::File::open(p)
                 .with_context(|| format!("cannot open the actions file {}", p.display()))?;
             ActionSource::List(
-                read_actions(std::io::BufReader::new(f))
+                read_actions(std::io::BufReader::new(f), args.steps)
                     .with_context(|| format!("in {}", p.display()))?,
             )
         }
