@@ -244,13 +244,37 @@ impl DirCheckpointSink {
         &self.written
     }
 
-    /// The folder `<root>/latest` names, if any.
+    /// The folder `<root>/latest` names, if any. The file must hold one
+    /// folder name inside `root` (it is written as `step-<n>` or `final`):
+    /// a path, or more than a few hundred bytes, is a `BadFile`.
     pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
         let p = root.join("latest");
-        match fs::read_to_string(&p) {
-            Ok(name) => Ok(Some(root.join(name.trim()))),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(SacError::io(p, e)),
+        let bad = |reason: String| SacError::BadFile {
+            path: p.clone(),
+            reason,
+        };
+        match fs::metadata(&p) {
+            Ok(m) if m.len() > 256 => {
+                return Err(bad(format!(
+                    "{} bytes; it should hold one checkpoint folder name",
+                    m.len()
+                )))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            _ => {}
+        }
+        let name = fs::read_to_string(&p).map_err(|e| match e.kind() {
+            std::io::ErrorKind::InvalidData => bad("not UTF-8 text".into()),
+            _ => SacError::io(&p, e),
+        })?;
+        let name = name.trim();
+        let mut parts = Path::new(name).components();
+        match (parts.next(), parts.next()) {
+            (Some(std::path::Component::Normal(_)), None) => Ok(Some(root.join(name))),
+            _ => Err(bad(format!(
+                "`{name}` is not the name of a checkpoint folder in {}",
+                root.display()
+            ))),
         }
     }
 }

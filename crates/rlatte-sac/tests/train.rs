@@ -523,3 +523,40 @@ fn truncated_corrupted_and_huge_checkpoint_files_are_errors_not_panics() {
     assert_eq!(edits, 11);
     assert_eq!(tried, [256; 3]);
 }
+
+/// `latest` names one folder inside the checkpoint root: a path out of it,
+/// an empty or an oversized file is an error naming `latest`.
+#[test]
+fn a_hostile_latest_file_is_an_error_naming_it() {
+    let root = tempfile::tempdir().unwrap();
+    let latest = root.path().join("latest");
+    assert_eq!(DirCheckpointSink::latest(root.path()).unwrap(), None);
+    std::fs::write(&latest, "step-0000000100\n").unwrap();
+    assert_eq!(
+        DirCheckpointSink::latest(root.path()).unwrap(),
+        Some(root.path().join("step-0000000100"))
+    );
+    for bad in ["../../etc", "/etc", "", "a/b", "."] {
+        std::fs::write(&latest, bad).unwrap();
+        let e = DirCheckpointSink::latest(root.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("latest") && e.contains("not the name"),
+            "{bad}: {e}"
+        );
+    }
+    std::fs::write(&latest, b"\xff\xfe").unwrap();
+    let e = DirCheckpointSink::latest(root.path())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not UTF-8"), "{e}");
+    std::fs::File::create(&latest)
+        .unwrap()
+        .set_len(1 << 30)
+        .unwrap(); // sparse
+    let e = DirCheckpointSink::latest(root.path())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("latest") && e.contains("bytes"), "{e}");
+}
