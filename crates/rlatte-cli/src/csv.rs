@@ -36,16 +36,14 @@ pub trait CsvRow {
     fn cells(&self) -> Vec<String>;
     /// Whether a row read back from the file (`cells` in header order) was
     /// logged before a checkpoint taken at env step `at` (rows from `at` on are
-    /// logged again by the resumed run).
-    fn keep_on_resume(cells: &[&str], at: u64) -> bool {
+    /// logged again by the resumed run); `None` when its step is unreadable.
+    fn keep_on_resume(cells: &[&str], at: u64) -> Option<bool> {
         let col = Self::HEADER
             .iter()
             .position(|h| *h == "env_step")
             .unwrap_or(0);
-        cells
-            .get(col)
-            .and_then(|c| c.parse::<u64>().ok())
-            .is_some_and(|s| s < at)
+        let step = cells.get(col)?.parse::<u64>().ok()?;
+        Some(step < at)
     }
 }
 
@@ -181,13 +179,12 @@ impl CsvRow for TrainRow {
         ]
     }
     /// Episodes that ended at the checkpoint's step were logged before it.
-    fn keep_on_resume(cells: &[&str], at: u64) -> bool {
-        let step = cells.get(1).and_then(|c| c.parse::<u64>().ok());
-        match (cells.first(), step) {
-            (Some(&"episode"), Some(s)) => s <= at,
-            (_, Some(s)) => s < at,
-            _ => false,
-        }
+    fn keep_on_resume(cells: &[&str], at: u64) -> Option<bool> {
+        let step = cells.get(1)?.parse::<u64>().ok()?;
+        Some(match cells.first() {
+            Some(&"episode") => step <= at,
+            _ => step < at,
+        })
     }
 }
 
@@ -300,7 +297,7 @@ impl<R: CsvRow> CsvWriter<R> {
                 let mut kept = String::new();
                 kept.push_str(&header);
                 kept.push('\n');
-                for l in lines {
+                for (i, l) in lines.enumerate() {
                     let old_cells: Vec<&str> = l.split(',').collect();
                     let cells: Vec<&str> = match &remap {
                         None => old_cells,
@@ -309,7 +306,19 @@ impl<R: CsvRow> CsvWriter<R> {
                             .map(|i| i.and_then(|i| old_cells.get(i).copied()).unwrap_or(""))
                             .collect(),
                     };
-                    if resume_at.is_none_or(|at| R::keep_on_resume(&cells, at)) {
+                    let keep = match resume_at {
+                        None => true,
+                        // a row whose step cannot be read is neither kept nor
+                        // dropped silently: the file stays as it is
+                        Some(at) => R::keep_on_resume(&cells, at).with_context(|| {
+                            format!(
+                                "{} line {}: no readable env step in `{l}`, so it is unclear whether the row precedes the checkpoint; fix or remove that line (the file was not changed)",
+                                path.display(),
+                                i + 2
+                            )
+                        })?,
+                    };
+                    if keep {
                         kept.push_str(&cells.join(","));
                         kept.push('\n');
                     }
@@ -575,12 +584,31 @@ mod tests {
     fn train_rows_keep_episodes_at_the_checkpoint_step() {
         let keep = |kind: &str, step: u64| {
             let step = step.to_string();
-            TrainRow::keep_on_resume(&[kind, step.as_str()], 1000)
+            TrainRow::keep_on_resume(&[kind, step.as_str()], 1000).unwrap()
         };
         assert!(keep("episode", 1000));
         assert!(!keep("episode", 1008));
         assert!(keep("update", 992));
         assert!(!keep("update", 1000));
+        assert_eq!(TrainRow::keep_on_resume(&["update", "x"], 1000), None);
+        assert_eq!(TrainRow::keep_on_resume(&["update"], 1000), None);
+    }
+
+    #[test]
+    fn a_row_without_a_readable_step_stops_a_resume_and_changes_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("eval.csv");
+        let text =
+            "env_step,mean_return,std_return,episodes\n100,1.5,0,10\noops,2,0,10\n300,3,0,10\n";
+        std::fs::write(&p, text).unwrap();
+        let e = CsvWriter::<EvalRow>::open(&p, Some(200))
+            .err()
+            .expect("an unreadable step is an error")
+            .to_string();
+        assert!(e.contains("eval.csv line 3") && e.contains("oops"), "{e}");
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), text);
+        // without a resume nothing is rewritten, so nothing is refused
+        assert!(CsvWriter::<EvalRow>::open(&p, None).is_ok());
     }
 
     #[test]

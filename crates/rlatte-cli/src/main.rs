@@ -38,6 +38,13 @@ fn main() -> ExitCode {
     // tensors of 5–33 MB are allocated and freed every update: reuse them
     // rather than re-fault fresh pages (see rlatte_nn::allocator)
     rlatte_nn::allocator::keep_freed_memory();
+    // a misspelt cap would otherwise be ignored by the kernels: refuse it
+    // before any work starts
+    if let Err(e) = rlatte_nn::kernels::cpu_isa_env_cap() {
+        progress::clear();
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     match cli.command.run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -251,6 +251,36 @@ fn train_eval_attention_and_plot_end_to_end() {
     assert!(svg.contains("cartpole swingup") && svg.contains("rlatte"));
 }
 
+/// A misspelt `RLATTE_CPU_ISA` is refused before any work starts (the
+/// kernels alone would ignore it); a valid one lets the command go on to its
+/// own errors.
+#[test]
+fn a_misspelt_cpu_isa_cap_is_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("runs");
+    let run = |cap: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_rlatte"))
+            .args(["train", "--task", "cartpole_swingup", "--config"])
+            .arg(dir.path().join("missing.ron"))
+            .arg("--runs-root")
+            .arg(&root)
+            .current_dir(dir.path())
+            .env("RLATTE_CPU_ISA", cap)
+            .output()
+            .expect("the rlatte binary runs");
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let e = run("avx-2");
+    assert!(e.contains("RLATTE_CPU_ISA") && e.contains("avx-2"), "{e}");
+    assert!(!root.exists(), "nothing may be written");
+    let e = run("avx2");
+    assert!(
+        !e.contains("RLATTE_CPU_ISA") && e.contains("missing.ron"),
+        "{e}"
+    );
+}
+
 #[test]
 fn config_errors_name_the_file_line_and_column() {
     let (dir, _) = setup();

@@ -112,6 +112,10 @@ pub fn write_dreamer_checkpoint(
     })
 }
 
+/// Largest `state.ron` read (configs and counters take kilobytes); anything
+/// larger is refused before it is read.
+const MAX_STATE_BYTES: u64 = 16 << 20;
+
 /// Read a folder written by [`write_dreamer_checkpoint`], tensors onto
 /// `device`; `with_replay: false` skips `replay.bin` (to evaluate an agent).
 /// A wrong version, unknown fields, or a missing or corrupt file is an error
@@ -122,11 +126,33 @@ pub fn read_dreamer_checkpoint(
     with_replay: bool,
 ) -> Result<LoadedDreamerCheckpoint> {
     let state_path = dir.join(STATE_FILE);
-    let text = fs::read_to_string(&state_path).map_err(|e| DreamerError::io(&state_path, e))?;
-    let meta: DreamerCheckpointMeta = ron::from_str(&text).map_err(|e| DreamerError::BadFile {
+    let bad = |reason: String| DreamerError::BadFile {
         path: state_path.clone(),
-        reason: format!("not a Dreamer checkpoint state of this version: {e}"),
+        reason,
+    };
+    let len = fs::metadata(&state_path)
+        .map_err(|e| DreamerError::io(&state_path, e))?
+        .len();
+    if len > MAX_STATE_BYTES {
+        return Err(bad(format!(
+            "{len} bytes, more than any checkpoint state ({MAX_STATE_BYTES} at most)"
+        )));
+    }
+    let text = fs::read_to_string(&state_path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::InvalidData => bad("not UTF-8 text".into()),
+        _ => DreamerError::io(&state_path, e),
     })?;
+    let meta: DreamerCheckpointMeta = ron::from_str(&text).map_err(|e| {
+        bad(format!(
+            "not a Dreamer checkpoint state of this version: {e}"
+        ))
+    })?;
+    // Out-of-range settings are this file's fault, reported before anything
+    // is built from them.
+    meta.dreamer
+        .validate()
+        .and_then(|()| meta.train.validate())
+        .map_err(|e| bad(format!("holds a configuration that does not validate: {e}")))?;
     if meta.format_version != DREAMER_CHECKPOINT_VERSION {
         return Err(DreamerError::BadFile {
             path: state_path,

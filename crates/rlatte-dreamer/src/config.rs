@@ -131,6 +131,23 @@ impl DreamerConfig {
                 "must be at least 2 (returns need a bootstrap state)",
             );
         }
+        // Upper bounds: far above any Dreamer, low enough that a hostile or
+        // mistyped file cannot ask for networks no memory holds.
+        for (f, v, max) in [
+            ("cnn_depth", self.cnn_depth, 1 << 10),
+            ("deter_size", self.deter_size, 1 << 14),
+            ("stoch_size", self.stoch_size, 1 << 14),
+            ("hidden_size", self.hidden_size, 1 << 14),
+            ("units", self.units, 1 << 14),
+            ("horizon", self.horizon, 1 << 12),
+            ("actor_mode_samples", self.actor_mode_samples, 1 << 14),
+        ] {
+            if v > max {
+                return Err(DreamerError::Config(format!(
+                    "`{f}` is {v}, more than the {max} this build allows"
+                )));
+            }
+        }
         for (f, v) in [
             ("min_latent_std", self.min_latent_std),
             ("actor_mean_scale", self.actor_mean_scale),
@@ -233,6 +250,17 @@ impl DreamerTrainConfig {
         }
         if self.batch_length < 2 {
             return bad("batch_length", "must be at least 2");
+        }
+        for (f, v) in [
+            ("batch_size", self.batch_size),
+            ("batch_length", self.batch_length),
+        ] {
+            if v > 1 << 14 {
+                return Err(DreamerError::Config(format!(
+                    "`{f}` is {v}, more than the {} this build allows",
+                    1 << 14
+                )));
+            }
         }
         if self.eval_every_env_steps > 0 && self.eval_episodes == 0 {
             return bad("eval_episodes", "must be at least 1 when evaluating");

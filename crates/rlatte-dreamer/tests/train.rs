@@ -221,6 +221,25 @@ fn checkpoints_of_another_version_or_without_replay_are_clear_errors() {
         matches!(&e, DreamerError::BadFile { path, reason } if path == &state && reason.contains("version 9")),
         "{e}"
     );
+    // a hostile network size, a huge file and non-UTF-8 bytes: errors naming
+    // state.ron, before anything is built or allocated
+    let units = format!("units: {},", cfg.units);
+    assert!(text.contains(&units));
+    std::fs::write(&state, text.replace(&units, "units: 1099511627776,")).unwrap();
+    let e = read_dreamer_checkpoint(&path, &dev, true).unwrap_err();
+    assert!(
+        matches!(&e, DreamerError::BadFile { path, reason } if path == &state && reason.contains("`units`")),
+        "{e}"
+    );
+    std::fs::File::create(&state)
+        .unwrap()
+        .set_len(17 << 20)
+        .unwrap();
+    let e = read_dreamer_checkpoint(&path, &dev, true).unwrap_err();
+    assert!(e.to_string().contains("bytes, more than"), "{e}");
+    std::fs::write(&state, [0xffu8, 0xfe, 0x00]).unwrap();
+    let e = read_dreamer_checkpoint(&path, &dev, true).unwrap_err();
+    assert!(e.to_string().contains("UTF-8"), "{e}");
     std::fs::write(path.join("agent.safetensors"), b"garbage").unwrap();
     std::fs::write(&state, text).unwrap();
     let e = read_dreamer_checkpoint(&path, &dev, true).unwrap_err();
