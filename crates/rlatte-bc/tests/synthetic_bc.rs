@@ -7,7 +7,7 @@
 //! two-layer conv trunk with global average pooling) so the test runs in seconds.
 
 use candle_core::{DType, Device, Module, Tensor, Var};
-use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
+use candle_nn::Conv2dConfig;
 use rlatte_bc::synthetic::{expert_action, synthetic_dataset, SyntheticSpec};
 use rlatte_bc::{
     run_study, train_run, Augmentation, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
@@ -25,8 +25,10 @@ struct TinyActor {
 
 impl TinyActor {
     fn new(input: ObsShape) -> TinyActor {
-        let map = VarMap::new();
-        let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+        // seeded (candle's own VarMap draws from an unseeded generator, which
+        // made this learning test's outcome vary from run to run)
+        let group = rlatte_nn::ParamGroup::new(5, &Device::Cpu);
+        let vb = group.vb();
         let s2 = Conv2dConfig {
             stride: 2,
             ..Default::default()
@@ -56,7 +58,7 @@ impl TinyActor {
             conv2,
             fc1,
             fc2,
-            vars: map.all_vars(),
+            vars: group.vars(),
             input,
         }
     }

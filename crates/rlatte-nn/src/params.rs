@@ -6,7 +6,8 @@
 //!
 //! **Seeded initialisation.** candle's own random init is not seedable, so the
 //! group's backend draws every random initial value (`Init::Randn`,
-//! `Init::Uniform`) from a ChaCha8 generator seeded with
+//! `Init::Uniform`, and candle's default `Init::Kaiming` as candle defines it)
+//! from a ChaCha8 generator seeded with
 //! `mix(group seed, FNV-1a(full parameter name))`. The values of a parameter
 //! therefore depend only on the group seed and its name, not on the order in
 //! which layers are built. [`crate::init`] builds orthogonal matrices from
@@ -95,11 +96,35 @@ impl SeededBackend {
                 })
                 .collect(),
             Init::Uniform { lo, up } => (0..n).map(|_| rng.gen_range(lo..up)).collect(),
-            Init::Kaiming { .. } => {
-                // Kaiming is candle's default hint for `linear`; draw it from candle
-                // (unseeded) rather than reimplement it: rlatte's layers never use it.
-                let var = init.var(shape.clone(), dtype, dev)?;
-                return Ok(var.as_tensor().clone());
+            // candle's default hint for `linear` and `conv2d` weights, drawn
+            // here as candle defines it (std = gain / √fan) but from the seeded
+            // stream, so layers built with candle_nn's helpers are reproducible
+            Init::Kaiming {
+                dist,
+                fan,
+                non_linearity,
+            } => {
+                let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+                match dist {
+                    candle_nn::init::NormalOrUniform::Uniform => {
+                        let bound = 3f64.sqrt() * std;
+                        (0..n)
+                            .map(|_| {
+                                if bound > 0.0 {
+                                    rng.gen_range(-bound..bound)
+                                } else {
+                                    0.0
+                                }
+                            })
+                            .collect()
+                    }
+                    candle_nn::init::NormalOrUniform::Normal => (0..n)
+                        .map(|_| {
+                            let z: f64 = StandardNormal.sample(&mut rng);
+                            std * z
+                        })
+                        .collect(),
+                }
             }
         };
         Tensor::from_vec(values, shape, dev)?.to_dtype(dtype)
@@ -363,6 +388,41 @@ pub fn load_tensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Ten
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn candles_kaiming_default_is_seeded_with_candles_scale() {
+        let weights = |seed: u64| {
+            let g = ParamGroup::new(seed, &Device::Cpu);
+            // candle_nn::linear: Kaiming-normal weights (fan in, ReLU gain)
+            candle_nn::linear(200, 300, g.vb().pp("fc"))
+                .unwrap()
+                .weight()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (a, b, c) = (weights(3), weights(3), weights(4));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        let n = a.len() as f64;
+        let std = (a.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / n).sqrt();
+        let want = 2f64.sqrt() / 200f64.sqrt();
+        assert!((std / want - 1.0).abs() < 0.02, "std {std}, want {want}");
+        // uniform Kaiming stays inside its bound and fills it
+        let g = ParamGroup::new(1, &Device::Cpu);
+        let u = g
+            .vb()
+            .get_with_hints((50, 40), "u", candle_nn::init::DEFAULT_KAIMING_UNIFORM)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let bound = 3f64.sqrt() * 2f64.sqrt() / 40f64.sqrt();
+        assert!(u.iter().all(|&v| (v as f64).abs() <= bound));
+        assert!(u.iter().any(|&v| (v as f64).abs() > 0.9 * bound));
+    }
 
     fn model(g: &ParamGroup) {
         crate::init::orthogonal(&g.vb().pp("net"), 4, 3, "weight", 1.0).unwrap();
