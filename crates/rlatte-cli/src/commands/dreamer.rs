@@ -323,38 +323,18 @@ fn drive(
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
     let Observer {
         progress,
-        mut error,
+        error,
         tensorboard,
         ..
     } = obs;
-    if let Some(mut tb) = tensorboard {
-        if let (Err(e), None) = (tb.flush(), &error) {
-            error = Some(e);
-        }
-    }
-    progress.finish();
-    let summary = result.context("training failed")?;
-    if let Some(e) = error {
-        return Err(e.context("writing the run's CSV or TensorBoard files failed"));
-    }
-    if summary.interrupted {
-        return Err(crate::signals::Interrupted(format!(
-            "signal received; checkpoint written at env step {} in {}; continue with `rlatte train --resume {}`",
-            summary.env_steps,
-            run.checkpoints().display(),
-            run.path().display()
-        ))
-        .into());
-    }
-    run.mark_finished(summary.env_steps)?;
-    tracing::info!(
-        "done: {} env steps{}; run folder {}",
-        summary.env_steps,
-        summary
-            .last_eval
-            .map(|e| format!(", last eval return {:.2}", e.mean_return))
-            .unwrap_or_default(),
-        run.path().display()
-    );
-    Ok(())
+    let end = result.map(|s| super::train::RunEnd {
+        env_steps: s.env_steps,
+        interrupted: s.interrupted,
+        done: format!(
+            "{} env steps{}",
+            s.env_steps,
+            super::train::last_eval_text(s.last_eval.as_ref())
+        ),
+    });
+    super::train::finish_run(run, progress, tensorboard, error, end)
 }

@@ -518,39 +518,72 @@ fn drive(
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
     let Observer {
         progress,
-        mut error,
+        error,
         tensorboard,
         ..
     } = obs;
+    let end = result.map(|s| RunEnd {
+        env_steps: s.env_steps,
+        interrupted: s.interrupted,
+        done: format!(
+            "{} env steps, {} episodes{}",
+            s.env_steps,
+            s.episodes,
+            last_eval_text(s.last_eval.as_ref())
+        ),
+    });
+    finish_run(run, progress, tensorboard, error, end)
+}
+
+/// How a training loop ended, for [`finish_run`].
+pub(crate) struct RunEnd {
+    /// Env steps done.
+    pub env_steps: u64,
+    /// Stopped by a signal (an interrupted checkpoint was written).
+    pub interrupted: bool,
+    /// What the final log line says after "done: ".
+    pub done: String,
+}
+
+/// `", last eval return R"`, or nothing before the first evaluation.
+pub(crate) fn last_eval_text(last: Option<&EvalMetrics>) -> String {
+    last.map(|e| format!(", last eval return {:.2}", e.mean_return))
+        .unwrap_or_default()
+}
+
+/// The end of every agent's run: flush TensorBoard, close the progress bar,
+/// report the loop's error, then a logging error, then an interruption (exit
+/// 75 with the resume command), else mark the run folder finished.
+pub(crate) fn finish_run<E>(
+    run: &RunDir,
+    progress: TrainProgress,
+    tensorboard: Option<TensorBoard>,
+    mut error: Option<anyhow::Error>,
+    end: std::result::Result<RunEnd, E>,
+) -> Result<()>
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
     if let Some(mut tb) = tensorboard {
         if let (Err(e), None) = (tb.flush(), &error) {
             error = Some(e);
         }
     }
     progress.finish();
-    let summary = result.context("training failed")?;
+    let end = end.context("training failed")?;
     if let Some(e) = error {
         return Err(e.context("writing the run's CSV or TensorBoard files failed"));
     }
-    if summary.interrupted {
+    if end.interrupted {
         return Err(crate::signals::Interrupted(format!(
             "signal received; checkpoint written at env step {} in {}; continue with `rlatte train --resume {}`",
-            summary.env_steps,
+            end.env_steps,
             run.checkpoints().display(),
             run.path().display()
         ))
         .into());
     }
-    run.mark_finished(summary.env_steps)?;
-    tracing::info!(
-        "done: {} env steps, {} episodes{}; run folder {}",
-        summary.env_steps,
-        summary.episodes,
-        summary
-            .last_eval
-            .map(|e| format!(", last eval return {:.2}", e.mean_return))
-            .unwrap_or_default(),
-        run.path().display()
-    );
+    run.mark_finished(end.env_steps)?;
+    tracing::info!("done: {}; run folder {}", end.done, run.path().display());
     Ok(())
 }
