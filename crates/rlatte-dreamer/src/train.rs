@@ -19,7 +19,7 @@ use std::time::Instant;
 use candle_core::Device;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rlatte_envs::{Env, EnvSpec, Observation};
+use rlatte_envs::{run_episode, Env, EnvError, EnvSpec, Observation, Observe, PolicyObs};
 use rlatte_sac::{Budget, EpisodeMetrics, EvalMetrics, RngState, StepCounter, StopFlag};
 use serde::{Deserialize, Serialize};
 
@@ -275,37 +275,34 @@ impl DreamerTrainer {
     fn guard_length(&self, steps: usize) -> Result<()> {
         let max = self.spec.max_episode_steps;
         if max > 0 && steps > max {
-            return Err(DreamerError::Input(format!(
-                "env `{}` ran {steps} agent steps without ending an episode (max_episode_steps {max})",
-                self.spec.name
-            )));
+            return Err(DreamerError::Env(EnvError::EpisodeTooLong {
+                env: self.spec.name.clone(),
+                steps,
+                max,
+            }));
         }
         Ok(())
     }
 
-    /// Evaluate the policy's mode for `eval_episodes` episodes on `env`.
+    /// Evaluate the policy's mode for `eval_episodes` episodes on `env`
+    /// (through rlatte-envs' episode runner, one frame per observation).
     pub fn evaluate(&mut self, env: &mut dyn Env) -> Result<EvalMetrics> {
-        env.set_render(true);
+        let observe = Observe::Pixels {
+            frames: 1,
+            resize: None,
+        };
         let mut returns = Vec::with_capacity(self.train.eval_episodes);
         for ep in 0..self.train.eval_episodes {
             let seed = mix(self.train.seed, 3, self.state.evals * 1_000_003 + ep as u64);
-            let mut ts = env.reset(seed)?;
             let mut act_state: Option<ActState> = None;
-            let (mut ret, mut steps) = (0.0, 0usize);
-            loop {
-                let frame = self.frame(&ts.observation)?;
-                let a = self
-                    .agent
-                    .act(frame, &mut act_state, false, &mut self.eval_rng)?;
-                ts = env.step(&self.spec.action_from_unit(&a))?;
-                ret += ts.reward;
-                steps += 1;
-                if ts.is_last() {
-                    break;
-                }
-                self.guard_length(steps)?;
-            }
-            returns.push(ret);
+            let (agent, rng) = (&self.agent, &mut self.eval_rng);
+            let episode = run_episode(env, seed, observe, |obs| match obs {
+                PolicyObs::Pixels(frame) => agent.act(frame, &mut act_state, false, rng),
+                PolicyObs::State(_) => Err(DreamerError::Input(
+                    "Dreamer acts on pixels, the runner showed it the state".into(),
+                )),
+            })?;
+            returns.push(episode.episode_return);
         }
         self.state.evals += 1;
         let mean_return = returns.iter().sum::<f64>() / returns.len().max(1) as f64;

@@ -72,6 +72,19 @@ pub enum EnvError {
     /// Reading or writing a file or stream failed.
     #[error("I/O: {0}")]
     Io(#[from] std::io::Error),
+    /// An episode ran past the spec's `max_episode_steps` without ending (an
+    /// env that never truncates).
+    #[error(
+        "env `{env}` ran {steps} agent steps without ending an episode (max_episode_steps {max})"
+    )]
+    EpisodeTooLong {
+        /// The env's name.
+        env: String,
+        /// Agent steps taken.
+        steps: usize,
+        /// The spec's limit.
+        max: usize,
+    },
     /// Anything else, with a message saying what to do.
     #[error("{0}")]
     Other(String),

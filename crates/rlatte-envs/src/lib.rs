@@ -8,7 +8,9 @@
 #[cfg(feature = "mujoco")]
 pub mod dmc;
 pub mod env;
+pub mod episode;
 pub mod error;
+pub mod frame_stacker;
 #[cfg(feature = "mujoco")]
 pub mod render;
 pub mod rewards;
@@ -18,7 +20,9 @@ pub mod trajectory;
 pub mod wrappers;
 
 pub use env::{Env, EnvSpec, Observation, PixelShape, TimeStep};
+pub use episode::{run_episode, Episode, EpisodeSummary, Observe, PolicyObs};
 pub use error::EnvError;
+pub use frame_stacker::FrameStacker;
 pub use state::{ModelValues, PhysicsState};
 pub use task::Task;
 

@@ -26,7 +26,9 @@ use candle_core::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_encoder::FRAME_CHANNELS;
-use rlatte_envs::{Env, EnvSpec, Observation, PixelShape};
+use rlatte_envs::{
+    run_episode, Env, EnvError, EnvSpec, FrameStacker, Observation, Observe, PixelShape, PolicyObs,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{AgentObsSpec, ObsRef, SacAgent};
@@ -178,36 +180,6 @@ impl StopFlag {
     /// The shared atomic (e.g. for `signal_hook::flag::register`).
     pub fn as_atomic(&self) -> &Arc<AtomicBool> {
         &self.0
-    }
-}
-
-/// Stacks the last k frames (oldest first), repeating the first at a reset.
-#[derive(Debug, Clone)]
-struct FrameStacker {
-    k: usize,
-    frame_len: usize,
-    data: Vec<u8>,
-}
-
-impl FrameStacker {
-    fn new(k: usize, frame_len: usize) -> Self {
-        Self {
-            k,
-            frame_len,
-            data: vec![0; k * frame_len],
-        }
-    }
-
-    fn reset(&mut self, frame: &[u8]) {
-        for chunk in self.data.chunks_exact_mut(self.frame_len) {
-            chunk.copy_from_slice(frame);
-        }
-    }
-
-    fn push(&mut self, frame: &[u8]) {
-        let fl = self.frame_len;
-        self.data.copy_within(fl.., 0);
-        self.data[(self.k - 1) * fl..].copy_from_slice(frame);
     }
 }
 
@@ -429,44 +401,35 @@ impl Trainer {
         }
     }
 
-    fn stacker(&self) -> Option<FrameStacker> {
-        self.frame
-            .map(|f| FrameStacker::new(self.train.replay.frame_stack, f.len()))
+    fn stacker(&self) -> Result<Option<FrameStacker>> {
+        Ok(match self.frame {
+            Some(f) => Some(FrameStacker::new(self.train.replay.frame_stack, f.len())?),
+            None => None,
+        })
     }
 
-    /// Evaluate the deterministic policy for `eval_episodes` on `env`.
+    /// Evaluate the deterministic policy for `eval_episodes` on `env`
+    /// (through rlatte-envs' episode runner).
     pub fn evaluate(&mut self, env: &mut dyn Env) -> Result<EvalMetrics> {
-        let mut stacker = self.stacker();
+        let observe = match self.frame {
+            Some(_) => Observe::Pixels {
+                frames: self.train.replay.frame_stack,
+                resize: None,
+            },
+            None => Observe::State,
+        };
         let mut returns = Vec::with_capacity(self.train.eval_episodes);
         for ep in 0..self.train.eval_episodes {
-            let mut ts = env.reset(mix(
-                self.train.seed,
-                3,
-                self.state.evals * 1_000_003 + ep as u64,
-            ))?;
-            if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
-                s.reset(f);
-            }
-            let mut ret = 0.0;
-            let mut steps = 0usize;
-            loop {
-                let obs = match &stacker {
-                    Some(s) => ObsRef::Pixels(&s.data),
-                    None => ObsRef::State(&ts.observation.state),
+            let seed = mix(self.train.seed, 3, self.state.evals * 1_000_003 + ep as u64);
+            let agent = &mut self.agent;
+            let episode = run_episode(env, seed, observe, |obs| {
+                let obs = match obs {
+                    PolicyObs::Pixels(p) => ObsRef::Pixels(p),
+                    PolicyObs::State(s) => ObsRef::State(s),
                 };
-                let a = self.agent.act(obs, true)?;
-                ts = env.step(&self.to_env_action(&a))?;
-                ret += ts.reward;
-                steps += 1;
-                if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
-                    s.push(f);
-                }
-                if ts.is_last() {
-                    break;
-                }
-                self.guard_episode_length(steps)?;
-            }
-            returns.push(ret);
+                agent.act(obs, true)
+            })?;
+            returns.push(episode.episode_return);
         }
         self.state.evals += 1;
         let mean_return = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
@@ -481,10 +444,11 @@ impl Trainer {
     fn guard_episode_length(&self, steps: usize) -> Result<()> {
         let max = self.spec.max_episode_steps;
         if max > 0 && steps > max {
-            return Err(SacError::Input(format!(
-                "env `{}` ran {steps} agent steps without ending an episode (max_episode_steps {max})",
-                self.spec.name
-            )));
+            return Err(SacError::Env(EnvError::EpisodeTooLong {
+                env: self.spec.name.clone(),
+                steps,
+                max,
+            }));
         }
         Ok(())
     }
@@ -501,7 +465,7 @@ impl Trainer {
         let budget = Budget {
             env_steps: self.train.total_env_steps,
         };
-        let mut stacker = self.stacker();
+        let mut stacker = self.stacker()?;
         let mut last_eval = None;
         let mut obs: Option<Observation> = None;
         let (mut ep_return, mut ep_steps, mut ep_start) = (0.0f64, 0u64, Instant::now());
@@ -533,7 +497,7 @@ impl Trainer {
                 self.state.episodes += 1;
                 self.replay.start_episode(&ts.observation)?;
                 if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
-                    s.reset(f);
+                    s.reset(f)?;
                 }
                 obs = Some(ts.observation);
                 (ep_return, ep_steps, ep_start) = (0.0, 0, Instant::now());
@@ -550,7 +514,7 @@ impl Trainer {
                     .collect()
             } else {
                 let o = match (&stacker, &obs) {
-                    (Some(s), _) => ObsRef::Pixels(&s.data),
+                    (Some(s), _) => ObsRef::Pixels(s.as_slice()),
                     (None, Some(o)) => ObsRef::State(&o.state),
                     (None, None) => unreachable!("an episode is open here"),
                 };
@@ -565,7 +529,7 @@ impl Trainer {
                 ts.truncated,
             )?;
             if let (Some(s), Some(f)) = (stacker.as_mut(), self.frame_of(&ts.observation)?) {
-                s.push(f);
+                s.push(f)?;
             }
             self.state.counter.advance();
             ep_return += ts.reward;

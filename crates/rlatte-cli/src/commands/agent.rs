@@ -1,6 +1,6 @@
 //! Loading a trained agent from a run folder (its latest checkpoint, without
-//! the replay) and acting with it episode by episode, stacking frames the way
-//! the trainer does (oldest first, the first frame repeated after a reset).
+//! the replay) and acting with it episode by episode through rlatte-envs'
+//! episode runner, which stacks frames the way the trainer does.
 //! Shared by `eval`, `attention` and `collect`; the convolutions run at the
 //! precision the run trained with (`compute.conv_precision`).
 
@@ -9,7 +9,7 @@ use crate::envs;
 use crate::run_dir::{files, RunDir};
 use anyhow::{Context, Result};
 use candle_core::Device;
-use rlatte_envs::{Env, PixelShape, TimeStep};
+use rlatte_envs::{Env, Episode, Observe, PixelShape, PolicyObs, TimeStep};
 use rlatte_sac::checkpoint::read_checkpoint_agent;
 use rlatte_sac::{AgentObsSpec, DirCheckpointSink, ObsRef, ObservationConfig, SacAgent};
 use std::path::{Path, PathBuf};
@@ -90,39 +90,6 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
     ))
 }
 
-/// The last `k` frames, oldest first.
-pub struct Stacker {
-    k: usize,
-    frame_len: usize,
-    /// `[3k, h, w]` u8.
-    pub data: Vec<u8>,
-}
-
-impl Stacker {
-    /// An empty stack of `k` frames of `frame_len` bytes.
-    pub fn new(k: usize, frame_len: usize) -> Self {
-        Self {
-            k,
-            frame_len,
-            data: vec![0; k * frame_len],
-        }
-    }
-
-    /// Fill every slot with `frame` (after a reset).
-    pub fn reset(&mut self, frame: &[u8]) {
-        for i in 0..self.k {
-            self.data[i * self.frame_len..(i + 1) * self.frame_len].copy_from_slice(frame);
-        }
-    }
-
-    /// Drop the oldest frame and append `frame`.
-    pub fn push(&mut self, frame: &[u8]) {
-        self.data.copy_within(self.frame_len.., 0);
-        let n = self.data.len();
-        self.data[n - self.frame_len..].copy_from_slice(frame);
-    }
-}
-
 /// What each step of an episode shows the caller.
 pub struct StepView<'a> {
     /// Index of the agent step.
@@ -142,41 +109,29 @@ impl LoadedAgent {
         seed: u64,
         mut each: impl FnMut(StepView<'_>) -> Result<()>,
     ) -> Result<f64> {
-        let spec = env.spec().clone();
-        let mut ts = env.reset(seed)?;
-        let mut stacker = spec
-            .pixels
-            .filter(|_| self.pixels())
-            .map(|f| Stacker::new(self.frame_stack, f.len()));
-        if let (Some(s), Some(px)) = (stacker.as_mut(), ts.observation.pixels.as_deref()) {
-            s.reset(px);
-        }
-        let mut ret = 0.0;
-        let mut t = 0usize;
-        loop {
+        let observe = if self.pixels() {
+            Observe::Pixels {
+                frames: self.frame_stack,
+                resize: None,
+            }
+        } else {
+            Observe::State
+        };
+        let mut ep = Episode::start(env, seed, observe)?;
+        while !ep.is_over() {
             each(StepView {
-                t,
-                ts: &ts,
-                stacked: stacker.as_ref().map(|s| s.data.as_slice()),
+                t: ep.steps(),
+                ts: ep.time_step(),
+                stacked: ep.stacked(),
             })?;
-            let obs = match &stacker {
-                Some(s) => ObsRef::Pixels(&s.data),
-                None => ObsRef::State(&ts.observation.state),
+            let obs = match ep.observation() {
+                PolicyObs::Pixels(p) => ObsRef::Pixels(p),
+                PolicyObs::State(s) => ObsRef::State(s),
             };
             let a = self.agent.act(obs, true)?;
-            // The agent acts in [-1, 1]; map to the env's bounds.
-            let a = spec.action_from_unit(&a);
-            ts = env.step(&a)?;
-            ret += ts.reward;
-            t += 1;
-            if let (Some(s), Some(px)) = (stacker.as_mut(), ts.observation.pixels.as_deref()) {
-                s.push(px);
-            }
-            if ts.is_last() || t > spec.max_episode_steps.max(1) {
-                break;
-            }
+            ep.step(env, &a)?;
         }
-        Ok(ret)
+        Ok(ep.episode_return())
     }
 
     /// Whether the agent observes pixels.

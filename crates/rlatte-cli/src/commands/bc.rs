@@ -10,7 +10,6 @@
 //! return of the cloned policy needs the expert's run folder (from the
 //! dataset's sidecar `<data>.json`, or `--env-run-dir`) to rebuild its task.
 
-use crate::commands::agent::Stacker;
 use crate::commands::collect::sidecar_path;
 use crate::config::{load_run_config, ExperimentConfig};
 use crate::envs;
@@ -23,7 +22,7 @@ use rlatte_bc::{
     ClonedPolicy, EpochMetrics, ObsShape, RunId,
 };
 use rlatte_envs::wrappers::ActionRepeat;
-use rlatte_envs::Env;
+use rlatte_envs::{run_episode, Env, Observe, PolicyObs};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -174,33 +173,19 @@ impl EnvEval {
             );
         }
         let k = shape.channels / frame.channels;
+        let observe = Observe::Pixels {
+            frames: k,
+            resize: None,
+        };
         let mut total = 0.0;
         for ep in 0..episodes {
-            let mut ts = env.reset(2_000_000 + ep as u64)?;
-            let mut stack = Stacker::new(k, frame.len());
-            stack.reset(
-                ts.observation
-                    .pixels
-                    .as_deref()
-                    .context("no pixels after reset")?,
-            );
-            let mut t = 0;
-            loop {
-                let a = policy.act(&stack.data)?;
-                let a = spec.action_from_unit(&a);
-                ts = env.step(&a)?;
-                total += ts.reward;
-                t += 1;
-                stack.push(
-                    ts.observation
-                        .pixels
-                        .as_deref()
-                        .context("no pixels after step")?,
-                );
-                if ts.is_last() || t > spec.max_episode_steps.max(1) {
-                    break;
+            let episode = run_episode(&mut **env, 2_000_000 + ep as u64, observe, |obs| {
+                match obs {
+                    PolicyObs::Pixels(p) => Ok(policy.act(p)?),
+                    PolicyObs::State(_) => bail!("the cloned policy acts on pixels"),
                 }
-            }
+            })?;
+            total += episode.episode_return;
         }
         Ok(total / episodes.max(1) as f64)
     }

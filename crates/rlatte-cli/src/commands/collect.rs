@@ -11,12 +11,12 @@
 //! first, as in training. The file is written atomically; a JSON sidecar
 //! (`<out>.json`) records where the data came from and the expert's returns.
 
-use crate::commands::agent::{self, Stacker};
+use crate::commands::agent;
 use crate::envs;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use rlatte_envs::wrappers::{image_ops, ActionRepeat};
-use rlatte_envs::{Env, Observation, PixelShape};
+use rlatte_envs::wrappers::ActionRepeat;
+use rlatte_envs::{Env, Episode, Observation, Observe, PolicyObs};
 use rlatte_sac::{ObsRef, ObservationConfig, ReplayBuffer, ReplayConfig, ReplayLayout};
 use std::path::PathBuf;
 
@@ -75,24 +75,15 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     let pixel_expert = matches!(cfg.sac.observation, ObservationConfig::Pixels(_));
     let agent_size = cfg.stored_size();
     let k = loaded.frame_stack;
-    let agent_frame = PixelShape {
-        channels: frame.channels,
-        height: agent_size,
-        width: agent_size,
-    };
-    let to_agent = |px: &[u8]| -> Result<Vec<u8>> {
-        if agent_size == frame.height && agent_size == frame.width {
-            Ok(px.to_vec())
-        } else {
-            Ok(image_ops::area_resize(
-                px,
-                frame.channels,
-                frame.height,
-                frame.width,
-                agent_size,
-                agent_size,
-            )?)
+    // the expert sees its own observation pipeline (area-resized to the
+    // stored size), the dataset the raw render
+    let observe = if pixel_expert {
+        Observe::Pixels {
+            frames: k,
+            resize: Some((agent_size, agent_size)),
         }
+    } else {
+        Observe::State
     };
 
     let replay_cfg = ReplayConfig {
@@ -118,26 +109,16 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         loaded.checkpoint.display()
     );
     while stored < args.transitions {
-        let mut ts = env.reset(args.seed + episode)?;
-        let first = ts
-            .observation
-            .pixels
-            .clone()
-            .context("reset returned no pixels")?;
+        let mut ep = Episode::start(&mut env, args.seed + episode, observe)?;
+        let first = ep.time_step().observation.clone();
         replay.start_episode(&Observation {
-            state: ts.observation.state.clone(),
-            pixels: Some(first.clone()),
+            pixels: Some(first.pixels.context("reset returned no pixels")?),
+            ..first
         })?;
-        let mut stacker = Stacker::new(k, agent_frame.len());
-        if pixel_expert {
-            stacker.reset(&to_agent(&first)?);
-        }
-        let mut ret = 0.0;
         loop {
-            let obs = if pixel_expert {
-                ObsRef::Pixels(&stacker.data)
-            } else {
-                ObsRef::State(&ts.observation.state)
+            let obs = match ep.observation() {
+                PolicyObs::Pixels(p) => ObsRef::Pixels(p),
+                PolicyObs::State(s) => ObsRef::State(s),
             };
             let action: Vec<f32> = loaded
                 .agent
@@ -145,17 +126,12 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 .iter()
                 .map(|a| a.clamp(-1.0, 1.0))
                 .collect();
-            let env_action = spec.action_from_unit(&action);
-            ts = env.step(&env_action)?;
-            ret += ts.reward;
+            let ts = ep.step(&mut env, &action)?;
             let px = ts
                 .observation
                 .pixels
                 .clone()
                 .context("step returned no pixels")?;
-            if pixel_expert {
-                stacker.push(&to_agent(&px)?);
-            }
             replay.push(
                 &action,
                 ts.reward as f32,
@@ -167,7 +143,8 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 ts.truncated,
             )?;
             stored += 1;
-            if ts.is_last() {
+            let ret = ep.episode_return();
+            if ep.is_over() {
                 returns.push(ret);
                 tracing::info!(
                     "episode {episode}: return {ret:.1} ({stored}/{} transitions)",

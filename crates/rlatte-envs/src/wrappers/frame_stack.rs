@@ -1,9 +1,9 @@
-//! [`FrameStack`]: the last k frames, channels-first, oldest first.
-
-use std::collections::VecDeque;
+//! [`FrameStack`]: the last k frames, channels-first, oldest first, as an
+//! [`Env`] wrapper over the shared [`FrameStacker`].
 
 use crate::env::{Env, EnvSpec, PixelShape, TimeStep};
 use crate::error::EnvError;
+use crate::frame_stacker::FrameStacker;
 
 /// Stacks the last `k` pixel frames along the channel axis: `[3k, h, w]`, oldest frame first.
 ///
@@ -15,7 +15,8 @@ pub struct FrameStack<E> {
     k: usize,
     frame: PixelShape,
     spec: EnvSpec,
-    frames: VecDeque<Vec<u8>>,
+    stacker: FrameStacker,
+    started: bool,
 }
 
 impl<E: Env> FrameStack<E> {
@@ -40,7 +41,8 @@ impl<E: Env> FrameStack<E> {
             k,
             frame,
             spec,
-            frames: VecDeque::with_capacity(k),
+            stacker: FrameStacker::new(k, frame.len())?,
+            started: false,
         })
     }
 
@@ -79,15 +81,6 @@ impl<E: Env> FrameStack<E> {
         }
         Ok(frame)
     }
-
-    /// The stack as one channels-first buffer, oldest frame first.
-    fn stacked(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.k * self.frame.len());
-        for f in &self.frames {
-            out.extend_from_slice(f);
-        }
-        out
-    }
 }
 
 impl<E: Env> Env for FrameStack<E> {
@@ -99,24 +92,20 @@ impl<E: Env> Env for FrameStack<E> {
         self.inner.set_render(true);
         let mut step = self.inner.reset(seed)?;
         let frame = self.take_frame(&mut step)?;
-        self.frames.clear();
-        for _ in 1..self.k {
-            self.frames.push_back(frame.clone());
-        }
-        self.frames.push_back(frame);
-        step.observation.pixels = Some(self.stacked());
+        self.stacker.reset(&frame)?;
+        self.started = true;
+        step.observation.pixels = Some(self.stacker.as_slice().to_vec());
         Ok(step)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
-        if self.frames.len() != self.k {
+        if !self.started {
             return Err(EnvError::NeedsReset("on a frame stack before reset"));
         }
         let mut step = self.inner.step(action)?;
         let frame = self.take_frame(&mut step)?;
-        let _ = self.frames.pop_front();
-        self.frames.push_back(frame);
-        step.observation.pixels = Some(self.stacked());
+        self.stacker.push(&frame)?;
+        step.observation.pixels = Some(self.stacker.as_slice().to_vec());
         Ok(step)
     }
 
