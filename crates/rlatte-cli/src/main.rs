@@ -8,6 +8,7 @@
 mod commands;
 mod config;
 mod csv;
+mod device;
 mod envs;
 #[cfg(test)]
 mod mutation;

@@ -281,6 +281,58 @@ fn a_misspelt_cpu_isa_cap_is_refused_up_front() {
     );
 }
 
+/// `--device` is one flag on every command that builds networks: a
+/// misspelt device is a usage error, and CUDA in a build without the `cuda`
+/// feature says how to get it, before anything is written.
+#[test]
+fn the_device_flag_is_parsed_once_and_cuda_needs_its_feature() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("runs");
+    let root_s = root.to_str().unwrap();
+    let e = fails(
+        dir.path(),
+        &[
+            "train",
+            "--task",
+            "cartpole_swingup",
+            "--device",
+            "gpu",
+            "--runs-root",
+            root_s,
+        ],
+    );
+    assert!(e.contains("use cpu, cuda or cuda:N"), "{e}");
+    for cmd in [
+        vec!["train", "--task", "cartpole_swingup", "--runs-root", root_s],
+        vec!["eval", "--run-dir", root_s],
+        vec![
+            "sweep",
+            "--tasks",
+            "cartpole_swingup",
+            "--encoders",
+            "state",
+            "--runs-root",
+            root_s,
+        ],
+    ] {
+        let mut args = cmd.clone();
+        args.extend(["--device", "cuda:0"]);
+        let e = fails(dir.path(), &args);
+        if cfg!(feature = "cuda") {
+            assert!(!e.contains("built without CUDA"), "{e}");
+        } else {
+            assert!(
+                e.contains("built without CUDA") && e.contains("--features cuda"),
+                "{cmd:?}: {e}"
+            );
+        }
+    }
+    assert!(
+        !root.exists() || runs_in(&root).is_empty(),
+        "no run may start"
+    );
+}
+
 #[test]
 fn config_errors_name_the_file_line_and_column() {
     let (dir, _) = setup();
@@ -1083,4 +1135,99 @@ fn sweep_restarts_an_attempt_that_died_before_its_first_checkpoint_in_place() {
         1
     );
     assert!(!run.join("LOCK").exists());
+}
+
+/// `collect` rolls a trained pixel agent out through the same episode runner
+/// as `eval` (its first episode has exactly `eval`'s return from the same
+/// seed), stores whole and cut episodes, and `bc` clones the dataset and
+/// evaluates the clone in the expert's environment.
+#[test]
+fn collect_then_bc_run_the_expert_and_the_clone_through_one_episode_runner() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    ok(
+        d,
+        &[
+            "train",
+            "--config",
+            tiny.to_str().unwrap(),
+            "--env-steps",
+            "1000",
+            "--runs-root",
+            "runs",
+        ],
+    );
+    let run = runs_in(&d.join("runs")).remove(0);
+    let run_s = run.to_str().unwrap();
+    let data = d.join("data.bin");
+    // one whole episode (125 agent steps) and 25 steps of the next
+    ok(
+        d,
+        &[
+            "collect",
+            "--run-dir",
+            run_s,
+            "--transitions",
+            "150",
+            "--seed",
+            "7",
+            "--out",
+            data.to_str().unwrap(),
+        ],
+    );
+    let side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("data.bin.json")).unwrap()).unwrap();
+    assert_eq!(side["transitions"], 150, "{side}");
+    assert_eq!(side["complete_episodes"], 1, "{side}");
+    let collected = side["returns"][0].as_f64().unwrap();
+    let out = ok(
+        d,
+        &["eval", "--run-dir", run_s, "--episodes", "1", "--seed", "7"],
+    );
+    assert!(
+        out.contains(&format!("return {collected:.2} ± 0.00")),
+        "collect's episode returned {collected}, eval said: {out}"
+    );
+
+    let bc_out = d.join("bc");
+    ok(
+        d,
+        &[
+            "bc",
+            "--data",
+            data.to_str().unwrap(),
+            "--encoder",
+            "pixel",
+            "--input-size",
+            "32",
+            "--seeds",
+            "1",
+            "--epochs",
+            "1",
+            "--lr",
+            "0.001",
+            "--batch-size",
+            "16",
+            "--eval-episodes",
+            "1",
+            "--out",
+            bc_out.to_str().unwrap(),
+        ],
+    );
+    let runs: Vec<PathBuf> = std::fs::read_dir(&bc_out)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("bc.csv").is_file())
+        .collect();
+    assert_eq!(runs.len(), 1, "one lr, one seed: {runs:?}");
+    let csv = std::fs::read_to_string(runs[0].join("bc.csv")).unwrap();
+    let last = csv.lines().last().unwrap();
+    let env_return: f64 = last
+        .rsplit(',')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap_or_else(|e| panic!("the last epoch has no env_return ({e}): {csv}"));
+    assert!(env_return.is_finite() && env_return >= 0.0, "{csv}");
 }

@@ -95,7 +95,7 @@ impl Episode {
             episode_return: 0.0,
         };
         if let Some(f) = ep.frame {
-            let first = ep.agent_frame()?;
+            let first = ep.agent_frame(f)?;
             let len = match resize {
                 Some((h, w)) => f.channels * h * w,
                 None => f.len(),
@@ -108,8 +108,7 @@ impl Episode {
     }
 
     /// The newest frame as the policy sees it (resized when asked for).
-    fn agent_frame(&self) -> Result<Vec<u8>, EnvError> {
-        let f = self.frame.expect("called for pixel observations only");
+    fn agent_frame(&self, f: PixelShape) -> Result<Vec<u8>, EnvError> {
         let px = match self.ts.observation.pixels.as_deref() {
             Some(p) if p.len() == f.len() => p,
             other => {
@@ -187,9 +186,11 @@ impl Episode {
         self.ts = env.step(&self.spec.action_from_unit(unit))?;
         self.steps += 1;
         self.episode_return += self.ts.reward;
-        if self.stacker.is_some() {
-            let f = self.agent_frame()?;
-            self.stacker.as_mut().expect("checked").push(&f)?;
+        if let Some(f) = self.frame {
+            let px = self.agent_frame(f)?;
+            if let Some(s) = self.stacker.as_mut() {
+                s.push(&px)?;
+            }
         }
         let max = self.spec.max_episode_steps;
         if !self.ts.is_last() && max > 0 && self.steps > max {

@@ -6,9 +6,10 @@
 //! `attention_share.csv`: per step, the rms of x_f and of what the attention
 //! branch adds to it (σ ⊙ x̂_f), with σ's size in the log.
 
+use crate::device::DeviceArg;
 use super::agent;
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use image::{Rgb, RgbImage};
 use rlatte_sac::critic::ObsEncoder;
 use rlatte_sac::{Augmentation, ObservationConfig};
@@ -17,6 +18,8 @@ use std::path::PathBuf;
 /// Arguments of `rlatte attention`.
 #[derive(Debug, clap::Args)]
 pub struct AttentionArgs {
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// Run folder of an R-LAtte agent.
     #[arg(long, value_name = "DIR")]
     run_dir: PathBuf,
@@ -75,7 +78,7 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
     if args.steps == 0 || args.panel == 0 {
         bail!("--steps and --panel must be at least 1");
     }
-    let device = Device::Cpu;
+    let device = args.device.device.open()?;
     let (mut la, mut env) = agent::load(&args.run_dir, &device, false)?;
     let (aug, rlatte) = match &la.cfg.sac.observation {
         ObservationConfig::Pixels(p) => (p.augmentation, matches!(p.encoder, rlatte_encoder::EncoderConfig::RLatte(_))),

@@ -10,12 +10,12 @@
 //! return of the cloned policy needs the expert's run folder (from the
 //! dataset's sidecar `<data>.json`, or `--env-run-dir`) to rebuild its task.
 
+use crate::device::DeviceArg;
 use crate::commands::collect::sidecar_path;
 use crate::config::{load_run_config, ExperimentConfig};
 use crate::envs;
 use crate::run_dir::{files, RunDir};
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
 use rlatte_bc::{
     run_study, Augmentation, BcArchitecture, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
@@ -48,6 +48,8 @@ pub enum BcAugKind {
 /// Flags of `rlatte bc`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BcArgs {
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// Dataset written by `rlatte collect`.
     #[arg(long, value_name = "FILE")]
     pub data: PathBuf,
@@ -352,7 +354,7 @@ pub fn run(args: &BcArgs) -> Result<()> {
         cfg.seeds,
         cfg.epochs
     );
-    let device = Device::Cpu;
+    let device = args.device.device.open()?;
     let action_dim = data.action_dim();
     let mut params = 0usize;
     let mut build = |seed: u64| -> rlatte_bc::Result<Box<dyn BcPolicy>> {

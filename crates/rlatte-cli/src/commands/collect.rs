@@ -11,10 +11,10 @@
 //! first, as in training. The file is written atomically; a JSON sidecar
 //! (`<out>.json`) records where the data came from and the expert's returns.
 
+use crate::device::DeviceArg;
 use crate::commands::agent;
 use crate::envs;
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use rlatte_envs::wrappers::ActionRepeat;
 use rlatte_envs::{Env, Episode, Observation, Observe, PolicyObs};
 use rlatte_sac::{ObsRef, ObservationConfig, ReplayBuffer, ReplayConfig, ReplayLayout};
@@ -23,6 +23,8 @@ use std::path::PathBuf;
 /// Flags of `rlatte collect`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CollectArgs {
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// Run folder of the trained expert (its latest checkpoint is used).
     #[arg(long, value_name = "DIR")]
     pub run_dir: PathBuf,
@@ -63,7 +65,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     if args.transitions == 0 {
         bail!("--transitions must be at least 1");
     }
-    let device = Device::Cpu;
+    let device = args.device.device.open()?;
     let (mut loaded, _) = agent::load(&args.run_dir, &device, true)?;
     let cfg = loaded.cfg.clone();
     // The dataset's env: task (rendering) and action repeat, no resize.

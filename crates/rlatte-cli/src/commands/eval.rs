@@ -1,10 +1,10 @@
 //! `rlatte eval`: evaluate the latest checkpoint of a run with the
 //! deterministic policy; optionally write the first episode as an animated GIF.
 
+use crate::device::DeviceArg;
 use super::agent;
 use crate::commands::common::chw_to_rgb;
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Frame, RgbaImage};
 use std::path::PathBuf;
@@ -12,6 +12,8 @@ use std::path::PathBuf;
 /// Arguments of `rlatte eval`.
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// Run folder made by `rlatte train`.
     #[arg(long, value_name = "DIR")]
     run_dir: PathBuf,
@@ -36,7 +38,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             bail!("--video writes a GIF: give a file name ending in .gif");
         }
     }
-    let device = Device::Cpu;
+    let device = args.device.device.open()?;
     let (mut la, mut env) = agent::load(&args.run_dir, &device, args.video.is_some())?;
     let episodes = args.episodes.unwrap_or(la.cfg.train.eval_episodes).max(1);
     let spec = env.spec().clone();

@@ -6,6 +6,7 @@
 use super::common::{AugKind, ExperimentFlags};
 use super::slurm::SlurmArgs;
 use crate::config::{AgentKind, EncoderKind, ExperimentConfig};
+use crate::device::{DeviceArg, DeviceChoice};
 use crate::run_dir::{files, find_runs, run_prefix};
 use anyhow::{bail, Context, Result};
 use rlatte_encoder::Variant;
@@ -84,6 +85,9 @@ pub struct GridOptions {
     /// Run the grid on a Slurm cluster instead.
     #[command(flatten)]
     pub slurm: SlurmArgs,
+    /// The device of every run (passed to each child and Slurm cell).
+    #[command(flatten)]
+    pub device: DeviceArg,
 }
 
 /// What to do with one job.
@@ -118,6 +122,9 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     let exe = std::env::current_exe().context("cannot find the rlatte binary")?;
     let mut cmd = Command::new(exe);
     cmd.arg("train");
+    if opts.device.device != DeviceChoice::Cpu {
+        cmd.arg("--device").arg(opts.device.device.to_string());
+    }
     match plan {
         Plan::Skip(_) => unreachable!("skipped jobs are not run"),
         Plan::Resume(dir) => {
@@ -174,6 +181,8 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     if opts.slurm.slurm {
         return super::slurm::write_grid(jobs, opts);
     }
+    // a device this build or machine cannot open fails here, not in every child
+    opts.device.device.open()?;
     if opts.jobs == 0 {
         bail!("--jobs must be at least 1");
     }
@@ -308,6 +317,40 @@ pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn children_get_the_grid_device_on_start_and_resume() {
+        let job = Job {
+            task: Task::CartpoleSwingup,
+            agent: AgentKind::Sac,
+            encoder: EncoderKind::State,
+            variant: None,
+            seed: 1,
+        };
+        let args = |opts: &GridOptions, plan: &Plan| -> Vec<String> {
+            command(&job, plan, opts)
+                .unwrap()
+                .get_args()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        let cpu = GridOptions::default();
+        let gpu = GridOptions {
+            device: DeviceArg {
+                device: DeviceChoice::Cuda(1),
+            },
+            ..GridOptions::default()
+        };
+        for plan in [Plan::Start(None), Plan::Resume(PathBuf::from("runs/x"))] {
+            let a = args(&gpu, &plan);
+            let i = a
+                .iter()
+                .position(|x| x == "--device")
+                .expect("--device passed");
+            assert_eq!(a[i + 1], "cuda:1", "{a:?}");
+            assert!(!args(&cpu, &plan).contains(&"--device".to_string()));
+        }
+    }
 
     #[test]
     fn seeds_parse_lists_and_ranges() {

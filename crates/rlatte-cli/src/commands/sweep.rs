@@ -65,7 +65,7 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>
 /// Run the command.
 pub fn run(args: &SweepArgs) -> Result<()> {
     if let (Some(grid), Some(cell)) = (&args.grid_file, args.cell) {
-        return super::slurm::cell::run(grid, cell);
+        return super::slurm::cell::run(grid, cell, args.grid.device.device);
     }
     if let Some(dir) = &args.status {
         return super::slurm::status::run(dir);

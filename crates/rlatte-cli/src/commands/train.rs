@@ -6,6 +6,7 @@
 //! cleanly: checkpoint at the next agent step, exit status 75. A run holds its
 //! folder's lock (`run_lock.rs`) while it writes there.
 
+use crate::device::DeviceArg;
 use super::common::ExperimentFlags;
 use crate::config::{load_run_config, AgentKind, ExperimentConfig};
 use crate::csv::{CsvWriter, EvalRow, TrainRow, TrainRowKind};
@@ -28,6 +29,8 @@ use std::time::Instant;
 /// Arguments of `rlatte train`.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct TrainArgs {
+    #[command(flatten)]
+    pub device: DeviceArg,
     #[command(flatten)]
     pub flags: ExperimentFlags,
     /// Run folder [default: <runs-root>/<task>__<encoder>[-<variant>]__s<seed>__<time>].
@@ -262,7 +265,7 @@ pub fn default_run_dir(root: &Path, cfg: &ExperimentConfig) -> PathBuf {
 /// Run the command.
 pub fn run(args: &TrainArgs) -> Result<()> {
     let stop = crate::signals::stop_on_signals()?;
-    let device = Device::Cpu;
+    let device = args.device.device.open()?;
     match &args.resume {
         Some(dir) if crate::config::dreamer::is_dreamer_run(&dir.join(files::CONFIG)) => {
             let f = &args.flags;

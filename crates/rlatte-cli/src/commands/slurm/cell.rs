@@ -8,9 +8,9 @@
 use super::grid_file::GridFile;
 use crate::commands::grid::{plan, Plan};
 use crate::commands::train::{self, Fresh, TrainArgs};
+use crate::device::DeviceChoice;
 use crate::signals::{CellSignals, Interrupted};
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -23,7 +23,8 @@ pub fn failed_file(root: &Path, index: usize) -> PathBuf {
 }
 
 /// Run cell `index` of the grid file `grid_path`.
-pub fn run(grid_path: &Path, index: usize) -> Result<()> {
+pub fn run(grid_path: &Path, index: usize, device: DeviceChoice) -> Result<()> {
+    let device = device.open()?;
     let grid = GridFile::read(grid_path)?;
     let n = grid.cells.len();
     let Some(cell) = grid.cells.get(index) else {
@@ -59,7 +60,7 @@ pub fn run(grid_path: &Path, index: usize) -> Result<()> {
                 resume: Some(dir.clone()),
                 ..TrainArgs::default()
             };
-            train::resume(&args, &dir, &Device::Cpu, signals.stop.clone())
+            train::resume(&args, &dir, &device, signals.stop.clone())
         }
         Plan::Start(reuse) => {
             let restart_attempt = reuse.is_some();
@@ -69,7 +70,7 @@ pub fn run(grid_path: &Path, index: usize) -> Result<()> {
                 stop_after: None,
                 restart_attempt,
             };
-            train::fresh(&cell.config, &dir, &Device::Cpu, how, signals.stop.clone())
+            train::fresh(&cell.config, &dir, &device, how, signals.stop.clone())
         }
     };
     match result {

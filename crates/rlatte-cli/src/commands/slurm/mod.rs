@@ -11,6 +11,7 @@ pub mod script;
 pub mod status;
 
 use super::grid::{GridOptions, Job};
+use crate::device::DeviceChoice;
 use anyhow::{anyhow, bail, Context, Result};
 use grid_file::{Cell, GridFile};
 use std::path::Path;
@@ -60,6 +61,7 @@ impl SlurmArgs {
             max_parallel: self.max_parallel,
             warn_before_s: self.warn_before,
             extra: self.extra_sbatch.clone(),
+            device: DeviceChoice::Cpu,
         }
     }
 }
@@ -126,7 +128,11 @@ pub fn write_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     let exe = std::env::current_exe()
         .and_then(|p| p.canonicalize())
         .context("cannot find the rlatte binary")?;
-    let text = script::render(&slurm.sbatch(), grid.cells.len(), &grid_path, &exe, &logs)?;
+    let sbatch = script::Sbatch {
+        device: opts.device.device,
+        ..slurm.sbatch()
+    };
+    let text = script::render(&sbatch, grid.cells.len(), &grid_path, &exe, &logs)?;
     let script_path = root.join(script::FILE_NAME);
     atomic_write(&script_path, &text)?;
     make_executable(&script_path)?;

@@ -2,6 +2,7 @@
 //! running `rlatte sweep --grid grid.ron --cell $SLURM_ARRAY_TASK_ID` as the
 //! batch shell itself (`exec`), so Slurm's signals reach the trainer.
 
+use crate::device::DeviceChoice;
 use anyhow::{bail, Result};
 use std::path::Path;
 
@@ -27,6 +28,8 @@ pub struct Sbatch {
     pub warn_before_s: u32,
     /// More `#SBATCH` lines, verbatim (e.g. `--account=rl`).
     pub extra: Vec<String>,
+    /// The device each cell computes on (`--device`, left out for the CPU).
+    pub device: DeviceChoice,
 }
 
 /// A value that must stay one shell word and one `#SBATCH` token.
@@ -111,8 +114,12 @@ pub fn render(s: &Sbatch, cells: usize, grid: &Path, exe: &Path, logs: &Path) ->
         opt(e.trim().to_string());
     }
     t.push_str("\nexport RAYON_NUM_THREADS=\"${SLURM_CPUS_PER_TASK:-1}\"\n");
+    let device = match s.device {
+        DeviceChoice::Cpu => String::new(),
+        d => format!(" --device {d}"),
+    };
     t.push_str(&format!(
-        "exec '{exe_s}' sweep --grid '{grid_s}' --cell \"$SLURM_ARRAY_TASK_ID\"\n"
+        "exec '{exe_s}' sweep --grid '{grid_s}' --cell \"$SLURM_ARRAY_TASK_ID\"{device}\n"
     ));
     Ok(t)
 }
@@ -131,7 +138,26 @@ mod tests {
             max_parallel: Some(3),
             warn_before_s: 120,
             extra: vec!["--account=rl".into()],
+            device: DeviceChoice::Cpu,
         }
+    }
+
+    #[test]
+    fn a_gpu_grid_passes_its_device_to_every_cell() {
+        let s = Sbatch {
+            device: DeviceChoice::Cuda(1),
+            ..sbatch()
+        };
+        let t = render(
+            &s,
+            2,
+            Path::new("/cluster/runs/grid.ron"),
+            Path::new("/cluster/bin/rlatte"),
+            Path::new("/cluster/runs/logs"),
+        )
+        .unwrap();
+        let exec = "exec '/cluster/bin/rlatte' sweep --grid '/cluster/runs/grid.ron' --cell \"$SLURM_ARRAY_TASK_ID\" --device cuda:1";
+        assert!(t.lines().any(|l| l == exec), "missing `{exec}` in\n{t}");
     }
 
     #[test]
