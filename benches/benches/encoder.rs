@@ -16,10 +16,10 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, Criterion, SamplingMode};
-use rlatte_encoder::{Encoder, EncoderConfig, ObsShape, PixelEncoderConfig};
+use rlatte_encoder::{Encoder, EncoderConfig, PixelEncoderConfig, PixelShape};
 use rlatte_nn::ParamGroup;
 
-fn observation(batch: usize, shape: ObsShape) -> Tensor {
+fn observation(batch: usize, shape: PixelShape) -> Tensor {
     let n = batch * shape.channels * shape.height * shape.width;
     let v: Vec<f32> = (0..n as u64)
         .map(|i| (((i * 1_103_515_245 + 12_345) >> 8) % 256) as f32)
@@ -32,7 +32,7 @@ fn observation(batch: usize, shape: ObsShape) -> Tensor {
     .expect("observation")
 }
 
-fn build(cfg: &EncoderConfig, shape: ObsShape) -> (ParamGroup, Encoder) {
+fn build(cfg: &EncoderConfig, shape: PixelShape) -> (ParamGroup, Encoder) {
     let group = ParamGroup::new(0, &Device::Cpu);
     let enc = Encoder::new(cfg, shape, group.vb()).expect("encoder");
     if let Some(s) = group.get("trunk.sigma") {
@@ -43,7 +43,7 @@ fn build(cfg: &EncoderConfig, shape: ObsShape) -> (ParamGroup, Encoder) {
 }
 
 fn bench_encoders(c: &mut Criterion) {
-    let shape = ObsShape::frames(3, 84, 84);
+    let shape = PixelShape::frames(3, 84, 84);
     let mut g = c.benchmark_group("encoder");
     g.sample_size(10);
     g.warm_up_time(Duration::from_secs(1));

@@ -1,7 +1,7 @@
 //! What behaviour cloning reads: the [`BcDataset`] trait over stacked u8
 //! frames and actions, the validation [`Split`], and [`InMemoryDataset`], a
 //! plain vector-backed dataset (synthetic tests, small experiments).
-//! Observation shapes are rlatte-encoder's [`ObsShape`]; [`obs_len`] gives
+//! Observation shapes are rlatte-encoder's [`PixelShape`]; [`obs_len`] gives
 //! their size in bytes.
 //!
 //! rlatte-sac's saved replay buffer is adapted to [`BcDataset`] in
@@ -16,10 +16,10 @@ use crate::error::{BcError, Result};
 
 /// Shape of one stacked observation, channels-first `[3k, height, width]`, u8:
 /// rlatte-encoder's type, shared with the encoder the policy is built on.
-pub use rlatte_encoder::ObsShape;
+pub use rlatte_encoder::PixelShape;
 
 /// Bytes of one u8 observation of `shape` (`channels · height · width`).
-pub fn obs_len(shape: ObsShape) -> usize {
+pub fn obs_len(shape: PixelShape) -> usize {
     shape.channels * shape.height * shape.width
 }
 
@@ -34,7 +34,7 @@ pub trait BcDataset {
     }
 
     /// Shape of one stacked observation.
-    fn obs_shape(&self) -> ObsShape;
+    fn obs_shape(&self) -> PixelShape;
 
     /// Dimensions of one action (actions lie in [-1, 1]).
     fn action_dim(&self) -> usize;
@@ -148,7 +148,7 @@ pub fn check_actions(data: &dyn BcDataset) -> Result<()> {
 /// Transitions held in memory: observations, actions and episode ids.
 #[derive(Debug, Clone, PartialEq)]
 pub struct InMemoryDataset {
-    shape: ObsShape,
+    shape: PixelShape,
     action_dim: usize,
     obs: Vec<u8>,
     actions: Vec<f32>,
@@ -157,7 +157,7 @@ pub struct InMemoryDataset {
 
 impl InMemoryDataset {
     /// An empty dataset for observations of `shape` and actions of `action_dim` values.
-    pub fn new(shape: ObsShape, action_dim: usize) -> Result<Self> {
+    pub fn new(shape: PixelShape, action_dim: usize) -> Result<Self> {
         if obs_len(shape) == 0 || action_dim == 0 {
             return Err(BcError::Dataset(format!(
                 "observation shape {shape:?} and action_dim {action_dim} must be non-empty"
@@ -200,7 +200,7 @@ impl BcDataset for InMemoryDataset {
         self.episodes.len()
     }
 
-    fn obs_shape(&self) -> ObsShape {
+    fn obs_shape(&self) -> PixelShape {
         self.shape
     }
 
@@ -232,7 +232,7 @@ mod tests {
     use super::*;
 
     fn data(episodes: usize, per_episode: usize) -> InMemoryDataset {
-        let shape = ObsShape {
+        let shape = PixelShape {
             channels: 3,
             height: 2,
             width: 2,

@@ -3,7 +3,7 @@
 //!
 //! - [`config`]: [`BcConfig`], the architecture, augmentation, Adam, lr search, split and seeds.
 //! - [`dataset`]: the [`BcDataset`] trait, the validation [`Split`], [`InMemoryDataset`];
-//!   [`ObsShape`] is rlatte-encoder's, re-exported.
+//!   [`PixelShape`] is rlatte-encoder's, re-exported.
 //! - [`loss`]: −log π(a|s) of RAD's squashed Gaussian at dataset actions, action MSE.
 //! - [`policy`]: the [`BcPolicy`] trait the cloned actor implements, [`ClonedPolicy`].
 //! - [`preprocess`]: shape checks; random and centre crops through rlatte-sac's augmentation.
@@ -24,7 +24,7 @@ pub mod synthetic;
 pub mod trainer;
 
 pub use config::{AdamConfig, Augmentation, BcArchitecture, BcConfig, ValidationSplit};
-pub use dataset::{obs_len, BcDataset, InMemoryDataset, ObsShape, Split};
+pub use dataset::{obs_len, BcDataset, InMemoryDataset, PixelShape, Split};
 pub use error::{BcError, Result};
 pub use policy::{BcPolicy, ClonedPolicy, GaussianHead};
 pub use trainer::{

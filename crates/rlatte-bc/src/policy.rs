@@ -4,7 +4,7 @@
 
 use candle_core::{Device, Tensor, Var};
 
-use crate::dataset::{obs_len, ObsShape};
+use crate::dataset::{obs_len, PixelShape};
 use crate::error::{BcError, Result};
 use crate::preprocess::{centre_crop, check_shapes};
 
@@ -22,7 +22,7 @@ pub struct GaussianHead {
 /// `Sync`: [`ClonedPolicy::act`] runs the policy on a rayon worker.
 pub trait BcPolicy: Sync {
     /// Shape of one encoder input (u8, channels-first, stacked frames).
-    fn input_shape(&self) -> ObsShape;
+    fn input_shape(&self) -> PixelShape;
 
     /// Action dimensions.
     fn action_dim(&self) -> usize;
@@ -42,12 +42,12 @@ pub trait BcPolicy: Sync {
 /// observation to the encoder input and acts with tanh(μ).
 pub struct ClonedPolicy<'a> {
     policy: &'a dyn BcPolicy,
-    obs_shape: ObsShape,
+    obs_shape: PixelShape,
 }
 
 impl<'a> ClonedPolicy<'a> {
     /// Wrap `policy` for observations shaped like the dataset's (`obs_shape`).
-    pub fn new(policy: &'a dyn BcPolicy, obs_shape: ObsShape) -> Result<Self> {
+    pub fn new(policy: &'a dyn BcPolicy, obs_shape: PixelShape) -> Result<Self> {
         check_shapes(
             obs_shape,
             policy.input_shape(),
@@ -57,7 +57,7 @@ impl<'a> ClonedPolicy<'a> {
     }
 
     /// Shape of the stacked observation `act` takes.
-    pub fn obs_shape(&self) -> ObsShape {
+    pub fn obs_shape(&self) -> PixelShape {
         self.obs_shape
     }
 

@@ -15,14 +15,14 @@ use rand::Rng;
 use rlatte_sac::augment::{Augmentation as SacAugmentation, BatchShape};
 
 use crate::config::Augmentation;
-use crate::dataset::{obs_len, ObsShape};
+use crate::dataset::{obs_len, PixelShape};
 use crate::error::{BcError, Result};
 
 /// Check that dataset observations of shape `data` can feed an encoder taking
 /// `input` with augmentation `aug`: same channels, frames at least as large,
 /// a square input when frames must be cropped, and strictly larger frames
 /// when random crop is asked for.
-pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Result<()> {
+pub fn check_shapes(data: PixelShape, input: PixelShape, aug: Augmentation) -> Result<()> {
     let err = |hint| BcError::ObservationShape {
         data_channels: data.channels,
         data_height: data.height,
@@ -60,7 +60,11 @@ pub fn check_shapes(data: ObsShape, input: ObsShape, aug: Augmentation) -> Resul
 
 /// The rlatte-sac augmentation taking a batch of `src` (observations of shape
 /// `data`, concatenated) to `input`, and the batch's shape.
-fn sac_crop(src: &[u8], data: ObsShape, input: ObsShape) -> Result<(SacAugmentation, BatchShape)> {
+fn sac_crop(
+    src: &[u8],
+    data: PixelShape,
+    input: PixelShape,
+) -> Result<(SacAugmentation, BatchShape)> {
     check_shapes(data, input, Augmentation::None)?;
     let obs = obs_len(data);
     if obs == 0 || !src.len().is_multiple_of(obs) {
@@ -88,8 +92,8 @@ fn sac_crop(src: &[u8], data: ObsShape, input: ObsShape) -> Result<(SacAugmentat
 /// observation from `rng`, written to `dst` (its contents are replaced).
 pub fn random_crop<R: Rng>(
     src: &[u8],
-    data: ObsShape,
-    input: ObsShape,
+    data: PixelShape,
+    input: PixelShape,
     rng: &mut R,
     dst: &mut Vec<u8>,
 ) -> Result<()> {
@@ -100,7 +104,12 @@ pub fn random_crop<R: Rng>(
 
 /// The centre crop of every observation of `src` (observations of shape
 /// `data`, concatenated) to `input`, written to `dst` (its contents are replaced).
-pub fn centre_crop(src: &[u8], data: ObsShape, input: ObsShape, dst: &mut Vec<u8>) -> Result<()> {
+pub fn centre_crop(
+    src: &[u8],
+    data: PixelShape,
+    input: PixelShape,
+    dst: &mut Vec<u8>,
+) -> Result<()> {
     let (aug, shape) = sac_crop(src, data, input)?;
     aug.apply_eval(src, shape, dst)?;
     Ok(())
@@ -111,12 +120,12 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    const D: ObsShape = ObsShape {
+    const D: PixelShape = PixelShape {
         channels: 2,
         height: 4,
         width: 5,
     };
-    const I: ObsShape = ObsShape {
+    const I: PixelShape = PixelShape {
         channels: 2,
         height: 2,
         width: 2,
@@ -179,16 +188,16 @@ mod tests {
 
     #[test]
     fn shape_errors_say_what_to_do() {
-        let e = check_shapes(D, ObsShape { channels: 9, ..I }, Augmentation::None).unwrap_err();
+        let e = check_shapes(D, PixelShape { channels: 9, ..I }, Augmentation::None).unwrap_err();
         assert!(e.to_string().contains("frame_stack"), "{e}");
         let e = check_shapes(I, D, Augmentation::None).unwrap_err();
         assert!(e.to_string().contains("smaller"), "{e}");
         let e = check_shapes(D, D, Augmentation::Crop).unwrap_err();
         assert!(e.to_string().contains("random crop"), "{e}");
-        let e = check_shapes(D, ObsShape { width: 3, ..I }, Augmentation::None).unwrap_err();
+        let e = check_shapes(D, PixelShape { width: 3, ..I }, Augmentation::None).unwrap_err();
         assert!(e.to_string().contains("square"), "{e}");
         let mut dst = Vec::new();
-        let e = centre_crop(&coded(), D, ObsShape { width: 3, ..I }, &mut dst).unwrap_err();
+        let e = centre_crop(&coded(), D, PixelShape { width: 3, ..I }, &mut dst).unwrap_err();
         assert!(matches!(e, BcError::ObservationShape { .. }), "{e}");
         check_shapes(D, D, Augmentation::None).unwrap();
         check_shapes(D, I, Augmentation::Crop).unwrap();

@@ -16,13 +16,14 @@ use candle_core::{Device, Tensor, Var};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig, RLatteConfig};
 use rlatte_nn::ParamGroup;
 use rlatte_sac::actor::Actor;
-use rlatte_sac::critic::{Critic, ObsDims};
+use rlatte_sac::critic::Critic;
+use rlatte_sac::AgentObsSpec;
 use rlatte_sac::{
     ObservationConfig, PixelObservationConfig, ReplayBuffer, SacConfig, SampleBuffers,
 };
 
 use crate::config::BcArchitecture;
-use crate::dataset::{BcDataset, ObsShape};
+use crate::dataset::{BcDataset, PixelShape};
 use crate::error::{BcError, Result};
 use crate::policy::{BcPolicy, GaussianHead};
 
@@ -44,7 +45,7 @@ pub fn encoder_config(arch: BcArchitecture) -> EncoderConfig {
 pub struct SacBcPolicy {
     actor: Actor,
     vars: Vec<Var>,
-    input: ObsShape,
+    input: PixelShape,
     action_dim: usize,
     device: Device,
     num_params: usize,
@@ -57,7 +58,7 @@ impl SacBcPolicy {
     pub fn new(
         encoder: EncoderConfig,
         hidden_dims: Vec<usize>,
-        input: ObsShape,
+        input: PixelShape,
         action_dim: usize,
         seed: u64,
         device: &Device,
@@ -72,7 +73,12 @@ impl SacBcPolicy {
         };
         let trunk_group = ParamGroup::new(seed, device);
         let actor_group = ParamGroup::new(seed.wrapping_add(0x9E37_79B9), device);
-        let critic = Critic::new(&cfg, ObsDims::Pixels(input), action_dim, trunk_group.vb())?;
+        let critic = Critic::new(
+            &cfg,
+            AgentObsSpec::Pixels(input),
+            action_dim,
+            trunk_group.vb(),
+        )?;
         let actor = Actor::new(&cfg, &critic, action_dim, actor_group.vb())?;
         let mut vars: Vec<Var> = trunk_group
             .named_vars()
@@ -100,7 +106,7 @@ impl SacBcPolicy {
     /// The paper's actor (`[1024, 1024]` MLP) with the encoder of `arch`.
     pub fn for_architecture(
         arch: BcArchitecture,
-        input: ObsShape,
+        input: PixelShape,
         action_dim: usize,
         seed: u64,
         device: &Device,
@@ -122,7 +128,7 @@ impl SacBcPolicy {
 }
 
 impl BcPolicy for SacBcPolicy {
-    fn input_shape(&self) -> ObsShape {
+    fn input_shape(&self) -> PixelShape {
         self.input
     }
 
@@ -153,7 +159,7 @@ impl BcPolicy for SacBcPolicy {
 /// terminated or truncated transition (the valid transitions are in time order).
 pub struct ReplayDataset {
     buffer: ReplayBuffer,
-    shape: ObsShape,
+    shape: PixelShape,
     episodes: Vec<usize>,
     actions: Vec<f32>,
     scratch: Mutex<SampleBuffers>,
@@ -181,7 +187,7 @@ impl ReplayDataset {
                 "the replay buffer holds no valid transition".into(),
             ));
         }
-        let shape = ObsShape {
+        let shape = PixelShape {
             channels: stacked.channels,
             height: stacked.height,
             width: stacked.width,
@@ -225,7 +231,7 @@ impl BcDataset for ReplayDataset {
         self.episodes.len()
     }
 
-    fn obs_shape(&self) -> ObsShape {
+    fn obs_shape(&self) -> PixelShape {
         self.shape
     }
 

@@ -6,14 +6,14 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{obs_len, InMemoryDataset, ObsShape};
+use crate::dataset::{obs_len, InMemoryDataset, PixelShape};
 use crate::error::{BcError, Result};
 
 /// Size and seed of a synthetic dataset.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SyntheticSpec {
     /// Observation shape; needs at least 6 channels (two stacked RGB frames).
-    pub shape: ObsShape,
+    pub shape: PixelShape,
     /// Episodes to generate.
     pub episodes: usize,
     /// Transitions per episode.
@@ -27,7 +27,7 @@ pub const SYNTHETIC_ACTION_DIM: usize = 2;
 
 /// The expert: a₀ = tanh(2 (m₀ − m₅)), a₁ = tanh(2 (m_last − ½)), where m_c is
 /// the mean of channel c scaled to [0, 1].
-pub fn expert_action(obs: &[u8], shape: ObsShape) -> Vec<f32> {
+pub fn expert_action(obs: &[u8], shape: PixelShape) -> Vec<f32> {
     let plane = shape.height * shape.width;
     let mean = |c: usize| -> f32 {
         obs[c * plane..(c + 1) * plane]

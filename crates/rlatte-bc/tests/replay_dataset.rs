@@ -13,10 +13,10 @@ use rand_chacha::ChaCha8Rng;
 use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
 use rlatte_bc::synthetic::expert_action;
 use rlatte_bc::{
-    train_run, Augmentation, BcConfig, BcDataset, BcError, NoObserver, ObsShape, RunId, Split,
+    train_run, Augmentation, BcConfig, BcDataset, BcError, NoObserver, PixelShape, RunId, Split,
 };
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig, RLatteConfig};
-use rlatte_envs::{Observation, PixelShape};
+use rlatte_envs::Observation;
 use rlatte_sac::{ReplayBuffer, ReplayConfig, ReplayLayout};
 
 const FRAME: PixelShape = PixelShape {
@@ -24,7 +24,7 @@ const FRAME: PixelShape = PixelShape {
     height: 20,
     width: 20,
 };
-const STACK: ObsShape = ObsShape {
+const STACK: PixelShape = PixelShape {
     channels: 9,
     height: 20,
     width: 20,
@@ -93,7 +93,7 @@ fn saved(dir: &Path, episodes: usize, len: usize) -> (std::path::PathBuf, Expect
     (path, expected)
 }
 
-fn tiny(encoder: EncoderConfig, input: ObsShape, seed: u64) -> SacBcPolicy {
+fn tiny(encoder: EncoderConfig, input: PixelShape, seed: u64) -> SacBcPolicy {
     SacBcPolicy::new(encoder, vec![32], input, 2, seed, &Device::Cpu).unwrap()
 }
 
@@ -227,7 +227,7 @@ fn frames_that_do_not_fit_the_encoder_are_clear_errors() {
     // An encoder for 2 stacked frames.
     let p = tiny(
         tiny_pixel(),
-        ObsShape {
+        PixelShape {
             channels: 6,
             ..STACK
         },
@@ -240,7 +240,7 @@ fn frames_that_do_not_fit_the_encoder_are_clear_errors() {
     // An encoder for larger frames than stored.
     let p = tiny(
         tiny_pixel(),
-        ObsShape {
+        PixelShape {
             height: 24,
             width: 24,
             ..STACK
@@ -288,7 +288,7 @@ fn sac_actor_learns_from_a_replay_file() {
         (
             tiny_pixel(),
             Augmentation::Crop,
-            ObsShape {
+            PixelShape {
                 height: 16,
                 width: 16,
                 ..STACK

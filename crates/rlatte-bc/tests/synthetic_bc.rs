@@ -11,7 +11,8 @@ use candle_nn::Conv2dConfig;
 use rlatte_bc::synthetic::{expert_action, synthetic_dataset, SyntheticSpec};
 use rlatte_bc::{
     run_study, train_run, Augmentation, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
-    ClonedPolicy, EpochMetrics, GaussianHead, NoObserver, ObsShape, RunId, Split, ValidationSplit,
+    ClonedPolicy, EpochMetrics, GaussianHead, NoObserver, PixelShape, RunId, Split,
+    ValidationSplit,
 };
 
 struct TinyActor {
@@ -20,11 +21,11 @@ struct TinyActor {
     fc1: candle_nn::Linear,
     fc2: candle_nn::Linear,
     vars: Vec<Var>,
-    input: ObsShape,
+    input: PixelShape,
 }
 
 impl TinyActor {
-    fn new(input: ObsShape) -> TinyActor {
+    fn new(input: PixelShape) -> TinyActor {
         // seeded (candle's own VarMap draws from an unseeded generator, which
         // made this learning test's outcome vary from run to run)
         let group = rlatte_nn::ParamGroup::new(5, &Device::Cpu);
@@ -65,7 +66,7 @@ impl TinyActor {
 }
 
 impl BcPolicy for TinyActor {
-    fn input_shape(&self) -> ObsShape {
+    fn input_shape(&self) -> PixelShape {
         self.input
     }
     fn action_dim(&self) -> usize {
@@ -92,7 +93,7 @@ impl BcPolicy for TinyActor {
     }
 }
 
-const DATA: ObsShape = ObsShape {
+const DATA: PixelShape = PixelShape {
     channels: 9,
     height: 16,
     width: 16,
@@ -167,7 +168,7 @@ impl BcObserver for Recorder {
     }
 }
 
-fn check_learns(aug: Augmentation, input: ObsShape) {
+fn check_learns(aug: Augmentation, input: PixelShape) {
     let data = dataset();
     let c = cfg(aug);
     let split = Split::new(&data, c.validation, c.split_seed).unwrap();
@@ -226,7 +227,7 @@ fn bc_clones_the_synthetic_expert() {
 fn bc_clones_the_synthetic_expert_with_random_crop() {
     check_learns(
         Augmentation::Crop,
-        ObsShape {
+        PixelShape {
             channels: 9,
             height: 12,
             width: 12,
@@ -278,7 +279,7 @@ fn mismatched_dataset_and_policy_are_clear_errors() {
     let split = Split::new(&data, c.validation, 0).unwrap();
     let run = RunId { lr: 1e-3, seed: 0 };
     // Encoder wants 6 channels (2 frames), data has 9 (3 frames).
-    let wrong_stack = TinyActor::new(ObsShape {
+    let wrong_stack = TinyActor::new(PixelShape {
         channels: 6,
         height: 16,
         width: 16,
@@ -290,7 +291,7 @@ fn mismatched_dataset_and_policy_are_clear_errors() {
         "{e}"
     );
     // Encoder input larger than the frames.
-    let too_big = TinyActor::new(ObsShape {
+    let too_big = TinyActor::new(PixelShape {
         channels: 9,
         height: 32,
         width: 32,

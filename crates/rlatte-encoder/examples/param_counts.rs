@@ -3,11 +3,11 @@
 //! `cargo run -p rlatte-encoder --example param_counts`.
 
 use rlatte_encoder::{
-    param_count, EncoderConfig, ObsShape, PixelEncoderConfig, RLatteConfig, Variant,
+    param_count, EncoderConfig, PixelEncoderConfig, PixelShape, RLatteConfig, Variant,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let shape = ObsShape::frames(3, 84, 84);
+    let shape = PixelShape::frames(3, 84, 84);
     let mut rows = vec![
         (
             "pixel (RAD, 32 filters)".to_string(),

@@ -19,7 +19,7 @@ use rlatte_nn::ParamGroup;
 use crate::config::EncoderConfig;
 use crate::error::Result;
 use crate::head::EncoderHead;
-use crate::trunk::{AttentionMaps, EncoderTrunk, ObsShape};
+use crate::trunk::{AttentionMaps, EncoderTrunk, PixelShape};
 
 /// An observation encoder: [`EncoderTrunk`] then [`EncoderHead`].
 #[derive(Debug, Clone)]
@@ -39,7 +39,7 @@ fn head_tanh(cfg: &EncoderConfig) -> bool {
 impl Encoder {
     /// Build trunk (`vb.pp("trunk")`) and head (`vb.pp("head")`), validating
     /// `cfg` against `obs` first.
-    pub fn new(cfg: &EncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &EncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
         let trunk = EncoderTrunk::new(cfg, obs, vb.pp("trunk"))?;
         Self::with_shared_trunk(cfg, trunk, vb)
     }
@@ -91,7 +91,7 @@ impl Encoder {
     }
 
     /// The observation shape the encoder expects.
-    pub fn obs_shape(&self) -> ObsShape {
+    pub fn obs_shape(&self) -> PixelShape {
         self.trunk.obs_shape()
     }
 
@@ -146,7 +146,7 @@ impl ParamCount {
 }
 
 /// Count the parameters of `cfg` for observations `obs` by building it on the CPU.
-pub fn param_count(cfg: &EncoderConfig, obs: ObsShape) -> Result<ParamCount> {
+pub fn param_count(cfg: &EncoderConfig, obs: PixelShape) -> Result<ParamCount> {
     let group = ParamGroup::with_dtype(0, DType::F32, &Device::Cpu);
     Encoder::new(cfg, obs, group.vb())?;
     let mut count = ParamCount { trunk: 0, head: 0 };

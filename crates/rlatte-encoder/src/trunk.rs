@@ -19,30 +19,7 @@ use rlatte_nn::{
 use crate::config::{EncoderConfig, PixelEncoderConfig, RLatteConfig, Variant};
 use crate::error::{EncoderError, Result};
 
-/// Channels per frame (RGB).
-pub const FRAME_CHANNELS: usize = 3;
-
-/// Observation layout an encoder is built for: `[channels, height, width]`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ObsShape {
-    /// Channels: 3 × stacked frames.
-    pub channels: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Width in pixels.
-    pub width: usize,
-}
-
-impl ObsShape {
-    /// `[3 · frames, height, width]`.
-    pub fn frames(frames: usize, height: usize, width: usize) -> Self {
-        Self {
-            channels: FRAME_CHANNELS * frames,
-            height,
-            width,
-        }
-    }
-}
+pub use rlatte_envs::{PixelShape, FRAME_CHANNELS};
 
 /// The intermediate maps of an R-LAtte trunk, each `[B, C, H', W']`
 /// (`x` has 2C channels for `concat`).
@@ -81,7 +58,7 @@ fn conv_cfg(
 }
 
 /// Spatial size after each conv of a stack, or an error naming the field.
-fn check_sizes(obs: ObsShape, convs: &[Conv2dConfig]) -> Result<(usize, usize)> {
+fn check_sizes(obs: PixelShape, convs: &[Conv2dConfig]) -> Result<(usize, usize)> {
     let (mut h, mut w) = (obs.height, obs.width);
     for (i, c) in convs.iter().enumerate() {
         match (c.output_size(h), c.output_size(w)) {
@@ -110,7 +87,7 @@ fn nonzero(field: &'static str, v: usize) -> Result<()> {
     Ok(())
 }
 
-fn check_obs(obs: &Tensor, shape: ObsShape) -> Result<()> {
+fn check_obs(obs: &Tensor, shape: PixelShape) -> Result<()> {
     let d = obs.dims();
     if d.len() != 4 || d[1] != shape.channels || d[2] != shape.height || d[3] != shape.width {
         return Err(EncoderError::ObsShape {
@@ -142,13 +119,13 @@ const PIXEL_SCALE: f64 = 1.0 / 255.0;
 #[derive(Debug, Clone)]
 pub struct PixelTrunk {
     convs: Vec<Conv2d>,
-    obs: ObsShape,
+    obs: PixelShape,
     out: [usize; 3],
 }
 
 impl PixelTrunk {
     /// Build `convs.0` … `convs.{n-1}` under `vb`.
-    pub fn new(cfg: &PixelEncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &PixelEncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
         nonzero("feature_dim", cfg.feature_dim)?;
@@ -208,14 +185,14 @@ pub struct RLatteTrunk {
     v: Option<Conv2d>,
     h: Conv2d,
     sigma: Option<Tensor>,
-    obs: ObsShape,
+    obs: PixelShape,
     out: [usize; 3],
 }
 
 impl RLatteTrunk {
     /// Build `p`, `f.{i}`, `g.{i}`, `q`, `v` (absent for `hadamard-before`),
     /// `h` and `sigma` (absent for `add` and `concat`) under `vb`.
-    pub fn new(cfg: &RLatteConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &RLatteConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
         nonzero("frame_filters", cfg.frame_filters)?;
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
@@ -437,7 +414,7 @@ pub enum EncoderTrunk {
 
 impl EncoderTrunk {
     /// Build the trunk of `cfg` for observations of shape `obs`, validating both.
-    pub fn new(cfg: &EncoderConfig, obs: ObsShape, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &EncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
         Ok(match cfg {
             EncoderConfig::Pixel(c) => EncoderTrunk::Pixel(PixelTrunk::new(c, obs, vb)?),
             EncoderConfig::RLatte(c) => {
@@ -447,7 +424,7 @@ impl EncoderTrunk {
     }
 
     /// The observation shape the trunk was built for.
-    pub fn obs_shape(&self) -> ObsShape {
+    pub fn obs_shape(&self) -> PixelShape {
         match self {
             EncoderTrunk::Pixel(t) => t.obs,
             EncoderTrunk::RLatte(t) => t.obs,

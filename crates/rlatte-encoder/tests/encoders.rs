@@ -4,8 +4,8 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use rlatte_encoder::{
-    param_count, Encoder, EncoderConfig, EncoderError, ObsShape, PixelEncoderConfig, RLatteConfig,
-    Variant,
+    param_count, Encoder, EncoderConfig, EncoderError, PixelEncoderConfig, PixelShape,
+    RLatteConfig, Variant,
 };
 use rlatte_nn::gradcheck::check_gradients;
 use rlatte_nn::ParamGroup;
@@ -13,7 +13,7 @@ use rlatte_nn::ParamGroup;
 mod common;
 use common::randn;
 
-fn obs(b: usize, shape: ObsShape, dtype: DType) -> Tensor {
+fn obs(b: usize, shape: PixelShape, dtype: DType) -> Tensor {
     // Deterministic pseudo-image with values in 0..=255.
     let n = b * shape.channels * shape.height * shape.width;
     let v: Vec<f32> = (0..n).map(|i| ((i * 7919 + 13) % 256) as f32).collect();
@@ -54,7 +54,7 @@ fn set_sigma(group: &ParamGroup, value: f64) {
 #[test]
 fn shapes_for_84_and_100_pixels() {
     for (px, side) in [(84usize, 35usize), (100, 43)] {
-        let shape = ObsShape::frames(3, px, px);
+        let shape = PixelShape::frames(3, px, px);
         for cfg in all_configs() {
             let g = ParamGroup::new(0, &Device::Cpu);
             let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
@@ -115,7 +115,7 @@ fn shapes_for_84_and_100_pixels() {
 #[test]
 fn bad_configs_name_the_field() {
     let g = ParamGroup::new(0, &Device::Cpu);
-    let shape = ObsShape::frames(3, 84, 84);
+    let shape = PixelShape::frames(3, 84, 84);
     let field = |r: Result<Encoder, EncoderError>| match r {
         Err(EncoderError::InvalidConfig { field, .. }) => field,
         other => panic!("expected InvalidConfig, got {other:?}"),
@@ -142,19 +142,19 @@ fn bad_configs_name_the_field() {
     assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "feature_dim");
     // Too small for the strides: 84 → 41 → ... needs at least 9 px for R-LAtte.
     for cfg in all_configs() {
-        let r = Encoder::new(&cfg, ObsShape::frames(3, 8, 8), g.vb().pp("small"));
+        let r = Encoder::new(&cfg, PixelShape::frames(3, 8, 8), g.vb().pp("small"));
         assert_eq!(field(r), "obs_shape", "{}", cfg.name());
     }
     let e = Encoder::new(
         &EncoderConfig::default(),
-        ObsShape::frames(3, 84, 5),
+        PixelShape::frames(3, 84, 5),
         g.vb(),
     )
     .unwrap_err()
     .to_string();
     assert!(e.contains("too small"), "{e}");
     // Channels not a multiple of 3.
-    let bad = ObsShape {
+    let bad = PixelShape {
         channels: 8,
         height: 84,
         width: 84,
@@ -165,7 +165,7 @@ fn bad_configs_name_the_field() {
     );
     // A wrong observation at run time is an error, not a panic.
     let enc = Encoder::new(&EncoderConfig::default(), shape, g.vb().pp("ok")).unwrap();
-    let wrong = obs(2, ObsShape::frames(3, 100, 100), DType::F32);
+    let wrong = obs(2, PixelShape::frames(3, 100, 100), DType::F32);
     assert!(matches!(
         enc.forward(&wrong),
         Err(EncoderError::ObsShape { .. })
@@ -174,7 +174,7 @@ fn bad_configs_name_the_field() {
 
 #[test]
 fn sigma_zero_gives_exactly_the_x_f_output() {
-    let shape = ObsShape::frames(3, 24, 24);
+    let shape = PixelShape::frames(3, 24, 24);
     let x = obs(2, shape, DType::F32);
     for variant in [
         Variant::Full,
@@ -242,7 +242,7 @@ fn sigma_zero_gives_exactly_the_x_f_output() {
 /// itself (and x_f's own path) would be non-zero — checked too.
 #[test]
 fn every_parameter_of_every_variant_gets_a_gradient() {
-    let shape = ObsShape::frames(3, 24, 24);
+    let shape = PixelShape::frames(3, 24, 24);
     let x = obs(2, shape, DType::F32);
     for (i, cfg) in all_configs().into_iter().enumerate() {
         let g = ParamGroup::new(11, &Device::Cpu);
@@ -303,7 +303,7 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
 /// tiny sizes, with respect to every parameter (the attention block included).
 #[test]
 fn gradient_check_of_the_attention_trunks_f64() {
-    let shape = ObsShape::frames(2, 11, 11); // p: 5×5, one stream layer: 3×3
+    let shape = PixelShape::frames(2, 11, 11); // p: 5×5, one stream layer: 3×3
     let x = obs(2, shape, DType::F64);
     for (vi, variant) in Variant::ALL.into_iter().enumerate() {
         let cfg = EncoderConfig::RLatte(RLatteConfig {
@@ -345,7 +345,7 @@ fn gradient_check_of_the_attention_trunks_f64() {
 
 #[test]
 fn actor_shares_the_critic_trunk_with_its_own_head() {
-    let shape = ObsShape::frames(3, 24, 24);
+    let shape = PixelShape::frames(3, 24, 24);
     let cfg = EncoderConfig::default();
     let critic = ParamGroup::new(1, &Device::Cpu);
     let actor = ParamGroup::new(2, &Device::Cpu);
@@ -402,7 +402,7 @@ fn actor_shares_the_critic_trunk_with_its_own_head() {
 
 #[test]
 fn parameter_counts_match_the_architecture_by_hand() {
-    let shape = ObsShape::frames(3, 84, 84);
+    let shape = PixelShape::frames(3, 84, 84);
     let head32 = 39_200 * 50 + 50 + 100;
     let p32 = param_count(&EncoderConfig::Pixel(PixelEncoderConfig::default()), shape).unwrap();
     assert_eq!(p32.trunk, (32 * 9 * 9 + 32) + 3 * (32 * 32 * 9 + 32));
@@ -444,7 +444,7 @@ fn parameter_counts_match_the_architecture_by_hand() {
 /// parameter gradients.
 #[test]
 fn fused_training_forward_matches_the_composed_maps() {
-    let shape = ObsShape {
+    let shape = PixelShape {
         channels: 9,
         height: 24,
         width: 24,

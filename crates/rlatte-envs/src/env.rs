@@ -4,7 +4,10 @@
 
 use crate::error::EnvError;
 
-/// Shape of one rendered RGB frame, channels-first (`[3, height, width]`, u8).
+/// Shape of a channels-first u8 image observation: one rendered RGB frame
+/// (`[3, height, width]`) or a stack of k (`[3k, height, width]`). The one
+/// shape type of the workspace: environments declare it, encoders are built
+/// for it (rlatte-encoder re-exports it), datasets and replays store it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct PixelShape {
     /// Number of channels (3 for one RGB frame, `3 * k` for a stack of k frames).
@@ -15,7 +18,19 @@ pub struct PixelShape {
     pub width: usize,
 }
 
+/// Channels per rendered frame (RGB).
+pub const FRAME_CHANNELS: usize = 3;
+
 impl PixelShape {
+    /// `[3 · frames, height, width]`: `frames` stacked RGB frames.
+    pub fn frames(frames: usize, height: usize, width: usize) -> Self {
+        Self {
+            channels: FRAME_CHANNELS * frames,
+            height,
+            width,
+        }
+    }
+
     /// Number of bytes of one observation of this shape.
     pub fn len(&self) -> usize {
         self.channels * self.height * self.width

@@ -19,7 +19,7 @@ pub mod task;
 pub mod trajectory;
 pub mod wrappers;
 
-pub use env::{Env, EnvSpec, Observation, PixelShape, TimeStep};
+pub use env::{Env, EnvSpec, Observation, PixelShape, TimeStep, FRAME_CHANNELS};
 pub use episode::{run_episode, Episode, EpisodeSummary, Observe, PolicyObs};
 pub use error::EnvError;
 pub use frame_stacker::FrameStacker;

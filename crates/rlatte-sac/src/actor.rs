@@ -11,8 +11,9 @@ use candle_nn::VarBuilder;
 use rlatte_encoder::Encoder;
 use rlatte_nn::{Mlp, MlpConfig, SquashedGaussian};
 
+use crate::agent::AgentObsSpec;
 use crate::config::{ObservationConfig, SacConfig};
-use crate::critic::{Critic, ObsDims, ObsEncoder};
+use crate::critic::{Critic, ObsEncoder};
 use crate::error::{Result, SacError};
 
 /// The policy network.
@@ -51,15 +52,15 @@ impl Actor {
     /// [`Actor::dist`] then trains trunk, head and MLP together.
     pub fn standalone(
         cfg: &SacConfig,
-        obs: ObsDims,
+        obs: AgentObsSpec,
         action_dim: usize,
         vb: VarBuilder,
     ) -> Result<Self> {
         let encoder = match (&cfg.observation, obs) {
-            (ObservationConfig::Pixels(p), ObsDims::Pixels(shape)) => {
+            (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(shape)) => {
                 ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
             }
-            (ObservationConfig::State, ObsDims::State(dim)) => ObsEncoder::State { dim },
+            (ObservationConfig::State, AgentObsSpec::State(dim)) => ObsEncoder::State { dim },
             _ => {
                 return Err(SacError::Config(
                     "observation config and observation dims disagree (pixels vs state)".into(),

@@ -16,7 +16,6 @@ use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::Init;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rlatte_encoder::ObsShape;
 use rlatte_envs::PixelShape;
 use rlatte_nn::squashed_gaussian::standard_normal;
 use rlatte_nn::{soft_update_filtered, soft_update_prefix, Adam, ParamGroup};
@@ -25,16 +24,19 @@ use serde::{Deserialize, Serialize};
 use crate::actor::Actor;
 use crate::augment::{Augmentation, BatchShape};
 use crate::config::{ObservationConfig, SacConfig, TargetEntropy};
-use crate::critic::{Critic, ObsDims};
+use crate::critic::Critic;
 use crate::error::{Result, SacError};
 use crate::metrics::UpdateMetrics;
 use crate::replay::SampleBuffers;
 use crate::rng::RngState;
 
-/// What the agent receives as observation (as stored in the replay).
+/// What an observation looks like: to the agent, as stored in the replay
+/// ([`SacAgent::new`]), or to its networks, after augmentation or cropping
+/// ([`SacAgent::network_obs`], [`Critic::new`](crate::critic::Critic::new)).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum AgentObsSpec {
-    /// Stacked frames of this shape (`3k × H × W`, before augmentation/cropping).
+    /// Stacked frames of this shape (`3k × H × W`; as stored, before
+    /// augmentation or cropping, for the agent; after them for its networks).
     Pixels(PixelShape),
     /// A state vector of this length.
     State(usize),
@@ -144,7 +146,7 @@ pub struct ActorTerms {
 pub struct SacAgent {
     cfg: SacConfig,
     obs_spec: AgentObsSpec,
-    net_obs: ObsDims,
+    net_obs: AgentObsSpec,
     action_dim: usize,
     device: Device,
     critic_params: ParamGroup,
@@ -228,13 +230,13 @@ impl SacAgent {
                         )));
                     }
                 }
-                ObsDims::Pixels(ObsShape {
+                AgentObsSpec::Pixels(PixelShape {
                     channels: s.channels,
                     height: h,
                     width: w,
                 })
             }
-            (ObservationConfig::State, AgentObsSpec::State(d)) if d > 0 => ObsDims::State(d),
+            (ObservationConfig::State, AgentObsSpec::State(d)) if d > 0 => AgentObsSpec::State(d),
             _ => {
                 return Err(SacError::Config(format!(
                     "observation config {:?} does not fit observation {obs_spec:?}",
@@ -775,7 +777,7 @@ impl SacAgent {
     }
 
     /// Observation dims the networks see (after augmentation/cropping).
-    pub fn network_obs(&self) -> ObsDims {
+    pub fn network_obs(&self) -> AgentObsSpec {
         self.net_obs
     }
 

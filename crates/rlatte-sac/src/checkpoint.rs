@@ -246,27 +246,29 @@ impl DirCheckpointSink {
 
     /// The folder `<root>/latest` names, if any. The file must hold one
     /// folder name inside `root` (it is written as `step-<n>` or `final`):
-    /// a path, or more than a few hundred bytes, is a `BadFile`.
+    /// a path, or more than 256 bytes, is a `BadFile`.
     pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
         let p = root.join("latest");
         let bad = |reason: String| SacError::BadFile {
             path: p.clone(),
             reason,
         };
-        match fs::metadata(&p) {
-            Ok(m) if m.len() > 256 => {
-                return Err(bad(format!(
-                    "{} bytes; it should hold one checkpoint folder name",
-                    m.len()
-                )))
-            }
+        let file = match fs::File::open(&p) {
+            Ok(f) => f,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            _ => {}
+            Err(e) => return Err(SacError::io(&p, e)),
+        };
+        // at most one byte past the limit is read: a huge file, or a link to
+        // an endless one (/dev/zero), is refused without reading it all
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut std::io::Read::take(file, 257), &mut bytes)
+            .map_err(|e| SacError::io(&p, e))?;
+        if bytes.len() > 256 {
+            return Err(bad(
+                "more than 256 bytes; it should hold one checkpoint folder name".into(),
+            ));
         }
-        let name = fs::read_to_string(&p).map_err(|e| match e.kind() {
-            std::io::ErrorKind::InvalidData => bad("not UTF-8 text".into()),
-            _ => SacError::io(&p, e),
-        })?;
+        let name = String::from_utf8(bytes).map_err(|_| bad("not UTF-8 text".into()))?;
         let name = name.trim();
         let mut parts = Path::new(name).components();
         match (parts.next(), parts.next()) {
@@ -276,6 +278,20 @@ impl DirCheckpointSink {
                 root.display()
             ))),
         }
+    }
+}
+
+impl DirCheckpointSink {
+    /// The agent step in a periodic or interrupted checkpoint folder's name
+    /// (`step-<n>`, as this sink writes them); `None` for `final`, failure
+    /// records and any other name.
+    pub fn agent_steps_of(dir: &Path) -> Option<u64> {
+        let name = dir.file_name()?.to_str()?;
+        let digits = name.strip_prefix("step-")?;
+        if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+            return None;
+        }
+        digits.parse().ok()
     }
 }
 

@@ -7,9 +7,10 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use rlatte_encoder::{Encoder, EncoderTrunk, ObsShape};
+use rlatte_encoder::{Encoder, EncoderTrunk};
 use rlatte_nn::{Mlp, MlpConfig};
 
+use crate::agent::AgentObsSpec;
 use crate::config::{ObservationConfig, SacConfig};
 use crate::error::Result;
 
@@ -67,15 +68,6 @@ impl ObsEncoder {
     }
 }
 
-/// What the observation looks like to the networks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ObsDims {
-    /// Stacked frames of this shape (after augmentation/cropping).
-    Pixels(ObsShape),
-    /// A state vector of this length.
-    State(usize),
-}
-
 /// Twin Q networks on a shared encoder.
 #[derive(Debug, Clone)]
 pub struct Critic {
@@ -86,12 +78,17 @@ pub struct Critic {
 
 impl Critic {
     /// Build under `vb` (a critic or target parameter group).
-    pub fn new(cfg: &SacConfig, obs: ObsDims, action_dim: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &SacConfig,
+        obs: AgentObsSpec,
+        action_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let encoder = match (&cfg.observation, obs) {
-            (ObservationConfig::Pixels(p), ObsDims::Pixels(shape)) => {
+            (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(shape)) => {
                 ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
             }
-            (ObservationConfig::State, ObsDims::State(dim)) => ObsEncoder::State { dim },
+            (ObservationConfig::State, AgentObsSpec::State(dim)) => ObsEncoder::State { dim },
             _ => {
                 return Err(crate::SacError::Config(
                     "observation config and observation dims disagree (pixels vs state)".into(),

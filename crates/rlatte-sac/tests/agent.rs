@@ -511,16 +511,16 @@ fn agent_state_round_trip_gives_identical_actions_and_losses() {
 #[test]
 fn standalone_actor_trains_its_own_trunk() {
     use rlatte_sac::actor::Actor;
-    use rlatte_sac::critic::ObsDims;
+    use rlatte_sac::AgentObsSpec;
     let group = rlatte_nn::ParamGroup::new(0, &DEV);
-    let shape = rlatte_encoder::ObsShape {
+    let shape = rlatte_encoder::PixelShape {
         channels: 9,
         height: 24,
         width: 24,
     };
     let actor = Actor::standalone(
         &pixel_cfg(tiny_pixel()),
-        ObsDims::Pixels(shape),
+        AgentObsSpec::Pixels(shape),
         2,
         group.vb(),
     )

@@ -559,4 +559,32 @@ fn a_hostile_latest_file_is_an_error_naming_it() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("latest") && e.contains("bytes"), "{e}");
+    // a link to an endless file reports no size: it is refused after 257 bytes
+    #[cfg(unix)]
+    {
+        std::fs::remove_file(&latest).unwrap();
+        std::os::unix::fs::symlink("/dev/zero", &latest).unwrap();
+        let e = DirCheckpointSink::latest(root.path())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("latest") && e.contains("256 bytes"), "{e}");
+    }
+}
+
+/// The agent step of a checkpoint folder comes from its `step-<n>` name.
+#[test]
+fn checkpoint_folder_names_give_their_agent_step() {
+    let of = |n: &str| DirCheckpointSink::agent_steps_of(&std::path::Path::new("ck").join(n));
+    assert_eq!(of("step-0000000100"), Some(100));
+    assert_eq!(of("step-7"), Some(7));
+    for bad in [
+        "final",
+        "failure-0000000003",
+        "step-",
+        "step-+1",
+        "step-1x",
+        "step-99999999999999999999999",
+    ] {
+        assert_eq!(of(bad), None, "{bad}");
+    }
 }

@@ -19,7 +19,7 @@ use anyhow::{bail, Context, Result};
 use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
 use rlatte_bc::{
     run_study, Augmentation, BcArchitecture, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
-    ClonedPolicy, EpochMetrics, ObsShape, RunId,
+    ClonedPolicy, EpochMetrics, PixelShape, RunId,
 };
 use rlatte_envs::wrappers::ActionRepeat;
 use rlatte_envs::{run_episode, Env, Observe, PolicyObs};
@@ -313,7 +313,7 @@ pub fn run(args: &BcArgs) -> Result<()> {
     let data = ReplayDataset::load(&args.data)
         .with_context(|| format!("cannot use {} as a dataset", args.data.display()))?;
     let shape = data.obs_shape();
-    let input = ObsShape {
+    let input = PixelShape {
         channels: shape.channels,
         height: args.input_size,
         width: args.input_size,

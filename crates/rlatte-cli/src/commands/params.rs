@@ -3,7 +3,7 @@
 //! frames of the given size.
 
 use anyhow::{bail, Result};
-use rlatte_encoder::{param_count, EncoderConfig, ObsShape, PixelEncoderConfig, RLatteConfig, Variant};
+use rlatte_encoder::{param_count, EncoderConfig, PixelShape, PixelEncoderConfig, RLatteConfig, Variant};
 
 /// Arguments of `rlatte params`.
 #[derive(Debug, clap::Args)]
@@ -46,7 +46,7 @@ pub fn run(args: &ParamsArgs) -> Result<()> {
     if args.image_size == 0 || args.frames == 0 {
         bail!("--image-size and --frames must be at least 1");
     }
-    let obs = ObsShape::frames(args.frames, args.image_size, args.image_size);
+    let obs = PixelShape::frames(args.frames, args.image_size, args.image_size);
     println!(
         "encoder parameters for {} stacked {}x{} frames",
         args.frames, args.image_size, args.image_size

@@ -7,14 +7,16 @@
 #![allow(dead_code)]
 
 use candle_core::{DType, Device, FloatDType, Shape, Tensor};
-use rlatte_encoder::{Encoder, EncoderConfig, ObsShape, PixelEncoderConfig, RLatteConfig, Variant};
+use rlatte_encoder::{
+    Encoder, EncoderConfig, PixelEncoderConfig, PixelShape, RLatteConfig, Variant,
+};
 use rlatte_nn::ParamGroup;
 
 /// Batch size of the fixture inputs.
 pub const BATCH: usize = 2;
 /// Observation shape of the fixtures: 3 frames, 84×84.
-pub fn obs_shape() -> ObsShape {
-    ObsShape::frames(3, 84, 84)
+pub fn obs_shape() -> PixelShape {
+    PixelShape::frames(3, 84, 84)
 }
 
 /// `(fixture name, config, seed)` of every encoder in the fixture file.

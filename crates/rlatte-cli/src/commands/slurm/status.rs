@@ -8,6 +8,7 @@ use crate::commands::grid::{plan, Plan};
 use crate::run_dir::files;
 use crate::run_lock::{read_owner, LOCK_FILE};
 use anyhow::Result;
+use rlatte_sac::DirCheckpointSink;
 use std::path::Path;
 
 /// What a cell is.
@@ -53,6 +54,21 @@ impl std::fmt::Display for CellState {
     }
 }
 
+/// The text of a small status file (a `DONE` marker, a failure record):
+/// `None` when missing or unreadable; only its first 64 KiB are read, so a
+/// huge file or a link to an endless one cannot stall the table (a failure
+/// record is shown by its last line within them).
+fn read_small(path: &Path) -> Option<String> {
+    use std::io::Read;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .ok()?
+        .take(64 * 1024)
+        .read_to_end(&mut bytes)
+        .ok()?;
+    Some(String::from_utf8_lossy(&bytes).into_owned())
+}
+
 /// The state of cell `index` of `grid` in the runs folder `root`.
 pub fn cell_state(root: &Path, grid: &GridFile, index: usize) -> CellState {
     let cell = &grid.cells[index];
@@ -65,13 +81,12 @@ pub fn cell_state(root: &Path, grid: &GridFile, index: usize) -> CellState {
     };
     let p = plan(root, &format!("{}__", cell.name));
     if let Plan::Skip(dir) = &p {
-        let steps = std::fs::read_to_string(dir.join(files::DONE))
-            .ok()
+        let steps = read_small(&dir.join(files::DONE))
             .and_then(|s| s.trim().parse().ok())
             .unwrap_or(0);
         return CellState::Done(steps);
     }
-    if let Ok(text) = std::fs::read_to_string(failed_file(root, index)) {
+    if let Some(text) = read_small(&failed_file(root, index)) {
         let last = text
             .lines()
             .rev()
@@ -82,13 +97,11 @@ pub fn cell_state(root: &Path, grid: &GridFile, index: usize) -> CellState {
     match p {
         Plan::Skip(_) => unreachable!("handled above"),
         Plan::Resume(dir) => {
-            let agent_steps = std::fs::read_to_string(dir.join(files::CHECKPOINTS).join("latest"))
+            // through the checkpoint format's owner (bounded, checked)
+            let agent_steps = DirCheckpointSink::latest(&dir.join(files::CHECKPOINTS))
                 .ok()
-                .and_then(|n| {
-                    n.trim()
-                        .strip_prefix("step-")
-                        .and_then(|s| s.parse::<u64>().ok())
-                })
+                .flatten()
+                .and_then(|latest| DirCheckpointSink::agent_steps_of(&latest))
                 .unwrap_or(0);
             CellState::Started {
                 env_step: agent_steps.saturating_mul(cell.config.train.action_repeat),
@@ -128,4 +141,96 @@ pub fn run(root: &Path) -> Result<()> {
         grid.cells.len()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::commands::slurm::grid_file::{Cell, FORMAT, VERSION};
+    use crate::config::ExperimentConfig;
+
+    fn grid() -> GridFile {
+        GridFile {
+            format: FORMAT.into(),
+            version: VERSION,
+            git_commit: "abc".into(),
+            created_utc: "20261217-000000".into(),
+            cells: vec![Cell {
+                name: "cartpole_swingup__state__s1".into(),
+                run_dir: "cartpole_swingup__state__s1__20261217-000000".into(),
+                config: ExperimentConfig::default(),
+            }],
+        }
+    }
+
+    /// Hostile status files (a `latest` naming a path, one linking to an
+    /// endless file, sparse gigabyte `DONE` and failure records) give a
+    /// state, never a hang, a panic or an allocation of the file's size.
+    #[test]
+    fn hostile_status_files_give_a_state_not_a_hang() {
+        let root = tempfile::tempdir().unwrap();
+        let g = grid();
+        let ar = g.cells[0].config.train.action_repeat;
+        let run = root.path().join(&g.cells[0].run_dir);
+        let ck = run.join(files::CHECKPOINTS);
+        std::fs::create_dir_all(&ck).unwrap();
+        // a run folder is one with a config.ron
+        std::fs::write(run.join(files::CONFIG), "()").unwrap();
+        let latest = ck.join("latest");
+        std::fs::write(&latest, "step-0000000100").unwrap();
+        let state = |want: &str| {
+            let s = cell_state(root.path(), &g, 0);
+            assert!(s.to_string().contains(want), "want `{want}`, got {s:?}");
+            s
+        };
+        let s = state("started (checkpoint at env step");
+        assert!(
+            matches!(s, CellState::Started { env_step, .. } if env_step == 100 * ar),
+            "{s:?}, action repeat {ar}"
+        );
+        let mut tried = 0;
+        for bad in ["../../etc/passwd", "final", "step-x", ""] {
+            std::fs::write(&latest, bad).unwrap();
+            assert!(matches!(
+                cell_state(root.path(), &g, 0),
+                CellState::Started { env_step: 0, .. }
+            ));
+            tried += 1;
+        }
+        #[cfg(unix)]
+        {
+            std::fs::remove_file(&latest).unwrap();
+            std::os::unix::fs::symlink("/dev/zero", &latest).unwrap();
+            // not a regular file: no checkpoint to resume
+            assert!(matches!(
+                cell_state(root.path(), &g, 0),
+                CellState::NotStarted { .. }
+            ));
+            tried += 1;
+        }
+        let failed = failed_file(root.path(), 0);
+        std::fs::create_dir_all(failed.parent().unwrap()).unwrap();
+        std::fs::File::create(&failed)
+            .unwrap()
+            .set_len(1 << 30)
+            .unwrap();
+        assert!(matches!(
+            cell_state(root.path(), &g, 0),
+            CellState::Failed(_)
+        ));
+        std::fs::remove_file(&failed).unwrap();
+        let done = run.join(files::DONE);
+        std::fs::File::create(&done)
+            .unwrap()
+            .set_len(1 << 30)
+            .unwrap();
+        assert!(matches!(cell_state(root.path(), &g, 0), CellState::Done(0)));
+        std::fs::write(&done, "2000\n").unwrap();
+        assert!(matches!(
+            cell_state(root.path(), &g, 0),
+            CellState::Done(2000)
+        ));
+        tried += 3;
+        eprintln!("{tried} hostile status files tried");
+    }
 }
