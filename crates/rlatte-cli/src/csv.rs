@@ -270,8 +270,7 @@ impl<R: CsvRow> CsvWriter<R> {
     pub fn open(path: &Path, resume_at: Option<u64>) -> Result<Self> {
         let header = R::HEADER.join(",");
         if path.exists() {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read {}", path.display()))?;
+            let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
             let mut lines = text.lines();
             let first = lines.next().unwrap_or_default();
             // an older header: map each column to its place in today's
@@ -383,8 +382,7 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
             UPDATE_METRICS.join(", ")
         );
     }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
     let mut lines = text.lines();
     let header = train_header(lines.next().unwrap_or_default(), path)?;
     let Some(col) = header.iter().position(|h| *h == metric) else {
@@ -415,8 +413,7 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
 /// `(env_step, episode_return, agent_steps_per_sec)` of every `episode` row of
 /// a `train.csv` (today's layout or an earlier one).
 pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
     let mut lines = text.lines();
     let header = train_header(lines.next().unwrap_or_default(), path)?;
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or(0);
@@ -442,8 +439,7 @@ pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
 
 /// Read an `eval.csv`.
 pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
     let mut lines = text.lines();
     let header = EvalRow::HEADER.join(",");
     if lines.next() != Some(header.as_str()) {

@@ -19,6 +19,7 @@ mod run_dir;
 mod run_lock;
 mod signals;
 mod tensorboard;
+mod text_file;
 
 use clap::Parser;
 use std::process::ExitCode;

@@ -110,8 +110,7 @@ pub struct BcRow {
 
 /// Read one `bc.csv`; errors name the file and the line.
 pub fn read_bc_csv(path: &Path) -> Result<Vec<BcRow>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
     let mut lines = text.lines();
     let header = BC_HEADER.join(",");
     match lines.next() {
@@ -225,8 +224,7 @@ struct Summary {
 }
 
 fn read_summary(path: &Path) -> Result<Summary> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, crate::text_file::JSON_LIMIT)?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .with_context(|| format!("{} is not valid JSON", path.display()))?;
     let best_lr = v["best_lr"]

@@ -115,8 +115,7 @@ pub fn read_owner(path: &Path) -> Result<LockOwner> {
             meta.len()
         );
     }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = crate::text_file::read_text(path, 4096)?;
     ron::from_str(&text).map_err(|e| {
         anyhow::anyhow!(
             "{}:{}: not a run lock ({}); remove it if no run is using the folder",

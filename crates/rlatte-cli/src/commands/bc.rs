@@ -282,7 +282,7 @@ fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
         Some(d) => d.clone(),
         None => {
             let side = sidecar_path(&args.data);
-            let text = std::fs::read_to_string(&side).with_context(|| {
+            let text = crate::text_file::read_text(&side, crate::text_file::JSON_LIMIT).with_context(|| {
                 format!(
                     "cannot read {} to find the expert's task; pass --env-run-dir DIR or --eval-episodes 0",
                     side.display()

@@ -62,15 +62,19 @@ pub fn read_config_file(path: &std::path::Path) -> Result<String, LocatedError> 
         },
         message,
     };
-    let len = std::fs::metadata(path)
-        .map_err(|e| err(format!("cannot read the config file: {e}")))?
-        .len();
-    if len > MAX_CONFIG_BYTES {
+    let meta =
+        std::fs::metadata(path).map_err(|e| err(format!("cannot read the config file: {e}")))?;
+    if !meta.is_file() {
+        return Err(err("not a config file (not a regular file)".into()));
+    }
+    if meta.len() > MAX_CONFIG_BYTES {
         return Err(err(format!(
-            "{len} bytes: not a config file (at most {MAX_CONFIG_BYTES} bytes)"
+            "{} bytes: not a config file (at most {MAX_CONFIG_BYTES} bytes)",
+            meta.len()
         )));
     }
-    std::fs::read_to_string(path).map_err(|e| err(format!("cannot read the config file: {e}")))
+    crate::text_file::read_text(path, MAX_CONFIG_BYTES)
+        .map_err(|e| err(format!("cannot read the config file: {:#}", e.root_cause())))
 }
 
 #[derive(Debug, Clone, PartialEq)]
