@@ -365,6 +365,20 @@ fn config_errors_name_the_file_line_and_column() {
             ":2:3",
             "eval_every_agent_steps",
         ),
+        // rules the library configs own, located by the CLI: nested fields
+        // of the train and sac sections
+        (
+            "headroom.ron",
+            "(\n  train: (replay: (\n    frame_headroom: 99.0)))",
+            ":3:5",
+            "`train.replay.frame_headroom` must be in [0, 16]",
+        ),
+        (
+            "lr.ron",
+            "(\n sac: (\n  critic_optimizer: (lr: -1.0, beta1: 0.9, beta2: 0.999, eps: 1e-8)))",
+            ":3:22",
+            "`sac.critic_optimizer.lr` must be finite",
+        ),
         // syntax
         (
             "syntax.ron",

@@ -255,45 +255,77 @@ impl SacConfig {
         }
     }
 
-    /// Check ranges; called by the agent's constructor.
+    /// Check ranges; called by the agent's constructor. The first of
+    /// [`SacConfig::issues`] as an error.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(SacError::Config(m));
-        if !(0.0..=1.0).contains(&self.discount) {
-            return bad(format!("discount must be in [0, 1], got {}", self.discount));
-        }
-        if !(self.init_temperature > 0.0 && self.init_temperature.is_finite()) {
-            return bad(format!(
-                "init_temperature must be > 0, got {}",
-                self.init_temperature
-            ));
-        }
+        first_issue(self.issues())
+    }
+
+    /// Every impossible value, each with its field (`batch_size`,
+    /// `critic_optimizer.lr`, `copies.target`, …): the one set of rules a
+    /// caller locates in its own files (the CLI adds file, line and column).
+    pub fn issues(&self) -> Vec<ConfigIssue> {
+        let mut v = Vec::new();
+        let mut check = |ok: bool, field: &str, message: String| {
+            if !ok {
+                v.push(ConfigIssue::new(field, message));
+            }
+        };
+        check(
+            (0.0..=1.0).contains(&self.discount),
+            "discount",
+            format!("must be in [0, 1], got {}", self.discount),
+        );
+        check(
+            self.init_temperature > 0.0 && self.init_temperature.is_finite(),
+            "init_temperature",
+            format!("must be above 0, got {}", self.init_temperature),
+        );
         for (name, tau) in [
             ("critic_tau", self.critic_tau),
             ("encoder_tau", self.encoder_tau),
         ] {
-            if !(0.0..=1.0).contains(&tau) {
-                return bad(format!("{name} must be in [0, 1], got {tau}"));
-            }
+            check(
+                (0.0..=1.0).contains(&tau),
+                name,
+                format!("must be in [0, 1], got {tau}"),
+            );
         }
-        if self.actor_update_every == 0 || self.target_update_every == 0 {
-            return bad("actor_update_every and target_update_every must be >= 1".into());
+        for (name, every) in [
+            ("actor_update_every", self.actor_update_every),
+            ("target_update_every", self.target_update_every),
+        ] {
+            check(every > 0, name, "must be at least 1".into());
         }
-        if !(1..=MAX_BATCH_SIZE).contains(&self.batch_size) {
-            return bad(format!(
-                "batch_size must be in 1..={MAX_BATCH_SIZE}, got {}",
-                self.batch_size
-            ));
-        }
-        if self.hidden_dims.contains(&0) {
-            return bad("hidden_dims must not contain 0".into());
-        }
-        if self.hidden_dims.len() > MAX_LAYERS
-            || self.hidden_dims.iter().any(|&d| d > MAX_LAYER_WIDTH)
-        {
-            return bad(format!(
-                "hidden_dims must hold at most {MAX_LAYERS} widths of at most {MAX_LAYER_WIDTH}, got {:?}",
+        check(
+            (1..=MAX_BATCH_SIZE).contains(&self.batch_size),
+            "batch_size",
+            format!("must be in 1..={MAX_BATCH_SIZE}, got {}", self.batch_size),
+        );
+        check(
+            !self.hidden_dims.contains(&0),
+            "hidden_dims",
+            "must not contain 0".into(),
+        );
+        check(
+            self.hidden_dims.len() <= MAX_LAYERS
+                && self.hidden_dims.iter().all(|&d| d <= MAX_LAYER_WIDTH),
+            "hidden_dims",
+            format!(
+                "must hold at most {MAX_LAYERS} widths of at most {MAX_LAYER_WIDTH}, got {:?}",
                 self.hidden_dims
-            ));
+            ),
+        );
+        for (name, lr) in [
+            ("critic_optimizer.lr", self.critic_optimizer.lr),
+            ("actor_optimizer.lr", self.actor_optimizer.lr),
+            ("alpha_optimizer.lr", self.alpha_optimizer.lr),
+        ] {
+            check(
+                lr >= 0.0 && lr.is_finite(),
+                name,
+                format!("must be finite and at least 0 (0 freezes the group), got {lr}"),
+            );
         }
         if let ObservationConfig::Pixels(p) = &self.observation {
             let (widths, layers) = match p.encoder {
@@ -304,52 +336,106 @@ impl SacConfig {
                 ),
             };
             // zeros are the encoder's to report
-            if widths.iter().any(|&w| w > MAX_LAYER_WIDTH) || layers > MAX_LAYERS {
-                return bad(format!(
-                    "encoder {:?}: filters and feature_dim must be at most {MAX_LAYER_WIDTH}, \
+            check(
+                widths.iter().all(|&w| w <= MAX_LAYER_WIDTH) && layers <= MAX_LAYERS,
+                "observation.encoder",
+                format!(
+                    "{:?}: filters and feature_dim must be at most {MAX_LAYER_WIDTH}, \
                      num_layers at most {MAX_LAYERS}",
                     p.encoder
-                ));
-            }
+                ),
+            );
         }
-        self.validate_copies()
+        v.extend(self.copies_issues());
+        v
     }
 
     /// `copies`: each count in `1..=MAX_AUGMENTED_COPIES`, and more than one
     /// copy only of pixels under a random augmentation (otherwise every copy
     /// would be the same observation).
-    fn validate_copies(&self) -> Result<()> {
-        let bad = |m: String| Err(SacError::Config(m));
+    fn copies_issues(&self) -> Vec<ConfigIssue> {
         let AugmentedCopies { target, critic } = self.copies;
+        let mut v = Vec::new();
         for (name, n) in [("copies.target", target), ("copies.critic", critic)] {
             if !(1..=MAX_AUGMENTED_COPIES).contains(&n) {
-                return bad(format!(
-                    "{name} must be in 1..={MAX_AUGMENTED_COPIES}, got {n} \
-                     (1 is plain SAC; each copy costs a full encoder pass and its activations)"
+                v.push(ConfigIssue::new(
+                    name,
+                    format!(
+                        "must be in 1..={MAX_AUGMENTED_COPIES}, got {n} \
+                         (1 is plain SAC; each copy costs a full encoder pass and its activations)"
+                    ),
                 ));
             }
         }
-        if self.copies.is_single() {
-            return Ok(());
+        if !v.is_empty() || self.copies.is_single() {
+            return v;
         }
         let which = format!("(copies.target = {target}, copies.critic = {critic})");
         let identical = |with: &str| {
-            bad(format!(
-                "copies > 1 need a random augmentation; \
-                 with `{with}` the copies would be identical {which}"
-            ))
+            ConfigIssue::new(
+                "copies",
+                format!(
+                    "> 1 need a random augmentation; \
+                     with `{with}` the copies would be identical {which}"
+                ),
+            )
         };
         match &self.observation {
-            ObservationConfig::State => bad(format!(
-                "copies > 1 need pixel observations with a random augmentation; \
-                 with `observation: State` the copies would be identical {which}"
+            ObservationConfig::State => v.push(ConfigIssue::new(
+                "copies",
+                format!(
+                    "> 1 need pixel observations with a random augmentation; \
+                     with `observation: State` the copies would be identical {which}"
+                ),
             )),
             ObservationConfig::Pixels(p) => match p.augmentation {
-                Augmentation::None => identical("augmentation: None"),
-                Augmentation::Shift { pad: 0 } => identical("augmentation: Shift(pad: 0)"),
-                Augmentation::Shift { .. } | Augmentation::Crop { .. } => Ok(()),
+                Augmentation::None => v.push(identical("augmentation: None")),
+                Augmentation::Shift { pad: 0 } => v.push(identical("augmentation: Shift(pad: 0)")),
+                Augmentation::Shift { .. } | Augmentation::Crop { .. } => {}
             },
         }
+        v
+    }
+}
+
+/// One impossible value of a configuration: the dotted path of its field,
+/// relative to the config checked (`batch_size`, `replay.capacity`), and what
+/// is wrong. Shown as `<field> <message>`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigIssue {
+    /// Dotted field path.
+    pub field: String,
+    /// What is wrong and what to do.
+    pub message: String,
+}
+
+impl ConfigIssue {
+    /// An issue of `field`.
+    pub fn new(field: &str, message: String) -> Self {
+        Self {
+            field: field.to_string(),
+            message,
+        }
+    }
+
+    /// The same issue seen from a config holding this one at `prefix`.
+    pub fn within(mut self, prefix: &str) -> Self {
+        self.field = format!("{prefix}.{}", self.field);
+        self
+    }
+}
+
+impl std::fmt::Display for ConfigIssue {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {}", self.field, self.message)
+    }
+}
+
+/// `Ok` without issues, else the first as [`SacError::Config`].
+fn first_issue(issues: Vec<ConfigIssue>) -> Result<()> {
+    match issues.into_iter().next() {
+        None => Ok(()),
+        Some(i) => Err(SacError::Config(i.to_string())),
     }
 }
 
@@ -399,18 +485,91 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// Check ranges; called by the trainer's constructor.
+    /// Check ranges; called by the trainer's constructor. The first of
+    /// [`TrainConfig::issues`] as an error.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(SacError::Config(m.into()));
-        if self.action_repeat == 0 {
-            return bad("action_repeat must be >= 1");
-        }
-        if self.eval_every_agent_steps == 0 {
-            return bad("eval_every_agent_steps must be >= 1");
+        first_issue(self.issues())
+    }
+
+    /// Every impossible value, each with its field (see [`ConfigIssue`]).
+    pub fn issues(&self) -> Vec<ConfigIssue> {
+        let mut v = Vec::new();
+        for (name, n) in [
+            ("total_env_steps", self.total_env_steps),
+            ("action_repeat", self.action_repeat),
+            ("updates_per_step", self.updates_per_step),
+            ("eval_every_agent_steps", self.eval_every_agent_steps),
+            ("eval_episodes", self.eval_episodes as u64),
+        ] {
+            if n == 0 {
+                v.push(ConfigIssue::new(name, "must be at least 1".into()));
+            }
         }
         if self.checkpoint_every_agent_steps == Some(0) {
-            return bad("checkpoint_every_agent_steps must be >= 1");
+            v.push(ConfigIssue::new(
+                "checkpoint_every_agent_steps",
+                "must be at least 1, or None".into(),
+            ));
         }
-        self.replay.validate()
+        v.extend(self.replay.issues().into_iter().map(|i| i.within("replay")));
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_issue_is_reported_with_its_field() {
+        assert!(SacConfig::default().issues().is_empty());
+        assert!(TrainConfig::default().issues().is_empty());
+        let mut s = SacConfig {
+            batch_size: 0,
+            discount: 1.5,
+            actor_update_every: 0,
+            ..SacConfig::default()
+        };
+        s.critic_optimizer.lr = f64::NAN;
+        let fields: Vec<String> = s.issues().into_iter().map(|i| i.field).collect();
+        assert_eq!(
+            fields,
+            [
+                "discount",
+                "actor_update_every",
+                "batch_size",
+                "critic_optimizer.lr"
+            ]
+        );
+        // validate reports the first, with its field
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("discount must be in [0, 1], got 1.5"), "{e}");
+        // a frozen group (lr 0) is allowed
+        s = SacConfig::default();
+        s.actor_optimizer.lr = 0.0;
+        assert!(s.issues().is_empty());
+
+        let mut t = TrainConfig {
+            eval_episodes: 0,
+            checkpoint_every_agent_steps: Some(0),
+            ..TrainConfig::default()
+        };
+        t.replay.frame_stack = 0;
+        let fields: Vec<String> = t.issues().into_iter().map(|i| i.field).collect();
+        assert_eq!(
+            fields,
+            [
+                "eval_episodes",
+                "checkpoint_every_agent_steps",
+                "replay.frame_stack"
+            ]
+        );
+        assert_eq!(
+            t.issues()[2].clone().within("train").to_string(),
+            format!(
+                "train.replay.frame_stack must be in 1..={}, got 0",
+                crate::replay::MAX_FRAME_STACK
+            )
+        );
     }
 }

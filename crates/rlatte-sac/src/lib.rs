@@ -28,8 +28,8 @@ pub use checkpoint::{
     Checkpoint, CheckpointKind, CheckpointMeta, DirCheckpointSink, FailureReport, LoadedCheckpoint,
 };
 pub use config::{
-    AugmentedCopies, ObservationConfig, PixelObservationConfig, SacConfig, TargetEntropy,
-    TrainConfig,
+    AugmentedCopies, ConfigIssue, ObservationConfig, PixelObservationConfig, SacConfig,
+    TargetEntropy, TrainConfig,
 };
 pub use error::{Result, SacError};
 pub use metrics::{EpisodeMetrics, EvalMetrics, UpdateMetrics};

@@ -24,6 +24,7 @@ use rayon::prelude::*;
 use rlatte_envs::{Observation, PixelShape};
 use serde::{Deserialize, Serialize};
 
+use crate::config::ConfigIssue;
 use crate::error::{Result, SacError};
 use crate::fileio::{atomic_write, get_f32s, get_u64, get_u64s, put_f32s, put_u64, put_u64s};
 
@@ -68,25 +69,34 @@ impl ReplayConfig {
     /// Check ranges; called by [`ReplayBuffer::new`] and by the training
     /// loop's configuration check.
     pub fn validate(&self) -> Result<()> {
+        match self.issues().into_iter().next() {
+            None => Ok(()),
+            Some(i) => Err(SacError::Config(format!("replay {i}"))),
+        }
+    }
+
+    /// Every impossible value, each with its field (see [`ConfigIssue`]).
+    pub fn issues(&self) -> Vec<ConfigIssue> {
+        let mut v = Vec::new();
         if !(1..=MAX_CAPACITY).contains(&self.capacity) {
-            return Err(SacError::Config(format!(
-                "replay capacity must be in 1..={MAX_CAPACITY}, got {}",
-                self.capacity
-            )));
+            v.push(ConfigIssue::new(
+                "capacity",
+                format!("must be in 1..={MAX_CAPACITY}, got {}", self.capacity),
+            ));
         }
         if self.frame_stack == 0 || self.frame_stack > MAX_FRAME_STACK {
-            return Err(SacError::Config(format!(
-                "replay frame_stack must be in 1..={MAX_FRAME_STACK}, got {}",
-                self.frame_stack
-            )));
+            v.push(ConfigIssue::new(
+                "frame_stack",
+                format!("must be in 1..={MAX_FRAME_STACK}, got {}", self.frame_stack),
+            ));
         }
         if !(self.frame_headroom.is_finite() && (0.0..=16.0).contains(&self.frame_headroom)) {
-            return Err(SacError::Config(format!(
-                "replay frame_headroom must be in [0, 16], got {}",
-                self.frame_headroom
-            )));
+            v.push(ConfigIssue::new(
+                "frame_headroom",
+                format!("must be in [0, 16], got {}", self.frame_headroom),
+            ));
         }
-        Ok(())
+        v
     }
 }
 

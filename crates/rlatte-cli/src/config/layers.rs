@@ -503,13 +503,19 @@ impl Layers {
         merge(&mut self.root, other.root);
     }
 
-    /// The origin of the value at a dotted field path (e.g. `sac.batch_size`), if set.
+    /// The origin of the value at a dotted field path (e.g. `sac.batch_size`):
+    /// where its deepest written part was set (`sac.critic_optimizer` when
+    /// the check names `sac.critic_optimizer.lr` and the file set the whole
+    /// struct), if any part is.
     pub fn origin_of(&self, path: &str) -> Option<Origin> {
         let mut node = &self.root;
         let mut origin = None;
         for part in path.split('.') {
-            let Node::Struct(s) = node else { return None };
-            let (k, v) = s.fields.iter().find(|(k, _)| k.text == part)?;
+            let Node::Struct(s) = node else { break };
+            // the deepest field that is written is where the value comes from
+            let Some((k, v)) = s.fields.iter().find(|(k, _)| k.text == part) else {
+                break;
+            };
             origin = Some(k.origin.clone());
             node = v;
         }

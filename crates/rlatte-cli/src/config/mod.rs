@@ -213,15 +213,15 @@ pub struct ExperimentConfig {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Invalid {
     /// Dotted path, e.g. `sac.batch_size`.
-    pub path: &'static str,
+    pub path: String,
     /// What is wrong and what to do.
     pub message: String,
 }
 
-fn check(out: &mut Vec<Invalid>, ok: bool, path: &'static str, message: impl Into<String>) {
+fn check(out: &mut Vec<Invalid>, ok: bool, path: &str, message: impl Into<String>) {
     if !ok {
         out.push(Invalid {
-            path,
+            path: path.to_string(),
             message: message.into(),
         });
     }
@@ -231,118 +231,23 @@ fn check(out: &mut Vec<Invalid>, ok: bool, path: &'static str, message: impl Int
 pub const MAX_RENDER_SIDE: usize = 4096;
 
 impl ExperimentConfig {
-    /// Values no run can use, each with the field that holds it.
+    /// Values no run can use, each with the field that holds it: the
+    /// library configs' own rules ([`SacConfig::issues`](rlatte_sac::SacConfig::issues),
+    /// [`TrainConfig::issues`](rlatte_sac::TrainConfig::issues)) under their
+    /// section, then what only a whole experiment can check (the render
+    /// against the image size and the augmentation, logging).
     pub fn validate(&self) -> Vec<Invalid> {
-        let mut v = Vec::new();
-        let t = &self.train;
-        check(
-            &mut v,
-            t.total_env_steps > 0,
-            "train.total_env_steps",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            t.action_repeat > 0,
-            "train.action_repeat",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            t.eval_every_agent_steps > 0,
-            "train.eval_every_agent_steps",
-            "must be at least 1 (evaluation frequency in agent steps)",
-        );
-        check(
-            &mut v,
-            t.eval_episodes > 0,
-            "train.eval_episodes",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            t.updates_per_step > 0,
-            "train.updates_per_step",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            t.checkpoint_every_agent_steps != Some(0),
-            "train.checkpoint_every_agent_steps",
-            "must be at least 1, or None",
-        );
-        check(
-            &mut v,
-            t.replay.capacity > 0,
-            "train.replay.capacity",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            t.replay.frame_stack > 0,
-            "train.replay.frame_stack",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            self.sac.batch_size > 0,
-            "sac.batch_size",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            (0.0..=1.0).contains(&self.sac.discount),
-            "sac.discount",
-            "must be in [0, 1]",
-        );
-        check(
-            &mut v,
-            self.sac.init_temperature > 0.0,
-            "sac.init_temperature",
-            "must be above 0",
-        );
-        check(
-            &mut v,
-            (0.0..=1.0).contains(&self.sac.critic_tau),
-            "sac.critic_tau",
-            "must be in [0, 1]",
-        );
-        check(
-            &mut v,
-            (0.0..=1.0).contains(&self.sac.encoder_tau),
-            "sac.encoder_tau",
-            "must be in [0, 1]",
-        );
-        check(
-            &mut v,
-            self.sac.actor_update_every > 0,
-            "sac.actor_update_every",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            self.sac.target_update_every > 0,
-            "sac.target_update_every",
-            "must be at least 1",
-        );
-        check(
-            &mut v,
-            !self.sac.hidden_dims.contains(&0),
-            "sac.hidden_dims",
-            "must not contain 0",
-        );
-        for (path, lr) in [
-            ("sac.critic_optimizer", self.sac.critic_optimizer.lr),
-            ("sac.actor_optimizer", self.sac.actor_optimizer.lr),
-            ("sac.alpha_optimizer", self.sac.alpha_optimizer.lr),
-        ] {
-            check(
-                &mut v,
-                lr > 0.0 && lr.is_finite(),
-                path,
-                format!("lr must be above 0, got {lr}"),
-            );
-        }
+        let mut v: Vec<Invalid> = self
+            .sac
+            .issues()
+            .into_iter()
+            .map(|i| i.within("sac"))
+            .chain(self.train.issues().into_iter().map(|i| i.within("train")))
+            .map(|i| Invalid {
+                path: i.field,
+                message: i.message,
+            })
+            .collect();
         check(
             &mut v,
             self.log.update_every > 0,
@@ -395,15 +300,6 @@ impl ExperimentConfig {
             "env.render",
             format!("width and height must be at most {MAX_RENDER_SIDE}, got {w}x{h}"),
         );
-        // What the checks above do not cover (sizes too large to allocate,
-        // augmented copies) the agent's and the loop's own checks report.
-        if v.is_empty() {
-            for (path, r) in [("sac", self.sac.validate()), ("train", t.validate())] {
-                if let Err(e) = r {
-                    check(&mut v, false, path, e.to_string());
-                }
-            }
-        }
         v
     }
 
@@ -530,7 +426,7 @@ fn finish(layers: Layers) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
             invalid
                 .into_iter()
                 .map(|i| LocatedError {
-                    origin: layers.origin_of(i.path).unwrap_or(layers::Origin {
+                    origin: layers.origin_of(&i.path).unwrap_or(layers::Origin {
                         file: "configs/base.ron".into(),
                         line: 1,
                         col: 1,
