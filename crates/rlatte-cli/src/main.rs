@@ -5,6 +5,7 @@
 //! `run_dir.rs`, CSV files in `csv.rs`, figures in `plot.rs`, the progress bar
 //! and log routing in `progress.rs`.
 
+mod bc_files;
 mod commands;
 mod config;
 mod csv;

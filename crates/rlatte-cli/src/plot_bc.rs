@@ -3,28 +3,15 @@
 //! one line per architecture, mean ± standard deviation over the seeds of the
 //! selected learning rate, in three panels (validation NLL, validation action
 //! MSE, environment return of the cloned policy, each against the epoch), plus
-//! a table of the final values as Markdown and CSV next to the figure.
+//! a table of the final values as Markdown and CSV next to the figure. The
+//! files are read through [`crate::bc_files`].
 
+use crate::bc_files::{read_bc_csv, same_lr, BcRow, BcSummary, BC_CSV, SUMMARY_JSON};
 use crate::plot::{draw_figure, point, LegendCorner, Panel, Point};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-
-/// File name of one run's per-epoch metrics, inside `lr<lr>_seed<seed>/`.
-pub const BC_CSV: &str = "bc.csv";
-/// File name of a bc folder's summary (selected learning rate, architecture).
-pub const SUMMARY_JSON: &str = "summary.json";
-/// The header `rlatte bc` writes.
-pub const BC_HEADER: [&str; 7] = [
-    "epoch",
-    "lr",
-    "seed",
-    "train_nll",
-    "val_nll",
-    "val_mse",
-    "env_return",
-];
 
 /// A per-epoch metric of `bc.csv`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -89,120 +76,6 @@ impl BcMetric {
     }
 }
 
-/// One row of `bc.csv`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BcRow {
-    /// Epoch (0 = before training).
-    pub epoch: u64,
-    /// Learning rate of the run.
-    pub lr: f64,
-    /// Seed of the run.
-    pub seed: u64,
-    /// Training NLL of the epoch (empty at epoch 0).
-    pub train_nll: Option<f64>,
-    /// Validation NLL.
-    pub val_nll: f64,
-    /// Validation action MSE.
-    pub val_mse: f64,
-    /// Environment return (empty on epochs without an evaluation).
-    pub env_return: Option<f64>,
-}
-
-/// Read one `bc.csv`; errors name the file and the line.
-pub fn read_bc_csv(path: &Path) -> Result<Vec<BcRow>> {
-    let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-    let mut lines = text.lines();
-    let header = BC_HEADER.join(",");
-    match lines.next() {
-        Some(h) if h.trim_end() == header => {}
-        Some(h) => bail!(
-            "{}:1: unexpected header `{h}` (expected `{header}`)",
-            path.display()
-        ),
-        None => bail!(
-            "{}:1: empty file (expected the header `{header}`)",
-            path.display()
-        ),
-    }
-    let mut rows: Vec<BcRow> = Vec::new();
-    // a set, not a scan of `rows`: a long hostile file must not take n² time
-    let mut epochs = std::collections::HashSet::new();
-    for (i, l) in lines.enumerate() {
-        let line = i + 2;
-        if l.trim().is_empty() {
-            continue;
-        }
-        let at = || format!("{}:{line}", path.display());
-        let c: Vec<&str> = l.trim_end().split(',').collect();
-        if c.len() != BC_HEADER.len() {
-            bail!(
-                "{}: malformed row `{l}`: {} cells, expected {}",
-                at(),
-                c.len(),
-                BC_HEADER.len()
-            );
-        }
-        let num = |col: usize| -> Result<f64> {
-            c[col].trim().parse::<f64>().with_context(|| {
-                format!(
-                    "{}: `{}` is not a number in column `{}`",
-                    at(),
-                    c[col],
-                    BC_HEADER[col]
-                )
-            })
-        };
-        let opt = |col: usize| -> Result<Option<f64>> {
-            if c[col].trim().is_empty() {
-                Ok(None)
-            } else {
-                num(col).map(Some)
-            }
-        };
-        let int = |col: usize| -> Result<u64> {
-            c[col].trim().parse::<u64>().with_context(|| {
-                format!(
-                    "{}: `{}` is not a non-negative integer in column `{}`",
-                    at(),
-                    c[col],
-                    BC_HEADER[col]
-                )
-            })
-        };
-        let row = BcRow {
-            epoch: int(0)?,
-            lr: num(1)?,
-            seed: int(2)?,
-            train_nll: opt(3)?,
-            val_nll: num(4)?,
-            val_mse: num(5)?,
-            env_return: opt(6)?,
-        };
-        if let Some(first) = rows.first() {
-            if !same_lr(first.lr, row.lr) || first.seed != row.seed {
-                bail!(
-                    "{}: lr {} seed {} differ from the file's first row (lr {} seed {})",
-                    at(),
-                    row.lr,
-                    row.seed,
-                    first.lr,
-                    first.seed
-                );
-            }
-        }
-        if !epochs.insert(row.epoch) {
-            bail!("{}: epoch {} appears twice", at(), row.epoch);
-        }
-        rows.push(row);
-    }
-    Ok(rows)
-}
-
-/// Learning rates are compared up to printing round-off (CSV vs JSON).
-fn same_lr(a: f64, b: f64) -> bool {
-    (a - b).abs() <= 1e-9 * a.abs().max(b.abs())
-}
-
 /// The seeds of one architecture at its selected learning rate.
 #[derive(Debug, Clone)]
 pub struct BcStudy {
@@ -214,29 +87,6 @@ pub struct BcStudy {
     pub lr: f64,
     /// Each seed's rows, by seed.
     pub seeds: BTreeMap<u64, Vec<BcRow>>,
-}
-
-/// What `summary.json` says, as far as the figure needs it.
-#[derive(Debug, Clone, PartialEq)]
-struct Summary {
-    best_lr: f64,
-    label: Option<String>,
-}
-
-fn read_summary(path: &Path) -> Result<Summary> {
-    let text = crate::text_file::read_text(path, crate::text_file::JSON_LIMIT)?;
-    let v: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not valid JSON", path.display()))?;
-    let best_lr = v["best_lr"]
-        .as_f64()
-        .with_context(|| format!("{} has no numeric `best_lr`", path.display()))?;
-    let label = v["architecture"]
-        .as_str()
-        .map(|arch| match v["augmentation"].as_str() {
-            Some(aug) if aug != "none" => format!("{arch} + {aug}"),
-            _ => arch.to_string(),
-        });
-    Ok(Summary { best_lr, label })
 }
 
 fn folder_name(dir: &Path) -> String {
@@ -260,7 +110,7 @@ pub fn is_bc_folder(dir: &Path) -> bool {
 pub fn load_bc_folder(dir: &Path) -> Result<BcStudy> {
     let summary_path = dir.join(SUMMARY_JSON);
     let summary = if summary_path.is_file() {
-        Some(read_summary(&summary_path)?)
+        Some(BcSummary::read(&summary_path)?)
     } else {
         None
     };
@@ -330,7 +180,7 @@ pub fn load_bc_folder(dir: &Path) -> Result<BcStudy> {
         },
     };
     let label = summary
-        .and_then(|s| s.label)
+        .and_then(|s| s.label())
         .unwrap_or_else(|| folder_name(dir));
     Ok(BcStudy {
         dir: dir.to_path_buf(),
@@ -709,7 +559,7 @@ mod tests {
         );
         std::fs::write(d.join(SUMMARY_JSON), "{not json").unwrap();
         let e = format!("{:#}", load_bc_folder(&d).unwrap_err());
-        assert!(e.contains("summary.json is not valid JSON"), "{e}");
+        assert!(e.contains("summary.json:1:2: not valid JSON"), "{e}");
         let empty = t.path().join("empty");
         std::fs::create_dir_all(&empty).unwrap();
         assert!(!is_bc_folder(&empty));
@@ -837,7 +687,7 @@ mod tests {
         let json = d.join(SUMMARY_JSON);
         let good_json = std::fs::read(&json).unwrap();
         let j = mutate(&json, &good_json, 512, false, |p| {
-            read_summary(p)?;
+            BcSummary::read(p)?;
             let _ = load_bc_folder(&d);
             Ok(())
         });

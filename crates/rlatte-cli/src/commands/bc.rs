@@ -11,7 +11,7 @@
 //! dataset's sidecar `<data>.json`, or `--env-run-dir`) to rebuild its task.
 
 use crate::device::DeviceArg;
-use crate::commands::collect::sidecar_path;
+use crate::bc_files::{BcRow, BcSummary, CollectMeta, BC_CSV, BC_HEADER};
 use crate::config::{load_run_config, ExperimentConfig};
 use crate::envs;
 use crate::run_dir::{files, RunDir};
@@ -201,10 +201,10 @@ impl BcObserver for CliObserver {
     fn on_run_start(&mut self, run: RunId) {
         let dir = run_folder(&self.out, run);
         let opened = std::fs::create_dir_all(&dir)
-            .and_then(|_| std::fs::File::create(dir.join("bc.csv")))
+            .and_then(|_| std::fs::File::create(dir.join(BC_CSV)))
             .map(std::io::BufWriter::new)
             .and_then(|mut w| {
-                writeln!(w, "epoch,lr,seed,train_nll,val_nll,val_mse,env_return")?;
+                writeln!(w, "{}", BC_HEADER.join(","))?;
                 Ok(w)
             });
         match opened {
@@ -221,20 +221,17 @@ impl BcObserver for CliObserver {
     }
 
     fn on_epoch(&mut self, run: RunId, m: &EpochMetrics) {
-        let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
         if let Some(w) = self.csv.as_mut() {
-            let row = writeln!(
-                w,
-                "{},{},{},{},{},{},{}",
-                m.epoch,
-                run.lr,
-                run.seed,
-                opt(m.train_nll),
-                m.val_nll,
-                m.val_mse,
-                opt(m.env_return)
-            )
-            .and_then(|_| w.flush());
+            let row = BcRow {
+                epoch: m.epoch as u64,
+                lr: run.lr,
+                seed: run.seed,
+                train_nll: m.train_nll,
+                val_nll: m.val_nll,
+                val_mse: m.val_mse,
+                env_return: m.env_return,
+            };
+            let row = writeln!(w, "{}", row.to_csv_line()).and_then(|_| w.flush());
             if let Err(e) = row {
                 self.error
                     .get_or_insert(anyhow::anyhow!("cannot write bc.csv: {e}"));
@@ -281,20 +278,14 @@ fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
     let dir = match &args.env_run_dir {
         Some(d) => d.clone(),
         None => {
-            let side = sidecar_path(&args.data);
-            let text = crate::text_file::read_text(&side, crate::text_file::JSON_LIMIT).with_context(|| {
-                format!(
-                    "cannot read {} to find the expert's task; pass --env-run-dir DIR or --eval-episodes 0",
-                    side.display()
-                )
-            })?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not JSON", side.display()))?;
-            PathBuf::from(
-                v["run_dir"]
-                    .as_str()
-                    .with_context(|| format!("{} has no run_dir", side.display()))?,
-            )
+            CollectMeta::read_for(&args.data)
+                .with_context(|| {
+                    format!(
+                        "cannot find the expert's task in {}; pass --env-run-dir DIR or --eval-episodes 0",
+                        CollectMeta::path_of(&args.data).display()
+                    )
+                })?
+                .run_dir
         }
     };
     let run = RunDir::open(&dir)?;
@@ -380,23 +371,19 @@ pub fn run(args: &BcArgs) -> Result<()> {
             r.final_val_mse(),
         ));
     }
-    let summary = serde_json::json!({
-        "data": args.data,
-        "architecture": cfg.architecture.label(),
-        "augmentation": cfg.augmentation.label(),
-        "params": params,
-        "transitions": data.len(),
-        "episodes": data.num_episodes(),
-        "epochs": cfg.epochs,
-        "best_lr": report.best_lr,
-        "final_seed_val_nll_val_mse": finals,
-        "config": format!("{cfg:?}"),
-    });
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?,
-    )
-    .with_context(|| format!("cannot write {}/summary.json", out.display()))?;
+    BcSummary {
+        data: args.data.clone(),
+        architecture: Some(cfg.architecture.label().to_string()),
+        augmentation: Some(cfg.augmentation.label().to_string()),
+        params,
+        transitions: data.len(),
+        episodes: data.num_episodes(),
+        epochs: cfg.epochs,
+        best_lr: report.best_lr,
+        final_seed_val_nll_val_mse: finals,
+        config: format!("{cfg:?}"),
+    }
+    .write(&out)?;
     tracing::info!("best lr {:e}; results in {}", report.best_lr, out.display());
     Ok(())
 }
@@ -455,7 +442,7 @@ mod tests {
     #[test]
     fn sidecar_and_run_folders() {
         assert_eq!(
-            sidecar_path(Path::new("data/w.replay")),
+            CollectMeta::path_of(Path::new("data/w.replay")),
             PathBuf::from("data/w.replay.json")
         );
         let f = run_folder(Path::new("out"), RunId { lr: 3e-4, seed: 2 });

@@ -12,6 +12,7 @@
 //! (`<out>.json`) records where the data came from and the expert's returns.
 
 use crate::device::DeviceArg;
+use crate::bc_files::CollectMeta;
 use crate::commands::agent;
 use crate::envs;
 use anyhow::{bail, Context, Result};
@@ -40,24 +41,6 @@ pub struct CollectArgs {
     /// Act with sampled actions instead of the deterministic tanh(μ).
     #[arg(long)]
     pub stochastic: bool,
-}
-
-/// What the sidecar JSON records.
-#[derive(Debug, serde::Serialize)]
-struct CollectMeta {
-    run_dir: PathBuf,
-    checkpoint: PathBuf,
-    expert_env_steps: u64,
-    expert_observation: &'static str,
-    task: String,
-    action_repeat: u64,
-    frame: (usize, usize, usize),
-    frame_stack: usize,
-    transitions: usize,
-    complete_episodes: usize,
-    mean_return: f64,
-    returns: Vec<f64>,
-    stochastic: bool,
 }
 
 /// Run `rlatte collect`.
@@ -174,22 +157,19 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         run_dir: args.run_dir.clone(),
         checkpoint: loaded.checkpoint.clone(),
         expert_env_steps: loaded.env_steps,
-        expert_observation: if pixel_expert { "pixels" } else { "state" },
+        expert_observation: if pixel_expert { "pixels" } else { "state" }.to_string(),
         task: cfg.env.task.to_string(),
         action_repeat: cfg.train.action_repeat,
         frame: (frame.channels, frame.height, frame.width),
         frame_stack: k,
         transitions: stored,
         complete_episodes: returns.len(),
-        mean_return,
+        mean_return: Some(mean_return).filter(|m| m.is_finite()),
         returns,
         stochastic: args.stochastic,
     };
-    let sidecar = sidecar_path(&args.out);
-    let tmp = sidecar.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&meta)?)
-        .and_then(|_| std::fs::rename(&tmp, &sidecar))
-        .with_context(|| format!("cannot write {}", sidecar.display()))?;
+    meta.write_for(&args.out)?;
+    let sidecar = CollectMeta::path_of(&args.out);
     tracing::info!(
         "wrote {} ({} transitions, {} complete episodes, mean return {:.1}) and {}",
         args.out.display(),
@@ -201,9 +181,3 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     Ok(())
 }
 
-/// `<out>.json`: where the dataset came from.
-pub fn sidecar_path(out: &std::path::Path) -> PathBuf {
-    let mut s = out.as_os_str().to_owned();
-    s.push(".json");
-    PathBuf::from(s)
-}
