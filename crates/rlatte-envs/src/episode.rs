@@ -1,7 +1,7 @@
 //! The one episode runner: [`Episode`] steps a policy through one episode of
 //! any [`Env`], showing it the observation it acts on ([`PolicyObs`]: the
 //! state, or the last k frames stacked by the shared
-//! [`FrameStacker`](crate::FrameStacker), each optionally area-resized
+//! [`FrameStacker`], each optionally area-resized
 //! first), mapping its [−1, 1] actions to the env's bounds, summing the
 //! reward, and refusing an episode that runs past the spec's
 //! `max_episode_steps` without ending ([`EnvError::EpisodeTooLong`]).

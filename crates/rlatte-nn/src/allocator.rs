@@ -4,9 +4,9 @@
 //! By default glibc serves every allocation above its mmap threshold (at most
 //! 32 MiB) with a fresh `mmap` and unmaps it on free. A training step allocates
 //! and frees dozens of 5–33 MB tensors (one `[128, 32, 35, 35]` f32 map is
-//! 20 MB), so every one of them was re-faulted page by page: about 1 µs per
-//! 4 KiB page, ~5 ms per map, measured at 15–20 % of an R-LAtte update's time
-//! in kernel page-fault code. With mmap off and trimming disabled, freed
+//! 20 MB), so every one of them was re-faulted page by page, a sizeable share
+//! of an R-LAtte update spent in kernel page-fault code (figures in
+//! docs/benchmarks.md, "Why the kernels are built as they are"). With mmap off and trimming disabled, freed
 //! buffers go back to the heap and the next tensor of that size reuses them.
 //! The price is that the process keeps its peak heap, which a training run
 //! reaches in its first updates anyway.

@@ -4,8 +4,8 @@
 //! Composed from candle's ops this is a broadcast multiply and an add, and
 //! the backward of the broadcast reduces `g ⊙ y` over the batch and the
 //! positions with candle's strided reduction, which runs on one thread and
-//! was the most expensive step of the whole R-LAtte trunk backward (about
-//! 90 ms at batch 128, more than a 3×3 convolution's). [`scaled_residual`]
+//! was the most expensive step of the whole R-LAtte trunk backward, more
+//! than a 3×3 convolution's (docs/benchmarks.md). [`scaled_residual`]
 //! does the forward in one pass and the backward in one pass per input,
 //! `gσ[c] = Σ_{b,i} g ⊙ y` as per-row dot products. On the CPU with f32 or
 //! f64 tensors it runs a candle custom op; elsewhere it falls back to

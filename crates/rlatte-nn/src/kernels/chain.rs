@@ -3,8 +3,8 @@
 //!
 //! Why: candle's backward adds every gradient into a zero-filled
 //! accumulator (`zeros_like` + `add`), so each activation between two
-//! layers cost two extra passes over a 20–27 MB map per backward (about
-//! 4 ms each at batch 128 here, ~20 ms per SAC:Pixel critic step). As one
+//! layers cost two extra passes over a 20–27 MB map per backward (at batch
+//! 128; docs/benchmarks.md gives the time). As one
 //! op, the input gradient of layer l goes straight into layer l−1's
 //! backward as its output gradient. The intermediate activations, which the
 //! backward needs (ReLU masks and weight-gradient inputs), are kept by the op

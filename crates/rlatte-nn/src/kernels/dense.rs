@@ -3,7 +3,8 @@
 //!
 //! Why not candle's `matmul`: the encoder head is a 39,200 → 50 layer. At
 //! batch 128 its output is only 128 × 50, too small for the `gemm` crate to
-//! split across threads, so candle's product ran at ~45 GFLOP/s; at batch 1
+//! split across threads, so candle's product ran far below the CPU's peak
+//! (docs/benchmarks.md); at batch 1
 //! (acting) the GEMM packed the whole 7.8 MB weight for every call. And
 //! candle's matmul backward always computes both operand gradients, so every
 //! detached input (the actor's view of the trunk) still cost a 128 × 39,200
@@ -142,8 +143,8 @@ impl Dense {
             y
         } else {
             // `x · wᵀ` with `w` row-major is a column-major right operand,
-            // which the `gemm` crate packs slowly (2.9 vs 1.9 ms at
-            // 128 × 1024 × 1024 here); `(w · xᵀ)ᵀ` has both operands
+            // which the `gemm` crate packs slowly (docs/benchmarks.md, at
+            // 128 × 1024 × 1024); `(w · xᵀ)ᵀ` has both operands
             // row-major, and the two transposes of the small `[m, ·]`
             // matrices cost little.
             let xt = transposed(x, m, k);

@@ -361,9 +361,9 @@ pub(crate) fn samples_per_task(batch: usize) -> usize {
 }
 
 /// `len` copies of `value`, written by all threads. For the large buffers of
-/// the fused ops: a serial `vec![0.0; n]` of a 20 MB map is a ~2 ms memset on
-/// one core (the allocator hands back reused, dirty memory) while the other
-/// core waits.
+/// the fused ops: a serial `vec![0.0; n]` of a 20 MB map is a memset on one
+/// core (the allocator hands back reused, dirty memory) while the other core
+/// waits.
 pub(crate) fn par_filled<T: Copy + Send + Sync>(len: usize, value: T) -> Vec<T> {
     use rayon::prelude::*;
     let mut v = Vec::with_capacity(len);

@@ -110,8 +110,7 @@ pub(crate) fn sgemm(
 /// `chunks` blocks (multiples of 16) run in parallel by rayon, each a
 /// single-threaded GEMM. For products with few rows and many columns (the
 /// weight gradient of the 39,200 → 50 encoder head: 50 × 39,200), which the
-/// `gemm` crate's own threading barely splits (4.7 → 3.0 ms here on 2
-/// threads).
+/// `gemm` crate's own threading barely splits (docs/benchmarks.md).
 pub(crate) fn sgemm_into_column_blocks(
     dst: &mut [std::mem::MaybeUninit<f32>],
     lhs: MatRef<'_>,

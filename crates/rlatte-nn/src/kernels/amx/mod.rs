@@ -32,12 +32,11 @@
 //! The activations and input gradients, batch-sized maps, leave through
 //! non-temporal stores ([`stream_store`]).
 //!
-//! Speed (batch 128, 32→32, 3×3, 41×41, 2 threads, shared machine): forward
-//! ≈ 12 ms (≈ 290 GFLOP/s), forward + both gradients ≈ 40 ms, about 3× the
-//! fp32 `direct` kernels. The tile unit alone reaches ≈ 3 TFLOP/s per core
-//! here, but only with 64-byte-aligned tile rows: the tap offsets shift the
-//! B rows of the forward and input gradient and the A rows of the weight
-//! gradient off the line boundary, which makes those loads ≈ 3× slower. A
+//! Speed (docs/benchmarks.md): about 3× the fp32 `direct` kernels on the
+//! encoder's 32→32 3×3 layers. The tile unit is much faster still, but only
+//! with 64-byte-aligned tile rows: the tap offsets shift the B rows of the
+//! forward and input gradient and the A rows of the weight gradient off the
+//! line boundary, which makes those loads several times slower. A
 //! channels-last layout (one position per 64-byte row) would avoid that, at
 //! the price of transposes in the packing.
 //!
