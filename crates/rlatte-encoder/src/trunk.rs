@@ -197,9 +197,7 @@ impl RLatteTrunk {
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
         nonzero("feature_dim", cfg.feature_dim)?;
-        // `%` rather than `is_multiple_of`, which needs Rust 1.87 (MSRV is 1.85).
-        #[allow(clippy::manual_is_multiple_of)]
-        let not_rgb_frames = obs.channels == 0 || obs.channels % FRAME_CHANNELS != 0;
+        let not_rgb_frames = obs.channels == 0 || !obs.channels.is_multiple_of(FRAME_CHANNELS);
         if not_rgb_frames {
             return Err(EncoderError::config(
                 "obs_shape.channels",

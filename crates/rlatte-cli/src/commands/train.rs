@@ -175,8 +175,7 @@ impl TrainObserver for Observer {
     fn on_update(&mut self, m: &UpdateMetrics, at: &StepCounter) {
         let env_step = at.env_steps();
         self.progress.update(env_step, Some(m.update + 1));
-        #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87; MSRV is 1.85
-        if m.update % self.update_every != 0 {
+        if !m.update.is_multiple_of(self.update_every) {
             return;
         }
         let row = TrainRow {
