@@ -1,38 +1,8 @@
 #!/usr/bin/env bash
-# Start or resume issue 16's learning-results campaign: cartpole swingup,
-# 100k env steps, SAC:State, R-LAtte, SAC:Pixel and DrQ, seed 1 of all four
-# first, then seed 2, then seed 3; two runs at a time, one thread each.
-# Finished runs are skipped and unfinished ones resumed from their checkpoint,
-# so run it again after any interruption (SIGTERM/SIGINT stop it cleanly).
+# Issue 16's cartpole swingup campaign (the first task): scripts/campaign_100k.sh
+# with TASK = cartpole_swingup and the runs root it has always used.
 # Usage: scripts/campaign_cartpole_100k.sh [RUNS_ROOT] [PRECISION]
-#   RUNS_ROOT  where the run folders live, outside the repository
-#              [default: $HOME/rlatte-runs/cartpole100k]
-#   PRECISION  f32 or bf16 convolutions [default: bf16 where the CPU has
-#              AMX-BF16, else f32]; bf16 runs are labelled `-bf16`.
+#   RUNS_ROOT  [default: $HOME/rlatte-runs/cartpole100k]
 # Then: scripts/collect_results.sh RUNS_ROOT results/cartpole_swingup_100k
 set -euo pipefail
-repo=$(cd "$(dirname "$0")/.." && pwd)
-root=${1:-$HOME/rlatte-runs/cartpole100k}
-if [ -n "${2:-}" ]; then
-    precision=$2
-elif grep -q amx_bf16 /proc/cpuinfo; then
-    precision=bf16
-else
-    precision=f32
-fi
-cd "$repo"
-cargo xtask setup
-cargo build --release -p rlatte-cli
-# a copy: rebuilding target/ while the sweep runs must not pull its binary away
-mkdir -p "$root"
-bin="$root/rlatte-$(git rev-parse --short HEAD)"
-cp target/release/rlatte "$bin.tmp" && mv "$bin.tmp" "$bin"
-export RAYON_NUM_THREADS=1
-export LD_LIBRARY_PATH="$repo/.mujoco/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-export RLATTE_DMC_MODELS=${RLATTE_DMC_MODELS:-$repo/.mujoco/dmc/suite}
-for seed in 1 2 3; do
-    "$bin" sweep --tasks cartpole_swingup \
-        --encoders state,rlatte,pixel,drq --seeds "$seed" --jobs 2 \
-        --config configs/campaigns/cartpole_swingup_100k.ron \
-        --conv-precision "$precision" --runs-root "$root"
-done
+exec "$(dirname "$0")/campaign_100k.sh" cartpole_swingup "${1:-$HOME/rlatte-runs/cartpole100k}" "${2:-}"
