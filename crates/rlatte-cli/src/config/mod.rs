@@ -668,6 +668,42 @@ mod tests {
         assert_eq!(c.train.replay.capacity, 100_000);
     }
 
+    /// Every campaign overlay composes with its task (named by the file,
+    /// `<task>_100k.ron`) into a 100k-env-step run that evaluates and
+    /// checkpoints every 5,000 env steps.
+    #[test]
+    fn campaign_overlays_compose_with_their_tasks() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/campaigns");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let p = e.path();
+            let name = p.file_stem().unwrap().to_string_lossy().into_owned();
+            let task = name.strip_suffix("_100k").expect("<task>_100k.ron");
+            let mut req = Request {
+                config_file: Some(p.clone()),
+                ..Request::default()
+            };
+            req.flags.set("--task", "env.task", task.into());
+            let c = compose(&req)
+                .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+                .0;
+            let t = &c.train;
+            assert_eq!(c.env.task.name(), task);
+            assert_eq!(t.total_env_steps, 100_000, "{name}");
+            assert_eq!(t.eval_every_agent_steps * t.action_repeat, 5_000, "{name}");
+            assert_eq!(
+                t.checkpoint_every_agent_steps,
+                Some(t.eval_every_agent_steps),
+                "{name}"
+            );
+            n += 1;
+        }
+        assert!(
+            n >= 2,
+            "cartpole and ball_in_cup overlays expected, found {n}"
+        );
+    }
+
     #[test]
     fn flags_beat_config_files_and_impossible_values_are_located() {
         let dir = tempfile::tempdir().unwrap();
