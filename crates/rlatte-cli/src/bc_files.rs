@@ -49,29 +49,31 @@ pub struct BcRow {
 /// Read one `bc.csv`; errors name the file and the line.
 pub fn read_bc_csv(path: &Path) -> Result<Vec<BcRow>> {
     let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-    let mut lines = text.lines();
+    let mut rdr = crate::csv::reader(&text);
     let header = BC_HEADER.join(",");
-    match lines.next() {
-        Some(h) if h.trim_end() == header => {}
-        Some(h) => bail!(
-            "{}:1: unexpected header `{h}` (expected `{header}`)",
-            path.display()
-        ),
-        None => bail!(
+    let first = crate::csv::header_line(&mut rdr, path)?;
+    if first.is_empty() {
+        bail!(
             "{}:1: empty file (expected the header `{header}`)",
             path.display()
-        ),
+        );
+    }
+    if first.trim_end() != header {
+        bail!(
+            "{}:1: unexpected header `{first}` (expected `{header}`)",
+            path.display()
+        );
     }
     let mut rows: Vec<BcRow> = Vec::new();
     // a set, not a scan of `rows`: a long hostile file must not take n² time
     let mut epochs = std::collections::HashSet::new();
-    for (i, l) in lines.enumerate() {
-        let line = i + 2;
-        if l.trim().is_empty() {
+    for r in rdr.records() {
+        let (line, rec) = crate::csv::located(r, path)?;
+        let Some(c) = crate::csv::cells(&rec) else {
             continue;
-        }
+        };
+        let l = c.join(",");
         let at = || format!("{}:{line}", path.display());
-        let c: Vec<&str> = l.trim_end().split(',').collect();
         if c.len() != BC_HEADER.len() {
             bail!(
                 "{}: malformed row `{l}`: {} cells, expected {}",

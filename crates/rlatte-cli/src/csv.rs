@@ -1,12 +1,53 @@
 //! Typed CSV files of a run: `eval.csv` (the learning curve), `train.csv`
 //! (per-episode and per-update metrics) and, for Dreamer, `dreamer.csv`
 //! (per-training-step metrics), written row by row, appended on
-//! resume, and read back by `plot` and `sweep`.
+//! resume, and read back by `plot` and `sweep`. Reading goes through the
+//! `csv` crate (quoting, line ends, line numbers in errors); the cells are
+//! numbers and plain words, so rows are written as comma-joined cells.
 
 use anyhow::{bail, Context, Result};
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+/// A reader over CSV `text` through the `csv` crate (quoted cells read as
+/// their text, `\r\n` line ends, line positions), every row a record: the
+/// header is the first, rows may differ in length (the readers check).
+pub(crate) fn reader(text: &str) -> csv::Reader<&[u8]> {
+    csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .from_reader(text.as_bytes())
+}
+
+/// One record with its 1-based line, or an error naming `path` and the line.
+pub(crate) fn located(
+    r: csv::Result<csv::StringRecord>,
+    path: &Path,
+) -> Result<(u64, csv::StringRecord)> {
+    match r {
+        Ok(rec) => Ok((rec.position().map_or(0, |p| p.line()), rec)),
+        Err(e) => {
+            let line = e.position().map_or(0, |p| p.line());
+            bail!("{}:{line}: not a CSV row ({e})", path.display())
+        }
+    }
+}
+
+/// The cells of a record, and the record as one comma-joined line (for
+/// messages and for rewriting), skipping blank lines (`None`).
+pub(crate) fn cells(rec: &csv::StringRecord) -> Option<Vec<&str>> {
+    let c: Vec<&str> = rec.iter().collect();
+    (!(c.len() == 1 && c[0].trim().is_empty()) && !c.is_empty()).then_some(c)
+}
+
+/// The first record of `rdr` joined by commas (the header line), or "".
+pub(crate) fn header_line(rdr: &mut csv::Reader<&[u8]>, path: &Path) -> Result<String> {
+    match rdr.records().next() {
+        None => Ok(String::new()),
+        Some(r) => Ok(located(r, path)?.1.iter().collect::<Vec<_>>().join(",")),
+    }
+}
 
 /// A row type of a CSV file: a fixed header and typed cells.
 pub trait CsvRow {
@@ -271,8 +312,9 @@ impl<R: CsvRow> CsvWriter<R> {
         let header = R::HEADER.join(",");
         if path.exists() {
             let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-            let mut lines = text.lines();
-            let first = lines.next().unwrap_or_default();
+            let mut rdr = reader(&text);
+            let first = header_line(&mut rdr, path)?;
+            let first = first.as_str();
             // an older header: map each column to its place in today's
             let remap: Option<Vec<Option<usize>>> = if first == header {
                 None
@@ -296,8 +338,12 @@ impl<R: CsvRow> CsvWriter<R> {
                 let mut kept = String::new();
                 kept.push_str(&header);
                 kept.push('\n');
-                for (i, l) in lines.enumerate() {
-                    let old_cells: Vec<&str> = l.split(',').collect();
+                for r in rdr.records() {
+                    let (line, rec) = located(r, path)?;
+                    let Some(old_cells) = cells(&rec) else {
+                        continue;
+                    };
+                    let l = old_cells.join(",");
                     let cells: Vec<&str> = match &remap {
                         None => old_cells,
                         Some(map) => map
@@ -311,9 +357,8 @@ impl<R: CsvRow> CsvWriter<R> {
                         // dropped silently: the file stays as it is
                         Some(at) => R::keep_on_resume(&cells, at).with_context(|| {
                             format!(
-                                "{} line {}: no readable env step in `{l}`, so it is unclear whether the row precedes the checkpoint; fix or remove that line (the file was not changed)",
+                                "{} line {line}: no readable env step in `{l}`, so it is unclear whether the row precedes the checkpoint; fix or remove that line (the file was not changed)",
                                 path.display(),
-                                i + 2
                             )
                         })?,
                     };
@@ -362,7 +407,7 @@ pub const UPDATE_METRICS: &[&str] = {
 };
 
 /// The columns of a train.csv header line (today's layout or an earlier one).
-fn train_header<'a>(first: &'a str, path: &Path) -> Result<Vec<&'a str>> {
+fn train_header(first: &str, path: &Path) -> Result<Vec<String>> {
     let known = first == TrainRow::HEADER.join(",")
         || TrainRow::older_headers()
             .iter()
@@ -370,7 +415,7 @@ fn train_header<'a>(first: &'a str, path: &Path) -> Result<Vec<&'a str>> {
     if !known {
         bail!("{} does not start with a train.csv header", path.display());
     }
-    Ok(first.split(',').collect())
+    Ok(first.split(',').map(str::to_string).collect())
 }
 
 /// `(env_step, value)` of every `update` row of a `train.csv` (today's layout
@@ -383,19 +428,20 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
         );
     }
     let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-    let mut lines = text.lines();
-    let header = train_header(lines.next().unwrap_or_default(), path)?;
-    let Some(col) = header.iter().position(|h| *h == metric) else {
+    let mut rdr = reader(&text);
+    let header = train_header(&header_line(&mut rdr, path)?, path)?;
+    let Some(col) = header.iter().position(|h| h == metric) else {
         // an earlier layout without this column: nothing logged
         return Ok(Vec::new());
     };
     let mut out = Vec::new();
-    for (i, l) in lines.enumerate() {
-        let c: Vec<&str> = l.split(',').collect();
+    for r in rdr.records() {
+        let (line, rec) = located(r, path)?;
+        let Some(c) = cells(&rec) else { continue };
         if c.first() != Some(&"update") {
             continue;
         }
-        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+        let bad = || format!("{}:{line}: malformed row `{}`", path.display(), c.join(","));
         if c.len() != header.len() {
             bail!(bad());
         }
@@ -414,17 +460,18 @@ pub fn read_update_metric(path: &Path, metric: &str) -> Result<Vec<(u64, f64)>> 
 /// a `train.csv` (today's layout or an earlier one).
 pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
     let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-    let mut lines = text.lines();
-    let header = train_header(lines.next().unwrap_or_default(), path)?;
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or(0);
+    let mut rdr = reader(&text);
+    let header = train_header(&header_line(&mut rdr, path)?, path)?;
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap_or(0);
     let (ret, sps) = (col("episode_return"), col("agent_steps_per_sec"));
     let mut out = Vec::new();
-    for (i, l) in lines.enumerate() {
-        let c: Vec<&str> = l.split(',').collect();
+    for r in rdr.records() {
+        let (line, rec) = located(r, path)?;
+        let Some(c) = cells(&rec) else { continue };
         if c.first() != Some(&"episode") {
             continue;
         }
-        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+        let bad = || format!("{}:{line}: malformed row `{}`", path.display(), c.join(","));
         if c.len() != header.len() {
             bail!(bad());
         }
@@ -440,18 +487,16 @@ pub fn read_episodes(path: &Path) -> Result<Vec<(u64, f64, f64)>> {
 /// Read an `eval.csv`.
 pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
     let text = crate::text_file::read_text(path, crate::text_file::CSV_LIMIT)?;
-    let mut lines = text.lines();
+    let mut rdr = reader(&text);
     let header = EvalRow::HEADER.join(",");
-    if lines.next() != Some(header.as_str()) {
+    if header_line(&mut rdr, path)? != header {
         bail!("{} does not start with `{header}`", path.display());
     }
     let mut rows = Vec::new();
-    for (i, l) in lines.enumerate() {
-        if l.trim().is_empty() {
-            continue;
-        }
-        let c: Vec<&str> = l.split(',').collect();
-        let bad = || format!("{}:{}: malformed row `{l}`", path.display(), i + 2);
+    for r in rdr.records() {
+        let (line, rec) = located(r, path)?;
+        let Some(c) = cells(&rec) else { continue };
+        let bad = || format!("{}:{line}: malformed row `{}`", path.display(), c.join(","));
         if c.len() != 4 {
             bail!(bad());
         }
@@ -468,6 +513,32 @@ pub fn read_eval(path: &Path) -> Result<Vec<EvalRow>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A file a spreadsheet re-saved (quoted cells, CRLF line ends, a blank
+    /// line) reads as the one written; a bad row still names its line.
+    #[test]
+    fn quoted_cells_and_crlf_lines_read_like_plain_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("eval.csv");
+        std::fs::write(
+            &p,
+            "env_step,mean_return,std_return,episodes\r\n\"0\",\"12.5\",0,10\r\n\r\n5000,\"250.25\",\"3.5\",10\r\n",
+        )
+        .unwrap();
+        let rows = read_eval(&p).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(
+            (rows[1].env_step, rows[1].mean_return, rows[1].std_return),
+            (5000, 250.25, 3.5)
+        );
+        std::fs::write(
+            &p,
+            "env_step,mean_return,std_return,episodes\n0,1,0,10\n5000,\"1,5\",0,10\n",
+        )
+        .unwrap();
+        let e = read_eval(&p).unwrap_err().to_string();
+        assert!(e.contains("eval.csv:3: malformed row"), "{e}");
+    }
 
     #[test]
     fn update_metrics_are_the_metric_columns() {
