@@ -34,11 +34,11 @@ pub(crate) fn located(
     }
 }
 
-/// The cells of a record, and the record as one comma-joined line (for
-/// messages and for rewriting), skipping blank lines (`None`).
+/// The cells of a record; `None` for a blank line.
 pub(crate) fn cells(rec: &csv::StringRecord) -> Option<Vec<&str>> {
     let c: Vec<&str> = rec.iter().collect();
-    (!(c.len() == 1 && c[0].trim().is_empty()) && !c.is_empty()).then_some(c)
+    let blank = c.is_empty() || (c.len() == 1 && c[0].trim().is_empty());
+    (!blank).then_some(c)
 }
 
 /// The first record of `rdr` joined by commas (the header line), or "".
