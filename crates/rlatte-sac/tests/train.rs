@@ -588,3 +588,81 @@ fn checkpoint_folder_names_give_their_agent_step() {
         assert_eq!(of(bad), None, "{bad}");
     }
 }
+
+/// A point mass whose spec promises episodes of 5 agent steps but which never
+/// ends one (it truncates only after 1,000).
+struct Endless {
+    inner: PointMass,
+    spec: rlatte_envs::EnvSpec,
+}
+
+impl Endless {
+    fn new() -> Self {
+        let inner = PointMass::new(1000, false);
+        let mut spec = env_spec(&inner).clone();
+        spec.max_episode_steps = 5;
+        Self { inner, spec }
+    }
+}
+
+impl rlatte_envs::Env for Endless {
+    fn spec(&self) -> &rlatte_envs::EnvSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: u64) -> Result<rlatte_envs::TimeStep, rlatte_envs::EnvError> {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, a: &[f32]) -> Result<rlatte_envs::TimeStep, rlatte_envs::EnvError> {
+        self.inner.step(a)
+    }
+    fn set_render(&mut self, on: bool) {
+        self.inner.set_render(on)
+    }
+}
+
+/// An env that runs past its spec's episode length is the same error in the
+/// evaluation (through rlatte-envs' episode runner) and in the training loop.
+#[test]
+fn an_episode_past_max_episode_steps_is_an_error_in_evaluation_and_training() {
+    use rlatte_envs::EnvError;
+    let sac = SacConfig {
+        hidden_dims: vec![8],
+        batch_size: 8,
+        ..SacConfig::state()
+    };
+    let train = TrainConfig {
+        total_env_steps: 100,
+        init_steps: 50,
+        eval_every_agent_steps: 1000,
+        eval_episodes: 1,
+        checkpoint_replay: false,
+        replay: ReplayConfig {
+            capacity: 100,
+            frame_stack: 1,
+            frame_headroom: 0.1,
+        },
+        ..TrainConfig::default()
+    };
+    let mut endless = Endless::new();
+    let mut trainer = Trainer::new(&sac, &train, &endless.spec, &Device::Cpu).unwrap();
+    let too_long = |e: SacError| {
+        assert!(
+            matches!(
+                &e,
+                SacError::Env(EnvError::EpisodeTooLong { steps: 6, max: 5, env }) if env == "point_mass_1d"
+            ),
+            "{e:?}"
+        );
+    };
+    too_long(trainer.evaluate(&mut endless).unwrap_err());
+    // training: the evaluation env is a normal one, the training env is not
+    let mut eval_env = PointMass::new(5, false);
+    let dir = tempfile::tempdir().unwrap();
+    let mut sink = DirCheckpointSink::new(dir.path()).unwrap();
+    let mut rec = Recorder::default();
+    too_long(
+        trainer
+            .run(&mut endless, &mut eval_env, &mut rec, &mut sink)
+            .unwrap_err(),
+    );
+}
