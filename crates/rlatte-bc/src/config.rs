@@ -71,12 +71,33 @@ pub enum Augmentation {
 }
 
 impl Augmentation {
-    /// Short label used in CSV files (`none`, `crop`).
+    /// Every augmentation, the default first.
+    pub const ALL: [Augmentation; 2] = [Augmentation::None, Augmentation::Crop];
+
+    /// Short label used in CSV files and on command lines (`none`, `crop`).
     pub fn label(&self) -> &'static str {
         match self {
             Augmentation::None => "none",
             Augmentation::Crop => "crop",
         }
+    }
+}
+
+impl std::fmt::Display for Augmentation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
+impl std::str::FromStr for Augmentation {
+    type Err = BcError;
+
+    /// `none` or `crop`.
+    fn from_str(s: &str) -> Result<Self> {
+        Augmentation::ALL
+            .into_iter()
+            .find(|a| a.label() == s)
+            .ok_or_else(|| BcError::Config(format!("unknown augmentation `{s}`; use none or crop")))
     }
 }
 
@@ -263,6 +284,15 @@ impl BcConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn augmentations_parse_from_their_labels() {
+        for a in Augmentation::ALL {
+            assert_eq!(a.to_string().parse::<Augmentation>().unwrap(), a);
+        }
+        let e = "shift".parse::<Augmentation>().unwrap_err().to_string();
+        assert!(e.contains("none or crop"), "{e}");
+    }
 
     #[test]
     fn defaults_follow_appendix_a() {

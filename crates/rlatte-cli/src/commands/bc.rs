@@ -36,15 +36,6 @@ pub enum BcEncoderKind {
     Pixel,
 }
 
-/// Augmentation choices of `rlatte bc`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum BcAugKind {
-    /// Centre crop to the encoder input everywhere.
-    None,
-    /// RAD random crop in training, centre crop in evaluation.
-    Crop,
-}
-
 /// Flags of `rlatte bc`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BcArgs {
@@ -60,8 +51,8 @@ pub struct BcArgs {
     #[arg(long, default_value_t = 32)]
     pub filters: usize,
     /// Augmentation of training batches.
-    #[arg(long, value_enum, default_value = "none")]
-    pub aug: BcAugKind,
+    #[arg(long, default_value = "none", value_name = "none|crop")]
+    pub aug: Augmentation,
     /// Learning rate without a search [default: 3e-4].
     #[arg(long)]
     pub lr: Option<f64>,
@@ -114,10 +105,7 @@ impl BcArgs {
         let d = BcConfig::default();
         let cfg = BcConfig {
             architecture,
-            augmentation: match self.aug {
-                BcAugKind::None => Augmentation::None,
-                BcAugKind::Crop => Augmentation::Crop,
-            },
+            augmentation: self.aug,
             lr: self.lr.unwrap_or(d.lr),
             epochs: self.epochs.unwrap_or(d.epochs),
             batch_size: self.batch_size.unwrap_or(d.batch_size),
