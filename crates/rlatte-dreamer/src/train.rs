@@ -19,7 +19,7 @@ use std::time::Instant;
 use candle_core::Device;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rlatte_envs::{run_episode, Env, EnvError, EnvSpec, Observation, Observe, PolicyObs};
+use rlatte_envs::{run_episode, Env, EnvSpec, Observation, Observe, PolicyObs};
 use rlatte_sac::{Budget, EpisodeMetrics, EvalMetrics, RngState, StepCounter, StopFlag};
 use serde::{Deserialize, Serialize};
 
@@ -272,18 +272,6 @@ impl DreamerTrainer {
         }
     }
 
-    fn guard_length(&self, steps: usize) -> Result<()> {
-        let max = self.spec.max_episode_steps;
-        if max > 0 && steps > max {
-            return Err(DreamerError::Env(EnvError::EpisodeTooLong {
-                env: self.spec.name.clone(),
-                steps,
-                max,
-            }));
-        }
-        Ok(())
-    }
-
     /// Evaluate the policy's mode for `eval_episodes` episodes on `env`
     /// (through rlatte-envs' episode runner, one frame per observation).
     pub fn evaluate(&mut self, env: &mut dyn Env) -> Result<EvalMetrics> {
@@ -407,7 +395,7 @@ impl DreamerTrainer {
                 if ts.is_last() {
                     break;
                 }
-                self.guard_length(steps as usize)?;
+                self.spec.check_episode_length(steps as usize)?;
                 if budget.exhausted(&self.state.counter) {
                     // The budget ends mid-episode: the episode is not stored.
                     break 'episodes;

@@ -67,6 +67,21 @@ impl EnvSpec {
         self.action_low.len()
     }
 
+    /// `Err(EpisodeTooLong)` when an episode has run `steps` agent steps, more
+    /// than `max_episode_steps` (0: no limit), without ending: the one check
+    /// of the episode runner and of SAC's and Dreamer's training loops.
+    pub fn check_episode_length(&self, steps: usize) -> Result<(), EnvError> {
+        let max = self.max_episode_steps;
+        if max > 0 && steps > max {
+            return Err(EnvError::EpisodeTooLong {
+                env: self.name.clone(),
+                steps,
+                max,
+            });
+        }
+        Ok(())
+    }
+
     /// Map an agent's action in [−1, 1]ᵈ (values outside are clamped) to the
     /// spec's bounds, affinely per dimension: −1 → low, 1 → high.
     pub fn action_from_unit(&self, unit: &[f32]) -> Vec<f32> {

@@ -192,13 +192,8 @@ impl Episode {
                 s.push(&px)?;
             }
         }
-        let max = self.spec.max_episode_steps;
-        if !self.ts.is_last() && max > 0 && self.steps > max {
-            return Err(EnvError::EpisodeTooLong {
-                env: self.spec.name.clone(),
-                steps: self.steps,
-                max,
-            });
+        if !self.ts.is_last() {
+            self.spec.check_episode_length(self.steps)?;
         }
         Ok(&self.ts)
     }

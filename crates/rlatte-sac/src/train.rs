@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_encoder::FRAME_CHANNELS;
 use rlatte_envs::{
-    run_episode, Env, EnvError, EnvSpec, FrameStacker, Observation, Observe, PixelShape, PolicyObs,
+    run_episode, Env, EnvSpec, FrameStacker, Observation, Observe, PixelShape, PolicyObs,
 };
 use serde::{Deserialize, Serialize};
 
@@ -441,18 +441,6 @@ impl Trainer {
         })
     }
 
-    fn guard_episode_length(&self, steps: usize) -> Result<()> {
-        let max = self.spec.max_episode_steps;
-        if max > 0 && steps > max {
-            return Err(SacError::Env(EnvError::EpisodeTooLong {
-                env: self.spec.name.clone(),
-                steps,
-                max,
-            }));
-        }
-        Ok(())
-    }
-
     /// Run until the env-step budget is used: train on `env`, evaluate on
     /// `eval_env`, report to `observer`, checkpoint through `sink`.
     pub fn run(
@@ -561,7 +549,7 @@ impl Trainer {
                     }
                 }
             } else {
-                self.guard_episode_length(ep_steps as usize)?;
+                self.spec.check_episode_length(ep_steps as usize)?;
                 obs = Some(ts.observation);
             }
         }
