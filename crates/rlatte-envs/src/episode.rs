@@ -11,6 +11,8 @@
 //! behaviour cloning's environment evaluation all run their episodes
 //! through it, so they see the same observations and stop at the same step.
 
+use std::borrow::Cow;
+
 use crate::env::{Env, EnvSpec, PixelShape, TimeStep};
 use crate::error::EnvError;
 use crate::frame_stacker::FrameStacker;
@@ -95,7 +97,7 @@ impl Episode {
             episode_return: 0.0,
         };
         if let Some(f) = ep.frame {
-            let first = ep.agent_frame(f)?;
+            let first = agent_frame(&ep.ts, &ep.spec, f, resize)?;
             let len = match resize {
                 Some((h, w)) => f.channels * h * w,
                 None => f.len(),
@@ -105,29 +107,6 @@ impl Episode {
             ep.stacker = Some(s);
         }
         Ok(ep)
-    }
-
-    /// The newest frame as the policy sees it (resized when asked for).
-    fn agent_frame(&self, f: PixelShape) -> Result<Vec<u8>, EnvError> {
-        let px = match self.ts.observation.pixels.as_deref() {
-            Some(p) if p.len() == f.len() => p,
-            other => {
-                return Err(EnvError::Other(format!(
-                    "env `{}` returned {} instead of its spec's {}x{}x{} frame (is rendering on?)",
-                    self.spec.name,
-                    other.map_or("no pixels".to_string(), |p| format!("{} bytes", p.len())),
-                    f.channels,
-                    f.height,
-                    f.width
-                )))
-            }
-        };
-        match self.resize {
-            Some((h, w)) if (h, w) != (f.height, f.width) => {
-                image_ops::area_resize(px, f.channels, f.height, f.width, h, w)
-            }
-            _ => Ok(px.to_vec()),
-        }
     }
 
     /// The observation to act on now.
@@ -187,7 +166,8 @@ impl Episode {
         self.steps += 1;
         self.episode_return += self.ts.reward;
         if let Some(f) = self.frame {
-            let px = self.agent_frame(f)?;
+            // the env's own frame is pushed as it is, without a copy, unless resized
+            let px = agent_frame(&self.ts, &self.spec, f, self.resize)?;
             if let Some(s) = self.stacker.as_mut() {
                 s.push(&px)?;
             }
@@ -197,6 +177,35 @@ impl Episode {
         }
         Ok(&self.ts)
     }
+}
+
+/// The newest frame of `ts` as the policy sees it: borrowed from the time
+/// step, or area-resized to `resize` when that differs from the render.
+fn agent_frame<'t>(
+    ts: &'t TimeStep,
+    spec: &EnvSpec,
+    f: PixelShape,
+    resize: Option<(usize, usize)>,
+) -> Result<Cow<'t, [u8]>, EnvError> {
+    let px = match ts.observation.pixels.as_deref() {
+        Some(p) if p.len() == f.len() => p,
+        other => {
+            return Err(EnvError::Other(format!(
+                "env `{}` returned {} instead of its spec's {}x{}x{} frame (is rendering on?)",
+                spec.name,
+                other.map_or("no pixels".to_string(), |p| format!("{} bytes", p.len())),
+                f.channels,
+                f.height,
+                f.width
+            )))
+        }
+    };
+    Ok(match resize {
+        Some((h, w)) if (h, w) != (f.height, f.width) => Cow::Owned(image_ops::area_resize(
+            px, f.channels, f.height, f.width, h, w,
+        )?),
+        _ => Cow::Borrowed(px),
+    })
 }
 
 /// Run one episode of `env` from `seed`, the policy `act` choosing a
