@@ -11,6 +11,7 @@
 // `criterion_group!` generates an undocumented `pub fn`.
 #![allow(missing_docs)]
 
+use rlatte_nn::kernels::Compute;
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -34,7 +35,7 @@ fn observation(batch: usize, shape: PixelShape) -> Tensor {
 
 fn build(cfg: &EncoderConfig, shape: PixelShape) -> (ParamGroup, Encoder) {
     let group = ParamGroup::new(0, &Device::Cpu);
-    let enc = Encoder::new(cfg, shape, group.vb()).expect("encoder");
+    let enc = Encoder::new(cfg, shape, Compute::F32, group.vb()).expect("encoder");
     if let Some(s) = group.get("trunk.sigma") {
         s.set(&(s.ones_like().expect("ones") * 0.5).expect("scale"))
             .expect("set sigma");

@@ -21,8 +21,7 @@ use std::time::{Duration, Instant};
 use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, Criterion, Throughput};
 use rlatte_nn::kernels::{
-    conv2d, conv2d_flops, reference_conv2d, set_conv_precision, set_direct_kernels_enabled,
-    ConvParams, ConvPrecision, CpuIsa,
+    conv2d, conv2d_flops, reference_conv2d, Compute, ConvParams, CpuIsa, Kernels,
 };
 
 type ConvFn = fn(&Tensor, &Tensor, Option<&Tensor>, ConvParams) -> candle_core::Result<Tensor>;
@@ -141,15 +140,20 @@ fn bench_convs(c: &mut Criterion) {
             padding: 0,
             relu: s.relu,
             input_grad: s.input_grad,
+            compute: Compute::F32,
         };
         let (x, w, b) = tensors(s);
-        // ours with the direct AVX-512 kernels (where they apply), ours with
-        // im2col + sgemm only, and candle's own conv2d
-        let impls: [(&str, ConvFn, bool, ConvPrecision); 4] = [
-            ("ours", conv2d, true, ConvPrecision::F32),
-            ("ours_im2col", conv2d, false, ConvPrecision::F32),
-            ("ours_bf16", conv2d, true, ConvPrecision::Bf16),
-            ("candle", reference_conv2d, true, ConvPrecision::F32),
+        // ours with the direct kernels (where they apply), ours with
+        // im2col + sgemm only, bf16, and candle's own conv2d
+        let impls: [(&str, ConvFn, Compute); 4] = [
+            ("ours", conv2d, Compute::F32),
+            (
+                "ours_im2col",
+                conv2d,
+                Compute::F32.with_kernels(Kernels::Im2col),
+            ),
+            ("ours_bf16", conv2d, Compute::BF16),
+            ("candle", reference_conv2d, Compute::F32),
         ];
 
         let mut g = c.benchmark_group(format!("conv_fwd/{}", s.name));
@@ -157,9 +161,8 @@ fn bench_convs(c: &mut Criterion) {
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(3));
         g.throughput(Throughput::Elements(flops as u64));
-        for (name, f, direct, precision) in impls {
-            set_direct_kernels_enabled(direct);
-            set_conv_precision(precision);
+        for (name, f, compute) in impls {
+            let p = ConvParams { compute, ..p };
             // the forward alone: the input is a plain tensor, nothing is recorded
             let xt = x.as_tensor().detach();
             let wt = w.as_tensor().detach();
@@ -176,9 +179,8 @@ fn bench_convs(c: &mut Criterion) {
             .measurement_time(Duration::from_secs(4));
         let passes = if s.input_grad { 3.0 } else { 2.0 };
         g.throughput(Throughput::Elements((passes * flops) as u64));
-        for (name, f, direct, precision) in impls {
-            set_direct_kernels_enabled(direct);
-            set_conv_precision(precision);
+        for (name, f, compute) in impls {
+            let p = ConvParams { compute, ..p };
             g.bench_function(name, |bch| {
                 bch.iter(|| {
                     let y = f(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), p).unwrap();
@@ -187,8 +189,6 @@ fn bench_convs(c: &mut Criterion) {
             });
         }
         g.finish();
-        set_direct_kernels_enabled(true);
-        set_conv_precision(ConvPrecision::F32);
     }
 }
 
@@ -310,7 +310,7 @@ fn main() {
         "instruction set: {} (detected {}), convs: {}",
         rlatte_nn::kernels::cpu_isa(),
         rlatte_nn::kernels::detected_cpu_isa(),
-        rlatte_nn::kernels::kernels_in_use().isa
+        rlatte_nn::kernels::kernels_in_use(Compute::F32).isa
     );
     // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
     if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {

@@ -22,7 +22,7 @@ use candle_core::{Device, Tensor};
 use criterion::{criterion_group, Criterion};
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
 use rlatte_envs::PixelShape;
-use rlatte_nn::kernels::{set_conv_precision, set_direct_kernels_enabled, ConvPrecision};
+use rlatte_nn::kernels::{Compute, Kernels};
 use rlatte_sac::{
     AgentObsSpec, Batch, ObsRef, ObservationConfig, PixelObservationConfig, SacAgent, SacConfig,
 };
@@ -35,12 +35,13 @@ const SHAPE: PixelShape = PixelShape {
     width: 84,
 };
 
-fn agent(encoder: EncoderConfig) -> SacAgent {
+fn agent(encoder: EncoderConfig, compute: Compute) -> SacAgent {
     let cfg = SacConfig {
         observation: ObservationConfig::Pixels(PixelObservationConfig {
             encoder,
             ..Default::default()
         }),
+        compute,
         ..Default::default()
     };
     SacAgent::new(
@@ -108,23 +109,24 @@ fn bench_update(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(20));
     let b = batch();
     // `<enc>_b128`: every fast fp32 kernel; `<enc>_b128_im2col`: the direct
-    // AVX-512 conv kernels switched off (im2col + sgemm for every conv);
-    // `<enc>_b128_bf16`: the experimental bf16 AMX convs. A/B in one run.
+    // conv kernels off (im2col + sgemm for every conv); `<enc>_b128_bf16`:
+    // the experimental bf16 AMX convs. A/B in one run.
     let variants = encoders().into_iter().flat_map(|(name, enc)| {
         [
-            (name, enc, true, ConvPrecision::F32, ""),
-            (name, enc, false, ConvPrecision::F32, "_im2col"),
-            (name, enc, true, ConvPrecision::Bf16, "_bf16"),
+            (name, enc, Compute::F32, ""),
+            (
+                name,
+                enc,
+                Compute::F32.with_kernels(Kernels::Im2col),
+                "_im2col",
+            ),
+            (name, enc, Compute::BF16, "_bf16"),
         ]
     });
-    for (name, enc, direct, precision, suffix) in variants {
-        set_direct_kernels_enabled(direct);
-        set_conv_precision(precision);
-        let mut a = agent(enc);
+    for (name, enc, compute, suffix) in variants {
+        let mut a = agent(enc, compute);
         bench_updates(&mut g, &format!("{name}_b{BATCH}{suffix}"), &mut a, &b);
     }
-    set_direct_kernels_enabled(true);
-    set_conv_precision(ConvPrecision::F32);
     // DrQ: every fast fp32 kernel, as `pixel_b128`, with K = M = 2 copies.
     let drq = SacConfig::drq();
     let mut a = SacAgent::new(
@@ -167,7 +169,7 @@ fn bench_act(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(3));
     let px = pixels(SHAPE.channels * SHAPE.height * SHAPE.width, 3);
     for (name, enc) in encoders() {
-        let mut a = agent(enc);
+        let mut a = agent(enc, Compute::F32);
         g.bench_function(format!("{name}_b1"), |bch| {
             bch.iter(|| black_box(a.act(ObsRef::Pixels(&px), true).unwrap()))
         });
@@ -185,7 +187,7 @@ fn main() {
         "instruction set: {} (detected {}), convs: {}",
         rlatte_nn::kernels::cpu_isa(),
         rlatte_nn::kernels::detected_cpu_isa(),
-        rlatte_nn::kernels::kernels_in_use().isa
+        rlatte_nn::kernels::kernels_in_use(Compute::F32).isa
     );
     // as the `rlatte` CLI does; RLATTE_DEFAULT_MALLOC=1 keeps glibc's defaults (A/B)
     if std::env::var_os("RLATTE_DEFAULT_MALLOC").is_none() {

@@ -6,6 +6,7 @@
 //! Choices the paper does not fix are marked *(ours)*: the number of epochs,
 //! the validation fraction and how it is split, the checkpoint interval.
 
+use rlatte_nn::kernels::Compute;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{BcError, Result};
@@ -185,6 +186,9 @@ pub struct BcConfig {
     /// Evaluate the environment return every this many epochs, and after the
     /// last one; 0 evaluates only after the last epoch *(ours: 5)*.
     pub eval_every_epochs: usize,
+    /// How the cloned actor is computed (fp32 on the fast kernels by
+    /// default; `precision: Bf16` for the experimental bf16 convolutions).
+    pub compute: Compute,
 }
 
 impl Default for BcConfig {
@@ -202,6 +206,7 @@ impl Default for BcConfig {
             seeds: vec![0, 1, 2],
             eval_episodes: 10,
             eval_every_epochs: 5,
+            compute: Compute::default(),
         }
     }
 }

@@ -9,6 +9,7 @@
 //! trained together with the actor's head and MLP through `Actor::dist`, which
 //! does not detach.
 
+use rlatte_nn::kernels::Compute;
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -54,13 +55,15 @@ pub struct SacBcPolicy {
 impl SacBcPolicy {
     /// Build the actor for `input`-shaped observations (the encoder input,
     /// after cropping) with `encoder`, MLP widths `hidden_dims` (the paper:
-    /// `[1024, 1024]`), initialised from `seed`.
+    /// `[1024, 1024]`), initialised from `seed`, computed with `compute`.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         encoder: EncoderConfig,
         hidden_dims: Vec<usize>,
         input: PixelShape,
         action_dim: usize,
         seed: u64,
+        compute: Compute,
         device: &Device,
     ) -> Result<Self> {
         let cfg = SacConfig {
@@ -69,6 +72,7 @@ impl SacBcPolicy {
                 ..PixelObservationConfig::default()
             }),
             hidden_dims,
+            compute,
             ..SacConfig::default()
         };
         let trunk_group = ParamGroup::new(seed, device);
@@ -103,12 +107,14 @@ impl SacBcPolicy {
         })
     }
 
-    /// The paper's actor (`[1024, 1024]` MLP) with the encoder of `arch`.
+    /// The paper's actor (`[1024, 1024]` MLP) with the encoder of `arch`,
+    /// computed with `compute` ([`crate::BcConfig::compute`]).
     pub fn for_architecture(
         arch: BcArchitecture,
         input: PixelShape,
         action_dim: usize,
         seed: u64,
+        compute: Compute,
         device: &Device,
     ) -> Result<Self> {
         Self::new(
@@ -117,6 +123,7 @@ impl SacBcPolicy {
             input,
             action_dim,
             seed,
+            compute,
             device,
         )
     }

@@ -94,7 +94,16 @@ fn saved(dir: &Path, episodes: usize, len: usize) -> (std::path::PathBuf, Expect
 }
 
 fn tiny(encoder: EncoderConfig, input: PixelShape, seed: u64) -> SacBcPolicy {
-    SacBcPolicy::new(encoder, vec![32], input, 2, seed, &Device::Cpu).unwrap()
+    SacBcPolicy::new(
+        encoder,
+        vec![32],
+        input,
+        2,
+        seed,
+        rlatte_nn::kernels::Compute::F32,
+        &Device::Cpu,
+    )
+    .unwrap()
 }
 
 fn tiny_pixel() -> EncoderConfig {

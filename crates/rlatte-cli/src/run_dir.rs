@@ -168,10 +168,14 @@ impl RunDir {
     }
 
     /// Append this process's row to `machine.csv`: the CPU, the kernels the
-    /// convolutions run (after [`rlatte_nn::kernels::set_conv_precision`]),
-    /// the rayon threads and the commit, from `env_step` on. The file is
-    /// rewritten whole through a temporary file and a rename.
-    pub fn record_machine(&self, env_step: u64) -> Result<()> {
+    /// convolutions of an agent built with `compute` run on it, the rayon
+    /// threads and the commit, from `env_step` on. The file is rewritten
+    /// whole through a temporary file and a rename.
+    pub fn record_machine(
+        &self,
+        env_step: u64,
+        compute: rlatte_nn::kernels::Compute,
+    ) -> Result<()> {
         let path = self.file(files::MACHINE_CSV);
         let mut text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
@@ -184,7 +188,7 @@ impl RunDir {
         if !text.ends_with('\n') {
             text.push('\n');
         }
-        let k = rlatte_nn::kernels::kernels_in_use();
+        let k = rlatte_nn::kernels::kernels_in_use(compute);
         let precision = match k.precision {
             rlatte_nn::kernels::ConvPrecision::F32 => "f32",
             rlatte_nn::kernels::ConvPrecision::Bf16 => "bf16",

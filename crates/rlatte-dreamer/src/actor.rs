@@ -35,6 +35,7 @@ impl Actor {
                 output_dim: 2 * action_dim,
                 activation: Activation::Elu,
                 init: WeightInit::GlorotUniform,
+                kernels: cfg.compute.kernels,
             },
             vb.pp("mlp"),
         )?;

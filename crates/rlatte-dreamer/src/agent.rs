@@ -47,6 +47,7 @@ fn head(cfg: &DreamerConfig, layers: usize, vb: candle_nn::VarBuilder) -> Result
             output_dim: 1,
             activation: Activation::Elu,
             init: WeightInit::GlorotUniform,
+            kernels: cfg.compute.kernels,
         },
         vb,
     )?)

@@ -4,6 +4,7 @@
 //! DeepMind Control Suite (Hafner et al. 2019, "Dream to Control", and the
 //! defaults of its public reference implementation, danijar/dreamer).
 
+use rlatte_nn::kernels::Compute;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{DreamerError, Result};
@@ -66,6 +67,12 @@ pub struct DreamerConfig {
     /// Standard deviation of the Gaussian noise added to training actions,
     /// clipped to [−1, 1] (0.3).
     pub expl_noise: f64,
+    /// How the networks are computed: the encoder's convolutions (precision
+    /// and kernels) and every dense layer (kernels); the decoder's
+    /// transposed convolutions always run our CPU kernels (fp32). fp32 on
+    /// the fast kernels by default (and in configs written before it
+    /// existed).
+    pub compute: Compute,
 }
 
 impl Default for DreamerConfig {
@@ -96,6 +103,7 @@ impl Default for DreamerConfig {
             adam_eps: 1e-7,
             grad_clip: 100.0,
             expl_noise: 0.3,
+            compute: Compute::default(),
         }
     }
 }

@@ -27,6 +27,7 @@ impl ConvDecoder {
         let fc = Linear::new(
             &LinearConfig {
                 init: WeightInit::GlorotUniform,
+                kernels: cfg.compute.kernels,
                 ..LinearConfig::new(cfg.feature_size(), width)
             },
             vb.pp("fc"),

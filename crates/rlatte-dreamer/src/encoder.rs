@@ -32,6 +32,7 @@ impl ConvEncoder {
                 relu: true,
                 input_grad: i > 0,
                 init: WeightInit::GlorotUniform,
+                compute: cfg.compute,
                 ..Conv2dConfig::default()
             };
             size = c.output_size(size).unwrap_or(0);

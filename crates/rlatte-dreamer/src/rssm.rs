@@ -14,6 +14,7 @@ use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 use rand::Rng;
 use rand_distr::StandardNormal;
+use rlatte_nn::kernels::Kernels;
 use rlatte_nn::{elu, GruCell, GruCellConfig, Linear, LinearConfig, WeightInit};
 
 use crate::config::DreamerConfig;
@@ -88,10 +89,11 @@ pub struct Rssm {
     min_std: f64,
 }
 
-fn dense(i: usize, o: usize, vb: VarBuilder) -> Result<Linear> {
+fn dense(i: usize, o: usize, kernels: Kernels, vb: VarBuilder) -> Result<Linear> {
     Ok(Linear::new(
         &LinearConfig {
             init: WeightInit::GlorotUniform,
+            kernels,
             ..LinearConfig::new(i, o)
         },
         vb,
@@ -108,19 +110,21 @@ impl Rssm {
         vb: VarBuilder,
     ) -> Result<Self> {
         let (s, d, h) = (cfg.stoch_size, cfg.deter_size, cfg.hidden_size);
+        let k = cfg.compute.kernels;
         Ok(Self {
-            img_in: dense(s + action_dim, h, vb.pp("img_in"))?,
+            img_in: dense(s + action_dim, h, k, vb.pp("img_in"))?,
             cell: GruCell::new(
                 &GruCellConfig {
                     input_dim: h,
                     hidden_dim: d,
+                    kernels: k,
                 },
                 vb.pp("cell"),
             )?,
-            img_hidden: dense(d, h, vb.pp("img_hidden"))?,
-            img_out: dense(h, 2 * s, vb.pp("img_out"))?,
-            obs_hidden: dense(d + embed_size, h, vb.pp("obs_hidden"))?,
-            obs_out: dense(h, 2 * s, vb.pp("obs_out"))?,
+            img_hidden: dense(d, h, k, vb.pp("img_hidden"))?,
+            img_out: dense(h, 2 * s, k, vb.pp("img_out"))?,
+            obs_hidden: dense(d + embed_size, h, k, vb.pp("obs_hidden"))?,
+            obs_out: dense(h, 2 * s, k, vb.pp("obs_out"))?,
             stoch_size: s,
             min_std: cfg.min_latent_std,
         })

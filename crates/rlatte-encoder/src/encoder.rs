@@ -4,9 +4,9 @@
 //! Parameter names under the builder given to [`Encoder::new`]: `trunk.*`
 //! (conv layers, σ) and `head.fc.*`, `head.ln.*`.
 //!
-//! **Tying (SAC-AE / RAD).** The critic builds `Encoder::new(cfg, obs, critic_vb.pp("encoder"))`;
+//! **Tying (SAC-AE / RAD).** The critic builds `Encoder::new(cfg, obs, compute, critic_vb.pp("encoder"))`;
 //! its trunk's variables live in the *critic's* parameter group. The actor
-//! builds `Encoder::with_shared_trunk(critic_encoder.trunk().clone(), actor_vb.pp("encoder"))`:
+//! builds `Encoder::with_shared_trunk(cfg, critic_encoder.trunk().clone(), actor_vb.pp("encoder"))`:
 //! the clone holds the same variables (candle tensors share storage), and only
 //! the head's variables are created in the actor's group. The actor's update
 //! should use [`Encoder::forward_detached`] so that only the critic loss
@@ -14,6 +14,7 @@
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::ParamGroup;
 
 use crate::config::EncoderConfig;
@@ -38,15 +39,24 @@ fn head_tanh(cfg: &EncoderConfig) -> bool {
 
 impl Encoder {
     /// Build trunk (`vb.pp("trunk")`) and head (`vb.pp("head")`), validating
-    /// `cfg` against `obs` first.
-    pub fn new(cfg: &EncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
-        let trunk = EncoderTrunk::new(cfg, obs, vb.pp("trunk"))?;
+    /// `cfg` against `obs` first. Every op is computed with `compute`
+    /// (precision and kernels, like the dtype and device a `VarBuilder`
+    /// carries: given by whoever builds the encoder, e.g. from
+    /// `rlatte_sac::SacConfig::compute`).
+    pub fn new(
+        cfg: &EncoderConfig,
+        obs: PixelShape,
+        compute: Compute,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let trunk = EncoderTrunk::new(cfg, obs, compute, vb.pp("trunk"))?;
         Self::with_shared_trunk(cfg, trunk, vb)
     }
 
     /// An encoder that reuses `trunk` (typically the critic's, cloned) with a
-    /// head of its own built under `vb.pp("head")`. `cfg` gives the head's
-    /// width and tanh; it must describe the same encoder as the trunk.
+    /// head of its own built under `vb.pp("head")`, computed like the trunk.
+    /// `cfg` gives the head's width and tanh; it must describe the same
+    /// encoder as the trunk.
     pub fn with_shared_trunk(
         cfg: &EncoderConfig,
         trunk: EncoderTrunk,
@@ -56,6 +66,7 @@ impl Encoder {
             trunk.output_dim(),
             cfg.feature_dim(),
             head_tanh(cfg),
+            trunk.compute().kernels,
             vb.pp("head"),
         )?;
         Ok(Self {
@@ -68,6 +79,11 @@ impl Encoder {
     /// The configuration.
     pub fn config(&self) -> &EncoderConfig {
         &self.cfg
+    }
+
+    /// How the encoder's ops are computed (given at construction).
+    pub fn compute(&self) -> Compute {
+        self.trunk.compute()
     }
 
     /// The trunk (clone it to share it).
@@ -148,7 +164,7 @@ impl ParamCount {
 /// Count the parameters of `cfg` for observations `obs` by building it on the CPU.
 pub fn param_count(cfg: &EncoderConfig, obs: PixelShape) -> Result<ParamCount> {
     let group = ParamGroup::with_dtype(0, DType::F32, &Device::Cpu);
-    Encoder::new(cfg, obs, group.vb())?;
+    Encoder::new(cfg, obs, Compute::default(), group.vb())?;
     let mut count = ParamCount { trunk: 0, head: 0 };
     for (name, var) in group.named_vars() {
         if name.starts_with("trunk.") {

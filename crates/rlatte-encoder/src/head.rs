@@ -3,6 +3,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
+use rlatte_nn::kernels::Kernels;
 use rlatte_nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 
 use crate::error::{EncoderError, Result};
@@ -18,12 +19,23 @@ pub struct EncoderHead {
 }
 
 impl EncoderHead {
-    /// Build `fc` (orthogonal, zero bias) and `ln` (ones, zeros) under `vb`.
-    pub fn new(in_dim: usize, feature_dim: usize, tanh: bool, vb: VarBuilder) -> Result<Self> {
+    /// Build `fc` (orthogonal, zero bias; its product on `kernels`) and `ln`
+    /// (ones, zeros) under `vb`.
+    pub fn new(
+        in_dim: usize,
+        feature_dim: usize,
+        tanh: bool,
+        kernels: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if feature_dim == 0 {
             return Err(EncoderError::config("feature_dim", "must be at least 1"));
         }
-        let fc = Linear::new(&LinearConfig::new(in_dim, feature_dim), vb.pp("fc"))?;
+        let fc_cfg = LinearConfig {
+            kernels,
+            ..LinearConfig::new(in_dim, feature_dim)
+        };
+        let fc = Linear::new(&fc_cfg, vb.pp("fc"))?;
         let ln = LayerNorm::new(&LayerNormConfig::new(feature_dim), vb.pp("ln"))?;
         Ok(Self {
             fc,

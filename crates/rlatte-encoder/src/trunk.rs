@@ -11,6 +11,7 @@
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::{
     attention_block, attention_block_flat, forward_chain, scaled_residual, softmax_product,
     spatial_softmax, AttentionParams, Conv2d, Conv2dConfig,
@@ -37,6 +38,7 @@ pub struct AttentionMaps {
     pub x: Tensor,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn conv_cfg(
     in_c: usize,
     out_c: usize,
@@ -44,6 +46,7 @@ fn conv_cfg(
     stride: usize,
     relu: bool,
     input_grad: bool,
+    compute: Compute,
 ) -> Conv2dConfig {
     Conv2dConfig {
         in_channels: in_c,
@@ -53,6 +56,7 @@ fn conv_cfg(
         padding: 0,
         relu,
         input_grad,
+        compute,
         ..Conv2dConfig::default()
     }
 }
@@ -124,8 +128,13 @@ pub struct PixelTrunk {
 }
 
 impl PixelTrunk {
-    /// Build `convs.0` … `convs.{n-1}` under `vb`.
-    pub fn new(cfg: &PixelEncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
+    /// Build `convs.0` … `convs.{n-1}` under `vb`, computed with `compute`.
+    pub fn new(
+        cfg: &PixelEncoderConfig,
+        obs: PixelShape,
+        compute: Compute,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
         nonzero("feature_dim", cfg.feature_dim)?;
@@ -134,9 +143,9 @@ impl PixelTrunk {
         let cfgs: Vec<Conv2dConfig> = (0..cfg.num_layers)
             .map(|i| {
                 if i == 0 {
-                    conv_cfg(obs.channels, f, 3, 2, true, false)
+                    conv_cfg(obs.channels, f, 3, 2, true, false, compute)
                 } else {
-                    conv_cfg(f, f, 3, 1, true, true)
+                    conv_cfg(f, f, 3, 1, true, true, compute)
                 }
             })
             .collect();
@@ -185,14 +194,21 @@ pub struct RLatteTrunk {
     v: Option<Conv2d>,
     h: Conv2d,
     sigma: Option<Tensor>,
+    compute: Compute,
     obs: PixelShape,
     out: [usize; 3],
 }
 
 impl RLatteTrunk {
     /// Build `p`, `f.{i}`, `g.{i}`, `q`, `v` (absent for `hadamard-before`),
-    /// `h` and `sigma` (absent for `add` and `concat`) under `vb`.
-    pub fn new(cfg: &RLatteConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
+    /// `h` and `sigma` (absent for `add` and `concat`) under `vb`, every op
+    /// computed with `compute`.
+    pub fn new(
+        cfg: &RLatteConfig,
+        obs: PixelShape,
+        compute: Compute,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         nonzero("frame_filters", cfg.frame_filters)?;
         nonzero("num_filters", cfg.num_filters)?;
         nonzero("num_layers", cfg.num_layers)?;
@@ -211,11 +227,22 @@ impl RLatteTrunk {
         let nf = cfg.num_filters;
         let stacked = k * cfg.frame_filters;
         let p_cfg = match cfg.variant {
-            Variant::StackThenEncode => conv_cfg(obs.channels, stacked, 3, 2, true, false),
-            _ => conv_cfg(FRAME_CHANNELS, cfg.frame_filters, 3, 2, true, false),
+            Variant::StackThenEncode => conv_cfg(obs.channels, stacked, 3, 2, true, false, compute),
+            _ => conv_cfg(
+                FRAME_CHANNELS,
+                cfg.frame_filters,
+                3,
+                2,
+                true,
+                false,
+                compute,
+            ),
         };
         let stream: Vec<Conv2dConfig> = (0..cfg.num_layers)
-            .map(|i| conv_cfg(if i == 0 { stacked } else { nf }, nf, 3, 1, true, true))
+            .map(|i| {
+                let c_in = if i == 0 { stacked } else { nf };
+                conv_cfg(c_in, nf, 3, 1, true, true, compute)
+            })
             .collect();
         let mut all = vec![p_cfg];
         all.extend_from_slice(&stream);
@@ -230,7 +257,7 @@ impl RLatteTrunk {
         };
         let f = build_stream("f")?;
         let g = build_stream("g")?;
-        let one = conv_cfg(nf, nf, 1, 1, false, true);
+        let one = conv_cfg(nf, nf, 1, 1, false, true, compute);
         let q = Conv2d::new(&one, vb.pp("q"))?;
         let v = match cfg.variant {
             Variant::HadamardBefore => None,
@@ -257,6 +284,7 @@ impl RLatteTrunk {
             v,
             h: hh,
             sigma,
+            compute,
             obs,
             out: [out_c, h, w],
         })
@@ -312,6 +340,7 @@ impl RLatteTrunk {
                 v: (v.weight(), v.bias()),
                 h: (self.h.weight(), self.h.bias()),
                 sigma,
+                compute: self.compute,
             };
             return Ok(if flat {
                 attention_block_flat(&x_f, &x_g, p)?
@@ -411,14 +440,28 @@ pub enum EncoderTrunk {
 }
 
 impl EncoderTrunk {
-    /// Build the trunk of `cfg` for observations of shape `obs`, validating both.
-    pub fn new(cfg: &EncoderConfig, obs: PixelShape, vb: VarBuilder) -> Result<Self> {
+    /// Build the trunk of `cfg` for observations of shape `obs`, validating
+    /// both; every op computed with `compute`.
+    pub fn new(
+        cfg: &EncoderConfig,
+        obs: PixelShape,
+        compute: Compute,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(match cfg {
-            EncoderConfig::Pixel(c) => EncoderTrunk::Pixel(PixelTrunk::new(c, obs, vb)?),
+            EncoderConfig::Pixel(c) => EncoderTrunk::Pixel(PixelTrunk::new(c, obs, compute, vb)?),
             EncoderConfig::RLatte(c) => {
-                EncoderTrunk::RLatte(Box::new(RLatteTrunk::new(c, obs, vb)?))
+                EncoderTrunk::RLatte(Box::new(RLatteTrunk::new(c, obs, compute, vb)?))
             }
         })
+    }
+
+    /// How the trunk's ops are computed (given at construction).
+    pub fn compute(&self) -> Compute {
+        match self {
+            EncoderTrunk::Pixel(t) => t.convs[0].config().compute,
+            EncoderTrunk::RLatte(t) => t.compute,
+        }
     }
 
     /// The observation shape the trunk was built for.

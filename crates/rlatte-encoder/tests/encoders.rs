@@ -8,6 +8,7 @@ use rlatte_encoder::{
     RLatteConfig, Variant,
 };
 use rlatte_nn::gradcheck::check_gradients;
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::ParamGroup;
 
 mod common;
@@ -57,7 +58,7 @@ fn shapes_for_84_and_100_pixels() {
         let shape = PixelShape::frames(3, px, px);
         for cfg in all_configs() {
             let g = ParamGroup::new(0, &Device::Cpu);
-            let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+            let enc = Encoder::new(&cfg, shape, Compute::F32, g.vb()).unwrap();
             let filters = match cfg {
                 EncoderConfig::Pixel(c) => c.num_filters,
                 EncoderConfig::RLatte(c) if c.variant == Variant::Concat => 2 * c.num_filters,
@@ -124,30 +125,48 @@ fn bad_configs_name_the_field() {
         num_filters: 0,
         ..Default::default()
     });
-    assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "num_filters");
+    assert_eq!(
+        field(Encoder::new(&zero, shape, Compute::F32, g.vb())),
+        "num_filters"
+    );
     let zero = EncoderConfig::RLatte(RLatteConfig {
         frame_filters: 0,
         ..Default::default()
     });
-    assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "frame_filters");
+    assert_eq!(
+        field(Encoder::new(&zero, shape, Compute::F32, g.vb())),
+        "frame_filters"
+    );
     let zero = EncoderConfig::RLatte(RLatteConfig {
         num_layers: 0,
         ..Default::default()
     });
-    assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "num_layers");
+    assert_eq!(
+        field(Encoder::new(&zero, shape, Compute::F32, g.vb())),
+        "num_layers"
+    );
     let zero = EncoderConfig::RLatte(RLatteConfig {
         feature_dim: 0,
         ..Default::default()
     });
-    assert_eq!(field(Encoder::new(&zero, shape, g.vb())), "feature_dim");
+    assert_eq!(
+        field(Encoder::new(&zero, shape, Compute::F32, g.vb())),
+        "feature_dim"
+    );
     // Too small for the strides: 84 → 41 → ... needs at least 9 px for R-LAtte.
     for cfg in all_configs() {
-        let r = Encoder::new(&cfg, PixelShape::frames(3, 8, 8), g.vb().pp("small"));
+        let r = Encoder::new(
+            &cfg,
+            PixelShape::frames(3, 8, 8),
+            Compute::F32,
+            g.vb().pp("small"),
+        );
         assert_eq!(field(r), "obs_shape", "{}", cfg.name());
     }
     let e = Encoder::new(
         &EncoderConfig::default(),
         PixelShape::frames(3, 84, 5),
+        Compute::F32,
         g.vb(),
     )
     .unwrap_err()
@@ -160,11 +179,22 @@ fn bad_configs_name_the_field() {
         width: 84,
     };
     assert_eq!(
-        field(Encoder::new(&EncoderConfig::default(), bad, g.vb())),
+        field(Encoder::new(
+            &EncoderConfig::default(),
+            bad,
+            Compute::F32,
+            g.vb()
+        )),
         "obs_shape.channels"
     );
     // A wrong observation at run time is an error, not a panic.
-    let enc = Encoder::new(&EncoderConfig::default(), shape, g.vb().pp("ok")).unwrap();
+    let enc = Encoder::new(
+        &EncoderConfig::default(),
+        shape,
+        Compute::F32,
+        g.vb().pp("ok"),
+    )
+    .unwrap();
     let wrong = obs(2, PixelShape::frames(3, 100, 100), DType::F32);
     assert!(matches!(
         enc.forward(&wrong),
@@ -187,7 +217,7 @@ fn sigma_zero_gives_exactly_the_x_f_output() {
             ..Default::default()
         });
         let g = ParamGroup::new(3, &Device::Cpu);
-        let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+        let enc = Encoder::new(&cfg, shape, Compute::F32, g.vb()).unwrap();
         let m = enc.forward_maps(&x).unwrap();
         let d = (&m.x - &m.x_f)
             .unwrap()
@@ -246,7 +276,7 @@ fn every_parameter_of_every_variant_gets_a_gradient() {
     let x = obs(2, shape, DType::F32);
     for (i, cfg) in all_configs().into_iter().enumerate() {
         let g = ParamGroup::new(11, &Device::Cpu);
-        let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+        let enc = Encoder::new(&cfg, shape, Compute::F32, g.vb()).unwrap();
         let r = randn(400 + i as u64, 0f32, 1.0, (2, 50), &Device::Cpu);
         let grad_norms = |g: &ParamGroup| {
             let loss = enc.forward(&x).unwrap().mul(&r).unwrap().sum_all().unwrap();
@@ -315,7 +345,7 @@ fn gradient_check_of_the_attention_trunks_f64() {
             variant,
         });
         let g = ParamGroup::with_dtype(5, DType::F64, &Device::Cpu);
-        let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+        let enc = Encoder::new(&cfg, shape, Compute::F32, g.vb()).unwrap();
         // Move every parameter off its structured init (zero biases, zero σ,
         // zero off-centre taps) so every path is exercised.
         for (j, (_, v)) in g.named_vars().into_iter().enumerate() {
@@ -349,7 +379,7 @@ fn actor_shares_the_critic_trunk_with_its_own_head() {
     let cfg = EncoderConfig::default();
     let critic = ParamGroup::new(1, &Device::Cpu);
     let actor = ParamGroup::new(2, &Device::Cpu);
-    let c_enc = Encoder::new(&cfg, shape, critic.vb().pp("encoder")).unwrap();
+    let c_enc = Encoder::new(&cfg, shape, Compute::F32, critic.vb().pp("encoder")).unwrap();
     let a_enc =
         Encoder::with_shared_trunk(&cfg, c_enc.trunk().clone(), actor.vb().pp("encoder")).unwrap();
     assert!(
@@ -466,7 +496,7 @@ fn fused_training_forward_matches_the_composed_maps() {
             ..Default::default()
         });
         let g = ParamGroup::new(11, &Device::Cpu);
-        let enc = Encoder::new(&cfg, shape, g.vb()).unwrap();
+        let enc = Encoder::new(&cfg, shape, Compute::F32, g.vb()).unwrap();
         if !matches!(variant, Variant::Add | Variant::Concat) {
             set_sigma(&g, 0.5);
         }
@@ -528,4 +558,95 @@ fn fused_training_forward_matches_the_composed_maps() {
             }
         }
     }
+}
+
+#[test]
+fn the_compute_given_at_construction_reaches_every_op() {
+    // The same parameters built three ways: fp32 on the fast kernels, on
+    // im2col only and on candle's own ops give the same features and trunk
+    // gradients, and each encoder reports the compute it was built with.
+    use rlatte_nn::kernels::Kernels;
+    let shape = PixelShape::frames(3, 48, 48);
+    // random pixels in 1..=255: with RAD's delta-orthogonal init a pixel
+    // black in every channel gives a pre-activation of exactly 0, where
+    // candle's ReLU passes the gradient and ours does not (the documented
+    // convention of `rlatte_nn::kernels::conv2d`)
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let px: Vec<u8> = (0..2 * shape.len())
+        .map(|_| {
+            // xorshift64: a fixed pseudo-random stream
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            1 + (state % 255) as u8
+        })
+        .collect();
+    let x = Tensor::from_vec(px, (2, shape.channels, 48, 48), &Device::Cpu).unwrap();
+    let mut bit_identical = 0;
+    for cfg in all_configs() {
+        let mut outs = Vec::new();
+        for compute in [
+            Compute::F32,
+            Compute::F32.with_kernels(Kernels::Im2col),
+            Compute::REFERENCE,
+        ] {
+            let g = ParamGroup::new(7, &Device::Cpu);
+            let enc = Encoder::new(&cfg, shape, compute, g.vb()).unwrap();
+            set_sigma(&g, 0.5);
+            assert_eq!(enc.compute(), compute, "{}", cfg.name());
+            assert_eq!(enc.trunk().compute(), compute, "{}", cfg.name());
+            let y = enc.forward(&x).unwrap();
+            // a fixed linear read-out (not Σy², which a LayerNorm output
+            // keeps nearly constant, leaving only rounding in the gradient)
+            let r: Vec<f32> = (0..y.elem_count())
+                .map(|i| (i as f32 * 0.37).sin())
+                .collect();
+            let r = Tensor::from_vec(r, y.dims(), &Device::Cpu).unwrap();
+            let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut named = g.named_vars();
+            named.sort_by(|a, b| a.0.cmp(&b.0));
+            let gw: Vec<Tensor> = named
+                .iter()
+                .filter(|(n, _)| n.starts_with("trunk."))
+                .map(|(n, v)| {
+                    grads
+                        .get(v.as_tensor())
+                        .unwrap_or_else(|| panic!("{}: no gradient for {n}", cfg.name()))
+                        .clone()
+                })
+                .collect();
+            outs.push((y, gw));
+        }
+        let rel = |a: &Tensor, b: &Tensor| {
+            let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            let m = b.abs().unwrap().max_all().unwrap();
+            d.to_scalar::<f32>().unwrap() / m.to_scalar::<f32>().unwrap().max(1e-6)
+        };
+        for (i, (y, gw)) in outs.iter().enumerate().skip(1) {
+            let e = rel(y, &outs[0].0);
+            assert!(
+                e < 1e-4,
+                "{} compute #{i}: features rel err {e}",
+                cfg.name()
+            );
+            // (the attention parameters' gradients are ~1e-3 of the others at
+            // init, σ = 0.5, so their rounding reaches a few 1e-3 of their max)
+            for (j, (a, b)) in gw.iter().zip(&outs[0].1).enumerate() {
+                let e = rel(a, b);
+                assert!(
+                    e < 1e-2,
+                    "{} compute #{i}: grad #{j} rel err {e}",
+                    cfg.name()
+                );
+            }
+        }
+        if rel(&outs[2].0, &outs[0].0) == 0.0 {
+            bit_identical += 1;
+        }
+    }
+    // candle's ops really ran: their rounding differs from the fast kernels'
+    assert!(
+        bit_identical < all_configs().len(),
+        "the reference features equal the fast ones bit for bit for every encoder"
+    );
 }

@@ -12,8 +12,8 @@
 //! for the parameter gradients. Only `x_f`, `x_g` and one packed parameter
 //! vector are graph inputs.
 //!
-//! On the CPU with f32 tensors and a batch of at least 2 it runs the custom
-//! op; otherwise (other devices and dtypes, and batch 1, where the composed
+//! On the CPU with f32 tensors, fast kernels ([`AttentionParams::compute`])
+//! and a batch of at least 2 it runs the custom op; otherwise (other devices and dtypes, and batch 1, where the composed
 //! ops split a single sample across threads) it runs the composed ops, which
 //! are also the reference the fused op is tested against.
 
@@ -23,8 +23,8 @@ use rayon::prelude::*;
 
 use crate::kernels::conv2d as conv;
 use crate::kernels::sgemm::{sgemm, MatRef};
-use crate::kernels::ConvParams;
 use crate::kernels::{pointwise, samples_per_task};
+use crate::kernels::{Compute, ConvParams};
 use crate::scaled_residual::scaled_residual;
 use crate::spatial_attention::{slice, softmax_product, softmax_row};
 
@@ -39,6 +39,10 @@ pub struct AttentionParams<'a> {
     pub h: (&'a Tensor, &'a Tensor),
     /// The per-channel scale σ `[C]`.
     pub sigma: &'a Tensor,
+    /// How the block is computed: with fast kernels the fused op (CPU, f32,
+    /// batch ≥ 2), with [`crate::kernels::Kernels::Reference`] the composed
+    /// ops on candle's own kernels.
+    pub compute: Compute,
 }
 
 /// `x_f + σ ⊙ h(softmax_HW(q(x_f) ⊙ x_g) ⊙ v(x_f))` for `x_f, x_g:
@@ -81,7 +85,7 @@ fn block(x_f: &Tensor, x_g: &Tensor, p: AttentionParams<'_>, flat: bool) -> Resu
     }
     let tensors = [x_f, x_g, p.q.0, p.q.1, p.v.0, p.v.1, p.h.0, p.h.1, p.sigma];
     let fused = b >= 2
-        && crate::kernels::fast_path_enabled()
+        && p.compute.kernels.fast()
         && tensors
             .iter()
             .all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
@@ -124,6 +128,7 @@ pub fn reference_attention_block(
                 padding: 0,
                 relu: false,
                 input_grad: true,
+                compute: p.compute,
             },
         )
     };

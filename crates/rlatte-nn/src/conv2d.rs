@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 use crate::init;
-use crate::kernels::{self, ConvParams};
+use crate::kernels::{self, Compute, ConvParams};
 
 /// Configuration of a [`Conv2d`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -32,6 +32,9 @@ pub struct Conv2dConfig {
     pub gain: f64,
     /// How the kernel is initialised (RAD's delta-orthogonal unless chosen otherwise).
     pub init: init::WeightInit,
+    /// Precision and kernels of the convolution (fp32 on the fast kernels
+    /// unless chosen otherwise).
+    pub compute: Compute,
 }
 
 impl Default for Conv2dConfig {
@@ -46,6 +49,7 @@ impl Default for Conv2dConfig {
             input_grad: true,
             gain: init::RELU_GAIN,
             init: init::WeightInit::Orthogonal,
+            compute: Compute::default(),
         }
     }
 }
@@ -146,6 +150,7 @@ impl Conv2d {
                 padding: self.cfg.padding,
                 relu: self.cfg.relu,
                 input_grad: self.cfg.input_grad,
+                compute: self.cfg.compute,
             },
         )
     }
@@ -181,6 +186,7 @@ pub fn forward_chain(
                 padding: c.cfg.padding,
                 relu: c.cfg.relu,
                 input_grad: c.cfg.input_grad,
+                compute: c.cfg.compute,
             },
         })
         .collect();

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 use crate::init::WeightInit;
+use crate::kernels::Kernels;
 use crate::linear::{Linear, LinearConfig};
 
 /// Configuration of a [`GruCell`].
@@ -29,6 +30,8 @@ pub struct GruCellConfig {
     pub input_dim: usize,
     /// Size of the hidden state.
     pub hidden_dim: usize,
+    /// Which kernels compute the two products ([`LinearConfig::kernels`]).
+    pub kernels: Kernels,
 }
 
 impl Default for GruCellConfig {
@@ -36,6 +39,7 @@ impl Default for GruCellConfig {
         Self {
             input_dim: 200,
             hidden_dim: 200,
+            kernels: Kernels::Fast,
         }
     }
 }
@@ -64,12 +68,16 @@ impl GruCell {
         let input = Linear::new(
             &LinearConfig {
                 init: WeightInit::GlorotUniform,
+                kernels: cfg.kernels,
                 ..LinearConfig::new(cfg.input_dim, 3 * cfg.hidden_dim)
             },
             vb.pp("input"),
         )?;
         let hidden = Linear::new(
-            &LinearConfig::new(cfg.hidden_dim, 3 * cfg.hidden_dim),
+            &LinearConfig {
+                kernels: cfg.kernels,
+                ..LinearConfig::new(cfg.hidden_dim, 3 * cfg.hidden_dim)
+            },
             vb.pp("hidden"),
         )?;
         Ok(Self {
@@ -122,6 +130,7 @@ mod tests {
             &GruCellConfig {
                 input_dim: i,
                 hidden_dim: hd,
+                ..GruCellConfig::default()
             },
             g.vb(),
         )
@@ -165,6 +174,7 @@ mod tests {
             &GruCellConfig {
                 input_dim: 5,
                 hidden_dim: 4,
+                ..GruCellConfig::default()
             },
             g.vb(),
         )
@@ -191,7 +201,8 @@ mod tests {
         assert!(GruCell::new(
             &GruCellConfig {
                 input_dim: 0,
-                hidden_dim: 2
+                hidden_dim: 2,
+                ..GruCellConfig::default()
             },
             g.vb()
         )

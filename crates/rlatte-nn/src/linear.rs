@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 use crate::init;
+use crate::kernels::Kernels;
 
 /// Configuration of a [`Linear`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -22,6 +23,9 @@ pub struct LinearConfig {
     pub gain: f64,
     /// How the weight is initialised (RAD's orthogonal unless chosen otherwise).
     pub init: init::WeightInit,
+    /// Which kernels compute the product ([`Kernels::Fast`]: our dense op
+    /// on the CPU; `Reference`: candle's `matmul`; `Im2col` is `Fast` here).
+    pub kernels: Kernels,
 }
 
 impl Default for LinearConfig {
@@ -32,6 +36,7 @@ impl Default for LinearConfig {
             bias: true,
             gain: 1.0,
             init: init::WeightInit::Orthogonal,
+            kernels: Kernels::Fast,
         }
     }
 }
@@ -52,6 +57,7 @@ impl LinearConfig {
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    kernels: Kernels,
 }
 
 impl Linear {
@@ -83,7 +89,11 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias })
+        Ok(Self {
+            weight,
+            bias,
+            kernels: cfg.kernels,
+        })
     }
 
     /// The weight `[out, in]`.
@@ -100,7 +110,7 @@ impl Linear {
 impl Module for Linear {
     /// `x: [.., in] → [.., out]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        crate::kernels::linear(x, &self.weight, self.bias.as_ref())
+        crate::kernels::linear(x, &self.weight, self.bias.as_ref(), self.kernels)
     }
 }
 

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 use crate::init::WeightInit;
+use crate::kernels::Kernels;
 use crate::linear::{Linear, LinearConfig};
 
 /// Configuration of an [`Mlp`].
@@ -24,6 +25,8 @@ pub struct MlpConfig {
     pub activation: Activation,
     /// How every layer's weight is initialised.
     pub init: WeightInit,
+    /// Which kernels compute every layer ([`LinearConfig::kernels`]).
+    pub kernels: Kernels,
 }
 
 impl Default for MlpConfig {
@@ -34,6 +37,7 @@ impl Default for MlpConfig {
             output_dim: 1,
             activation: Activation::Relu,
             init: WeightInit::Orthogonal,
+            kernels: Kernels::Fast,
         }
     }
 }
@@ -95,6 +99,7 @@ impl Mlp {
             .map(|(i, d)| {
                 let lin = LinearConfig {
                     init: cfg.init,
+                    kernels: cfg.kernels,
                     ..LinearConfig::new(d[0], d[1])
                 };
                 Linear::new(&lin, vb.pp(format!("fc{i}")))
@@ -216,6 +221,7 @@ mod tests {
             output_dim: 20,
             activation: Activation::Elu,
             init: WeightInit::GlorotUniform,
+            ..MlpConfig::default()
         };
         let mlp = Mlp::new(&cfg, g.vb()).unwrap();
         let w = mlp.layers()[0]

@@ -7,6 +7,7 @@
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::{
     attention_block, attention_block_flat, reference_attention_block, AttentionParams,
 };
@@ -53,6 +54,7 @@ impl Case {
             v: (t(2), t(3)),
             h: (t(4), t(5)),
             sigma: t(6),
+            compute: Compute::F32,
         }
     }
 

@@ -5,20 +5,13 @@
 //! to the composed layers off the fast path; central finite differences of
 //! its backward (f32, coarse step).
 
-use std::sync::Mutex;
-
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
-use rlatte_nn::kernels::{
-    conv2d, conv_chain, set_conv_precision, ChainLayer, ConvParams, ConvPrecision,
-};
+use rlatte_nn::kernels::{conv2d, conv_chain, ChainLayer, Compute, ConvParams};
 
 mod common;
 use common::{randn, rel_err};
-
-/// Serialises the tests: one of them switches the process-wide precision.
-static LOCK: Mutex<()> = Mutex::new(());
 
 /// One layer: (c_out, k, stride, relu).
 type Spec = (usize, usize, usize, bool);
@@ -29,7 +22,14 @@ struct Net {
     params: Vec<ConvParams>,
 }
 
-fn net(c_in: usize, specs: &[Spec], input_grad: bool, dtype: DType, seed: u64) -> Net {
+fn net(
+    c_in: usize,
+    specs: &[Spec],
+    input_grad: bool,
+    dtype: DType,
+    seed: u64,
+    compute: Compute,
+) -> Net {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut c = c_in;
     let (mut ws, mut bs, mut params) = (vec![], vec![], vec![]);
@@ -55,6 +55,7 @@ fn net(c_in: usize, specs: &[Spec], input_grad: bool, dtype: DType, seed: u64) -
             padding: 0,
             relu,
             input_grad: i > 0 || input_grad,
+            compute,
         });
         c = co;
     }
@@ -126,9 +127,10 @@ fn check_same(
     u8_input: bool,
     flat: bool,
     tol: f32,
+    compute: Compute,
 ) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(batch as u64 * 31 + c_in as u64);
-    let n = net(c_in, specs, input_grad, DType::F32, 3);
+    let n = net(c_in, specs, input_grad, DType::F32, 3, compute);
     let shape = (batch, c_in, hw.0, hw.1);
     let px: Vec<u8> = (0..batch * c_in * hw.0 * hw.1).map(|_| rng.gen()).collect();
     let xt = Tensor::from_slice(&px, shape, &Device::Cpu).unwrap();
@@ -163,8 +165,6 @@ const STREAM: [Spec; 3] = [(7, 3, 1, true), (7, 3, 1, true), (5, 3, 1, false)];
 
 #[test]
 fn chain_matches_the_layers_one_by_one_in_fp32() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    set_conv_precision(ConvPrecision::F32);
     for batch in [1, 3, 8] {
         check_same(
             "pixel u8",
@@ -176,6 +176,7 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
             true,
             true,
             1e-6,
+            Compute::F32,
         );
         check_same(
             "pixel f32",
@@ -187,6 +188,7 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
             false,
             false,
             1e-6,
+            Compute::F32,
         );
         check_same(
             "stream",
@@ -198,6 +200,7 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
             false,
             false,
             1e-6,
+            Compute::F32,
         );
         check_same(
             "stream flat",
@@ -209,6 +212,7 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
             false,
             true,
             1e-6,
+            Compute::F32,
         );
     }
     // one layer, and a 1×1 layer (the sgemm path) inside the chain
@@ -222,6 +226,7 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
         false,
         false,
         1e-6,
+        Compute::F32,
     );
     check_same(
         "with 1x1",
@@ -233,50 +238,44 @@ fn chain_matches_the_layers_one_by_one_in_fp32() {
         false,
         false,
         1e-6,
+        Compute::F32,
     );
 }
 
 #[test]
 fn chain_matches_the_layers_one_by_one_in_bf16() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    set_conv_precision(ConvPrecision::Bf16);
     // both sides run the same kernels (bf16 AMX where the CPU has it, fp32
     // otherwise), so they agree to fp32 rounding
-    let r = std::panic::catch_unwind(|| {
-        check_same(
-            "pixel bf16",
-            4,
-            9,
-            (23, 21),
-            &PIXEL,
-            false,
-            true,
-            true,
-            1e-5,
-        );
-        check_same(
-            "stream bf16",
-            3,
-            32,
-            (14, 17),
-            &STREAM,
-            true,
-            false,
-            false,
-            1e-5,
-        );
-    });
-    set_conv_precision(ConvPrecision::F32);
-    if let Err(e) = r {
-        std::panic::resume_unwind(e);
-    }
+    check_same(
+        "pixel bf16",
+        4,
+        9,
+        (23, 21),
+        &PIXEL,
+        false,
+        true,
+        true,
+        1e-5,
+        Compute::BF16,
+    );
+    check_same(
+        "stream bf16",
+        3,
+        32,
+        (14, 17),
+        &STREAM,
+        true,
+        false,
+        false,
+        1e-5,
+        Compute::BF16,
+    );
 }
 
 #[test]
 fn chain_falls_back_off_the_fast_path_and_checks_its_input() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     // f64 parameters: not the fast path; the composed layers run
-    let n = net(3, &STREAM, true, DType::F64, 5);
+    let n = net(3, &STREAM, true, DType::F64, 5, Compute::F32);
     let x = randn(231, 0f64, 1.0, (2, 3, 9, 10), &Device::Cpu);
     let a = conv_chain(&x, &n.layers(), false).unwrap();
     let b = n.composed(&x);
@@ -289,6 +288,15 @@ fn chain_falls_back_off_the_fast_path_and_checks_its_input() {
         .to_scalar::<f64>()
         .unwrap();
     assert!(d < 1e-12, "fallback differs by {d}");
+    // f32 with candle's kernels asked for: the composed layers on candle's
+    // conv2d, the same values as the fast chain
+    let reference = net(3, &STREAM, true, DType::F32, 5, Compute::REFERENCE);
+    let fast = net(3, &STREAM, true, DType::F32, 5, Compute::F32);
+    let x = randn(234, 0f32, 1.0, (2, 3, 9, 10), &Device::Cpu);
+    let a = conv_chain(&x, &reference.layers(), false).unwrap();
+    let b = conv_chain(&x, &fast.layers(), false).unwrap();
+    let e = rel_err(&a, &b);
+    assert!(e <= 1e-5, "reference chain vs fast chain: rel err {e}");
     assert!(conv_chain(&x, &[], false).is_err(), "no layers is an error");
     let bad = Tensor::zeros((2, 4, 9, 10), DType::F64, &Device::Cpu).unwrap();
     assert!(
@@ -299,12 +307,10 @@ fn chain_falls_back_off_the_fast_path_and_checks_its_input() {
 
 #[test]
 fn chain_backward_matches_finite_differences() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    set_conv_precision(ConvPrecision::F32);
     // f32 (the op's arithmetic): coarse step, loose bound; no ReLU so the
     // loss is smooth (a kink crossed by the step would spoil the quotient)
     let specs = [(3, 3, 1, false), (2, 3, 1, false)];
-    let n = net(2, &specs, true, DType::F32, 9);
+    let n = net(2, &specs, true, DType::F32, 9, Compute::F32);
     let x = Var::from_tensor(&randn(232, 0f32, 1.0, (2, 2, 7, 8), &Device::Cpu)).unwrap();
     let r = randn(233, 0f32, 1.0, (2, 2, 3, 4), &Device::Cpu);
     let mut inputs = vec![x.clone()];

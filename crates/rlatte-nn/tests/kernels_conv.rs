@@ -6,7 +6,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rlatte_nn::kernels::{conv2d, reference_conv2d, uses_fast_path, ConvParams};
+use rlatte_nn::kernels::{conv2d, reference_conv2d, uses_fast_path, Compute, ConvParams};
 
 mod common;
 
@@ -62,6 +62,7 @@ fn run(
         padding: c.padding,
         relu: c.relu,
         input_grad: c.input_grad,
+        compute: Compute::F32,
     };
     let y = f(
         x.as_tensor(),
@@ -99,6 +100,7 @@ fn check(case: &Case, rng: &mut ChaCha8Rng) {
         padding: c.padding,
         relu: c.relu,
         input_grad: c.input_grad,
+        compute: Compute::F32,
     };
     assert!(
         uses_fast_path(&x, &w, None, p),
@@ -333,6 +335,7 @@ fn constant_weights_still_give_input_gradient() {
         padding: 1,
         relu: true,
         input_grad: true,
+        compute: Compute::F32,
     };
     let mut dxs = vec![];
     for f in [
@@ -360,6 +363,7 @@ fn non_f32_falls_back_to_candle() {
         padding: 1,
         relu: true,
         input_grad: true,
+        compute: Compute::F32,
     };
     assert!(!uses_fast_path(&x, &w, Some(&b), p));
     let y = conv2d(&x, &w, Some(&b), p).unwrap();
@@ -392,6 +396,7 @@ fn non_contiguous_input_gives_the_same_result() {
         padding: 0,
         relu: true,
         input_grad: true,
+        compute: Compute::F32,
     };
     let a = conv2d(&xt, &w, None, p).unwrap();
     let b = reference_conv2d(&xt, &w, None, p).unwrap();
@@ -424,6 +429,7 @@ fn finite_differences_match_fast_gradients() {
             padding,
             relu,
             input_grad: true,
+            compute: Compute::F32,
         };
         let oh = (hw + 2 * padding - k) / stride + 1;
         let rv = randn(&mut rng, bn * co * oh * oh);

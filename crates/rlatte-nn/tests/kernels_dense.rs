@@ -7,7 +7,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
-use rlatte_nn::kernels::linear;
+use rlatte_nn::kernels::{linear, Kernels};
 
 mod common;
 use common::{randn, rel_err};
@@ -55,9 +55,12 @@ fn matches_candle_matmul_forward_and_gradients_on_random_shapes() {
             let seed = 1000 + 2 * i as u64 + u64::from(bias);
             let r = randn(seed, 0f32, 1.0, (m, n), &Device::Cpu);
             let bt = bias.then(|| b.as_tensor());
-            let yf = linear(x.as_tensor(), w.as_tensor(), bt).unwrap();
+            let yf = linear(x.as_tensor(), w.as_tensor(), bt, Kernels::Fast).unwrap();
             let yr = reference(x.as_tensor(), w.as_tensor(), bt);
             let what = format!("m {m} k {k} n {n} bias {bias}");
+            // `Kernels::Reference` is candle's matmul: the reference itself
+            let yk = linear(x.as_tensor(), w.as_tensor(), bt, Kernels::Reference).unwrap();
+            assert!(rel_err(&yk, &yr) < 1e-6, "{what}: Kernels::Reference");
             assert!(
                 rel_err(&yf, &yr) < 1e-5,
                 "{what}: forward {}",
@@ -83,12 +86,12 @@ fn detached_input_gets_no_gradient_and_bad_shapes_are_errors() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let x = var(&[6, 40], &mut rng);
     let w = var(&[3, 40], &mut rng);
-    let y = linear(&x.as_tensor().detach(), w.as_tensor(), None).unwrap();
+    let y = linear(&x.as_tensor().detach(), w.as_tensor(), None, Kernels::Fast).unwrap();
     let g = y.sum_all().unwrap().backward().unwrap();
     assert!(g.get(x.as_tensor()).is_none());
     assert!(g.get(w.as_tensor()).is_some());
     let bad = var(&[3, 41], &mut rng);
-    let e = linear(x.as_tensor(), bad.as_tensor(), None)
+    let e = linear(x.as_tensor(), bad.as_tensor(), None, Kernels::Fast)
         .unwrap_err()
         .to_string();
     assert!(e.contains("shapes do not fit"), "{e}");
@@ -116,6 +119,7 @@ fn gradients_match_finite_differences() {
                     vars[0].as_tensor(),
                     vars[1].as_tensor(),
                     Some(vars[2].as_tensor()),
+                    Kernels::Fast,
                 )?
                 .mul(&r)?
                 .sum_all()

@@ -6,10 +6,10 @@
 //! run". Every comparison runs the fast path at each vector level the CPU
 //! has (AVX2 through the instruction-set cap on an AVX-512 machine).
 //!
-//! One test function per concern, all in one binary that toggles the
-//! process-wide switch only inside `direct_matches_im2col_path` and the
-//! process-wide cap only around each fast run (tests in this binary run one
-//! at a time, see `LOCK`).
+//! One test function per concern, all in one binary that sets the
+//! process-wide instruction-set cap around each fast run (tests in this
+//! binary run one at a time, see `LOCK`); the choice of kernels (direct or
+//! im2col) travels with each convolution's `ConvParams::compute`.
 
 use std::sync::Mutex;
 
@@ -17,14 +17,14 @@ use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::kernels::{
-    accepts_u8_input, conv2d, cpu_isa, cpu_isa_env_cap, detected_cpu_isa, direct_kernels_active,
-    kernels_in_use, reference_conv2d, set_cpu_isa_cap, set_direct_kernels_enabled, ConvIsa,
-    ConvParams, CpuIsa,
+    accepts_u8_input, conv2d, cpu_isa, cpu_isa_env_cap, detected_cpu_isa, direct_kernels_available,
+    kernels_in_use, reference_conv2d, set_cpu_isa_cap, Compute, ConvIsa, ConvParams, CpuIsa,
+    Kernels,
 };
 
 const RTOL: f32 = 1e-4;
 
-/// Serialises the tests: they flip the process-wide switch and cap.
+/// Serialises the tests: they set the process-wide cap.
 static LOCK: Mutex<()> = Mutex::new(());
 
 /// The vector levels the fast path is checked at: AVX2 and AVX-512 where the
@@ -118,6 +118,7 @@ fn run(c: &Case, seed: u64, f: Conv) -> Vec<Option<Tensor>> {
         padding: 0,
         relu: c.relu,
         input_grad: c.input_grad,
+        compute: Compute::F32,
     };
     let y = f(
         x.as_tensor(),
@@ -185,13 +186,16 @@ fn direct_kernels_run_where_the_cpu_has_avx2_or_avx512() {
     for isa in levels() {
         at(isa, || {
             assert_eq!(cpu_isa().min(CpuIsa::Avx512), isa);
-            assert_eq!(direct_kernels_active(), isa >= CpuIsa::Avx2);
-            let kind = kernels_in_use().isa;
+            assert_eq!(direct_kernels_available(), isa >= CpuIsa::Avx2);
+            let kind = kernels_in_use(Compute::F32).isa;
             match isa {
                 CpuIsa::Portable => assert_eq!(kind, ConvIsa::Im2colGemm),
                 CpuIsa::Avx2 => assert_eq!(kind, ConvIsa::Avx2),
                 _ => assert_eq!(kind, ConvIsa::Avx512),
             }
+            let im2col = Compute::F32.with_kernels(Kernels::Im2col);
+            assert_eq!(kernels_in_use(im2col).isa, ConvIsa::Im2colGemm);
+            assert_eq!(kernels_in_use(Compute::REFERENCE).isa, ConvIsa::Reference);
         });
     }
 }
@@ -273,13 +277,14 @@ fn direct_matches_im2col_path_on_encoder_shapes() {
         b: Option<&Tensor>,
         p: ConvParams,
     ) -> candle_core::Result<Tensor> {
-        set_direct_kernels_enabled(false);
-        let y = conv2d(x, w, b, p);
-        set_direct_kernels_enabled(true);
-        y
+        let p = ConvParams {
+            compute: p.compute.with_kernels(Kernels::Im2col),
+            ..p
+        };
+        conv2d(x, w, b, p)
     }
-    // The backward of `im2col_path`'s op runs after the switch is back on,
-    // so compare forward+backward of direct against candle as well.
+    // forward of direct against im2col, then forward and backward of each
+    // against candle
     let shapes = [
         (3, 30, 41, 32, 3), // R-LAtte f1 / g1
         (2, 32, 39, 32, 3), // 32→32 3×3
@@ -318,12 +323,14 @@ fn direct_matches_im2col_path_on_encoder_shapes() {
             padding: 0,
             relu: c.relu,
             input_grad: true,
+            compute: Compute::F32,
         };
         let direct = conv2d(&x, &w, Some(&b), p).unwrap();
         let other = im2col_path(&x, &w, Some(&b), p).unwrap();
         let e = rel_err(&direct, &other);
         assert!(e <= RTOL, "{c:?}: direct vs im2col forward rel err {e}");
         compare(&c, 1000 + i as u64, conv2d, reference_conv2d);
+        compare(&c, 1100 + i as u64, im2col_path, reference_conv2d);
     }
 }
 
@@ -360,8 +367,9 @@ fn run_pixels(c: &Case, px: &[u8], as_u8: bool, seed: u64) -> Vec<Tensor> {
         padding: 0,
         relu: c.relu,
         input_grad: false,
+        compute: Compute::F32,
     };
-    if as_u8 && c.stride == 2 && direct_kernels_active() {
+    if as_u8 && c.stride == 2 && direct_kernels_available() {
         assert!(
             accepts_u8_input(&x, w.as_tensor(), Some(b.as_tensor()), p),
             "{c:?}: u8 input should run on the direct kernels"

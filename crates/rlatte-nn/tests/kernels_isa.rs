@@ -17,9 +17,9 @@ use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::kernels::{
-    conv2d, cpu_isa, cpu_isa_env_cap, detected_cpu_isa, direct_kernels_active, kernels_in_use,
-    linear, reference_conv2d, set_cpu_isa_cap, uses_fast_path, ConvIsa, ConvParams, CpuIsa,
-    CPU_ISA_ENV,
+    conv2d, cpu_isa, cpu_isa_env_cap, detected_cpu_isa, direct_kernels_available, kernels_in_use,
+    linear, reference_conv2d, set_cpu_isa_cap, uses_fast_path, Compute, ConvIsa, ConvParams,
+    CpuIsa, Kernels, CPU_ISA_ENV,
 };
 use rlatte_nn::{attention_block, reference_attention_block, AttentionParams};
 
@@ -82,8 +82,8 @@ fn cap_lowers_the_level_and_never_raises_it() {
             assert_eq!(got, want, "cap {cap}");
         }
         assert!(got <= detected_cpu_isa());
-        assert_eq!(direct_kernels_active(), got >= CpuIsa::Avx2, "cap {cap}");
-        let isa = kernels_in_use().isa;
+        assert_eq!(direct_kernels_available(), got >= CpuIsa::Avx2, "cap {cap}");
+        let isa = kernels_in_use(Compute::F32).isa;
         let want_isa = match got {
             CpuIsa::Portable => ConvIsa::Im2colGemm,
             CpuIsa::Avx2 => ConvIsa::Avx2,
@@ -124,7 +124,7 @@ fn env_cap_child() {
                 cpu_isa().min(CpuIsa::Avx512),
                 level.min(detected_cpu_isa()).min(CpuIsa::Avx512)
             );
-            assert_eq!(direct_kernels_active(), cpu_isa() >= CpuIsa::Avx2);
+            assert_eq!(direct_kernels_available(), cpu_isa() >= CpuIsa::Avx2);
         }
     }
 }
@@ -207,6 +207,7 @@ fn loss_and_grads(c: &Case, d: &Data, grads: bool) -> (f64, Option<[Vec<f32>; 3]
         padding: 0,
         relu: c.relu,
         input_grad: true,
+        compute: Compute::F32,
     };
     assert!(uses_fast_path(
         x.as_tensor(),
@@ -255,6 +256,7 @@ fn check_case(c: &Case, seed: u64) {
             padding: 0,
             relu: c.relu,
             input_grad: true,
+            compute: Compute::F32,
         };
         let fast = conv2d(&x, &w, Some(&b), p).unwrap();
         let slow = reference_conv2d(&x, &w, Some(&b), p).unwrap();
@@ -306,7 +308,7 @@ fn direct_kernels_match_finite_differences_at_every_level() {
                 CpuIsa::Avx2 => ConvIsa::Avx2,
                 _ => ConvIsa::Avx512,
             };
-            assert_eq!(kernels_in_use().isa, expect);
+            assert_eq!(kernels_in_use(Compute::F32).isa, expect);
             let mut rng = ChaCha8Rng::seed_from_u64(18);
             for i in 0..14 {
                 let stride = if i % 3 == 2 { 2 } else { 1 };
@@ -394,6 +396,7 @@ fn attention_block_and_linear_match_candle_at_every_level() {
         v: (ps[2].as_tensor(), ps[3].as_tensor()),
         h: (ps[4].as_tensor(), ps[5].as_tensor()),
         sigma: ps[6].as_tensor(),
+        compute: Compute::F32,
     };
     let all: Vec<&Var> = [&xf, &xg].into_iter().chain(ps.iter()).collect();
     let run = |fast: bool| -> Vec<Tensor> {
@@ -420,7 +423,13 @@ fn attention_block_and_linear_match_candle_at_every_level() {
             }
             // the dense layer: a batch of 5 (GEMM) and of 1 (dot products)
             for x in [&lx, &lx1] {
-                let y = linear(x.as_tensor(), lw.as_tensor(), Some(lb.as_tensor())).unwrap();
+                let y = linear(
+                    x.as_tensor(),
+                    lw.as_tensor(),
+                    Some(lb.as_tensor()),
+                    Kernels::Fast,
+                )
+                .unwrap();
                 let want = x
                     .as_tensor()
                     .matmul(&lw.as_tensor().t().unwrap())

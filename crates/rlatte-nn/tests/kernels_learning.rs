@@ -6,20 +6,17 @@
 //! The experimental bf16 convolutions (`ConvPrecision::Bf16`) are checked on
 //! the same network: the loss still falls, and stays close to fp32's.
 //!
-//! Own test binary: it flips the process-wide `set_fast_path_enabled` and
-//! `set_conv_precision` switches; `LOCK` runs its tests one at a time.
+//! Each run picks its arithmetic through the `Compute` its convolutions are
+//! given, so the comparisons run side by side in one process.
 
 use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::sync::Mutex;
 
 use rlatte_nn::kernels::{
-    adam_step_tensors, bf16_convs_available, conv2d, fast_path_enabled, set_conv_precision,
-    set_fast_path_enabled, uses_fast_path, AdamStep, ConvParams, ConvPrecision,
+    adam_step_tensors, bf16_convs_available, conv2d, uses_fast_path, AdamStep, Compute, ConvParams,
+    Kernels,
 };
-
-static LOCK: Mutex<()> = Mutex::new(());
 
 struct Net {
     convs: Vec<(Var, Var, ConvParams)>,
@@ -47,7 +44,7 @@ fn init(rng: &mut ChaCha8Rng) -> Vec<Vec<f32>> {
     out
 }
 
-fn build(params: &[Vec<f32>], dev: &Device) -> Net {
+fn build(params: &[Vec<f32>], dev: &Device, compute: Compute) -> Net {
     let mut convs = vec![];
     let chans = [(8usize, 9usize), (8, 8), (8, 8), (8, 8)];
     for (i, (co, ci)) in chans.iter().enumerate() {
@@ -58,6 +55,7 @@ fn build(params: &[Vec<f32>], dev: &Device) -> Net {
             padding: 0,
             relu: true,
             input_grad: i > 0,
+            compute,
         };
         convs.push((w, b, p));
     }
@@ -66,9 +64,15 @@ fn build(params: &[Vec<f32>], dev: &Device) -> Net {
 }
 
 /// Losses of `steps` Adam steps on a fixed batch, regressing to fixed targets.
-fn train(params: &[Vec<f32>], obs: &Tensor, target: &Tensor, steps: usize) -> Vec<f32> {
+fn train(
+    params: &[Vec<f32>],
+    obs: &Tensor,
+    target: &Tensor,
+    steps: usize,
+    compute: Compute,
+) -> Vec<f32> {
     let dev = Device::Cpu;
-    let net = build(params, &dev);
+    let net = build(params, &dev, compute);
     let mut vars: Vec<&Var> = net.convs.iter().flat_map(|(w, b, _)| [w, b]).collect();
     vars.push(&net.fc);
     let moments: Vec<(Tensor, Tensor)> = vars
@@ -130,7 +134,6 @@ fn problem(seed: u64) -> (Vec<Vec<f32>>, Tensor, Tensor) {
 
 #[test]
 fn bf16_convs_still_learn_and_stay_close_to_fp32() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     // Several problems: Adam at lr 1e-2 on a tiny net amplifies rounding
     // (its first steps move each weight by about ±lr whatever the gradient's
     // size, so a rounded gradient near zero can flip a step), so one run's
@@ -142,10 +145,8 @@ fn bf16_convs_still_learn_and_stay_close_to_fp32() {
     let mut later: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
     for seed in 40..48 {
         let (params, obs, target) = problem(seed);
-        let fp32 = train(&params, &obs, &target, 30);
-        set_conv_precision(ConvPrecision::Bf16);
-        let bf16 = train(&params, &obs, &target, 30);
-        set_conv_precision(ConvPrecision::F32);
+        let fp32 = train(&params, &obs, &target, 30, Compute::F32);
+        let bf16 = train(&params, &obs, &target, 30, Compute::BF16);
         assert!(
             bf16[29] < 0.5 * bf16[0],
             "seed {seed}: bf16 training stalled: {bf16:?}"
@@ -193,7 +194,6 @@ fn bf16_convs_still_learn_and_stay_close_to_fp32() {
 
 #[test]
 fn fast_path_leaves_the_first_updates_unchanged() {
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let dev = Device::Cpu;
     let (params, obs, target) = problem(42);
     let w0 = Tensor::from_vec(params[0].clone(), (8, 9, 3, 3), &dev).unwrap();
@@ -202,26 +202,54 @@ fn fast_path_leaves_the_first_updates_unchanged() {
         padding: 0,
         relu: true,
         input_grad: false,
+        compute: Compute::F32,
+    };
+    let p_ref = ConvParams {
+        compute: Compute::REFERENCE,
+        ..p0
     };
 
-    assert!(fast_path_enabled());
     assert!(uses_fast_path(&obs, &w0, None, p0));
-    let fast = train(&params, &obs, &target, 5);
-    set_fast_path_enabled(false);
-    assert!(!uses_fast_path(&obs, &w0, None, p0));
-    let reference = train(&params, &obs, &target, 5);
-    set_fast_path_enabled(true);
+    assert!(!uses_fast_path(&obs, &w0, None, p_ref));
+    let fast = train(&params, &obs, &target, 5, Compute::F32);
+    let reference = train(&params, &obs, &target, 5, Compute::REFERENCE);
+    // the im2col path (no direct kernels) learns the same too
+    let im2col = train(
+        &params,
+        &obs,
+        &target,
+        5,
+        Compute::F32.with_kernels(Kernels::Im2col),
+    );
 
     assert!(
         fast[4] < fast[0],
         "training did not reduce the loss: {fast:?}"
     );
-    for (i, (a, b)) in fast.iter().zip(&reference).enumerate() {
+    for (i, ((a, b), c)) in fast.iter().zip(&reference).zip(&im2col).enumerate() {
         assert!(
             (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
             "step {i}: fast {a} vs reference {b}"
         );
+        assert!(
+            (c - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "step {i}: im2col {c} vs reference {b}"
+        );
     }
+}
+
+#[test]
+fn compute_choices_round_trip_through_their_names_and_ron_defaults() {
+    for k in Kernels::ALL {
+        assert_eq!(k.as_str().parse::<Kernels>().unwrap(), k);
+        assert_eq!(k.to_string().to_uppercase().parse::<Kernels>().unwrap(), k);
+    }
+    let err = "turbo".parse::<Kernels>().unwrap_err().to_string();
+    assert!(err.contains("turbo") && err.contains("im2col"), "{err}");
+    assert_eq!(Compute::default(), Compute::F32);
+    assert!(Kernels::Fast.direct() && Kernels::Fast.fast());
+    assert!(!Kernels::Im2col.direct() && Kernels::Im2col.fast());
+    assert!(!Kernels::Reference.direct() && !Kernels::Reference.fast());
 }
 
 #[test]

@@ -56,17 +56,7 @@ impl Actor {
         action_dim: usize,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let encoder = match (&cfg.observation, obs) {
-            (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(shape)) => {
-                ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
-            }
-            (ObservationConfig::State, AgentObsSpec::State(dim)) => ObsEncoder::State { dim },
-            _ => {
-                return Err(SacError::Config(
-                    "observation config and observation dims disagree (pixels vs state)".into(),
-                ))
-            }
-        };
+        let encoder = ObsEncoder::new(cfg, obs, vb.pp("encoder"))?;
         Self::with_encoder(cfg, encoder, action_dim, vb)
     }
 
@@ -81,6 +71,7 @@ impl Actor {
                 input_dim: encoder.feature_dim(),
                 hidden_dims: cfg.hidden_dims.clone(),
                 output_dim: 2 * action_dim,
+                kernels: cfg.compute.kernels,
                 ..MlpConfig::default()
             },
             vb.pp("mlp"),

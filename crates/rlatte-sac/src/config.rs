@@ -5,6 +5,7 @@
 //! the loop lives here.
 
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig};
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::AdamConfig;
 use serde::{Deserialize, Serialize};
 
@@ -144,6 +145,12 @@ pub struct SacConfig {
     /// 1, plain SAC, by default; more than 1 needs pixels with a random
     /// augmentation).
     pub copies: AugmentedCopies,
+    /// How every network of the agent is computed: the convolutions'
+    /// precision and the kernels (fp32 on the fast kernels by default). Not a
+    /// hyperparameter of the algorithm: handed to the encoders, actor and
+    /// critics when they are built, like the dtype and device of a
+    /// `VarBuilder`. (Absent in configs written before it existed: fp32.)
+    pub compute: Compute,
 }
 
 impl Default for SacConfig {
@@ -179,6 +186,7 @@ impl Default for SacConfig {
             batch_size: 128,
             actor_reuses_critic_trunk: false,
             copies: AugmentedCopies::default(),
+            compute: Compute::default(),
         }
     }
 }
@@ -252,6 +260,7 @@ impl SacConfig {
             batch_size: 128,
             actor_reuses_critic_trunk: false,
             copies: AugmentedCopies::DRQ,
+            compute: Compute::default(),
         }
     }
 

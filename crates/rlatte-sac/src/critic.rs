@@ -27,6 +27,22 @@ pub enum ObsEncoder {
 }
 
 impl ObsEncoder {
+    /// The encoder `cfg.observation` asks for, for observations `obs`,
+    /// computed with `cfg.compute` (trunk under `vb.pp("trunk")`, head under
+    /// `vb.pp("head")`); an error when the config and the observations
+    /// disagree (pixels vs state).
+    pub fn new(cfg: &SacConfig, obs: AgentObsSpec, vb: VarBuilder) -> Result<Self> {
+        match (&cfg.observation, obs) {
+            (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(shape)) => Ok(ObsEncoder::Pixels(
+                Box::new(Encoder::new(&p.encoder, shape, cfg.compute, vb)?),
+            )),
+            (ObservationConfig::State, AgentObsSpec::State(dim)) => Ok(ObsEncoder::State { dim }),
+            _ => Err(crate::SacError::Config(
+                "observation config and observation dims disagree (pixels vs state)".into(),
+            )),
+        }
+    }
+
     /// Trunk output (conv features `[B, D]`, or the state itself).
     pub fn trunk(&self, obs: &Tensor) -> Result<Tensor> {
         match self {
@@ -84,21 +100,12 @@ impl Critic {
         action_dim: usize,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let encoder = match (&cfg.observation, obs) {
-            (ObservationConfig::Pixels(p), AgentObsSpec::Pixels(shape)) => {
-                ObsEncoder::Pixels(Box::new(Encoder::new(&p.encoder, shape, vb.pp("encoder"))?))
-            }
-            (ObservationConfig::State, AgentObsSpec::State(dim)) => ObsEncoder::State { dim },
-            _ => {
-                return Err(crate::SacError::Config(
-                    "observation config and observation dims disagree (pixels vs state)".into(),
-                ))
-            }
-        };
+        let encoder = ObsEncoder::new(cfg, obs, vb.pp("encoder"))?;
         let q = MlpConfig {
             input_dim: encoder.feature_dim() + action_dim,
             hidden_dims: cfg.hidden_dims.clone(),
             output_dim: 1,
+            kernels: cfg.compute.kernels,
             ..MlpConfig::default()
         };
         let q1 = Mlp::new(&q, vb.pp("q1"))?;

@@ -577,3 +577,66 @@ fn act_on_the_pool_gives_the_actors_own_action() {
     let nested = rayon::scope(|_| a.act(ObsRef::Pixels(&obs), true).unwrap());
     assert_eq!(nested, here);
 }
+
+#[test]
+fn each_agent_computes_as_its_config_says_side_by_side() {
+    // Two agents with the same seed in one process, one on the fast
+    // kernels and one on candle's own ops (`SacConfig::compute`): the same
+    // losses up to fp32 rounding, whatever the other agent runs; a third on
+    // bf16 convolutions trains too and keeps its choice in its config.
+    use rlatte_nn::kernels::Compute;
+    let shape = PixelShape {
+        channels: 9,
+        height: 24,
+        width: 24,
+    };
+    for encoder in [
+        tiny_pixel(),
+        EncoderConfig::RLatte(RLatteConfig {
+            frame_filters: 3,
+            num_filters: 4,
+            num_layers: 2,
+            feature_dim: 6,
+            ..RLatteConfig::default()
+        }),
+    ] {
+        let build = |compute: Compute| {
+            // small steps: Adam moves each weight by about ±lr whatever the
+            // gradient's size, so at lr 1e-3 a rounding-sized gradient can
+            // flip a step and the runs drift apart by a few per cent
+            let slow = rlatte_nn::AdamConfig {
+                lr: 1e-6,
+                ..rlatte_nn::AdamConfig::default()
+            };
+            let cfg = SacConfig {
+                compute,
+                critic_optimizer: slow,
+                actor_optimizer: slow,
+                alpha_optimizer: slow,
+                ..pixel_cfg(encoder)
+            };
+            SacAgent::new(&cfg, AgentObsSpec::Pixels(shape), 2, 5, &DEV).unwrap()
+        };
+        let (mut fast, mut reference, mut bf16) = (
+            build(Compute::F32),
+            build(Compute::REFERENCE),
+            build(Compute::BF16),
+        );
+        assert_eq!(reference.config().compute, Compute::REFERENCE);
+        assert_eq!(bf16.config().compute, Compute::BF16);
+        for s in 0..3 {
+            let batch = pixel_batch(4, shape, 2, 30 + s);
+            let a = fast.update(&batch).unwrap();
+            let b = reference.update(&batch).unwrap();
+            let c = bf16.update(&batch).unwrap();
+            let rel = (a.critic_loss - b.critic_loss).abs() / b.critic_loss.abs().max(1e-3);
+            assert!(
+                rel < 1e-4,
+                "update {s}: fast {} vs reference {}",
+                a.critic_loss,
+                b.critic_loss
+            );
+            assert!(c.critic_loss.is_finite(), "bf16 update {s}: {c:?}");
+        }
+    }
+}

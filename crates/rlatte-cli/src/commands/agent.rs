@@ -1,8 +1,8 @@
 //! Loading a trained agent from a run folder (its latest checkpoint, without
 //! the replay) and acting with it episode by episode through rlatte-envs'
 //! episode runner, which stacks frames the way the trainer does.
-//! Shared by `eval`, `attention` and `collect`; the convolutions run at the
-//! precision the run trained with (`compute.conv_precision`).
+//! Shared by `eval`, `attention` and `collect`; the agent computes as the
+//! run's configuration says (`sac.compute`: the precision it trained with).
 
 use crate::config::{load_run_config, ExperimentConfig};
 use crate::envs;
@@ -51,8 +51,10 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
     let rlatte_sac::LoadedCheckpoint { meta, tensors, .. } =
         read_checkpoint_agent(&ckpt, device)
             .with_context(|| format!("cannot read checkpoint {}", ckpt.display()))?;
-    // act with the arithmetic the run trained with
-    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
+    // act with the arithmetic the run's config.ron gives (checkpoints written
+    // before `sac.compute` existed say fp32 whatever the run trained with)
+    let mut meta = meta;
+    meta.sac.compute = cfg.sac.compute;
     let env = envs::build_with(&cfg, render)?;
     let spec = env.spec().clone();
     let k = meta.train.replay.frame_stack;

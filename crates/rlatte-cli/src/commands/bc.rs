@@ -112,6 +112,9 @@ impl BcArgs {
             seeds: (self.first_seed..self.first_seed + self.seeds).collect(),
             eval_episodes: self.eval_episodes,
             eval_every_epochs: self.eval_every.unwrap_or(d.eval_every_epochs),
+            compute: d
+                .compute
+                .with_precision(self.conv_precision.unwrap_or(d.compute.precision)),
             ..d
         };
         cfg.validate()?;
@@ -283,11 +286,10 @@ fn env_config(args: &BcArgs) -> Result<Option<ExperimentConfig>> {
 /// Run `rlatte bc`.
 pub fn run(args: &BcArgs) -> Result<()> {
     let cfg = args.config()?;
-    if let Some(p) = args.conv_precision {
-        rlatte_nn::kernels::set_conv_precision(p);
-        if p == rlatte_nn::kernels::ConvPrecision::Bf16 && !rlatte_nn::kernels::bf16_convs_available() {
-            tracing::warn!("bf16 convolutions need AMX-BF16; this CPU runs them in fp32");
-        }
+    if cfg.compute.precision == rlatte_nn::kernels::ConvPrecision::Bf16
+        && !rlatte_nn::kernels::bf16_convs_available()
+    {
+        tracing::warn!("bf16 convolutions need AMX-BF16; this CPU runs them in fp32");
     }
     let data = ReplayDataset::load(&args.data)
         .with_context(|| format!("cannot use {} as a dataset", args.data.display()))?;
@@ -337,7 +339,14 @@ pub fn run(args: &BcArgs) -> Result<()> {
     let action_dim = data.action_dim();
     let mut params = 0usize;
     let mut build = |seed: u64| -> rlatte_bc::Result<Box<dyn BcPolicy>> {
-        let p = SacBcPolicy::for_architecture(cfg.architecture, input, action_dim, seed, &device)?;
+        let p = SacBcPolicy::for_architecture(
+            cfg.architecture,
+            input,
+            action_dim,
+            seed,
+            cfg.compute,
+            &device,
+        )?;
         params = p.num_params();
         Ok(Box::new(p))
     };

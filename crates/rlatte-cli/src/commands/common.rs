@@ -98,7 +98,7 @@ impl ExperimentFlags {
         if let Some(p) = self.conv_precision {
             let ident = ron::to_string(&p).map_err(|e| anyhow!("--conv-precision: {e}"))?;
             req.flags
-                .set("--conv-precision", "compute.conv_precision", ident);
+                .set("--conv-precision", "sac.compute.precision", ident);
         }
         if let Some(s) = self.env_steps {
             req.flags

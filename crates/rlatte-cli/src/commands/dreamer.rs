@@ -313,7 +313,7 @@ fn drive(
         tensorboard,
         error: None,
     };
-    run.record_machine(start)?;
+    run.record_machine(start, cfg.dreamer.compute)?;
     let mut sink = Sink {
         root: run.checkpoints(),
     };

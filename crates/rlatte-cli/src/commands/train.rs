@@ -340,7 +340,6 @@ pub fn fresh(
     // Everything that can be checked is checked before the run folder exists.
     let mut env = envs::build(cfg)?;
     let mut eval_env = envs::build(cfg)?;
-    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
     let mut trainer = Trainer::new(&cfg.sac, &cfg.train, env.spec(), device)
         .context("the configuration does not fit the environment")?;
     let run = RunDir::create(dir)?;
@@ -399,8 +398,11 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
             dir.display()
         )
     })?;
-    let ckpt = read_checkpoint_dir(&latest, device)
+    let mut ckpt = read_checkpoint_dir(&latest, device)
         .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    // compute as config.ron says (a checkpoint written before `sac.compute`
+    // existed says fp32, whatever the run trained with)
+    ckpt.meta.sac.compute = cfg.sac.compute;
     let start = ckpt.meta.trainer.counter.env_steps();
     // The final checkpoint follows the last evaluation, a periodic one precedes
     // the evaluation at its step: keep that row only when it was done.
@@ -422,7 +424,6 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
     }
     let mut env = envs::build(&cfg)?;
     let mut eval_env = envs::build(&cfg)?;
-    rlatte_nn::kernels::set_conv_precision(cfg.compute.conv_precision);
     let mut trainer = Trainer::resume(ckpt, env.spec(), device)
         .context("the checkpoint does not fit the environment")?;
     trainer.set_total_env_steps(cfg.train.total_env_steps);
@@ -494,7 +495,7 @@ fn drive(
     let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), eval_keep)?;
     let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed.map(|r| r.env_step))?;
     let start = resumed.map_or(0, |r| r.env_step);
-    run.record_machine(start)?;
+    run.record_machine(start, cfg.sac.compute)?;
     let updates = trainer.agent().updates();
     let tensorboard = if cfg.log.tensorboard {
         Some(open_tensorboard(run, resumed.map(|r| r.env_step))?)

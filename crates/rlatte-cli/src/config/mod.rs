@@ -178,14 +178,14 @@ impl Default for LogSection {
     }
 }
 
-/// How the numbers are computed (not what is computed).
+/// Where a `config.ron` written before `sac.compute` existed kept the
+/// convolutions' precision (`compute: (conv_precision: Bf16)` at the top
+/// level). Read only: [`ExperimentConfig`]'s loaders move it into
+/// `sac.compute.precision`, and it is never written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
-pub struct ComputeSection {
-    /// Arithmetic of the convolutions: `F32` (default) or the experimental
-    /// `Bf16` (AMX; see `rlatte_nn::kernels::ConvPrecision`). `train` (fresh
-    /// or resumed) applies it; `eval`, `collect` and `attention` always run
-    /// fp32.
+pub struct LegacyComputeSection {
+    /// The precision those runs trained with.
     pub conv_precision: rlatte_nn::kernels::ConvPrecision,
 }
 
@@ -203,10 +203,23 @@ pub struct ExperimentConfig {
     pub train: TrainConfig,
     /// Logging.
     pub log: LogSection,
-    /// Arithmetic choices (absent in run folders written before it existed:
-    /// then fp32).
-    #[serde(default)]
-    pub compute: ComputeSection,
+    /// The old home of the convolutions' precision, read from run folders
+    /// written before `sac.compute` existed and moved there on load (see
+    /// [`LegacyComputeSection`]); always `None` after loading, never written.
+    #[serde(
+        default,
+        rename = "compute",
+        skip_serializing,
+        deserialize_with = "present"
+    )]
+    pub legacy_compute: Option<LegacyComputeSection>,
+}
+
+/// An optional field written without `Some(…)` (as the old files have it).
+fn present<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<LegacyComputeSection>, D::Error> {
+    LegacyComputeSection::deserialize(d).map(Some)
 }
 
 /// An impossible value: the dotted path of the field and what is wrong.
@@ -382,11 +395,35 @@ impl ExperimentConfig {
         } else {
             format!("{base}-k{}m{}", copies.target, copies.critic)
         };
-        match (self.compute.conv_precision, self.encoder_kind()) {
+        match (self.sac.compute.precision, self.encoder_kind()) {
             // a state agent has no convolutions: the precision changes nothing
             (rlatte_nn::kernels::ConvPrecision::F32, _) | (_, EncoderKind::State) => base,
             (rlatte_nn::kernels::ConvPrecision::Bf16, _) => format!("{base}-bf16"),
         }
+    }
+
+    /// Move an old top-level `compute: (conv_precision: …)` into
+    /// `sac.compute.precision`. Where both are given and disagree, the
+    /// problem, at the old field.
+    fn migrate_legacy_compute(&mut self) -> Vec<Invalid> {
+        let Some(old) = self.legacy_compute.take() else {
+            return Vec::new();
+        };
+        let default = rlatte_nn::kernels::ConvPrecision::default();
+        let new = self.sac.compute.precision;
+        if new != default && new != old.conv_precision {
+            return vec![Invalid {
+                path: "compute.conv_precision".into(),
+                message: format!(
+                    "says {} but sac.compute.precision says {new}; keep only \
+                     sac.compute.precision (the old top-level `compute` section is \
+                     read only from run folders written before it moved)",
+                    old.conv_precision
+                ),
+            }];
+        }
+        self.sac.compute.precision = old.conv_precision;
+        Vec::new()
     }
 
     /// Pretty RON of the whole configuration.
@@ -419,8 +456,9 @@ impl FlagOverrides {
 pub struct ConfigErrors(pub Vec<LocatedError>);
 
 fn finish(layers: Layers) -> Result<(ExperimentConfig, Layers), ConfigErrors> {
-    let cfg: ExperimentConfig = layers.deserialize().map_err(|e| ConfigErrors(vec![e]))?;
-    let invalid = cfg.validate();
+    let mut cfg: ExperimentConfig = layers.deserialize().map_err(|e| ConfigErrors(vec![e]))?;
+    let mut invalid = cfg.migrate_legacy_compute();
+    invalid.extend(cfg.validate());
     if !invalid.is_empty() {
         return Err(ConfigErrors(
             invalid
@@ -723,26 +761,55 @@ mod tests {
 
     #[test]
     fn conv_precision_defaults_to_f32_and_old_run_configs_still_load() {
-        use rlatte_nn::kernels::ConvPrecision;
+        use rlatte_nn::kernels::{Compute, ConvPrecision};
         let c = compose(&Request::default()).unwrap().0;
-        assert_eq!(c.compute.conv_precision, ConvPrecision::F32);
+        assert_eq!(c.sac.compute, Compute::F32);
         let mut req = Request::default();
         req.flags
-            .set("--conv-precision", "compute.conv_precision", "Bf16".into());
+            .set("--conv-precision", "sac.compute.precision", "Bf16".into());
         let b = compose(&req).unwrap().0;
-        assert_eq!(b.compute.conv_precision, ConvPrecision::Bf16);
+        assert_eq!(b.sac.compute, Compute::BF16);
         assert_eq!(c.label(), "rlatte");
         assert_eq!(b.label(), "rlatte-bf16", "bf16 runs get their own curve");
-        // a config.ron written before `compute` existed
+        let text = c.to_ron().unwrap();
+        assert!(
+            !text.contains("conv_precision"),
+            "the old field is never written"
+        );
+        // a config.ron written before `compute` existed at all: fp32
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("config.ron");
-        let text = c.to_ron().unwrap();
-        let start = text.find("compute:").expect("compute section written");
+        let start = text.find("compute:").expect("sac.compute written");
         let end = start + text[start..].find(')').unwrap() + 2;
-        std::fs::write(&p, format!("{}{}", &text[..start], &text[end..])).unwrap();
+        let without = format!("{}{}", &text[..start], &text[end..]);
+        std::fs::write(&p, &without).unwrap();
         let old = load_run_config(&p).unwrap();
-        assert_eq!(old.compute.conv_precision, ConvPrecision::F32);
         assert_eq!(old.sac, c.sac);
+        // one written when the precision sat at the top level: moved into sac
+        let last = without.rfind(')').unwrap();
+        let top = format!(
+            "{}    compute: (conv_precision: Bf16),\n{}",
+            &without[..last],
+            &without[last..]
+        );
+        std::fs::write(&p, &top).unwrap();
+        let old = load_run_config(&p).unwrap();
+        assert_eq!(old.sac.compute.precision, ConvPrecision::Bf16);
+        assert_eq!(old.legacy_compute, None);
+        assert_eq!(
+            old.label(),
+            "rlatte-bf16",
+            "an old bf16 run keeps its label"
+        );
+        // both forms, disagreeing: an error naming the old field
+        let both = top.replace(
+            "compute: (conv_precision: Bf16)",
+            "compute: (conv_precision: F32)",
+        );
+        let both = both.replacen("sac: (", "sac: (compute: (precision: Bf16), ", 1);
+        std::fs::write(&p, &both).unwrap();
+        let e = load_run_config(&p).unwrap_err().to_string();
+        assert!(e.contains("compute.conv_precision"), "{e}");
     }
 
     /// Every truncation and 512 random corruptions of a SAC run's config.ron,

@@ -10,6 +10,7 @@ use candle_core::{DType, Device, FloatDType, Shape, Tensor};
 use rlatte_encoder::{
     Encoder, EncoderConfig, PixelEncoderConfig, PixelShape, RLatteConfig, Variant,
 };
+use rlatte_nn::kernels::Compute;
 use rlatte_nn::ParamGroup;
 
 /// Batch size of the fixture inputs.
@@ -52,7 +53,7 @@ pub fn cases() -> Vec<(String, EncoderConfig, u64)> {
 /// their constant init with fixed formulas, so the fixtures exercise them.
 pub fn build(cfg: &EncoderConfig, seed: u64) -> (ParamGroup, Encoder) {
     let g = ParamGroup::new(seed, &Device::Cpu);
-    let enc = Encoder::new(cfg, obs_shape(), g.vb()).unwrap();
+    let enc = Encoder::new(cfg, obs_shape(), Compute::F32, g.vb()).unwrap();
     for (name, var) in g.named_vars() {
         let n = var.elem_count();
         let vals: Option<Vec<f32>> = if name.ends_with("sigma") {

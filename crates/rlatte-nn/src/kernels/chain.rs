@@ -24,7 +24,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Error, Layout, Result, Shape, St
 use super::conv_cpu::GradMask;
 use super::conv_op::{f32_slice, input_slice, FastConv2d, Input};
 use super::im2col::ConvGeom;
-use super::{conv_precision, fast_path_enabled, ConvParams};
+use super::ConvParams;
 
 /// One layer of a [`conv_chain`].
 #[derive(Debug, Clone, Copy)]
@@ -33,9 +33,9 @@ pub struct ChainLayer<'a> {
     pub weight: &'a Tensor,
     /// `[C_out]`.
     pub bias: &'a Tensor,
-    /// Stride, padding, ReLU, and (first layer only) whether the chain's
-    /// input needs a gradient; `input_grad` of the later layers is ignored
-    /// (their inputs are inside the chain).
+    /// Stride, padding, ReLU, precision and kernels, and (first layer only)
+    /// whether the chain's input needs a gradient; `input_grad` of the later
+    /// layers is ignored (their inputs are inside the chain).
     pub params: ConvParams,
 }
 
@@ -65,7 +65,6 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
         }
         return if flat { y.flatten_from(1) } else { Ok(y) };
     };
-    let precision = conv_precision();
     let isa = super::isa::vector_isa();
     let convs: Vec<FastConv2d> = geoms
         .iter()
@@ -75,7 +74,8 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
             geom,
             relu: l.params.relu,
             input_grad: i > 0 || l.params.input_grad,
-            precision,
+            precision: l.params.compute.precision,
+            direct: l.params.compute.kernels.direct(),
             isa,
         })
         .collect();
@@ -104,7 +104,7 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
 /// The geometry of every layer when the whole chain can run on the fast
 /// CPU kernels.
 fn fast_geometries(x: &Tensor, layers: &[ChainLayer<'_>]) -> Option<Vec<ConvGeom>> {
-    if !fast_path_enabled() || !x.device().is_cpu() {
+    if !x.device().is_cpu() || layers.iter().any(|l| !l.params.compute.kernels.fast()) {
         return None;
     }
     let (batch, mut c, mut h, mut w) = x.dims4().ok()?;

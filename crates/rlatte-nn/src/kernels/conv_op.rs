@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Storage, 
 use super::conv_cpu::{backward, forward, ConvGrads, GradMask};
 use super::im2col::ConvGeom;
 use super::isa::CpuIsa;
-use super::ConvPrecision;
+use super::{ConvPrecision, InputElem};
 
 /// The custom op: geometry fixed at construction, ReLU optionally fused.
 #[derive(Debug, Clone, Copy)]
@@ -16,8 +16,11 @@ pub(crate) struct FastConv2d {
     pub input_grad: bool,
     /// Fixed when the op is built, so forward and backward agree.
     pub precision: ConvPrecision,
-    /// The instruction-set level of the fp32 kernels ([`super::isa`]),
-    /// fixed when the op is built like `precision`.
+    /// Whether the direct kernels may run ([`super::Kernels::Fast`]);
+    /// otherwise im2col + sgemm. Fixed when the op is built.
+    pub direct: bool,
+    /// The instruction-set level of the kernels ([`super::isa`]), fixed
+    /// when the op is built like `precision`.
     pub isa: CpuIsa,
 }
 
@@ -40,6 +43,49 @@ impl Input<'_> {
 }
 
 impl FastConv2d {
+    /// The level the fp32 kernels get: `isa`, or with the direct kernels
+    /// off the portable level (they use it only to pick the direct kernels).
+    fn fp32_isa(&self) -> CpuIsa {
+        if self.direct {
+            self.isa
+        } else {
+            CpuIsa::Portable
+        }
+    }
+
+    /// The AMX kernels at this op's level (they fall back to the fp32 ones).
+    #[cfg(target_arch = "x86_64")]
+    fn amx_forward<T: InputElem>(&self, x: &[T], w: &[f32], b: &[f32]) -> Vec<f32> {
+        super::amx::forward_at(self.isa, self.direct, &self.geom, x, w, b, self.relu)
+    }
+
+    /// The backward of [`FastConv2d::amx_forward`].
+    #[cfg(target_arch = "x86_64")]
+    fn amx_backward<T: InputElem>(
+        &self,
+        x: &[T],
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        need: GradMask,
+    ) -> ConvGrads {
+        let (g, relu) = (&self.geom, self.relu);
+        super::amx::backward_at(self.isa, self.direct, g, x, w, y, dy, relu, need)
+    }
+
+    /// The fp32 backward (direct kernels where `direct` and the geometry
+    /// allow, im2col + sgemm otherwise).
+    fn fp32_backward(
+        &self,
+        x: &[f32],
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        need: GradMask,
+    ) -> ConvGrads {
+        backward(self.fp32_isa(), &self.geom, x, w, y, dy, self.relu, need)
+    }
+
     // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels
     // themselves where AMX cannot (geometry, CPU, tile permission). A u8
     // input (stride 2, no input gradient) goes to the AMX kernels with
@@ -50,12 +96,10 @@ impl FastConv2d {
             Input::U8(x) => {
                 #[cfg(target_arch = "x86_64")]
                 if self.precision == ConvPrecision::Bf16 {
-                    return Ok(super::amx::forward_at(
-                        self.isa, &self.geom, x, w, b, self.relu,
-                    ));
+                    return Ok(self.amx_forward(x, w, b));
                 }
                 #[cfg(target_arch = "x86_64")]
-                if super::direct::supports(&self.geom, self.isa) {
+                if super::direct::supports(&self.geom, self.fp32_isa()) {
                     if let Some(y) =
                         super::direct::forward(self.isa, &self.geom, x, w, b, self.relu)
                     {
@@ -65,16 +109,14 @@ impl FastConv2d {
                 // (not built this way below AVX2, see `super::conv2d`; the
                 // conversion is there for a cap lowered in between)
                 let x: Vec<f32> = x.iter().map(|&v| f32::from(v)).collect();
-                return Ok(forward(self.isa, &self.geom, &x, w, b, self.relu));
+                return Ok(forward(self.fp32_isa(), &self.geom, &x, w, b, self.relu));
             }
         };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return Ok(super::amx::forward_at(
-                self.isa, &self.geom, x, w, b, self.relu,
-            ));
+            return Ok(self.amx_forward(x, w, b));
         }
-        Ok(forward(self.isa, &self.geom, x, w, b, self.relu))
+        Ok(forward(self.fp32_isa(), &self.geom, x, w, b, self.relu))
     }
 
     pub(crate) fn backward(
@@ -91,12 +133,10 @@ impl FastConv2d {
                 let need = GradMask { dx: false, ..need };
                 #[cfg(target_arch = "x86_64")]
                 if self.precision == ConvPrecision::Bf16 {
-                    return Ok(super::amx::backward_at(
-                        self.isa, &self.geom, x, w, y, dy, self.relu, need,
-                    ));
+                    return Ok(self.amx_backward(x, w, y, dy, need));
                 }
                 #[cfg(target_arch = "x86_64")]
-                if super::direct::supports(&self.geom, self.isa) {
+                if super::direct::supports(&self.geom, self.fp32_isa()) {
                     if let Some(grads) =
                         super::direct::backward(self.isa, &self.geom, x, w, y, dy, self.relu, need)
                     {
@@ -104,18 +144,14 @@ impl FastConv2d {
                     }
                 }
                 let x: Vec<f32> = x.iter().map(|&v| f32::from(v)).collect();
-                return Ok(backward(
-                    self.isa, &self.geom, &x, w, y, dy, self.relu, need,
-                ));
+                return Ok(self.fp32_backward(&x, w, y, dy, need));
             }
         };
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
-            return Ok(super::amx::backward_at(
-                self.isa, &self.geom, x, w, y, dy, self.relu, need,
-            ));
+            return Ok(self.amx_backward(x, w, y, dy, need));
         }
-        Ok(backward(self.isa, &self.geom, x, w, y, dy, self.relu, need))
+        Ok(self.fp32_backward(x, w, y, dy, need))
     }
 }
 

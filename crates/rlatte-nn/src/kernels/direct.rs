@@ -88,22 +88,12 @@ pub(crate) fn pointwise(
     }
 }
 
-use std::sync::atomic::{AtomicBool, Ordering};
-
-static ENABLED: AtomicBool = AtomicBool::new(true);
-
-/// Switch the direct kernels on or off for the whole process (on by
-/// default). Off, stride-1 convolutions take the im2col + sgemm path too: for
-/// A/B comparisons of speed and results.
-pub fn set_direct_kernels_enabled(enabled: bool) {
-    ENABLED.store(enabled, Ordering::Relaxed);
-}
-
-/// Whether the direct kernels are switched on (see
-/// [`set_direct_kernels_enabled`]) and run at the current instruction-set
-/// level ([`super::cpu_isa`]: AVX2 + FMA or better).
-pub fn direct_kernels_active() -> bool {
-    ENABLED.load(Ordering::Relaxed) && runs_at(super::isa::vector_isa())
+/// Whether the direct kernels can run here: x86-64 with AVX2 + FMA or
+/// better at the instruction-set level in force ([`super::cpu_isa`]). A
+/// convolution built with [`super::Kernels::Fast`] runs them where they fit
+/// its geometry.
+pub fn direct_kernels_available() -> bool {
+    runs_at(super::isa::vector_isa())
 }
 
 /// Whether the direct kernels run at `isa` on this CPU (x86-64, AVX2 + FMA
@@ -113,18 +103,14 @@ fn runs_at(isa: CpuIsa) -> bool {
 }
 
 /// Whether the direct forward runs for `g` at `isa`: a K×K kernel with
-/// K > 1, stride 1 or 2, no padding, switched on, and AVX2 + FMA or better.
+/// K > 1, stride 1 or 2, no padding, and AVX2 + FMA or better (the caller
+/// checks that its [`super::Kernels`] allow them).
 /// A 1×1 convolution is already a plain GEMM on the NCHW sample, which the
 /// sgemm path runs faster (measured side by side in
 /// `benches/benches/kernels.rs`). So is a deep layer with few output
 /// positions ([`prefers_gemm`]).
 pub(crate) fn supports(g: &super::im2col::ConvGeom, isa: CpuIsa) -> bool {
-    g.k > 1
-        && (g.stride == 1 || g.stride == 2)
-        && g.pad == 0
-        && !prefers_gemm(g)
-        && ENABLED.load(Ordering::Relaxed)
-        && runs_at(isa)
+    g.k > 1 && (g.stride == 1 || g.stride == 2) && g.pad == 0 && !prefers_gemm(g) && runs_at(isa)
 }
 
 /// A layer the direct kernels are not made for: under 64 output positions

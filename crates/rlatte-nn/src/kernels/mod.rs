@@ -1,7 +1,10 @@
 //! Convolution entry point used by every conv layer of rlatte, and the place
 //! where the fast CPU kernels plug in.
 //!
-//! [`conv2d`] is the one function layers call. On the CPU with f32 tensors it
+//! [`conv2d`] is the one function layers call. How it computes is part of
+//! its arguments: [`ConvParams::compute`] (a [`Compute`]: precision and
+//! [`Kernels`]), carried by the layer that calls it; there is no
+//! process-wide switch. On the CPU with f32 tensors and fast kernels it
 //! runs a candle custom op (`conv_op`) whose forward and backward are our own
 //! im2col + sgemm kernels (`conv_cpu`), with the bias and ReLU fused and no
 //! input gradient when [`ConvParams::input_grad`] is false. On other devices
@@ -11,8 +14,8 @@
 //! forward pass on the rayon pool, so its many short parallel regions fork
 //! from a worker.
 //!
-//! Unpadded K×K convolutions of stride 1 and 2 (K > 1) run the direct
-//! kernels of `direct` instead, in AVX-512 or AVX2 + FMA: no im2col, no
+//! Unpadded K×K convolutions of stride 1 and 2 (K > 1) run, with
+//! [`Kernels::Fast`], the direct kernels of `direct` instead, in AVX-512 or AVX2 + FMA: no im2col, no
 //! col2im (except deep layers with few output positions, which the im2col
 //! path runs faster, several samples per GEMM).
 //!
@@ -34,6 +37,7 @@
 #[cfg(target_arch = "x86_64")]
 mod amx;
 mod chain;
+mod compute;
 mod conv_cpu;
 mod conv_op;
 mod conv_transpose;
@@ -46,15 +50,14 @@ mod optim;
 pub(crate) mod sgemm;
 mod workers;
 
-use std::sync::atomic::{AtomicBool, Ordering};
-
 use candle_core::{DType, Result, Tensor};
 
 pub use chain::{conv_chain, ChainLayer};
+pub use compute::{Compute, ConvPrecision, Kernels};
 use conv_op::FastConv2d;
 pub use conv_transpose::{conv_transpose2d, conv_transpose2d_bias};
+pub use direct::direct_kernels_available;
 pub(crate) use direct::pointwise;
-pub use direct::{direct_kernels_active, set_direct_kernels_enabled};
 pub use elu::elu;
 use im2col::ConvGeom;
 pub(crate) use isa::vector_isa;
@@ -120,6 +123,8 @@ pub struct ConvParams {
     /// Whether the input needs a gradient. False for the first layer, whose
     /// input is the observation: the kernel then skips that backward pass.
     pub input_grad: bool,
+    /// Precision and kernels ([`Compute::default`]: fp32, fast kernels).
+    pub compute: Compute,
 }
 
 /// `relu?(conv2d(x, w) + b)` for `x: [B, C_in, H, W]`, `w: [C_out, C_in, K, K]`,
@@ -156,7 +161,8 @@ fn conv2d_at(
                 geom,
                 relu: p.relu,
                 input_grad: p.input_grad,
-                precision: conv_precision(),
+                precision: p.compute.precision,
+                direct: p.compute.kernels.direct(),
                 isa,
             };
             let x = if p.input_grad {
@@ -172,76 +178,6 @@ fn conv2d_at(
             x.apply_op3(&w, &b, op)
         }
         None => reference_conv2d(x, w, b, p),
-    }
-}
-
-/// Arithmetic of the fast CPU convolutions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-pub enum ConvPrecision {
-    /// fp32 everywhere (the default).
-    #[default]
-    F32,
-    /// Experimental: inputs, weights and output gradients rounded to bf16
-    /// (round to nearest even), products accumulated in fp32, on the AMX
-    /// tile unit, for the unpadded convolutions of stride 1 and those of
-    /// stride 2 with at least 16 outputs; bias, ReLU and everything outside
-    /// the convolutions stay fp32. Other convolutions, and
-    /// CPUs without AMX-BF16 (or a kernel that refuses the tile state), run
-    /// fp32. Learning with it was compared with fp32 on short SAC:Pixel
-    /// runs and on behaviour cloning (docs/results.md); it stays opt-in.
-    Bf16,
-}
-
-impl ConvPrecision {
-    /// Every precision, the default first.
-    pub const ALL: [ConvPrecision; 2] = [ConvPrecision::F32, ConvPrecision::Bf16];
-
-    /// The lower-case name (`f32`, `bf16`), as on command lines.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ConvPrecision::F32 => "f32",
-            ConvPrecision::Bf16 => "bf16",
-        }
-    }
-}
-
-impl std::fmt::Display for ConvPrecision {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for ConvPrecision {
-    type Err = crate::NnError;
-
-    /// `f32` or `bf16` (any case).
-    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
-        ConvPrecision::ALL
-            .into_iter()
-            .find(|p| p.as_str().eq_ignore_ascii_case(s.trim()))
-            .ok_or_else(|| crate::NnError::InvalidConfig {
-                field: "conv_precision",
-                reason: format!("unknown precision `{s}`; use f32 or bf16"),
-            })
-    }
-}
-
-/// Process-wide precision of the fast conv path (fp32 unless changed).
-static PRECISION: AtomicBool = AtomicBool::new(false);
-
-/// Set the precision of every fast conv built from now on, process-wide
-/// ([`ConvPrecision::F32`] by default). An op keeps the precision it was
-/// built with for its backward.
-pub fn set_conv_precision(precision: ConvPrecision) {
-    PRECISION.store(precision == ConvPrecision::Bf16, Ordering::Relaxed);
-}
-
-/// The precision set by [`set_conv_precision`].
-pub fn conv_precision() -> ConvPrecision {
-    if PRECISION.load(Ordering::Relaxed) {
-        ConvPrecision::Bf16
-    } else {
-        ConvPrecision::F32
     }
 }
 
@@ -281,6 +217,8 @@ pub enum ConvIsa {
     Avx2,
     /// im2col and the `gemm` crate's own runtime-dispatched GEMM.
     Im2colGemm,
+    /// candle's own conv2d ([`Kernels::Reference`]).
+    Reference,
 }
 
 impl std::fmt::Display for ConvIsa {
@@ -290,17 +228,26 @@ impl std::fmt::Display for ConvIsa {
             ConvIsa::Avx512 => "avx512",
             ConvIsa::Avx2 => "avx2",
             ConvIsa::Im2colGemm => "im2col-gemm",
+            ConvIsa::Reference => "candle",
         })
     }
 }
 
-/// What the fast convolutions run in this process now, given the precision
-/// set by [`set_conv_precision`] and this CPU.
-pub fn kernels_in_use() -> KernelsInUse {
-    let bf16 = conv_precision() == ConvPrecision::Bf16 && bf16_convs_available();
+/// What the convolutions of a layer built with `compute` run on this CPU
+/// (at the instruction-set level in force, [`cpu_isa`]). With
+/// [`Kernels::Reference`] that is candle's own conv2d, reported as
+/// [`ConvIsa::Reference`].
+pub fn kernels_in_use(compute: Compute) -> KernelsInUse {
+    if !compute.kernels.fast() {
+        return KernelsInUse {
+            isa: ConvIsa::Reference,
+            precision: ConvPrecision::F32,
+        };
+    }
+    let bf16 = compute.precision == ConvPrecision::Bf16 && bf16_convs_available();
     let isa = if bf16 {
         ConvIsa::Amx
-    } else if direct_kernels_active() {
+    } else if compute.kernels.direct() && direct_kernels_available() {
         if vector_isa() >= CpuIsa::Avx512 {
             ConvIsa::Avx512
         } else {
@@ -320,12 +267,13 @@ pub fn kernels_in_use() -> KernelsInUse {
 }
 
 /// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]`: the product of
-/// [`crate::Linear`]. On the CPU with f32 operands (and the fast path on) it
+/// [`crate::Linear`]. On the CPU with f32 operands and fast `kernels` it
 /// runs our dense op: the inner dimension split across threads when the
 /// output is small, dot products for a batch of a few rows, and only the
-/// gradients that are needed. Otherwise candle's `matmul`.
-pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let fast = fast_path_enabled()
+/// gradients that are needed. Otherwise ([`Kernels::Reference`], other
+/// devices and dtypes) candle's `matmul`.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, kernels: Kernels) -> Result<Tensor> {
+    let fast = kernels.fast()
         && x.rank() == 2
         && [Some(x), Some(w), b]
             .into_iter()
@@ -397,22 +345,6 @@ pub(crate) unsafe fn written_by<T: Copy>(
     v
 }
 
-/// Process-wide switch of the fast conv path (on by default).
-static FAST_PATH: AtomicBool = AtomicBool::new(true);
-
-/// Turn the fast CPU path on or off for the whole process (it is on by
-/// default). Off, [`conv2d`] always runs [`reference_conv2d`] and [`linear`]
-/// candle's `matmul`: for A/B comparisons of learning and speed. Affects
-/// every thread.
-pub fn set_fast_path_enabled(enabled: bool) {
-    FAST_PATH.store(enabled, Ordering::Relaxed);
-}
-
-/// Whether the fast CPU path is switched on (see [`set_fast_path_enabled`]).
-pub fn fast_path_enabled() -> bool {
-    FAST_PATH.load(Ordering::Relaxed)
-}
-
 /// Whether [`conv2d`] takes the fast path for these operands at `isa`, and
 /// its geometry.
 fn fast_geometry(
@@ -422,7 +354,7 @@ fn fast_geometry(
     p: ConvParams,
     isa: CpuIsa,
 ) -> Option<ConvGeom> {
-    if !fast_path_enabled() {
+    if !p.compute.kernels.fast() {
         return None;
     }
     let cpu = x.device().is_cpu() && w.device().is_cpu() && b.is_none_or(|b| b.device().is_cpu());
@@ -460,12 +392,12 @@ pub(crate) fn u8_converted(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 /// (the input is phase-split, and converted, sample by sample anyway) and no
 /// input gradient, at `isa` (AVX2 or better).
 fn u8_geometry(g: &ConvGeom, p: ConvParams, isa: CpuIsa) -> bool {
-    !p.input_grad && g.stride == 2 && direct::supports(g, isa)
+    !p.input_grad && g.stride == 2 && p.compute.kernels.direct() && direct::supports(g, isa)
 }
 
 /// Whether [`conv2d`] runs a `u8` input `x` as it is (the direct kernels,
 /// converting each sample as they read it) rather than converting the whole
-/// tensor to f32 first: CPU, fast path on, stride 2, no input gradient,
+/// tensor to f32 first: CPU, fast kernels (`p.compute`), stride 2, no input gradient,
 /// AVX2 + FMA or better ([`cpu_isa`]). Either way the result is the same.
 pub fn accepts_u8_input(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: ConvParams) -> bool {
     x.dtype() == DType::U8 && fast_geometry(x, w, b, p, vector_isa()).is_some()

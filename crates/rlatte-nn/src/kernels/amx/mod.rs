@@ -154,12 +154,26 @@ pub(crate) fn forward<T: InputElem>(
     b: &[f32],
     relu: bool,
 ) -> Vec<f32> {
-    forward_at(super::isa::vector_isa(), g, x, w, b, relu)
+    forward_at(super::isa::vector_isa(), true, g, x, w, b, relu)
 }
 
-/// [`forward`] where the fp32 path (and AMX, below AVX-512) runs at `isa`.
+/// The level the fp32 kernels run at, for a conv op's level and its choice of direct kernels.
+fn fp32_level(isa: CpuIsa, direct: bool) -> CpuIsa {
+    if direct {
+        isa
+    } else {
+        // the fp32 kernels use the level only to pick the direct kernels
+        CpuIsa::Portable
+    }
+}
+
+/// [`forward`] where AMX runs at `isa` (none below AVX-512) and the fp32
+/// path, where AMX does not take the geometry, at `isa` with the direct
+/// kernels if `direct` (else on im2col + sgemm).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn forward_at<T: InputElem>(
     isa: CpuIsa,
+    direct: bool,
     g: &ConvGeom,
     x: &[T],
     w: &[f32],
@@ -167,13 +181,12 @@ pub(crate) fn forward_at<T: InputElem>(
     relu: bool,
 ) -> Vec<f32> {
     if !(isa >= CpuIsa::Avx512 && supports(g)) {
+        let fp = fp32_level(isa, direct);
         return match T::as_f32(x) {
-            Some(x) => super::conv_cpu::forward(isa, g, x, w, b, relu),
-            None if super::direct::supports(g, isa) => {
-                super::direct::forward(isa, g, x, w, b, relu)
-                    .unwrap_or_else(|| super::conv_cpu::forward(isa, g, &to_f32(x), w, b, relu))
-            }
-            None => super::conv_cpu::forward(isa, g, &to_f32(x), w, b, relu),
+            Some(x) => super::conv_cpu::forward(fp, g, x, w, b, relu),
+            None if super::direct::supports(g, fp) => super::direct::forward(fp, g, x, w, b, relu)
+                .unwrap_or_else(|| super::conv_cpu::forward(fp, g, &to_f32(x), w, b, relu)),
+            None => super::conv_cpu::forward(fp, g, &to_f32(x), w, b, relu),
         };
     }
     if g.stride == 2 {
@@ -207,13 +220,14 @@ pub(crate) fn backward<T: InputElem>(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
-    backward_at(super::isa::vector_isa(), g, x, w, y, dy, relu, need)
+    backward_at(super::isa::vector_isa(), true, g, x, w, y, dy, relu, need)
 }
 
-/// [`backward`] where the fp32 path (and AMX, below AVX-512) runs at `isa`.
+/// [`backward`] with AMX and the fp32 path chosen as in [`forward_at`].
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_at<T: InputElem>(
     isa: CpuIsa,
+    direct: bool,
     g: &ConvGeom,
     x: &[T],
     w: &[f32],
@@ -222,8 +236,9 @@ pub(crate) fn backward_at<T: InputElem>(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
+    let fp = fp32_level(isa, direct);
     if !(isa >= CpuIsa::Avx512 && supports(g)) {
-        return fp32_backward(isa, g, x, w, y, dy, relu, need);
+        return fp32_backward(fp, g, x, w, y, dy, relu, need);
     }
     if g.stride == 2 {
         let mut grads = backward_s2(g, x, y, dy, relu, need);
@@ -233,7 +248,7 @@ pub(crate) fn backward_at<T: InputElem>(
                 dw: false,
                 db: false,
             };
-            grads.dx = fp32_backward(isa, g, x, w, y, dy, relu, dx_only).dx;
+            grads.dx = fp32_backward(fp, g, x, w, y, dy, relu, dx_only).dx;
         }
         return grads;
     }
