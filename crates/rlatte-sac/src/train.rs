@@ -309,7 +309,10 @@ impl Trainer {
     }
 
     /// Continue the run saved in `ckpt` (built for an env with `spec`). Without
-    /// a replay in the checkpoint the replay restarts empty (not exact).
+    /// a replay in the checkpoint the replay restarts empty (not exact). The
+    /// networks compute as `ckpt.meta.sac.compute` says: set it first to
+    /// continue with another precision or kernels (checkpoints written before
+    /// the field existed say fp32).
     pub fn resume(ckpt: LoadedCheckpoint, spec: &EnvSpec, device: &Device) -> Result<Self> {
         let mut t = Self::new(&ckpt.meta.sac, &ckpt.meta.train, spec, device)?;
         t.agent
