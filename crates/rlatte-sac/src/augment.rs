@@ -1,6 +1,7 @@
 //! Image augmentations on batched u8 frame stacks: none, RAD's random crop
 //! (centre crop at evaluation) and DrQ's random shift (replicate-pad, then a
-//! random crop back to the input size).
+//! random crop back to the input size); [`AugmentationKind`], the choice
+//! among them without sizes.
 //!
 //! All functions work on `[batch, channels, height, width]` u8 buffers; one
 //! offset is drawn per sample and shared by all its channels (every frame of a
@@ -62,7 +63,73 @@ impl BatchShape {
     }
 }
 
+/// Which augmentation, without its sizes: the choice a command line or a
+/// sweep makes (`none`, `crop`, `shift`); [`Augmentation`] is that choice
+/// with its sizes ([`Augmentation::kind`] goes back).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum AugmentationKind {
+    /// [`Augmentation::None`].
+    #[default]
+    None,
+    /// [`Augmentation::Crop`] (RAD).
+    Crop,
+    /// [`Augmentation::Shift`] (DrQ).
+    Shift,
+}
+
+impl AugmentationKind {
+    /// Every kind, the default first.
+    pub const ALL: [AugmentationKind; 3] = [
+        AugmentationKind::None,
+        AugmentationKind::Crop,
+        AugmentationKind::Shift,
+    ];
+
+    /// The lower-case name (`none`, `crop`, `shift`), as on command lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AugmentationKind::None => "none",
+            AugmentationKind::Crop => "crop",
+            AugmentationKind::Shift => "shift",
+        }
+    }
+}
+
+impl std::fmt::Display for AugmentationKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for AugmentationKind {
+    type Err = SacError;
+
+    /// `none`, `crop` or `shift` (any case).
+    fn from_str(s: &str) -> Result<Self> {
+        AugmentationKind::ALL
+            .into_iter()
+            .find(|k| k.as_str().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| {
+                SacError::Config(format!(
+                    "unknown augmentation `{s}`; use none, crop or shift"
+                ))
+            })
+    }
+}
+
 impl Augmentation {
+    /// DrQ's shift: replicate-pad 4, crop back.
+    pub const DRQ_SHIFT: Augmentation = Augmentation::Shift { pad: 4 };
+
+    /// Which kind of augmentation this is.
+    pub fn kind(&self) -> AugmentationKind {
+        match self {
+            Augmentation::None => AugmentationKind::None,
+            Augmentation::Crop { .. } => AugmentationKind::Crop,
+            Augmentation::Shift { .. } => AugmentationKind::Shift,
+        }
+    }
+
     /// Output `(height, width)` for an input of `(height, width)`.
     pub fn output_hw(&self, height: usize, width: usize) -> Result<(usize, usize)> {
         match *self {

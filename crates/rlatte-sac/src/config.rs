@@ -244,7 +244,7 @@ impl SacConfig {
                     feature_dim: 50,
                     tanh: true,
                 }),
-                augmentation: Augmentation::Shift { pad: 4 },
+                augmentation: Augmentation::DRQ_SHIFT,
             }),
             hidden_dims: vec![1024, 1024],
             discount: 0.99,

@@ -23,7 +23,7 @@ pub mod rng;
 pub mod train;
 
 pub use agent::{AgentMeta, AgentObsSpec, Batch, ObsRef, SacAgent};
-pub use augment::{Augmentation, BatchShape};
+pub use augment::{Augmentation, AugmentationKind, BatchShape};
 pub use checkpoint::{
     Checkpoint, CheckpointKind, CheckpointMeta, DirCheckpointSink, FailureReport, LoadedCheckpoint,
 };

@@ -141,3 +141,21 @@ fn bad_offsets_sizes_and_lengths_are_errors_not_panics() {
     let err = shift_with_offsets(&src, s, 2, &[(0, 0), (0, 5)], &mut dst).unwrap_err();
     assert!(err.to_string().contains("leaves the image"), "{err}");
 }
+
+#[test]
+fn kinds_round_trip_through_their_names_and_match_the_augmentations() {
+    use rlatte_sac::AugmentationKind;
+    for k in AugmentationKind::ALL {
+        assert_eq!(k.as_str().parse::<AugmentationKind>().unwrap(), k);
+        let upper = k.to_string().to_uppercase();
+        assert_eq!(upper.parse::<AugmentationKind>().unwrap(), k);
+    }
+    let e = "flip".parse::<AugmentationKind>().unwrap_err().to_string();
+    assert!(e.contains("flip") && e.contains("shift"), "{e}");
+    assert_eq!(Augmentation::None.kind(), AugmentationKind::None);
+    assert_eq!(
+        Augmentation::Crop { size: 84 }.kind(),
+        AugmentationKind::Crop
+    );
+    assert_eq!(Augmentation::DRQ_SHIFT.kind(), AugmentationKind::Shift);
+}

@@ -6,18 +6,8 @@ use anyhow::{anyhow, Result};
 use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 use rlatte_nn::kernels::ConvPrecision;
+use rlatte_sac::{Augmentation, AugmentationKind};
 use std::path::PathBuf;
-
-/// Augmentation choices on the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum AugKind {
-    /// No augmentation (the paper's R-LAtte and SAC:Pixel).
-    None,
-    /// RAD random crop (render size → env.image_size; centre crop at evaluation).
-    Crop,
-    /// DrQ random shift (pad 4, crop back).
-    Shift,
-}
 
 /// Flags that choose and override an experiment's configuration.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -33,9 +23,11 @@ pub struct ExperimentFlags {
     /// (sets `sac.observation.encoder.variant`, after any `--config` file).
     #[arg(long)]
     pub variant: Option<Variant>,
-    /// Augmentation of sampled batches [default: none].
-    #[arg(long, value_enum)]
-    pub aug: Option<AugKind>,
+    /// Augmentation of sampled batches: none, crop (RAD: render size →
+    /// env.image_size; centre crop at evaluation) or shift (DrQ: pad 4, crop
+    /// back) [default: none].
+    #[arg(long)]
+    pub aug: Option<AugmentationKind>,
     /// Seed [default: 1].
     #[arg(long)]
     pub seed: Option<u64>,
@@ -86,9 +78,11 @@ impl ExperimentFlags {
         }
         if let Some(a) = self.aug {
             let v = match a {
-                AugKind::None => "None".to_string(),
-                AugKind::Crop => config::CROP_TO_IMAGE_SIZE.to_string(),
-                AugKind::Shift => "Shift(pad: 4)".to_string(),
+                AugmentationKind::None => "None".to_string(),
+                AugmentationKind::Crop => config::CROP_TO_IMAGE_SIZE.to_string(),
+                AugmentationKind::Shift => {
+                    ron::to_string(&Augmentation::DRQ_SHIFT).map_err(|e| anyhow!("--aug: {e}"))?
+                }
             };
             req.flags.set("--aug", "sac.observation.augmentation", v);
         }
@@ -122,4 +116,34 @@ pub fn chw_to_rgb(px: &[u8], shape: rlatte_envs::PixelShape) -> image::RgbImage 
         let i = y as usize * w + x as usize;
         image::Rgb([px[i], px[plane + i], px[2 * plane + i]])
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aug_and_conv_precision_flags_set_the_library_configs() {
+        let flags = |aug: AugmentationKind| ExperimentFlags {
+            encoder: Some(EncoderKind::Pixel),
+            aug: Some(aug),
+            conv_precision: Some(ConvPrecision::Bf16),
+            ..ExperimentFlags::default()
+        };
+        let want = [
+            (AugmentationKind::None, Augmentation::None),
+            (AugmentationKind::Crop, Augmentation::Crop { size: 84 }),
+            (AugmentationKind::Shift, Augmentation::DRQ_SHIFT),
+        ];
+        for (kind, aug) in want {
+            let cfg = flags(kind).resolve().unwrap();
+            assert_eq!(cfg.augmentation(), aug, "--aug {kind}");
+            assert_eq!(cfg.augmentation().kind(), kind);
+            assert_eq!(
+                cfg.sac.compute.precision,
+                ConvPrecision::Bf16,
+                "--conv-precision"
+            );
+        }
+    }
 }

@@ -3,7 +3,7 @@
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
 //! child `rlatte train` processes, as many at once as asked.
 
-use super::common::{AugKind, ExperimentFlags};
+use super::common::ExperimentFlags;
 use super::slurm::SlurmArgs;
 use crate::config::{AgentKind, EncoderKind, ExperimentConfig};
 use crate::device::{DeviceArg, DeviceChoice};
@@ -12,6 +12,7 @@ use anyhow::{bail, Context, Result};
 use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 use rlatte_nn::kernels::ConvPrecision;
+use rlatte_sac::AugmentationKind;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -81,7 +82,7 @@ pub struct GridOptions {
     pub conv_precision: Option<ConvPrecision>,
     /// `--aug` for every pixel run (a flag of `sweep` only, set by it).
     #[arg(skip)]
-    pub aug: Option<AugKind>,
+    pub aug: Option<AugmentationKind>,
     /// Run the grid on a Slurm cluster instead.
     #[command(flatten)]
     pub slurm: SlurmArgs,
@@ -164,16 +165,9 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
         cmd.arg("--conv-precision").arg(p.as_str());
     }
     if let Some(a) = f.aug {
-        cmd.arg("--aug").arg(flag_value(a));
+        cmd.arg("--aug").arg(a.as_str());
     }
     Ok(cmd)
-}
-
-/// The command-line spelling of a flag's enum value.
-fn flag_value(v: impl clap::ValueEnum) -> String {
-    v.to_possible_value()
-        .map(|v| v.get_name().to_string())
-        .unwrap_or_default()
 }
 
 /// Run the grid; an error lists the jobs that failed.
@@ -396,7 +390,7 @@ mod tests {
             Plan::Skip(d)
         );
         let crop = GridOptions {
-            aug: Some(AugKind::Crop),
+            aug: Some(AugmentationKind::Crop),
             ..GridOptions::default()
         };
         assert_eq!(job.label(&crop).unwrap(), "rlatte-concat-crop");

@@ -3,7 +3,7 @@
 //! two halves of a Slurm grid: one cell (`--grid FILE --cell I`) and the
 //! grid's state (`--status DIR`).
 
-use super::common::AugKind;
+use rlatte_sac::AugmentationKind;
 use super::grid::{parse_seeds, run_grid, GridOptions, Job};
 use crate::config::{AgentKind, EncoderKind};
 use anyhow::{anyhow, bail, Result};
@@ -27,9 +27,9 @@ pub struct SweepArgs {
     /// Options shared by every run of the grid.
     #[command(flatten)]
     grid: GridOptions,
-    /// Augmentation of every pixel run.
-    #[arg(long, value_enum)]
-    aug: Option<AugKind>,
+    /// Augmentation of every pixel run: none, crop or shift.
+    #[arg(long)]
+    aug: Option<AugmentationKind>,
     /// Run one cell of a grid file written by `--slurm` (what each array task runs).
     #[arg(long = "grid", value_name = "FILE", requires = "cell", conflicts_with = "status")]
     grid_file: Option<PathBuf>,
