@@ -5,7 +5,9 @@
 //! `plot`, and the collect sidecar `<data>.json` ([`CollectMeta`]), written
 //! by `rlatte collect` and read by `rlatte bc` to find the expert's run.
 //! Readers go through [`crate::text_file`] (bounded) and name the file and
-//! line in their errors; writers are atomic (a temporary file, then a rename).
+//! line in their errors; the JSON writers are atomic (a temporary file, then
+//! a rename), while `rlatte bc` appends `bc.csv` a row per epoch
+//! ([`BC_HEADER`], [`BcRow::to_csv_line`]).
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};

@@ -1,7 +1,9 @@
 //! Typed CSV files of a run: `eval.csv` (the learning curve), `train.csv`
 //! (per-episode and per-update metrics) and, for Dreamer, `dreamer.csv`
 //! (per-training-step metrics), written row by row, appended on
-//! resume, and read back by `plot` and `sweep`. Reading goes through the
+//! resume, and read back by `plot` and by a resume (which drops the rows
+//! logged after the checkpoint and logs the TensorBoard events from the
+//! resume step again). Reading goes through the
 //! `csv` crate (quoting, line ends, line numbers in errors); the cells are
 //! numbers and plain words, so rows are written as comma-joined cells.
 

@@ -1,5 +1,6 @@
-//! Run folders: naming (`<task>__<encoder>[-<variant>]__s<seed>__<time>`), creation,
-//! the recorded git commit, and the markers that tell a finished run from an
+//! Run folders: naming (`<task>__<label>__s<seed>__<time>`, the label from
+//! `ExperimentConfig::label`, or `dreamer`), creation, the recorded git commit and
+//! `machine.csv`, and the markers that tell a finished run from an
 //! unfinished one.
 
 use anyhow::{bail, Context, Result};
@@ -41,7 +42,7 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown".to_string())
 }
 
-/// The folder name of a run: `<task>__<encoder>[-<variant>]__s<seed>__<YYYYmmdd-HHMMSS>`.
+/// The folder name of a run: `<task>__<label>__s<seed>__<YYYYmmdd-HHMMSS>`.
 pub fn run_name(task: &str, encoder_label: &str, seed: u64, time: &str) -> String {
     format!("{task}__{encoder_label}__s{seed}__{time}")
 }

@@ -1,7 +1,8 @@
 //! The training loop: [`Trainer`] runs SAC on any `dyn Env` (action repeat
 //! inside the env stack), with uniform random actions for the first
-//! `init_steps` agent steps, one update per agent step after that, periodic
-//! deterministic evaluation on a separate env, and checkpoints through the
+//! `init_steps` agent steps, `updates_per_step` updates (1 by default) per
+//! agent step after that, periodic deterministic evaluation on a separate
+//! env, and checkpoints through the
 //! caller's [`CheckpointSink`]. It never logs or writes files itself: metrics go
 //! to a [`TrainObserver`].
 //!

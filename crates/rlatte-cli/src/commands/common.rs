@@ -1,5 +1,6 @@
 //! Pieces shared by several commands: the experiment flags and how they
-//! become configuration overrides, and the "not available yet" error.
+//! become configuration overrides, and [`chw_to_rgb`] (a channels-first
+//! frame as an image, for `eval`'s GIF and `rollout`'s PNGs).
 
 use crate::config::{self, AgentKind, EncoderKind, ExperimentConfig, Request};
 use anyhow::{anyhow, Result};

@@ -1,5 +1,5 @@
 //! A grid of training runs, shared by `sweep` and `ablate`: each job is one
-//! (task, encoder, variant, seed); finished runs are skipped, unfinished ones
+//! (task, agent, encoder, variant, seed); finished runs are skipped, unfinished ones
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
 //! child `rlatte train` processes, as many at once as asked.
 

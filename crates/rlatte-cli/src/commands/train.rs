@@ -33,7 +33,7 @@ pub struct TrainArgs {
     pub device: DeviceArg,
     #[command(flatten)]
     pub flags: ExperimentFlags,
-    /// Run folder [default: <runs-root>/<task>__<encoder>[-<variant>]__s<seed>__<time>].
+    /// Run folder [default: <runs-root>/<task>__<label>__s<seed>__<time>].
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
     /// Where run folders are created when --run-dir is not given.
