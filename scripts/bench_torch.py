@@ -299,7 +299,11 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     mode = "bf16 autocast + channels-last (SAC)" if args.bf16 else "fp32"
-    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {mode}", flush=True)
+    print(
+        f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {mode}, "
+        f"CPU capability {torch.backends.cpu.get_cpu_capability()}",
+        flush=True,
+    )
     if not args.no_conv:
         bench_convs(args.only)
     if args.sac or args.profile:
