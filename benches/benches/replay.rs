@@ -61,12 +61,14 @@ fn bench_sample(c: &mut Criterion) {
 
 fn bench_augment(c: &mut Criterion) {
     let mut rng = StdRng::seed_from_u64(2);
-    let s100 = BatchShape {
-        batch: 128,
-        channels: 9,
-        height: 100,
-        width: 100,
-    };
+    let s100 = BatchShape::new(
+        128,
+        PixelShape {
+            channels: 9,
+            height: 100,
+            width: 100,
+        },
+    );
     let src100: Vec<u8> = (0..s100.len()).map(|i| (i % 251) as u8).collect();
     let mut dst = Vec::new();
     c.bench_function("augment/crop_b128", |b| {
@@ -76,12 +78,14 @@ fn bench_augment(c: &mut Criterion) {
                 .expect("crop")
         })
     });
-    let s84 = BatchShape {
-        batch: 128,
-        channels: 9,
-        height: 84,
-        width: 84,
-    };
+    let s84 = BatchShape::new(
+        128,
+        PixelShape {
+            channels: 9,
+            height: 84,
+            width: 84,
+        },
+    );
     let src84: Vec<u8> = (0..s84.len()).map(|i| (i % 251) as u8).collect();
     c.bench_function("augment/shift_b128", |b| {
         b.iter(|| {

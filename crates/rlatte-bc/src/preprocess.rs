@@ -73,12 +73,7 @@ fn sac_crop(
             src.len()
         )));
     }
-    let shape = BatchShape {
-        batch: src.len() / obs,
-        channels: data.channels,
-        height: data.height,
-        width: data.width,
-    };
+    let shape = BatchShape::new(src.len() / obs, data);
     let aug = if data.height == input.height && data.width == input.width {
         SacAugmentation::None
     } else {

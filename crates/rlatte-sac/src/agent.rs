@@ -377,15 +377,11 @@ impl SacAgent {
     fn act_here(&mut self, obs: ObsRef<'_>, deterministic: bool) -> Result<Vec<f32>> {
         let x = match (obs, self.obs_spec) {
             (ObsRef::Pixels(px), AgentObsSpec::Pixels(s)) => {
-                let shape = BatchShape {
-                    batch: 1,
-                    channels: s.channels,
-                    height: s.height,
-                    width: s.width,
-                };
+                let shape = BatchShape::new(1, s);
                 let mut out = std::mem::take(&mut self.aug_scratch);
                 let o = self.augmentation().apply_eval(px, shape, &mut out)?;
                 // raw u8: the encoder's first conv reads pixels directly
+                let o = o.sample;
                 let t = Tensor::from_slice(&out, (1, o.channels, o.height, o.width), &self.device)?;
                 self.aug_scratch = out;
                 t
@@ -415,18 +411,17 @@ impl SacAgent {
     }
 
     fn pixels_tensor(&mut self, px: &[u8], batch: usize, s: PixelShape) -> Result<Tensor> {
-        let shape = BatchShape {
-            batch,
-            channels: s.channels,
-            height: s.height,
-            width: s.width,
-        };
+        let shape = BatchShape::new(batch, s);
         let mut out = std::mem::take(&mut self.aug_scratch);
         let aug = self.augmentation();
         let o = aug.apply_train(px, shape, &mut self.aug_rng, &mut out)?;
         // raw u8 (a quarter of an f32 batch): the encoder's first conv reads
         // the pixels directly, converting each sample as it phase-splits it
-        let t = Tensor::from_slice(&out, (batch, o.channels, o.height, o.width), &self.device)?;
+        let t = Tensor::from_slice(
+            &out,
+            (batch, o.sample.channels, o.sample.height, o.sample.width),
+            &self.device,
+        )?;
         self.aug_scratch = out;
         Ok(t)
     }

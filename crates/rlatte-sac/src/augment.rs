@@ -9,6 +9,7 @@
 
 use rand::Rng;
 use rayon::prelude::*;
+use rlatte_envs::PixelShape;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SacError};
@@ -34,23 +35,25 @@ pub enum Augmentation {
     },
 }
 
-/// Shape of a batch of images, `[batch, channels, height, width]`.
+/// Shape of a batch of images, `[batch, channels, height, width]`: `batch`
+/// samples of the one image shape, [`PixelShape`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BatchShape {
     /// Samples.
     pub batch: usize,
-    /// Channels per sample (3 × stacked frames).
-    pub channels: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Width in pixels.
-    pub width: usize,
+    /// Shape of each sample (channels: 3 × stacked frames).
+    pub sample: PixelShape,
 }
 
 impl BatchShape {
+    /// `batch` samples of shape `sample`.
+    pub fn new(batch: usize, sample: PixelShape) -> Self {
+        Self { batch, sample }
+    }
+
     /// Number of elements.
     pub fn len(&self) -> usize {
-        self.batch * self.channels * self.height * self.width
+        self.batch * self.sample.len()
     }
 
     /// True when the batch holds no element.
@@ -59,7 +62,7 @@ impl BatchShape {
     }
 
     fn sample_len(&self) -> usize {
-        self.channels * self.height * self.width
+        self.sample.len()
     }
 }
 
@@ -162,12 +165,12 @@ impl Augmentation {
                 Ok(shape)
             }
             Augmentation::Crop { size } => {
-                self.output_hw(shape.height, shape.width)?;
+                self.output_hw(shape.sample.height, shape.sample.width)?;
                 let offsets: Vec<(usize, usize)> = (0..shape.batch)
                     .map(|_| {
                         (
-                            rng.gen_range(0..=shape.height - size),
-                            rng.gen_range(0..=shape.width - size),
+                            rng.gen_range(0..=shape.sample.height - size),
+                            rng.gen_range(0..=shape.sample.width - size),
                         )
                     })
                     .collect();
@@ -197,8 +200,11 @@ impl Augmentation {
                 Ok(shape)
             }
             Augmentation::Crop { size } => {
-                self.output_hw(shape.height, shape.width)?;
-                let off = ((shape.height - size) / 2, (shape.width - size) / 2);
+                self.output_hw(shape.sample.height, shape.sample.width)?;
+                let off = (
+                    (shape.sample.height - size) / 2,
+                    (shape.sample.width - size) / 2,
+                );
                 let offsets = vec![off; shape.batch];
                 crop_with_offsets(src, shape, size, &offsets, dst)
             }
@@ -255,25 +261,33 @@ pub fn crop_with_offsets(
     dst: &mut Vec<u8>,
 ) -> Result<BatchShape> {
     check_len(src, shape)?;
-    if size == 0 || size > shape.height || size > shape.width {
+    if size == 0 || size > shape.sample.height || size > shape.sample.width {
         return Err(SacError::Input(format!(
             "crop size {size} does not fit {}×{} images",
-            shape.height, shape.width
+            shape.sample.height, shape.sample.width
         )));
     }
-    check_offsets(shape, offsets, shape.height - size, shape.width - size)?;
+    check_offsets(
+        shape,
+        offsets,
+        shape.sample.height - size,
+        shape.sample.width - size,
+    )?;
     let out = BatchShape {
-        height: size,
-        width: size,
+        sample: PixelShape {
+            height: size,
+            width: size,
+            ..shape.sample
+        },
         ..shape
     };
     dst.resize(out.len(), 0);
-    let (h, w) = (shape.height, shape.width);
+    let (h, w) = (shape.sample.height, shape.sample.width);
     dst.par_chunks_mut(out.sample_len())
         .zip(src.par_chunks(shape.sample_len()))
         .zip(offsets.par_iter())
         .for_each(|((d, s), &(top, left))| {
-            for c in 0..shape.channels {
+            for c in 0..shape.sample.channels {
                 let plane = &s[c * h * w..(c + 1) * h * w];
                 let dplane = &mut d[c * size * size..(c + 1) * size * size];
                 for y in 0..size {
@@ -298,16 +312,16 @@ pub fn shift_with_offsets(
 ) -> Result<BatchShape> {
     check_len(src, shape)?;
     check_offsets(shape, offsets, 2 * pad, 2 * pad)?;
-    if shape.height == 0 || shape.width == 0 {
+    if shape.sample.height == 0 || shape.sample.width == 0 {
         return Err(SacError::Input("shift of an empty image".into()));
     }
     dst.resize(shape.len(), 0);
-    let (h, w) = (shape.height, shape.width);
+    let (h, w) = (shape.sample.height, shape.sample.width);
     dst.par_chunks_mut(shape.sample_len())
         .zip(src.par_chunks(shape.sample_len()))
         .zip(offsets.par_iter())
         .for_each(|((d, s), &(dy, dx))| {
-            for c in 0..shape.channels {
+            for c in 0..shape.sample.channels {
                 let plane = &s[c * h * w..(c + 1) * h * w];
                 let dplane = &mut d[c * h * w..(c + 1) * h * w];
                 for y in 0..h {

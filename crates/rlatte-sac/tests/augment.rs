@@ -2,6 +2,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rlatte_envs::PixelShape;
 use rlatte_sac::augment::{crop_with_offsets, shift_with_offsets};
 use rlatte_sac::{Augmentation, BatchShape};
 
@@ -10,22 +11,24 @@ fn image(shape: BatchShape) -> Vec<u8> {
 }
 
 fn at(v: &[u8], s: BatchShape, b: usize, c: usize, y: usize, x: usize) -> u8 {
-    v[((b * s.channels + c) * s.height + y) * s.width + x]
+    v[((b * s.sample.channels + c) * s.sample.height + y) * s.sample.width + x]
 }
 
 #[test]
 fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
-    let s = BatchShape {
-        batch: 3,
-        channels: 9,
-        height: 100,
-        width: 100,
-    };
+    let s = BatchShape::new(
+        3,
+        PixelShape {
+            channels: 9,
+            height: 100,
+            width: 100,
+        },
+    );
     let src = image(s);
     let offsets = [(0, 16), (8, 8), (16, 0)];
     let mut dst = Vec::new();
     let o = crop_with_offsets(&src, s, 84, &offsets, &mut dst).unwrap();
-    assert_eq!((o.height, o.width), (84, 84));
+    assert_eq!((o.sample.height, o.sample.width), (84, 84));
     for (b, &(t, l)) in offsets.iter().enumerate() {
         for c in [0, 4, 8] {
             for (y, x) in [(0, 0), (83, 83), (40, 17)] {
@@ -44,12 +47,14 @@ fn crop_matches_naive_indexing_and_centre_crop_is_centred() {
 
 #[test]
 fn random_crop_is_a_window_shared_by_all_channels() {
-    let s = BatchShape {
-        batch: 16,
-        channels: 3,
-        height: 12,
-        width: 12,
-    };
+    let s = BatchShape::new(
+        16,
+        PixelShape {
+            channels: 3,
+            height: 12,
+            width: 12,
+        },
+    );
     let src = image(s);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut dst = Vec::new();
@@ -79,26 +84,28 @@ fn random_crop_is_a_window_shared_by_all_channels() {
 
 #[test]
 fn shift_matches_replicate_pad_then_crop() {
-    let s = BatchShape {
-        batch: 4,
-        channels: 6,
-        height: 10,
-        width: 11,
-    };
+    let s = BatchShape::new(
+        4,
+        PixelShape {
+            channels: 6,
+            height: 10,
+            width: 11,
+        },
+    );
     let src = image(s);
     let pad = 4;
     let offsets = [(0, 8), (4, 4), (8, 0), (1, 7)];
     let mut dst = Vec::new();
     shift_with_offsets(&src, s, pad, &offsets, &mut dst).unwrap();
     for (b, &(dy, dx)) in offsets.iter().enumerate() {
-        for c in 0..s.channels {
-            for y in 0..s.height {
-                for x in 0..s.width {
+        for c in 0..s.sample.channels {
+            for y in 0..s.sample.height {
+                for x in 0..s.sample.width {
                     // Naive: index into the replicate-padded image.
                     let py = (y + dy) as isize - pad as isize;
                     let px = (x + dx) as isize - pad as isize;
-                    let sy = py.clamp(0, s.height as isize - 1) as usize;
-                    let sx = px.clamp(0, s.width as isize - 1) as usize;
+                    let sy = py.clamp(0, s.sample.height as isize - 1) as usize;
+                    let sx = px.clamp(0, s.sample.width as isize - 1) as usize;
                     assert_eq!(at(&dst, s, b, c, y, x), at(&src, s, b, c, sy, sx));
                 }
             }
@@ -119,12 +126,14 @@ fn shift_matches_replicate_pad_then_crop() {
 
 #[test]
 fn bad_offsets_sizes_and_lengths_are_errors_not_panics() {
-    let s = BatchShape {
-        batch: 2,
-        channels: 3,
-        height: 10,
-        width: 10,
-    };
+    let s = BatchShape::new(
+        2,
+        PixelShape {
+            channels: 3,
+            height: 10,
+            width: 10,
+        },
+    );
     let src = image(s);
     let mut dst = Vec::new();
     let err = crop_with_offsets(&src, s, 8, &[(0, 0), (3, 0)], &mut dst).unwrap_err();

@@ -545,12 +545,7 @@ fn batches_must_hold_the_configured_copies() {
 
 /// The (dy, dx) in `0..=2·pad`² whose shift of `stored` (one sample) gives `copy`.
 fn find_shift(stored: &[u8], copy: &[u8], pad: usize) -> Option<(usize, usize)> {
-    let one = BatchShape {
-        batch: 1,
-        channels: SHAPE.channels,
-        height: SHAPE.height,
-        width: SHAPE.width,
-    };
+    let one = BatchShape::new(1, SHAPE);
     let mut out = Vec::new();
     let mut found = None;
     for dy in 0..=2 * pad {
