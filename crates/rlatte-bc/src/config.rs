@@ -7,6 +7,7 @@
 //! the validation fraction and how it is split, the checkpoint interval.
 
 use rlatte_nn::kernels::Compute;
+use rlatte_sac::AugmentationKind;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{BcError, Result};
@@ -51,54 +52,6 @@ impl BcArchitecture {
             BcArchitecture::RLatte { num_filters } => format!("rlatte-{num_filters}"),
             BcArchitecture::Pixel { num_filters } => format!("pixel-{num_filters}"),
         }
-    }
-}
-
-/// Image augmentation applied to training batches.
-///
-/// Dataset frames may be larger than the encoder input (RAD renders 100×100
-/// and crops to 84×84). Validation and the environment evaluation always use
-/// the deterministic centre crop (identity when the sizes match), so `None`
-/// means "centre crop everywhere" *(ours: the paper runs R-LAtte without
-/// augmentation and does not say how its input was sized)*.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub enum Augmentation {
-    /// Centre crop to the encoder input, in training as in evaluation.
-    #[default]
-    None,
-    /// RAD's random crop to the encoder input in training (one offset per sample), centre crop in evaluation.
-    Crop,
-}
-
-impl Augmentation {
-    /// Every augmentation, the default first.
-    pub const ALL: [Augmentation; 2] = [Augmentation::None, Augmentation::Crop];
-
-    /// Short label used in CSV files and on command lines (`none`, `crop`).
-    pub fn label(&self) -> &'static str {
-        match self {
-            Augmentation::None => "none",
-            Augmentation::Crop => "crop",
-        }
-    }
-}
-
-impl std::fmt::Display for Augmentation {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.label())
-    }
-}
-
-impl std::str::FromStr for Augmentation {
-    type Err = BcError;
-
-    /// `none` or `crop`.
-    fn from_str(s: &str) -> Result<Self> {
-        Augmentation::ALL
-            .into_iter()
-            .find(|a| a.label() == s)
-            .ok_or_else(|| BcError::Config(format!("unknown augmentation `{s}`; use none or crop")))
     }
 }
 
@@ -162,8 +115,17 @@ impl Default for ValidationSplit {
 pub struct BcConfig {
     /// Encoder of the cloned actor.
     pub architecture: BcArchitecture,
-    /// Augmentation of training batches.
-    pub augmentation: Augmentation,
+    /// Augmentation of training batches: `None` or `Crop` (`Shift` is not
+    /// offered for behaviour cloning; [`BcConfig::validate`] refuses it).
+    ///
+    /// Dataset frames may be larger than the encoder input (RAD renders
+    /// 100×100 and crops to 84×84). `Crop` is RAD's random crop to the
+    /// encoder input in training (one offset per sample); validation and the
+    /// environment evaluation always use the deterministic centre crop
+    /// (identity when the sizes match), so `None` means "centre crop
+    /// everywhere" *(ours: the paper runs R-LAtte without augmentation and
+    /// does not say how its input was sized)*.
+    pub augmentation: AugmentationKind,
     /// Learning rate when no search is run (3e-4, best for every architecture in the paper).
     pub lr: f64,
     /// Learning rates tried by the search ({1e-3, 3e-4, 3e-3}).
@@ -195,7 +157,7 @@ impl Default for BcConfig {
     fn default() -> Self {
         Self {
             architecture: BcArchitecture::default(),
-            augmentation: Augmentation::None,
+            augmentation: AugmentationKind::None,
             lr: 3e-4,
             lr_search: vec![1e-3, 3e-4, 3e-3],
             adam: AdamConfig::default(),
@@ -217,17 +179,17 @@ impl BcConfig {
         vec![
             BcConfig {
                 architecture: BcArchitecture::RLatte { num_filters: 32 },
-                augmentation: Augmentation::None,
+                augmentation: AugmentationKind::None,
                 ..BcConfig::default()
             },
             BcConfig {
                 architecture: BcArchitecture::Pixel { num_filters: 32 },
-                augmentation: Augmentation::Crop,
+                augmentation: AugmentationKind::Crop,
                 ..BcConfig::default()
             },
             BcConfig {
                 architecture: BcArchitecture::Pixel { num_filters: 64 },
-                augmentation: Augmentation::Crop,
+                augmentation: AugmentationKind::Crop,
                 ..BcConfig::default()
             },
         ]
@@ -243,6 +205,11 @@ impl BcConfig {
         let bad = |msg: String| Err(BcError::Config(msg));
         if self.architecture.num_filters() == 0 {
             return bad("architecture.num_filters must be at least 1".into());
+        }
+        if self.augmentation == AugmentationKind::Shift {
+            return bad(
+                "augmentation must be none or crop for behaviour cloning (no shift)".into(),
+            );
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("lr must be positive and finite, got {}", self.lr));
@@ -291,11 +258,19 @@ mod tests {
     use super::*;
 
     #[test]
-    fn augmentations_parse_from_their_labels() {
-        for a in Augmentation::ALL {
-            assert_eq!(a.to_string().parse::<Augmentation>().unwrap(), a);
+    fn shift_is_refused_for_behaviour_cloning() {
+        for a in [AugmentationKind::None, AugmentationKind::Crop] {
+            let c = BcConfig {
+                augmentation: a,
+                ..BcConfig::default()
+            };
+            c.validate().unwrap();
         }
-        let e = "shift".parse::<Augmentation>().unwrap_err().to_string();
+        let c = BcConfig {
+            augmentation: AugmentationKind::Shift,
+            ..BcConfig::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("none or crop"), "{e}");
     }
 
@@ -323,7 +298,7 @@ mod tests {
                 .collect::<Vec<_>>(),
             ["rlatte-32", "pixel-32", "pixel-64"]
         );
-        assert_eq!(f4[1].augmentation, Augmentation::Crop);
+        assert_eq!(f4[1].augmentation, AugmentationKind::Crop);
     }
 
     #[test]

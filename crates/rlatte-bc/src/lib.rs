@@ -23,10 +23,11 @@ pub mod sac;
 pub mod synthetic;
 pub mod trainer;
 
-pub use config::{AdamConfig, Augmentation, BcArchitecture, BcConfig, ValidationSplit};
+pub use config::{AdamConfig, BcArchitecture, BcConfig, ValidationSplit};
 pub use dataset::{obs_len, BcDataset, InMemoryDataset, PixelShape, Split};
 pub use error::{BcError, Result};
 pub use policy::{BcPolicy, ClonedPolicy, GaussianHead};
+pub use rlatte_sac::AugmentationKind;
 pub use trainer::{
     check_compatible, evaluate, run_study, train_run, BcObserver, EpochMetrics, NoObserver, RunId,
     RunReport, StudyReport,

@@ -51,7 +51,7 @@ impl<'a> ClonedPolicy<'a> {
         check_shapes(
             obs_shape,
             policy.input_shape(),
-            crate::config::Augmentation::None,
+            rlatte_sac::AugmentationKind::None,
         )?;
         Ok(Self { policy, obs_shape })
     }

@@ -14,15 +14,15 @@
 use rand::Rng;
 use rlatte_sac::augment::{Augmentation as SacAugmentation, BatchShape};
 
-use crate::config::Augmentation;
 use crate::dataset::{obs_len, PixelShape};
 use crate::error::{BcError, Result};
+use rlatte_sac::AugmentationKind;
 
 /// Check that dataset observations of shape `data` can feed an encoder taking
 /// `input` with augmentation `aug`: same channels, frames at least as large,
 /// a square input when frames must be cropped, and strictly larger frames
 /// when random crop is asked for.
-pub fn check_shapes(data: PixelShape, input: PixelShape, aug: Augmentation) -> Result<()> {
+pub fn check_shapes(data: PixelShape, input: PixelShape, aug: AugmentationKind) -> Result<()> {
     let err = |hint| BcError::ObservationShape {
         data_channels: data.channels,
         data_height: data.height,
@@ -49,7 +49,7 @@ pub fn check_shapes(data: PixelShape, input: PixelShape, aug: Augmentation) -> R
              crop): use a square encoder input",
         ));
     }
-    if aug == Augmentation::Crop && same_size {
+    if aug == AugmentationKind::Crop && same_size {
         return Err(err(
             "random crop needs frames larger than the encoder input (RAD: 100 → 84); \
              collect at a larger render size or use augmentation none",
@@ -65,7 +65,7 @@ fn sac_crop(
     data: PixelShape,
     input: PixelShape,
 ) -> Result<(SacAugmentation, BatchShape)> {
-    check_shapes(data, input, Augmentation::None)?;
+    check_shapes(data, input, AugmentationKind::None)?;
     let obs = obs_len(data);
     if obs == 0 || !src.len().is_multiple_of(obs) {
         return Err(BcError::Dataset(format!(
@@ -183,18 +183,19 @@ mod tests {
 
     #[test]
     fn shape_errors_say_what_to_do() {
-        let e = check_shapes(D, PixelShape { channels: 9, ..I }, Augmentation::None).unwrap_err();
+        let e =
+            check_shapes(D, PixelShape { channels: 9, ..I }, AugmentationKind::None).unwrap_err();
         assert!(e.to_string().contains("frame_stack"), "{e}");
-        let e = check_shapes(I, D, Augmentation::None).unwrap_err();
+        let e = check_shapes(I, D, AugmentationKind::None).unwrap_err();
         assert!(e.to_string().contains("smaller"), "{e}");
-        let e = check_shapes(D, D, Augmentation::Crop).unwrap_err();
+        let e = check_shapes(D, D, AugmentationKind::Crop).unwrap_err();
         assert!(e.to_string().contains("random crop"), "{e}");
-        let e = check_shapes(D, PixelShape { width: 3, ..I }, Augmentation::None).unwrap_err();
+        let e = check_shapes(D, PixelShape { width: 3, ..I }, AugmentationKind::None).unwrap_err();
         assert!(e.to_string().contains("square"), "{e}");
         let mut dst = Vec::new();
         let e = centre_crop(&coded(), D, PixelShape { width: 3, ..I }, &mut dst).unwrap_err();
         assert!(matches!(e, BcError::ObservationShape { .. }), "{e}");
-        check_shapes(D, D, Augmentation::None).unwrap();
-        check_shapes(D, I, Augmentation::Crop).unwrap();
+        check_shapes(D, D, AugmentationKind::None).unwrap();
+        check_shapes(D, I, AugmentationKind::Crop).unwrap();
     }
 }

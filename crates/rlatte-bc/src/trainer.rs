@@ -12,12 +12,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rlatte_nn::{Adam, AdamConfig};
 
-use crate::config::{Augmentation, BcConfig};
+use crate::config::BcConfig;
 use crate::dataset::{check_actions, BcDataset, Split};
 use crate::error::{BcError, Result};
 use crate::loss::{action_squared_error, bc_nll, squashed_gaussian_log_prob};
 use crate::policy::{BcPolicy, ClonedPolicy};
 use crate::preprocess::{centre_crop, check_shapes, random_crop};
+use rlatte_sac::AugmentationKind;
 
 /// Which run of a study a callback is about.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -255,7 +256,7 @@ pub fn train_run(
         order.shuffle(&mut rng);
         let (mut sum, mut count) = (0.0f64, 0usize);
         for chunk in order.chunks(cfg.batch_size) {
-            let crop_rng = (cfg.augmentation == Augmentation::Crop).then_some(&mut rng);
+            let crop_rng = (cfg.augmentation == AugmentationKind::Crop).then_some(&mut rng);
             let (obs, act) = batcher.batch(policy, chunk, crop_rng)?;
             let head = policy.gaussian(&obs)?;
             let loss = bc_nll(&head.mu, &head.log_std, &act)?;

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
 use rlatte_bc::synthetic::expert_action;
 use rlatte_bc::{
-    train_run, Augmentation, BcConfig, BcDataset, BcError, NoObserver, PixelShape, RunId, Split,
+    train_run, AugmentationKind, BcConfig, BcDataset, BcError, NoObserver, PixelShape, RunId, Split,
 };
 use rlatte_encoder::{EncoderConfig, PixelEncoderConfig, RLatteConfig};
 use rlatte_envs::Observation;
@@ -263,7 +263,7 @@ fn frames_that_do_not_fit_the_encoder_are_clear_errors() {
     // Random crop with frames already at the encoder size.
     let p = tiny(tiny_pixel(), STACK, 0);
     let crop = BcConfig {
-        augmentation: Augmentation::Crop,
+        augmentation: AugmentationKind::Crop,
         ..cfg.clone()
     };
     let e = train_run(&crop, run, &p, &data, &split, &mut NoObserver)
@@ -293,17 +293,17 @@ fn sac_actor_learns_from_a_replay_file() {
         ..Default::default()
     });
     for (encoder, aug, input) in [
-        (tiny_pixel(), Augmentation::None, STACK),
+        (tiny_pixel(), AugmentationKind::None, STACK),
         (
             tiny_pixel(),
-            Augmentation::Crop,
+            AugmentationKind::Crop,
             PixelShape {
                 height: 16,
                 width: 16,
                 ..STACK
             },
         ),
-        (rlatte, Augmentation::None, STACK),
+        (rlatte, AugmentationKind::None, STACK),
     ] {
         let policy = tiny(encoder, input, 1);
         let c = BcConfig {

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::Conv2dConfig;
 use rlatte_bc::synthetic::{expert_action, synthetic_dataset, SyntheticSpec};
 use rlatte_bc::{
-    run_study, train_run, Augmentation, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
+    run_study, train_run, AugmentationKind, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
     ClonedPolicy, EpochMetrics, GaussianHead, NoObserver, PixelShape, RunId, Split,
     ValidationSplit,
 };
@@ -109,7 +109,7 @@ fn dataset() -> rlatte_bc::InMemoryDataset {
     .unwrap()
 }
 
-fn cfg(aug: Augmentation) -> BcConfig {
+fn cfg(aug: AugmentationKind) -> BcConfig {
     BcConfig {
         augmentation: aug,
         lr: 3e-3,
@@ -168,7 +168,7 @@ impl BcObserver for Recorder {
     }
 }
 
-fn check_learns(aug: Augmentation, input: PixelShape) {
+fn check_learns(aug: AugmentationKind, input: PixelShape) {
     let data = dataset();
     let c = cfg(aug);
     let split = Split::new(&data, c.validation, c.split_seed).unwrap();
@@ -220,13 +220,13 @@ fn check_learns(aug: Augmentation, input: PixelShape) {
 
 #[test]
 fn bc_clones_the_synthetic_expert() {
-    check_learns(Augmentation::None, DATA);
+    check_learns(AugmentationKind::None, DATA);
 }
 
 #[test]
 fn bc_clones_the_synthetic_expert_with_random_crop() {
     check_learns(
-        Augmentation::Crop,
+        AugmentationKind::Crop,
         PixelShape {
             channels: 9,
             height: 12,
@@ -275,7 +275,7 @@ fn study_runs_every_lr_and_seed_and_selects_the_best() {
 #[test]
 fn mismatched_dataset_and_policy_are_clear_errors() {
     let data = dataset();
-    let c = cfg(Augmentation::None);
+    let c = cfg(AugmentationKind::None);
     let split = Split::new(&data, c.validation, 0).unwrap();
     let run = RunId { lr: 1e-3, seed: 0 };
     // Encoder wants 6 channels (2 frames), data has 9 (3 frames).
@@ -301,7 +301,7 @@ fn mismatched_dataset_and_policy_are_clear_errors() {
     // Crop asked for, but frames already at the encoder size.
     let same = TinyActor::new(DATA);
     let e = train_run(
-        &cfg(Augmentation::Crop),
+        &cfg(AugmentationKind::Crop),
         run,
         &same,
         &data,

@@ -66,10 +66,11 @@ impl BatchShape {
     }
 }
 
-/// Which augmentation, without its sizes: the choice a command line or a
-/// sweep makes (`none`, `crop`, `shift`); [`Augmentation`] is that choice
-/// with its sizes ([`Augmentation::kind`] goes back).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+/// Which augmentation, without its sizes: the choice a command line, a sweep
+/// or a behaviour-cloning study makes (`none`, `crop`, `shift`; in RON
+/// `None`, `Crop`, `Shift`); [`Augmentation`] is that choice with its sizes
+/// ([`Augmentation::kind`] goes back).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 pub enum AugmentationKind {
     /// [`Augmentation::None`].
     #[default]

@@ -18,7 +18,7 @@ use crate::run_dir::{files, RunDir};
 use anyhow::{bail, Context, Result};
 use rlatte_bc::sac::{ReplayDataset, SacBcPolicy};
 use rlatte_bc::{
-    run_study, Augmentation, BcArchitecture, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
+    run_study, AugmentationKind, BcArchitecture, BcConfig, BcDataset, BcError, BcObserver, BcPolicy,
     ClonedPolicy, EpochMetrics, PixelShape, RunId,
 };
 use rlatte_envs::wrappers::ActionRepeat;
@@ -52,7 +52,7 @@ pub struct BcArgs {
     pub filters: usize,
     /// Augmentation of training batches.
     #[arg(long, default_value = "none", value_name = "none|crop")]
-    pub aug: Augmentation,
+    pub aug: AugmentationKind,
     /// Learning rate without a search [default: 3e-4].
     #[arg(long)]
     pub lr: Option<f64>,
@@ -311,7 +311,7 @@ pub fn run(args: &BcArgs) -> Result<()> {
             PathBuf::from("runs/bc").join(stem).join(format!(
                 "{}-{}",
                 cfg.architecture.label(),
-                cfg.augmentation.label()
+                cfg.augmentation.as_str()
             ))
         }
     };
@@ -324,7 +324,7 @@ pub fn run(args: &BcArgs) -> Result<()> {
     tracing::info!(
         "behaviour cloning {} ({} aug) on {}: {} transitions in {} episodes of {:?}, input {}x{}, lrs {:?}, seeds {:?}, {} epochs",
         cfg.architecture.label(),
-        cfg.augmentation.label(),
+        cfg.augmentation.as_str(),
         args.data.display(),
         data.len(),
         data.num_episodes(),
@@ -371,7 +371,7 @@ pub fn run(args: &BcArgs) -> Result<()> {
     BcSummary {
         data: args.data.clone(),
         architecture: Some(cfg.architecture.label().to_string()),
-        augmentation: Some(cfg.augmentation.label().to_string()),
+        augmentation: Some(cfg.augmentation.as_str().to_string()),
         params,
         transitions: data.len(),
         episodes: data.num_episodes(),
@@ -403,10 +403,17 @@ mod tests {
     }
 
     #[test]
+    fn bc_aug_shift_is_a_clear_error() {
+        let e = parse(&["--aug", "shift"]).config().unwrap_err().to_string();
+        assert!(e.contains("none or crop"), "{e}");
+        assert!(Cli::try_parse_from(["bc", "--data", "d", "--aug", "flip"]).is_err());
+    }
+
+    #[test]
     fn flags_map_to_the_figure4_configs() {
         let c = parse(&[]).config().unwrap();
         assert_eq!(c.architecture, BcArchitecture::RLatte { num_filters: 32 });
-        assert_eq!(c.augmentation, Augmentation::None);
+        assert_eq!(c.augmentation, AugmentationKind::None);
         assert_eq!(
             (c.lr, c.batch_size, c.seeds.clone()),
             (3e-4, 128, vec![0, 1, 2])
@@ -428,7 +435,7 @@ mod tests {
         .config()
         .unwrap();
         assert_eq!(c.architecture, BcArchitecture::Pixel { num_filters: 64 });
-        assert_eq!(c.augmentation, Augmentation::Crop);
+        assert_eq!(c.augmentation, AugmentationKind::Crop);
         assert_eq!((c.lr, c.epochs, c.seeds.clone()), (1e-3, 3, vec![0]));
         assert!(parse(&["--filters", "0"]).config().is_err());
         assert!(parse(&["--seeds", "0"]).config().is_err());
