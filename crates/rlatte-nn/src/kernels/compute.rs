@@ -81,9 +81,11 @@ pub enum Kernels {
     /// direct kernels): the path of a CPU without AVX2, for A/B comparisons
     /// of speed and results.
     Im2col,
-    /// candle's own ops everywhere (`conv2d`, `matmul`, composed attention):
-    /// the reference the fast kernels are tested against. Ignores
-    /// [`Compute::precision`] (candle's ops are fp32).
+    /// candle's own `conv2d` and `matmul` for every convolution and dense
+    /// layer, conv stacks layer by layer, and the attention block composed
+    /// from its separate ops (whose spatial-softmax product and σ residual
+    /// keep their own small fused ops): the reference the fast kernels are
+    /// tested against. Ignores [`Compute::precision`] (candle's ops are fp32).
     Reference,
 }
 
@@ -158,7 +160,7 @@ impl Compute {
         kernels: Kernels::Fast,
     };
 
-    /// candle's own ops ([`Kernels::Reference`]).
+    /// candle's own convolutions and products ([`Kernels::Reference`]).
     pub const REFERENCE: Compute = Compute {
         precision: ConvPrecision::F32,
         kernels: Kernels::Reference,
