@@ -100,8 +100,9 @@ fn env_spec(env: &PointMass) -> &rlatte_envs::EnvSpec {
     rlatte_envs::Env::spec(env)
 }
 
-#[test]
-fn budget_counts_env_steps() {
+/// A tiny SAC:State agent and a 100-env-step run with `init_steps` random
+/// steps, no periodic evaluation and no replay in checkpoints.
+fn tiny_state_run(init_steps: u64) -> (SacConfig, TrainConfig) {
     let sac = SacConfig {
         hidden_dims: vec![8],
         batch_size: 8,
@@ -109,8 +110,7 @@ fn budget_counts_env_steps() {
     };
     let train = TrainConfig {
         total_env_steps: 100,
-        action_repeat: 8,
-        init_steps: 5,
+        init_steps,
         eval_every_agent_steps: 1000,
         eval_episodes: 1,
         checkpoint_replay: false,
@@ -120,6 +120,16 @@ fn budget_counts_env_steps() {
             frame_headroom: 0.1,
         },
         ..TrainConfig::default()
+    };
+    (sac, train)
+}
+
+#[test]
+fn budget_counts_env_steps() {
+    let (sac, train) = tiny_state_run(5);
+    let train = TrainConfig {
+        action_repeat: 8,
+        ..train
     };
     let (mut env, mut eval_env) = (PointMass::new(EP, false), PointMass::new(EP, false));
     let mut trainer = Trainer::new(&sac, &train, env_spec(&env), &Device::Cpu).unwrap();
@@ -625,24 +635,7 @@ impl rlatte_envs::Env for Endless {
 #[test]
 fn an_episode_past_max_episode_steps_is_an_error_in_evaluation_and_training() {
     use rlatte_envs::EnvError;
-    let sac = SacConfig {
-        hidden_dims: vec![8],
-        batch_size: 8,
-        ..SacConfig::state()
-    };
-    let train = TrainConfig {
-        total_env_steps: 100,
-        init_steps: 50,
-        eval_every_agent_steps: 1000,
-        eval_episodes: 1,
-        checkpoint_replay: false,
-        replay: ReplayConfig {
-            capacity: 100,
-            frame_stack: 1,
-            frame_headroom: 0.1,
-        },
-        ..TrainConfig::default()
-    };
+    let (sac, train) = tiny_state_run(50);
     let mut endless = Endless::new();
     let mut trainer = Trainer::new(&sac, &train, &endless.spec, &Device::Cpu).unwrap();
     let too_long = |e: SacError| {

@@ -94,6 +94,17 @@ fn group_size(g: &ConvGeom, per: usize) -> usize {
     }
 }
 
+/// The level to give [`forward`] and [`backward`] for a conv op built at
+/// `isa` with (`direct`) or without the direct kernels: they use the level
+/// only to pick the direct kernels, so without them it is the portable one.
+pub(crate) fn fp32_level(isa: CpuIsa, direct: bool) -> CpuIsa {
+    if direct {
+        isa
+    } else {
+        CpuIsa::Portable
+    }
+}
+
 /// `relu?(conv(x, w) + b)` for a whole batch; returns `[batch, c_out, oh, ow]`.
 /// The direct kernels of `isa` take the geometries they support.
 pub(crate) fn forward(

@@ -43,14 +43,9 @@ impl Input<'_> {
 }
 
 impl FastConv2d {
-    /// The level the fp32 kernels get: `isa`, or with the direct kernels
-    /// off the portable level (they use it only to pick the direct kernels).
+    /// The level the fp32 kernels get ([`super::conv_cpu::fp32_level`]).
     fn fp32_isa(&self) -> CpuIsa {
-        if self.direct {
-            self.isa
-        } else {
-            CpuIsa::Portable
-        }
+        super::conv_cpu::fp32_level(self.isa, self.direct)
     }
 
     /// The AMX kernels at this op's level (they fall back to the fp32 ones).

@@ -157,16 +157,6 @@ pub(crate) fn forward<T: InputElem>(
     forward_at(super::isa::vector_isa(), true, g, x, w, b, relu)
 }
 
-/// The level the fp32 kernels run at, for a conv op's level and its choice of direct kernels.
-fn fp32_level(isa: CpuIsa, direct: bool) -> CpuIsa {
-    if direct {
-        isa
-    } else {
-        // the fp32 kernels use the level only to pick the direct kernels
-        CpuIsa::Portable
-    }
-}
-
 /// [`forward`] where AMX runs at `isa` (none below AVX-512) and the fp32
 /// path, where AMX does not take the geometry, at `isa` with the direct
 /// kernels if `direct` (else on im2col + sgemm).
@@ -181,7 +171,7 @@ pub(crate) fn forward_at<T: InputElem>(
     relu: bool,
 ) -> Vec<f32> {
     if !(isa >= CpuIsa::Avx512 && supports(g)) {
-        let fp = fp32_level(isa, direct);
+        let fp = super::conv_cpu::fp32_level(isa, direct);
         return match T::as_f32(x) {
             Some(x) => super::conv_cpu::forward(fp, g, x, w, b, relu),
             None if super::direct::supports(g, fp) => super::direct::forward(fp, g, x, w, b, relu)
@@ -236,7 +226,7 @@ pub(crate) fn backward_at<T: InputElem>(
     relu: bool,
     need: GradMask,
 ) -> ConvGrads {
-    let fp = fp32_level(isa, direct);
+    let fp = super::conv_cpu::fp32_level(isa, direct);
     if !(isa >= CpuIsa::Avx512 && supports(g)) {
         return fp32_backward(fp, g, x, w, y, dy, relu, need);
     }
