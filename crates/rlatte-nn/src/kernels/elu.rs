@@ -78,16 +78,20 @@ impl CustomOp1 for Elu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let out = match s {
             CpuStorage::F32(v) => {
-                // f32: `exp − 1`, as candle composes it (libm's expf is several
-                // times faster than its expm1f; the absolute error near 0
-                // stays at fp32 rounding); f64 keeps expm1 for gradient checks
-                CpuStorage::F32(map(contiguous(v, l)?, |x| {
-                    if x > 0.0 {
-                        x
-                    } else {
-                        x.exp() - 1.0
-                    }
-                }))
+                // f32: the vectorised `exp − 1` (libm's scalar expf was most
+                // of the op's time, and its expm1f slower still; the absolute
+                // error near 0 stays at fp32 rounding); f64 keeps expm1 for
+                // gradient checks
+                let src = contiguous(v, l)?;
+                let mut out = vec![0.0f32; src.len()];
+                if src.len() > CHUNK {
+                    out.par_chunks_mut(CHUNK)
+                        .zip(src.par_chunks(CHUNK))
+                        .for_each(|(o, s)| super::fast_exp::elu_into(s, o));
+                } else {
+                    super::fast_exp::elu_into(src, &mut out);
+                }
+                CpuStorage::F32(out)
             }
             CpuStorage::F64(v) => {
                 CpuStorage::F64(map(

@@ -1,6 +1,8 @@
 //! Convolution geometry and the im2col / col2im transforms between an NCHW
 //! sample and the `[C_in·K·K, OH·OW]` patch matrix the GEMMs work on.
 
+use super::CpuIsa;
+
 /// Shapes of one 2-D convolution with a square kernel (NCHW, one sample).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct ConvGeom {
@@ -117,16 +119,76 @@ pub(crate) fn im2col(g: &ConvGeom, x: &[f32], col: &mut [f32]) {
 /// `col[r·ld .. r·ld + oh·ow]` (`ld ≥ oh·ow`), so several samples' patches
 /// can sit side by side as one `[kdim, ld]` matrix (pass the slice starting
 /// at this sample's first column). The columns in between are not touched.
+///
+/// Stride 2 reads two neighbouring taps of a kernel row at once (taps `kw`
+/// and `kw + 1` take the even and the odd pixels of the same input span, so
+/// the pair is one contiguous read split in two, which vectorises); the body
+/// is compiled for AVX-512 and AVX2 and picked at run time.
 pub(crate) fn im2col_ld(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
+    #[cfg(target_arch = "x86_64")]
+    match super::vector_isa() {
+        // SAFETY (both): `vector_isa` is lowered to what the CPU has
+        CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { im2col_avx512(g, x, col, ld) },
+        CpuIsa::Avx2 => return unsafe { im2col_avx2(g, x, col, ld) },
+        CpuIsa::Portable => {}
+    }
+    im2col_body(g, x, col, ld)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn im2col_avx512(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
+    im2col_body(g, x, col, ld)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn im2col_avx2(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
+    im2col_body(g, x, col, ld)
+}
+
+#[inline(always)]
+fn im2col_body(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
     debug_assert!(ld >= ohw);
     for ci in 0..g.c_in {
         let plane = &x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
         for kh in 0..k {
-            for kw in 0..k {
+            let mut kw = 0;
+            while kw < k {
                 let r = (ci * k + kh) * k + kw;
+                let range = g.valid_range(kw, g.w, g.ow);
+                let (ow_lo, ow_hi) = range;
+                if s == 2 && kw + 1 < k && g.valid_range(kw + 1, g.w, g.ow) == range {
+                    let (a, b) = col[r * ld..].split_at_mut(ld);
+                    let (row0, row1) = (&mut a[..ohw], &mut b[..ohw]);
+                    for oy in 0..g.oh {
+                        let span = oy * g.ow..(oy + 1) * g.ow;
+                        let (d0, d1) = (&mut row0[span.clone()], &mut row1[span]);
+                        let Some(iy) = g.src(oy, kh, g.h) else {
+                            d0.fill(0.0);
+                            d1.fill(0.0);
+                            continue;
+                        };
+                        for d in [&mut *d0, &mut *d1] {
+                            d[..ow_lo].fill(0.0);
+                            d[ow_hi..].fill(0.0);
+                        }
+                        if ow_hi > ow_lo {
+                            let n = ow_hi - ow_lo;
+                            let ix0 = ow_lo * 2 + kw - g.pad;
+                            let src = &plane[iy * g.w + ix0..iy * g.w + ix0 + 2 * n];
+                            let (d0, d1) = (&mut d0[ow_lo..ow_hi], &mut d1[ow_lo..ow_hi]);
+                            for ((p, a), b) in src.chunks_exact(2).zip(d0).zip(d1) {
+                                *a = p[0];
+                                *b = p[1];
+                            }
+                        }
+                    }
+                    kw += 2;
+                    continue;
+                }
                 let row = &mut col[r * ld..r * ld + ohw];
-                let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
                 for oy in 0..g.oh {
                     let dst = &mut row[oy * g.ow..(oy + 1) * g.ow];
                     let Some(iy) = g.src(oy, kh, g.h) else {
@@ -141,12 +203,14 @@ pub(crate) fn im2col_ld(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
                         if s == 1 {
                             dst[ow_lo..ow_hi].copy_from_slice(&src[ix0..ix0 + (ow_hi - ow_lo)]);
                         } else {
-                            for (j, d) in dst[ow_lo..ow_hi].iter_mut().enumerate() {
-                                *d = src[ix0 + j * s];
+                            let picked = src[ix0..].iter().step_by(s);
+                            for (d, v) in dst[ow_lo..ow_hi].iter_mut().zip(picked) {
+                                *d = *v;
                             }
                         }
                     }
                 }
+                kw += 1;
             }
         }
     }
@@ -162,35 +226,78 @@ pub(crate) fn col2im(g: &ConvGeom, col: &[f32], dx: &mut [f32]) {
 /// [`col2im`] from a wider matrix: this sample's row `r` is
 /// `col[r·ld .. r·ld + oh·ow]` (the layout [`im2col_ld`] writes).
 pub(crate) fn col2im_ld(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
+    #[cfg(target_arch = "x86_64")]
+    match super::vector_isa() {
+        // SAFETY (both): `vector_isa` is lowered to what the CPU has
+        CpuIsa::Avx512 | CpuIsa::Amx => return unsafe { col2im_avx512(g, col, dx, ld) },
+        CpuIsa::Avx2 => return unsafe { col2im_avx2(g, col, dx, ld) },
+        CpuIsa::Portable => {}
+    }
+    col2im_body(g, col, dx, ld)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn col2im_avx512(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
+    col2im_body(g, col, dx, ld)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn col2im_avx2(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
+    col2im_body(g, col, dx, ld)
+}
+
+#[inline(always)]
+fn col2im_body(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
     debug_assert!(ld >= ohw);
     for ci in 0..g.c_in {
         let plane = &mut dx[ci * g.h * g.w..(ci + 1) * g.h * g.w];
         for kh in 0..k {
-            for kw in 0..k {
+            let mut kw = 0;
+            while kw < k {
                 let r = (ci * k + kh) * k + kw;
-                let row = &col[r * ld..r * ld + ohw];
-                let (ow_lo, ow_hi) = g.valid_range(kw, g.w, g.ow);
+                let range = g.valid_range(kw, g.w, g.ow);
+                let (ow_lo, ow_hi) = range;
                 if ow_hi <= ow_lo {
+                    kw += 1;
                     continue;
                 }
+                let paired = s == 2 && kw + 1 < k && g.valid_range(kw + 1, g.w, g.ow) == range;
+                let row = &col[r * ld..r * ld + ohw];
+                let next = if paired {
+                    &col[(r + 1) * ld..(r + 1) * ld + ohw]
+                } else {
+                    &[][..]
+                };
                 for oy in 0..g.oh {
                     let Some(iy) = g.src(oy, kh, g.h) else {
                         continue;
                     };
-                    let src = &row[oy * g.ow + ow_lo..oy * g.ow + ow_hi];
+                    let span = oy * g.ow + ow_lo..oy * g.ow + ow_hi;
+                    let src = &row[span.clone()];
                     let ix0 = ow_lo * s + kw - g.pad;
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
-                    if s == 1 {
+                    if paired {
+                        // taps kw and kw + 1 add into the even and the odd
+                        // pixels of one contiguous span
+                        let dst = &mut dst[ix0..ix0 + 2 * src.len()];
+                        for ((d, a), b) in dst.chunks_exact_mut(2).zip(src).zip(&next[span]) {
+                            d[0] += *a;
+                            d[1] += *b;
+                        }
+                    } else if s == 1 {
                         for (d, v) in dst[ix0..ix0 + src.len()].iter_mut().zip(src) {
                             *d += *v;
                         }
                     } else {
-                        for (j, v) in src.iter().enumerate() {
-                            dst[ix0 + j * s] += *v;
+                        for (d, v) in dst[ix0..].iter_mut().step_by(s).zip(src) {
+                            *d += *v;
                         }
                     }
                 }
+                kw += if paired { 2 } else { 1 };
             }
         }
     }
@@ -227,5 +334,73 @@ mod tests {
         let mut col = vec![0.0f32; g.out_hw()];
         im2col(&g, &x, &mut col);
         assert_eq!(col, vec![0.0, 2.0, 4.0, 10.0, 12.0, 14.0, 20.0, 22.0, 24.0]);
+    }
+
+    /// `im2col_ld` against the definition, element by element, and
+    /// `col2im_ld` as its adjoint (`⟨col2im(c), x⟩ = ⟨c, im2col(x)⟩`), on
+    /// geometries where the stride-2 pairing applies to every tap (even
+    /// kernels, no padding), to some (odd kernels, padding with unequal tap
+    /// ranges) or not at all (stride 1 and 3), written into a wider matrix
+    /// whose other columns must stay untouched.
+    #[test]
+    fn im2col_and_col2im_match_the_definition_on_every_pairing_case() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut cases = 0;
+        while cases < 200 {
+            let (k, s, pad) = (
+                rng.gen_range(1..=6),
+                rng.gen_range(1..=3),
+                rng.gen_range(0..=2),
+            );
+            let (h, w) = (rng.gen_range(1..=13), rng.gen_range(1..=13));
+            let c = rng.gen_range(1..=3);
+            let Some(g) = ConvGeom::new(1, c, h, w, 1, k, s, pad) else {
+                continue;
+            };
+            cases += 1;
+            let x: Vec<f32> = (0..g.in_len()).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let ld = g.out_hw() + 3;
+            let mut col = vec![7.0f32; g.kdim() * ld];
+            im2col_ld(&g, &x, &mut col, ld);
+            for ci in 0..c {
+                for kh in 0..k {
+                    for kw in 0..k {
+                        let r = (ci * k + kh) * k + kw;
+                        for oy in 0..g.oh {
+                            for ox in 0..g.ow {
+                                let iy = (oy * s + kh) as isize - pad as isize;
+                                let ix = (ox * s + kw) as isize - pad as isize;
+                                let inside =
+                                    (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix);
+                                let want = if inside {
+                                    x[(ci * h + iy as usize) * w + ix as usize]
+                                } else {
+                                    0.0
+                                };
+                                assert_eq!(col[r * ld + oy * g.ow + ox], want, "{g:?}");
+                            }
+                        }
+                        assert!(col[r * ld + g.out_hw()..(r + 1) * ld]
+                            .iter()
+                            .all(|&v| v == 7.0));
+                    }
+                }
+            }
+            let cm: Vec<f32> = (0..g.kdim() * ld)
+                .map(|_| rng.gen_range(-1.0..1.0))
+                .collect();
+            let mut dx = vec![0.0f32; g.in_len()];
+            col2im_ld(&g, &cm, &mut dx, ld);
+            let lhs: f64 = dx.iter().zip(&x).map(|(a, b)| (a * b) as f64).sum();
+            let rhs: f64 = (0..g.kdim())
+                .flat_map(|r| (0..g.out_hw()).map(move |j| r * ld + j))
+                .map(|i| (cm[i] * col[i]) as f64)
+                .sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-4 * (1.0 + rhs.abs()),
+                "{g:?}: {lhs} vs {rhs}"
+            );
+        }
     }
 }

@@ -44,6 +44,7 @@ mod conv_transpose;
 mod dense;
 mod direct;
 mod elu;
+pub(crate) mod fast_exp;
 mod im2col;
 mod isa;
 mod optim;
