@@ -281,8 +281,12 @@ mod imp {
         type Mask = __m256i;
         const ISA: CpuIsa = CpuIsa::Avx2;
         const N: usize = 8;
-        const NO: usize = 4;
-        const NU: usize = 3;
+        // 6 × 2 accumulators, the two position vectors and the broadcast
+        // weight: 15 of the 16 ymm registers. (4 × 3 needed all 16, and
+        // the compiler kept one accumulator on the stack: a store and a
+        // reload on every tap, in the loop-carried chain.)
+        const NO: usize = 6;
+        const NU: usize = 2;
         const DW_NO: usize = 3;
         const DW_NM: usize = 4;
         const DW_MASK_EVERY_STEP: bool = false;
@@ -766,13 +770,13 @@ mod imp {
         tap_tiles!(Avx512, 3, op, j0, nj, p0, full, [8, 7, 6, 5, 4, 3, 2, 1]);
     }
 
-    /// [`Lanes::tap_tile_dyn`] of [`Avx2`] (`nj ≤ 4`).
+    /// [`Lanes::tap_tile_dyn`] of [`Avx2`] (`nj ≤ 6`).
     ///
     /// # Safety
     /// As [`tap_tile`], with AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tap_tile_avx2(op: &TapConv<'_>, j0: usize, nj: usize, p0: usize, full: bool) {
-        tap_tiles!(Avx2, 3, op, j0, nj, p0, full, [4, 3, 2, 1]);
+        tap_tiles!(Avx2, 2, op, j0, nj, p0, full, [6, 5, 4, 3, 2, 1]);
     }
 
     /// All tiles of one [`TapConv`], optionally only the position tiles
@@ -788,9 +792,12 @@ mod imp {
         // made every tile re-read all C_in·T·C_out weights: more than L1
         // holds.)
         let span = S::N * S::NU;
+        // blocks of at most NO channels, as even as possible (32 channels
+        // at NO = 6: 6, 6, 5, 5, 5, 5 rather than five of 6 and one of 2)
+        let blocks = op.j_total.div_ceil(S::NO);
         let mut j0 = 0;
-        while j0 < op.j_total {
-            let nj = S::NO.min(op.j_total - j0);
+        for blk in 0..blocks {
+            let nj = op.j_total / blocks + usize::from(blk < op.j_total % blocks);
             for pt in tiles.clone() {
                 let p0 = pt * span;
                 S::tap_tile_dyn(op, j0, nj, p0, p0 + span <= op.positions);
