@@ -29,7 +29,8 @@ fn var(shape: &[usize], rng: &mut rand::rngs::StdRng) -> Var {
 #[test]
 fn matches_candle_matmul_forward_and_gradients_on_random_shapes() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-    // (m, k, n): dot path, split-K path (k ≥ 8·max(m, n)), one GEMM
+    // (m, k, n): dot path, split-K path (k ≥ 8·max(m, n)), one GEMM of
+    // either orientation
     let mut shapes = vec![
         (1, 3000, 50),
         (2, 777, 5),
@@ -42,6 +43,10 @@ fn matches_candle_matmul_forward_and_gradients_on_random_shapes() {
         (128, 1024, 256),
         (9, 56, 1000),
         (128, 4000, 100),
+        // many rows (Dreamer's states): x · wᵀ as it is, at and past the
+        // switch
+        (512, 230, 400),
+        (1201, 33, 7),
     ];
     for _ in 0..20 {
         let m = [1, 2, 3, 4, 5, 9, 33, 128][rng.gen_range(0..8)];

@@ -11,7 +11,10 @@
 //! product plus its zero-filled accumulator. Here:
 //! - forward with a long inner dimension is split along it across threads
 //!   (per-thread partial products, then summed); otherwise one GEMM with the
-//!   `gemm` crate's own threads;
+//!   `gemm` crate's own threads, as `(w · xᵀ)ᵀ` for batches below
+//!   [`DIRECT_ROWS`] (the crate packs the column-major `wᵀ` slowly) and as
+//!   `x · wᵀ` from there on (the packing is shared by many rows, and the two
+//!   transposes are not small any more: 2.5–3.5× faster at 2,500 rows);
 //! - a batch of at most [`DOT_ROWS`] rows runs as plain dot products over the
 //!   weight rows (no packing), in parallel over the outputs;
 //! - the backward computes only the gradients whose operand tracks one.
@@ -26,6 +29,10 @@ use super::CpuIsa;
 
 /// Batches up to this many rows use dot products instead of a GEMM.
 pub(crate) const DOT_ROWS: usize = 4;
+
+/// Batches of at least this many rows take `x · wᵀ` as it is; smaller ones
+/// compute `(w · xᵀ)ᵀ` (see [`Dense::forward`]).
+pub(crate) const DIRECT_ROWS: usize = 512;
 
 /// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]` (all f32, CPU),
 /// differentiable with respect to all three.
@@ -140,6 +147,13 @@ impl Dense {
             for p in &partials[1..] {
                 y.iter_mut().zip(p).for_each(|(a, b)| *a += b);
             }
+            y
+        } else if m >= DIRECT_ROWS {
+            // many rows (Dreamer's 2,500 states): the right operand's packing
+            // is shared by all of them, and transposing `[m, ·]` twice is not
+            // small any more
+            let mut y = vec![0.0f32; m * n];
+            sgemm(&mut y, lhs, rhs, false, par(threads));
             y
         } else {
             // `x · wᵀ` with `w` row-major is a column-major right operand,
