@@ -22,8 +22,9 @@
 //!   channels × NU vectors of positions held in NO·NU accumulators; per
 //!   (input channel, tap) NU vector loads of the input and NO broadcasts of
 //!   the weights feed NO·NU FMAs. AVX-512: 8 × 3 vectors of 16 (24 of the 32
-//!   `zmm`); AVX2: 4 × 3 vectors of 8 (12 of the 16 `ymm`, plus 3 input
-//!   vectors and a broadcast).
+//!   `zmm`); AVX2: 6 × 2 vectors of 8 (12 of the 16 `ymm`, plus 2 input
+//!   vectors and a broadcast: 15, so that nothing is spilled). Channels
+//!   are split into blocks of at most NO, as even as possible.
 //! - **weight gradient**: tiles of DW_NO output channels × DW_NM (input
 //!   channel, tap) pairs; per vector of positions DW_NO + DW_NM loads feed
 //!   DW_NO·DW_NM FMAs; one horizontal sum per accumulator and sample.
