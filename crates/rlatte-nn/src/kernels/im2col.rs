@@ -132,23 +132,23 @@ pub(crate) fn im2col_ld(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
         CpuIsa::Avx2 => return unsafe { im2col_avx2(g, x, col, ld) },
         CpuIsa::Portable => {}
     }
-    im2col_body(g, x, col, ld)
+    im2col_body::<Loops>(g, x, col, ld)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn im2col_avx512(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
-    im2col_body(g, x, col, ld)
+    im2col_body::<pairs512::Masked>(g, x, col, ld)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn im2col_avx2(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
-    im2col_body(g, x, col, ld)
+    im2col_body::<Loops>(g, x, col, ld)
 }
 
 #[inline(always)]
-fn im2col_body(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
+fn im2col_body<P: PairSplit>(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
     let (ohw, k, s) = (g.out_hw(), g.k, g.stride);
     debug_assert!(ld >= ohw);
     for ci in 0..g.c_in {
@@ -179,10 +179,7 @@ fn im2col_body(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
                             let ix0 = ow_lo * 2 + kw - g.pad;
                             let src = &plane[iy * g.w + ix0..iy * g.w + ix0 + 2 * n];
                             let (d0, d1) = (&mut d0[ow_lo..ow_hi], &mut d1[ow_lo..ow_hi]);
-                            for ((p, a), b) in src.chunks_exact(2).zip(d0).zip(d1) {
-                                *a = p[0];
-                                *b = p[1];
-                            }
+                            P::deinterleave(src, d0, d1);
                         }
                     }
                     kw += 2;
@@ -211,6 +208,102 @@ fn im2col_body(g: &ConvGeom, x: &[f32], col: &mut [f32], ld: usize) {
                     }
                 }
                 kw += 1;
+            }
+        }
+    }
+}
+
+/// The stride-2 pair split of [`im2col_ld`]: a span of `2n` pixels into its
+/// even and odd pixels.
+trait PairSplit {
+    /// `d0[j] = src[2j]`, `d1[j] = src[2j + 1]` (`src.len() = 2·d0.len()`,
+    /// `d1.len() = d0.len()`).
+    fn deinterleave(src: &[f32], d0: &mut [f32], d1: &mut [f32]);
+}
+
+/// [`PairSplit`] as a plain loop (vectorised by the compiler where it can).
+struct Loops;
+
+impl PairSplit for Loops {
+    #[inline(always)]
+    fn deinterleave(src: &[f32], d0: &mut [f32], d1: &mut [f32]) {
+        for ((p, a), b) in src.chunks_exact(2).zip(d0).zip(d1) {
+            *a = p[0];
+            *b = p[1];
+        }
+    }
+}
+
+/// The stride-2 pair add of [`col2im_ld`]: `dst[2j] += a[j]`,
+/// `dst[2j + 1] += b[j]`. A plain loop on every level: consecutive calls add
+/// into overlapping spans of one row (taps kw and kw + 2), and an AVX-512
+/// version with masked loads and stores was slower in the Dreamer step (a
+/// masked load right after a masked store to the same bytes is not
+/// forwarded).
+#[inline(always)]
+fn interleave_add(dst: &mut [f32], a: &[f32], b: &[f32]) {
+    for ((d, a), b) in dst.chunks_exact_mut(2).zip(a).zip(b) {
+        d[0] += *a;
+        d[1] += *b;
+    }
+}
+
+/// [`PairSplit`] with AVX-512 two-source permutes and masked loads and
+/// stores, 16 pairs at a time: the rows here are short (5 to 64 pixels), so
+/// the scalar remainder of the compiler's loop was most of the work.
+#[cfg(target_arch = "x86_64")]
+mod pairs512 {
+    use std::arch::x86_64::*;
+
+    /// Marker for the masked AVX-512 pair moves.
+    pub(super) struct Masked;
+
+    /// The first `n` (≤ 16) lanes.
+    #[inline(always)]
+    fn first(n: usize) -> __mmask16 {
+        ((1u32 << n.min(16)) - 1) as __mmask16
+    }
+
+    impl super::PairSplit for Masked {
+        #[inline(always)]
+        fn deinterleave(src: &[f32], d0: &mut [f32], d1: &mut [f32]) {
+            assert!(src.len() == 2 * d0.len() && d1.len() == d0.len());
+            // SAFETY: `Masked` is used only by functions compiled with
+            // AVX-512F (`im2col_avx512`), which run only where the CPU has
+            // it; the lengths are checked above.
+            unsafe { deinterleave(src, d0, d1) }
+        }
+    }
+
+    /// See [`super::PairSplit::deinterleave`].
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `src.len() = 2·d0.len()`, `d1.len() = d0.len()`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn deinterleave(src: &[f32], d0: &mut [f32], d1: &mut [f32]) {
+        // SAFETY: the caller's contract; masked lanes are neither read nor
+        // written, and a pointer is formed only when one of its lanes is in
+        // bounds
+        unsafe {
+            let n = d0.len();
+            let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+            let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+            let mut j = 0;
+            while j < n {
+                let m = (n - j).min(16);
+                let lo = _mm512_maskz_loadu_ps(first(2 * m), src.as_ptr().add(2 * j));
+                let hi = if m > 8 {
+                    _mm512_maskz_loadu_ps(first(2 * m - 16), src.as_ptr().add(2 * j + 16))
+                } else {
+                    _mm512_setzero_ps()
+                };
+                let k = first(m);
+                let e = _mm512_permutex2var_ps(lo, even, hi);
+                let o = _mm512_permutex2var_ps(lo, odd, hi);
+                _mm512_mask_storeu_ps(d0.as_mut_ptr().add(j), k, e);
+                _mm512_mask_storeu_ps(d1.as_mut_ptr().add(j), k, o);
+                j += 16;
             }
         }
     }
@@ -283,10 +376,7 @@ fn col2im_body(g: &ConvGeom, col: &[f32], dx: &mut [f32], ld: usize) {
                         // taps kw and kw + 1 add into the even and the odd
                         // pixels of one contiguous span
                         let dst = &mut dst[ix0..ix0 + 2 * src.len()];
-                        for ((d, a), b) in dst.chunks_exact_mut(2).zip(src).zip(&next[span]) {
-                            d[0] += *a;
-                            d[1] += *b;
-                        }
+                        interleave_add(dst, src, &next[span]);
                     } else if s == 1 {
                         for (d, v) in dst[ix0..ix0 + src.len()].iter_mut().zip(src) {
                             *d += *v;
@@ -347,13 +437,14 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let mut cases = 0;
-        while cases < 200 {
+        while cases < 300 {
             let (k, s, pad) = (
                 rng.gen_range(1..=6),
                 rng.gen_range(1..=3),
                 rng.gen_range(0..=2),
             );
-            let (h, w) = (rng.gen_range(1..=13), rng.gen_range(1..=13));
+            // widths past 32 give stride-2 rows of more than 16 pairs
+            let (h, w) = (rng.gen_range(1..=13), rng.gen_range(1..=70));
             let c = rng.gen_range(1..=3);
             let Some(g) = ConvGeom::new(1, c, h, w, 1, k, s, pad) else {
                 continue;
@@ -363,6 +454,10 @@ mod tests {
             let ld = g.out_hw() + 3;
             let mut col = vec![7.0f32; g.kdim() * ld];
             im2col_ld(&g, &x, &mut col, ld);
+            // the plain split (the AVX2 and portable builds) gives the same
+            let mut col_loops = vec![7.0f32; g.kdim() * ld];
+            im2col_body::<Loops>(&g, &x, &mut col_loops, ld);
+            assert_eq!(col, col_loops, "{g:?}");
             for ci in 0..c {
                 for kh in 0..k {
                     for kw in 0..k {
