@@ -268,6 +268,7 @@ mod pairs512 {
         #[inline(always)]
         fn deinterleave(src: &[f32], d0: &mut [f32], d1: &mut [f32]) {
             assert!(src.len() == 2 * d0.len() && d1.len() == d0.len());
+            debug_assert!(std::arch::is_x86_feature_detected!("avx512f"));
             // SAFETY: `Masked` is used only by functions compiled with
             // AVX-512F (`im2col_avx512`), which run only where the CPU has
             // it; the lengths are checked above.
