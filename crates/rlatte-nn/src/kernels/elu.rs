@@ -22,18 +22,29 @@ pub fn elu(x: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// Apply `f` to every element of `src` into a fresh vector, in parallel for
-/// large inputs.
-fn map<T: Copy + Send + Sync + Default>(src: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+/// `f(chunk of src, same chunk of out)` over `src` into a fresh vector, in
+/// parallel chunks for large inputs.
+fn map_chunks<T: Copy + Send + Sync + Default>(
+    src: &[T],
+    f: impl Fn(&[T], &mut [T]) + Sync,
+) -> Vec<T> {
     let mut out = vec![T::default(); src.len()];
     if src.len() > CHUNK {
         out.par_chunks_mut(CHUNK)
             .zip(src.par_chunks(CHUNK))
-            .for_each(|(o, s)| o.iter_mut().zip(s).for_each(|(o, &v)| *o = f(v)));
+            .for_each(|(o, s)| f(s, o));
     } else {
-        out.iter_mut().zip(src).for_each(|(o, &v)| *o = f(v));
+        f(src, &mut out);
     }
     out
+}
+
+/// Apply `f` to every element of `src` into a fresh vector, in parallel for
+/// large inputs.
+fn map<T: Copy + Send + Sync + Default>(src: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+    map_chunks(src, |s, o| {
+        o.iter_mut().zip(s).for_each(|(o, &v)| *o = f(v))
+    })
 }
 
 /// Apply `f` to every pair of `a` and `b` into a fresh vector.
@@ -82,16 +93,7 @@ impl CustomOp1 for Elu {
                 // of the op's time, and its expm1f slower still; the absolute
                 // error near 0 stays at fp32 rounding); f64 keeps expm1 for
                 // gradient checks
-                let src = contiguous(v, l)?;
-                let mut out = vec![0.0f32; src.len()];
-                if src.len() > CHUNK {
-                    out.par_chunks_mut(CHUNK)
-                        .zip(src.par_chunks(CHUNK))
-                        .for_each(|(o, s)| super::fast_exp::elu_into(s, o));
-                } else {
-                    super::fast_exp::elu_into(src, &mut out);
-                }
-                CpuStorage::F32(out)
+                CpuStorage::F32(map_chunks(contiguous(v, l)?, super::fast_exp::elu_into))
             }
             CpuStorage::F64(v) => {
                 CpuStorage::F64(map(
