@@ -302,7 +302,14 @@ impl DreamerAgent {
         let kl = Tensor::stack(&kls, 0)?.mean_all()?;
         let model = ((free_nats(&kl, cfg.free_nats)? * cfg.kl_scale)? - (&image_ll + &reward_ll)?)?;
 
-        // Behaviour: imagine `horizon` steps from every posterior state.
+        // Behaviour: imagine `horizon` steps from every posterior state. The
+        // actor's loss is differentiated through the dynamics and the reward
+        // and value heads, but trains only the actor: those three run with
+        // detached parameters, so its backward pass computes no gradients for
+        // them (the same actor gradient, bit for bit, without the parameter
+        // gradients of four networks over 15 × N states).
+        let rssm = self.model.rssm.detached();
+        let (reward_head, value_head) = (self.model.reward.detached(), self.value.detached());
         let mut imag = post_all.detach();
         let (mut feats, mut stds) = (
             Vec::with_capacity(cfg.horizon),
@@ -315,13 +322,13 @@ impl DreamerAgent {
             let action = (mean + (&std * eps)?)?.tanh()?;
             stds.push(std.mean_all()?);
             let eps = standard_normal(rng, n, cfg.stoch_size, dev)?;
-            imag = self.model.rssm.img_step(&imag, &action, &eps)?;
+            imag = rssm.img_step(&imag, &action, &eps)?;
             feats.push(imag.features()?);
         }
         let h = cfg.horizon;
         let imag_feat = Tensor::cat(&feats, 0)?; // [H·N, F]
-        let reward = self.model.reward.forward(&imag_feat)?.reshape((h, n))?;
-        let value = self.value.forward(&imag_feat)?.reshape((h, n))?;
+        let reward = reward_head.forward(&imag_feat)?.reshape((h, n))?;
+        let value = value_head.forward(&imag_feat)?.reshape((h, n))?;
         let at = |x: &Tensor, i: usize| x.narrow(0, i, 1).and_then(|r| r.squeeze(0));
         let rs = (0..h - 1)
             .map(|i| at(&reward, i))
@@ -482,5 +489,70 @@ impl DreamerAgent {
         (0..self.action_dim)
             .map(|_| rng.gen_range(-1.0f32..=1.0))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_actor_loss_differentiates_only_the_actor() {
+        let dev = Device::Cpu;
+        let cfg = DreamerConfig {
+            cnn_depth: 4,
+            deter_size: 16,
+            stoch_size: 4,
+            hidden_size: 16,
+            units: 16,
+            horizon: 4,
+            ..DreamerConfig::default()
+        };
+        let agent = DreamerAgent::new(&cfg, 2, 1, &dev).unwrap();
+        let (b, t) = (2, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let batch = SequenceBatch {
+            batch: b,
+            length: t,
+            action_dim: 2,
+            frames: (0..b * t * 3 * 64 * 64).map(|_| rng.gen()).collect(),
+            actions: (0..b * t * 2).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+            rewards: (0..b * t).map(|_| rng.gen()).collect(),
+        };
+        let l = agent.losses(&batch, &mut rng).unwrap();
+        let g = l.actor.backward().unwrap();
+        // Every actor parameter gets a non-zero gradient, through the
+        // dynamics and the reward and value heads; no world-model or value
+        // parameter gets one at all (they were detached, so none was computed).
+        for v in agent.actor_params().vars() {
+            let gv = g.get(v.as_tensor()).expect("actor gradient");
+            let norm = gv
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0);
+        }
+        let mut others = agent.model_params().vars();
+        others.extend(agent.value_params().vars());
+        assert!(others.len() > 20);
+        for v in &others {
+            assert!(g.get(v.as_tensor()).is_none());
+        }
+        // The model's own loss still trains the model, and only the model.
+        let gm = l.model.backward().unwrap();
+        assert!(agent
+            .model_params()
+            .vars()
+            .iter()
+            .all(|v| gm.get(v.as_tensor()).is_some()));
+        assert!(agent
+            .actor_params()
+            .vars()
+            .iter()
+            .all(|v| gm.get(v.as_tensor()).is_none()));
     }
 }

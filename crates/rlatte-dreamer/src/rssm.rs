@@ -130,6 +130,23 @@ impl Rssm {
         })
     }
 
+    /// The same model with every parameter detached
+    /// ([`rlatte_nn::Linear::detached`]): for imagining through the dynamics
+    /// in the actor's loss, whose gradient must reach the actions and states
+    /// but never train the model (and so need not be computed for it).
+    pub fn detached(&self) -> Self {
+        Self {
+            img_in: self.img_in.detached(),
+            cell: self.cell.detached(),
+            img_hidden: self.img_hidden.detached(),
+            img_out: self.img_out.detached(),
+            obs_hidden: self.obs_hidden.detached(),
+            obs_out: self.obs_out.detached(),
+            stoch_size: self.stoch_size,
+            min_std: self.min_std,
+        }
+    }
+
     fn gaussian(&self, out: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let s = self.stoch_size;
         let mean = out.narrow(D::Minus1, 0, s)?;

@@ -92,6 +92,16 @@ impl GruCell {
         self.hidden_dim
     }
 
+    /// The same cell with its parameters detached ([`Linear::detached`]):
+    /// gradients reach its input and hidden state, none its parameters.
+    pub fn detached(&self) -> Self {
+        Self {
+            input: self.input.detached(),
+            hidden: self.hidden.detached(),
+            hidden_dim: self.hidden_dim,
+        }
+    }
+
     /// One step: `x: [B, I]`, `h: [B, H]` → `h': [B, H]`.
     pub fn step(&self, x: &Tensor, h: &Tensor) -> candle_core::Result<Tensor> {
         let hd = self.hidden_dim;
@@ -163,6 +173,38 @@ mod tests {
                 let want = z * hv[r][j] + (1.0 - z) * n;
                 assert!((got[r][j] - want).abs() < 1e-12, "{} vs {want}", got[r][j]);
             }
+        }
+    }
+
+    #[test]
+    fn a_detached_cell_passes_the_same_state_gradients_and_none_to_its_parameters() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::new(4, &dev);
+        let cell = GruCell::new(
+            &GruCellConfig {
+                input_dim: 5,
+                hidden_dim: 4,
+                ..GruCellConfig::default()
+            },
+            g.vb(),
+        )
+        .unwrap();
+        let x = Var::from_tensor(&randn(8, 0f32, 1.0, (3, 5), &dev)).unwrap();
+        let h = Var::from_tensor(&randn(9, 0f32, 1.0, (3, 4), &dev)).unwrap();
+        let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let grads = |c: &GruCell| {
+            let out = c.step(x.as_tensor(), h.as_tensor()).unwrap();
+            out.sqr().unwrap().sum_all().unwrap().backward().unwrap()
+        };
+        let (live, frozen) = (grads(&cell), grads(&cell.detached()));
+        for v in [&x, &h] {
+            let (a, b) = (live.get(v.as_tensor()), frozen.get(v.as_tensor()));
+            assert_eq!(values(a.unwrap()), values(b.unwrap()));
+        }
+        assert_eq!(g.vars().len(), 4);
+        for v in g.vars() {
+            assert!(live.get(v.as_tensor()).is_some());
+            assert!(frozen.get(v.as_tensor()).is_none());
         }
     }
 

@@ -105,6 +105,20 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// The same layer with its parameters detached from the autograd graph
+    /// (candle's [`Tensor::detach`]: the same storage, no copy). Gradients
+    /// still flow through it to its input, but a backward pass computes none
+    /// for its weight or bias: for differentiating through a network that
+    /// the loss at hand must not train, without the cost of the parameter
+    /// gradients (Dreamer's actor loss through the world model).
+    pub fn detached(&self) -> Self {
+        Self {
+            weight: self.weight.detach(),
+            bias: self.bias.as_ref().map(Tensor::detach),
+            kernels: self.kernels,
+        }
+    }
 }
 
 impl Module for Linear {

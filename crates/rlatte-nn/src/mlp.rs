@@ -115,6 +115,16 @@ impl Mlp {
     pub fn layers(&self) -> &[Linear] {
         &self.layers
     }
+
+    /// The same network with every parameter detached
+    /// ([`Linear::detached`]): gradients reach its input, none its
+    /// parameters.
+    pub fn detached(&self) -> Self {
+        Self {
+            layers: self.layers.iter().map(Linear::detached).collect(),
+            activation: self.activation,
+        }
+    }
 }
 
 impl Module for Mlp {
@@ -252,5 +262,40 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert_eq!(d, 0.0);
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    #[test]
+    fn a_detached_network_passes_the_same_input_gradient_and_none_to_its_parameters() {
+        let dev = Device::Cpu;
+        let g = ParamGroup::new(3, &dev);
+        let cfg = MlpConfig {
+            input_dim: 5,
+            hidden_dims: vec![7, 6],
+            output_dim: 2,
+            activation: Activation::Elu,
+            ..MlpConfig::default()
+        };
+        let mlp = Mlp::new(&cfg, g.vb()).unwrap();
+        let x = candle_core::Var::from_tensor(&randn(7, 0f32, 1.0, (9, 5), &dev)).unwrap();
+        let loss = |net: &Mlp| {
+            let y = net.forward(x.as_tensor()).unwrap();
+            let l = y.sqr().unwrap().sum_all().unwrap();
+            (values(&y), l.backward().unwrap())
+        };
+        let (y_live, live) = loss(&mlp);
+        let (y_frozen, frozen) = loss(&mlp.detached());
+        assert_eq!(y_live, y_frozen);
+        let gx = |gs: &candle_core::backprop::GradStore| values(gs.get(x.as_tensor()).unwrap());
+        assert_eq!(gx(&live), gx(&frozen));
+        assert!(gx(&live).iter().any(|v| *v != 0.0));
+        assert_eq!(g.vars().len(), 6);
+        for v in g.vars() {
+            assert!(live.get(v.as_tensor()).is_some());
+            assert!(frozen.get(v.as_tensor()).is_none());
+        }
     }
 }
