@@ -162,13 +162,13 @@ impl Rssm {
         action: &Tensor,
         eps: &Tensor,
     ) -> candle_core::Result<LatentState> {
-        let x = elu(&self
+        let x = self
             .img_in
-            .forward(&Tensor::cat(&[&prev.stoch, action], D::Minus1)?)?)?;
+            .forward_elu(&Tensor::cat(&[&prev.stoch, action], D::Minus1)?)?;
         let deter = self.cell.step(&x, &prev.deter)?;
         let out = self
             .img_out
-            .forward(&elu(&self.img_hidden.forward(&deter)?)?)?;
+            .forward(&self.img_hidden.forward_elu(&deter)?)?;
         let (mean, std) = self.gaussian(&out)?;
         let stoch = (&mean + (&std * eps)?)?;
         Ok(LatentState {
@@ -190,13 +190,13 @@ impl Rssm {
         embed: &Tensor,
         eps: &Tensor,
     ) -> candle_core::Result<(LatentState, LatentState)> {
-        let x = elu(&self
+        let x = self
             .img_in
-            .forward(&Tensor::cat(&[&prev.stoch, action], D::Minus1)?)?)?;
+            .forward_elu(&Tensor::cat(&[&prev.stoch, action], D::Minus1)?)?;
         let deter = self.cell.step(&x, &prev.deter)?;
         let out = self
             .img_out
-            .forward(&elu(&self.img_hidden.forward(&deter)?)?)?;
+            .forward(&self.img_hidden.forward_elu(&deter)?)?;
         let (p_mean, p_std) = self.gaussian(&out)?;
         let prior = LatentState {
             stoch: p_mean.clone(),
@@ -204,9 +204,9 @@ impl Rssm {
             std: p_std,
             deter: deter.clone(),
         };
-        let hid = elu(&self
+        let hid = self
             .obs_hidden
-            .forward(&Tensor::cat(&[&deter, embed], D::Minus1)?)?)?;
+            .forward_elu(&Tensor::cat(&[&deter, embed], D::Minus1)?)?;
         let (mean, std) = self.gaussian(&self.obs_out.forward(&hid)?)?;
         let stoch = (&mean + (&std * eps)?)?;
         Ok((

@@ -121,6 +121,14 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// `elu(self.forward(x))`, fused into one op on the fast CPU path
+    /// ([`crate::kernels::linear_elu`]).
+    pub fn forward_elu(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        crate::kernels::linear_elu(x, &self.weight, self.bias.as_ref(), self.kernels)
+    }
+}
+
 impl Module for Linear {
     /// `x: [.., in] → [.., out]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {

@@ -132,10 +132,12 @@ impl Module for Mlp {
         let n = self.layers.len();
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
-            if i + 1 < n {
-                h = self.activation.apply(&h)?;
-            }
+            h = match self.activation {
+                // one fused op per hidden layer
+                Activation::Elu if i + 1 < n => l.forward_elu(&h)?,
+                _ if i + 1 < n => self.activation.apply(&l.forward(&h)?)?,
+                _ => l.forward(&h)?,
+            };
         }
         Ok(h)
     }

@@ -2,12 +2,13 @@
 //! forward and every gradient against candle's own matmul on random shapes
 //! (batch 1 to 4 take the dot-product path, a long inner dimension the
 //! split-K path, the rest one GEMM), with and without bias, detached inputs
-//! getting no gradient, and central finite differences.
+//! getting no gradient, and central finite differences; the fused
+//! `linear_elu` against `elu` of `linear`, bit for bit.
 
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rlatte_nn::gradcheck::check_gradients;
-use rlatte_nn::kernels::{linear, Kernels};
+use rlatte_nn::kernels::{elu, linear, linear_elu, Kernels};
 
 mod common;
 use common::{randn, rel_err};
@@ -136,5 +137,58 @@ fn gradients_match_finite_differences() {
         assert!(rep.max_abs_grad > 1e-2, "vacuous: {rep:?}");
         assert!(rep.max_rel_err < 2e-2, "({m}, {k}, {n}): {rep:?}");
         assert_eq!(vars[0].dtype(), DType::F32);
+    }
+}
+
+#[test]
+fn fused_elu_equals_elu_of_the_dense_op_bit_for_bit() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(17);
+    let bits = |t: &Tensor| -> Vec<u32> {
+        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    // the dot path, split-K, both GEMM orientations, and a large output
+    // (several parallel chunks of the epilogues, a short last one)
+    for (m, k, n) in [
+        (1, 300, 40),
+        (3, 2000, 20),
+        (64, 230, 400),
+        (600, 230, 400),
+        (513, 17, 129),
+    ] {
+        let x = var(&[m, k], &mut rng);
+        let w = var(&[n, k], &mut rng);
+        let b = var(&[n], &mut rng);
+        let r = randn(m as u64 + n as u64, 0f32, 1.0, (m, n), &Device::Cpu);
+        for kernels in [Kernels::Fast, Kernels::Reference] {
+            let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
+            let fused = linear_elu(xt, wt, Some(bt), kernels).unwrap();
+            let apart = elu(&linear(xt, wt, Some(bt), kernels).unwrap()).unwrap();
+            let what = format!("({m}, {k}, {n}) {kernels:?}");
+            assert_eq!(bits(&fused), bits(&apart), "{what}: forward");
+            let v = fused.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(v.iter().any(|&y| y < 0.0) && v.iter().any(|&y| y > 0.0));
+            let gf = fused
+                .mul(&r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let ga = apart
+                .mul(&r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+                let (a, c) = (
+                    gf.get(v.as_tensor()).unwrap(),
+                    ga.get(v.as_tensor()).unwrap(),
+                );
+                assert_eq!(bits(a), bits(c), "{what}: d{name}");
+            }
+        }
     }
 }

@@ -17,7 +17,10 @@
 //!   transposes are not small any more: 2.5–3.5× faster at 2,500 rows);
 //! - a batch of at most [`DOT_ROWS`] rows runs as plain dot products over the
 //!   weight rows (no packing), in parallel over the outputs;
-//! - the backward computes only the gradients whose operand tracks one.
+//! - the backward computes only the gradients whose operand tracks one;
+//! - [`dense_elu`] applies ELU to the result in the same op (one graph node
+//!   and one pass fewer than a dense op followed by [`super::elu`]), its
+//!   backward reading ELU's derivative from the output.
 
 use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -37,6 +40,16 @@ pub(crate) const DIRECT_ROWS: usize = 512;
 /// `x · wᵀ + b` for `x: [m, k]`, `w: [n, k]`, `b: [n]` (all f32, CPU),
 /// differentiable with respect to all three.
 pub(crate) fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    dense_op(x, w, b, false)
+}
+
+/// `elu(x · wᵀ + b)` as one op, otherwise as [`dense`]. The same values as
+/// [`super::elu`] of [`dense`]'s output, and the same gradients.
+pub(crate) fn dense_elu(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    dense_op(x, w, b, true)
+}
+
+fn dense_op(x: &Tensor, w: &Tensor, b: &Tensor, elu: bool) -> Result<Tensor> {
     let (m, k) = x.dims2()?;
     let (n, kw) = w.dims2()?;
     if k != kw || b.dims() != [n] {
@@ -48,16 +61,20 @@ pub(crate) fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
         )));
     }
     x.contiguous()?
-        .apply_op3(&w.contiguous()?, &b.contiguous()?, Dense { m, k, n })
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Dense { m, k, n, elu })
 }
 
-/// The custom op: `[m, k] · [n, k]ᵀ + [n]`.
+/// The custom op: `[m, k] · [n, k]ᵀ + [n]`, then ELU if `elu`.
 #[derive(Debug, Clone, Copy)]
 struct Dense {
     m: usize,
     k: usize,
     n: usize,
+    elu: bool,
 }
+
+/// Elements per rayon task of the element-wise epilogues.
+const CHUNK: usize = 1 << 15;
 
 /// Dot product with 16 independent partial sums (vectorises).
 #[inline(always)]
@@ -112,7 +129,17 @@ fn dot_at(isa: CpuIsa, a: &[f32], b: &[f32]) -> f32 {
 
 impl Dense {
     fn forward(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
-        let Dense { m, k, n } = *self;
+        let mut y = self.affine(x, w, b);
+        if self.elu {
+            y.par_chunks_mut(CHUNK)
+                .for_each(super::fast_exp::elu_in_place);
+        }
+        y
+    }
+
+    /// `x · wᵀ + b`.
+    fn affine(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        let Dense { m, k, n, .. } = *self;
         let threads = rayon::current_num_threads().max(1);
         if m <= DOT_ROWS {
             let mut y = vec![0.0f32; m * n];
@@ -224,7 +251,11 @@ fn sub_rows(a: MatRef<'_>, r0: usize, r1: usize) -> MatRef<'_> {
 
 impl CustomOp3 for Dense {
     fn name(&self) -> &'static str {
-        "rlatte-dense"
+        if self.elu {
+            "rlatte-dense-elu"
+        } else {
+            "rlatte-dense"
+        }
     }
 
     fn cpu_fwd(
@@ -253,10 +284,10 @@ impl CustomOp3 for Dense {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let Dense { m, k, n } = *self;
+        let Dense { m, k, n, elu } = *self;
         let (need_dx, need_dw, need_db) = (x.track_op(), w.track_op(), b.track_op());
         if !(need_dx || need_dw || need_db) {
             return Ok((None, None, None));
@@ -268,6 +299,28 @@ impl CustomOp3 for Dense {
             if g.len() != m * n {
                 return Err(Error::Msg("dense: gradient size does not match".into()));
             }
+            // through ELU first: `g · elu′`, with elu′ = 1 where the output
+            // is positive and `eˣ = y + 1` elsewhere
+            let through_elu;
+            let g = if elu {
+                through_elu = with_cpu_f32(&res.contiguous()?, "dense output", |y| {
+                    if y.len() != m * n {
+                        return Err(Error::Msg("dense: output size does not match".into()));
+                    }
+                    let mut d = vec![0.0f32; m * n];
+                    d.par_chunks_mut(CHUNK)
+                        .zip(y.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
+                        .for_each(|(d, (y, g))| {
+                            for ((d, &y), &g) in d.iter_mut().zip(y).zip(g) {
+                                *d = if y > 0.0 { g } else { g * (y + 1.0) };
+                            }
+                        });
+                    Ok(d)
+                })?;
+                &through_elu[..]
+            } else {
+                g
+            };
             let gm = MatRef::row_major(g, m, n);
             // dx = g · w: [m, n] · [n, k]
             let dx = if need_dx {

@@ -182,6 +182,18 @@ pub(crate) fn elu_into_at(isa: CpuIsa, src: &[f32], dst: &mut [f32]) {
     elu_body(src, dst)
 }
 
+/// [`elu_into`] in place, through a small buffer on the stack (L1-resident),
+/// for the dense op's fused epilogue.
+pub(crate) fn elu_in_place(buf: &mut [f32]) {
+    let isa = crate::kernels::vector_isa();
+    let mut tmp = [0.0f32; 256];
+    for c in buf.chunks_mut(tmp.len()) {
+        let t = &mut tmp[..c.len()];
+        t.copy_from_slice(c);
+        elu_into_at(isa, t, c);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

@@ -274,6 +274,23 @@ pub fn kernels_in_use(compute: Compute) -> KernelsInUse {
 /// gradients that are needed. Otherwise ([`Kernels::Reference`], other
 /// devices and dtypes) candle's `matmul`.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, kernels: Kernels) -> Result<Tensor> {
+    linear_then(x, w, b, kernels, false)
+}
+
+/// `elu(x · wᵀ + b)`: [`linear`] followed by [`elu`], as one op (one pass
+/// and one autograd node fewer) where [`linear`] runs our dense op; the
+/// same values and gradients as the two ops.
+pub fn linear_elu(x: &Tensor, w: &Tensor, b: Option<&Tensor>, kernels: Kernels) -> Result<Tensor> {
+    linear_then(x, w, b, kernels, true)
+}
+
+fn linear_then(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    kernels: Kernels,
+    then_elu: bool,
+) -> Result<Tensor> {
     let fast = kernels.fast()
         && x.rank() == 2
         && [Some(x), Some(w), b]
@@ -289,15 +306,24 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, kernels: Kernels) -> R
                 &zero
             }
         };
-        return dense::dense(x, w, b);
+        return if then_elu {
+            dense::dense_elu(x, w, b)
+        } else {
+            dense::dense(x, w, b)
+        };
     }
     let y = match x.rank() {
         2 => x.matmul(&w.t()?)?,
         _ => x.broadcast_matmul(&w.t()?)?,
     };
-    match b {
-        Some(b) => y.broadcast_add(b),
-        None => Ok(y),
+    let y = match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    if then_elu {
+        elu(&y)
+    } else {
+        Ok(y)
     }
 }
 
