@@ -15,7 +15,7 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 use rand_distr::StandardNormal;
 use rlatte_nn::kernels::Kernels;
-use rlatte_nn::{elu, GruCell, GruCellConfig, Linear, LinearConfig, WeightInit};
+use rlatte_nn::{GruCell, GruCellConfig, Linear, LinearConfig, WeightInit};
 
 use crate::config::DreamerConfig;
 use crate::distributions::softplus;

@@ -13,7 +13,7 @@
 //! Initialisation follows Keras: Glorot-uniform input weights, orthogonal
 //! recurrent weights, zero biases.
 
-use candle_core::{Module, Tensor, D};
+use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
@@ -51,6 +51,7 @@ pub struct GruCell {
     input: Linear,
     hidden: Linear,
     hidden_dim: usize,
+    kernels: Kernels,
 }
 
 impl GruCell {
@@ -84,6 +85,7 @@ impl GruCell {
             input,
             hidden,
             hidden_dim: cfg.hidden_dim,
+            kernels: cfg.kernels,
         })
     }
 
@@ -99,24 +101,16 @@ impl GruCell {
             input: self.input.detached(),
             hidden: self.hidden.detached(),
             hidden_dim: self.hidden_dim,
+            kernels: self.kernels,
         }
     }
 
-    /// One step: `x: [B, I]`, `h: [B, H]` → `h': [B, H]`.
+    /// One step: `x: [B, I]`, `h: [B, H]` → `h': [B, H]`; the gates run
+    /// as one fused op on the fast CPU path ([`crate::kernels::gru_update`]).
     pub fn step(&self, x: &Tensor, h: &Tensor) -> candle_core::Result<Tensor> {
-        let hd = self.hidden_dim;
         let gx = self.input.forward(x)?;
         let gh = self.hidden.forward(h)?;
-        let z = candle_nn::ops::sigmoid(
-            &(gx.narrow(D::Minus1, 0, hd)? + gh.narrow(D::Minus1, 0, hd)?)?,
-        )?;
-        let r = candle_nn::ops::sigmoid(
-            &(gx.narrow(D::Minus1, hd, hd)? + gh.narrow(D::Minus1, hd, hd)?)?,
-        )?;
-        let n = (gx.narrow(D::Minus1, 2 * hd, hd)? + (r * gh.narrow(D::Minus1, 2 * hd, hd)?)?)?
-            .tanh()?;
-        // h' = z h + (1 − z) n = n + z (h − n)
-        &n + (z * (h - &n)?)?
+        crate::kernels::gru_update(&gx, &gh, h, self.kernels)
     }
 }
 

@@ -45,6 +45,7 @@ mod dense;
 mod direct;
 mod elu;
 pub(crate) mod fast_exp;
+mod gru;
 mod im2col;
 mod isa;
 mod optim;
@@ -60,6 +61,7 @@ pub use conv_transpose::{conv_transpose2d, conv_transpose2d_bias};
 pub use direct::direct_kernels_available;
 pub(crate) use direct::pointwise;
 pub use elu::elu;
+pub use gru::gru_update;
 use im2col::ConvGeom;
 pub(crate) use isa::vector_isa;
 pub use isa::{
