@@ -144,6 +144,7 @@ impl RunDir {
             files::CONFIG,
             files::EVAL_CSV,
             files::TRAIN_CSV,
+            files::DREAMER_CSV,
             files::GIT_COMMIT,
             files::MACHINE_CSV,
         ] {

@@ -191,6 +191,94 @@ fn dreamer_refuses_sac_flags_and_locates_bad_values() {
         ],
     );
     assert!(e.contains("bad.ron:1:") && e.contains("env.render"), "{e}");
-    let e = fails(dir.path(), &["sweep", "--encoders", "dreamer"]);
-    assert!(e.contains("sweeps do not run Dreamer yet"), "{e}");
+    // A sweep of Dreamer checks its configuration as `train` does, before
+    // anything runs, and refuses SAC's flags and Slurm.
+    let e = fails(
+        dir.path(),
+        &[
+            "sweep",
+            "--encoders",
+            "dreamer",
+            "--config",
+            bad.to_str().unwrap(),
+        ],
+    );
+    assert!(e.contains("bad.ron:1:") && e.contains("env.render"), "{e}");
+    let e = fails(
+        dir.path(),
+        &["sweep", "--encoders", "dreamer", "--conv-precision", "bf16"],
+    );
+    assert!(e.contains("--conv-precision and --aug do not apply"), "{e}");
+    let e = fails(dir.path(), &["sweep", "--encoders", "dreamer", "--slurm"]);
+    assert!(e.contains("Slurm grids do not run Dreamer yet"), "{e}");
+    assert!(!dir.path().join("runs").exists());
+}
+
+#[test]
+fn a_sweep_runs_dreamer_seeds_restarts_a_dead_attempt_and_skips_finished_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = dir.path().join("tiny.ron");
+    std::fs::write(&tiny, TINY).unwrap();
+    // seed 2 died before its first checkpoint: a folder with a config only
+    let dead = dir
+        .path()
+        .join("runs/cartpole_swingup__dreamer__s2__20260101-000000");
+    std::fs::create_dir_all(&dead).unwrap();
+    std::fs::write(dead.join("config.ron"), "()").unwrap();
+    std::fs::write(dead.join("dreamer.csv"), "stale\n").unwrap();
+    let sweep = [
+        "sweep",
+        "--encoders",
+        "dreamer",
+        "--seeds",
+        "1,2",
+        "--env-steps",
+        "1000",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--runs-root",
+        "runs",
+    ];
+    let out = rlatte(dir.path(), &sweep);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    assert!(
+        log.contains("start  cartpole_swingup__dreamer__s1"),
+        "{log}"
+    );
+    assert!(
+        log.contains("start  cartpole_swingup__dreamer__s2"),
+        "{log}"
+    );
+    let mut runs: Vec<String> = std::fs::read_dir(dir.path().join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("cartpole_swingup__"))
+        .collect();
+    runs.sort();
+    assert_eq!(runs.len(), 2, "{runs:?}");
+    assert!(runs[0].starts_with("cartpole_swingup__dreamer__s1__"));
+    // the dead attempt's folder was cleared and reused
+    assert_eq!(runs[1], "cartpole_swingup__dreamer__s2__20260101-000000");
+    for r in &runs {
+        let run = dir.path().join("runs").join(r);
+        assert!(run.join("DONE").exists(), "{r}");
+        assert_eq!(column(&run, "eval.csv", "env_step"), ["0", "1000"], "{r}");
+        let config = std::fs::read_to_string(run.join("config.ron")).unwrap();
+        assert!(config.contains("batch_length: 8"), "{config}");
+    }
+    let csv = std::fs::read_to_string(dead.join("dreamer.csv")).unwrap();
+    assert!(!csv.contains("stale"), "{csv}");
+    // the same sweep again: both finished, nothing runs
+    let out = rlatte(dir.path(), &sweep);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    assert!(
+        log.contains("skip   cartpole_swingup__dreamer__s1"),
+        "{log}"
+    );
+    assert!(
+        log.contains("skip   cartpole_swingup__dreamer__s2"),
+        "{log}"
+    );
 }

@@ -34,9 +34,17 @@ pub fn default_run_dir(root: &Path, cfg: &DreamerExperiment) -> PathBuf {
     ))
 }
 
-/// Start a Dreamer run with the resolved `cfg` in `dir`.
-pub fn fresh(cfg: &DreamerExperiment, dir: &Path, device: &Device, stop: StopFlag) -> Result<()> {
-    if dir.join(files::CONFIG).exists() {
+/// Start a Dreamer run with the resolved `cfg` in `dir`; with
+/// `restart_attempt`, `dir` holds an attempt that ended before its first
+/// checkpoint, cleared (once the folder's lock is held) before starting again.
+pub fn fresh(
+    cfg: &DreamerExperiment,
+    dir: &Path,
+    device: &Device,
+    restart_attempt: bool,
+    stop: StopFlag,
+) -> Result<()> {
+    if dir.join(files::CONFIG).exists() && !restart_attempt {
         bail!(
             "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
             dir.display(),
@@ -49,7 +57,16 @@ pub fn fresh(cfg: &DreamerExperiment, dir: &Path, device: &Device, stop: StopFla
         .context("the configuration does not fit the environment")?;
     let run = RunDir::create(dir)?;
     let _lock = RunLock::acquire(run.path())?;
-    if run.file(files::CONFIG).exists() {
+    if restart_attempt {
+        if run.checkpoints().join("latest").exists() {
+            bail!(
+                "{} has a checkpoint now; continue it with `train --resume {}`",
+                dir.display(),
+                dir.display()
+            );
+        }
+        run.clear_attempt()?;
+    } else if run.file(files::CONFIG).exists() {
         bail!("{} was started by another run meanwhile", dir.display());
     }
     std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)

@@ -1,10 +1,14 @@
 //! A grid of training runs, shared by `sweep` and `ablate`: each job is one
 //! (task, agent, encoder, variant, seed); finished runs are skipped, unfinished ones
 //! resumed from their latest checkpoint, missing ones started. Jobs run as
-//! child `rlatte train` processes, as many at once as asked.
+//! child `rlatte train` processes, as many at once as asked. A Dreamer job
+//! (`--agent dreamer`) has its own configuration ([`JobConfig::Dreamer`]);
+//! the grid's `--config` overlay must then be a Dreamer overlay, and
+//! `--conv-precision` and `--aug` (SAC's) are errors for it.
 
 use super::common::ExperimentFlags;
 use super::slurm::SlurmArgs;
+use crate::config::dreamer::DreamerExperiment;
 use crate::config::{AgentKind, EncoderKind, ExperimentConfig};
 use crate::device::{DeviceArg, DeviceChoice};
 use crate::run_dir::{files, find_runs, run_prefix};
@@ -22,9 +26,10 @@ use std::time::Duration;
 pub struct Job {
     /// Task.
     pub task: Task,
-    /// The whole agent (SAC with `encoder`, or DrQ).
+    /// The whole agent (SAC with `encoder`, DrQ, or Dreamer).
     pub agent: AgentKind,
-    /// Encoder kind.
+    /// Encoder kind (SAC's; DrQ's is [`EncoderKind::Pixel`]; not used by
+    /// Dreamer, which has its own networks).
     pub encoder: EncoderKind,
     /// R-LAtte variant (`None`: the configuration's, the full model by default).
     pub variant: Option<Variant>,
@@ -32,9 +37,38 @@ pub struct Job {
     pub seed: u64,
 }
 
+/// A job's resolved configuration: SAC's (also DrQ's) or Dreamer's.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobConfig {
+    /// A SAC or DrQ run.
+    Sac(Box<ExperimentConfig>),
+    /// A Dreamer run.
+    Dreamer(Box<DreamerExperiment>),
+}
+
+impl JobConfig {
+    /// The run label (as in the run folder's name).
+    pub fn label(&self) -> String {
+        match self {
+            JobConfig::Sac(c) => c.label(),
+            JobConfig::Dreamer(c) => c.label().to_string(),
+        }
+    }
+}
+
 impl Job {
     /// The flags `rlatte train` gets for this job.
     fn flags(&self, opts: &GridOptions) -> ExperimentFlags {
+        if self.agent == AgentKind::Dreamer {
+            return ExperimentFlags {
+                agent: Some(AgentKind::Dreamer),
+                task: Some(self.task),
+                seed: Some(self.seed),
+                env_steps: opts.env_steps,
+                config: opts.config.clone(),
+                ..ExperimentFlags::default()
+            };
+        }
         ExperimentFlags {
             agent: (self.agent != AgentKind::Sac).then_some(self.agent),
             task: Some(self.task),
@@ -49,10 +83,21 @@ impl Job {
     }
 
     /// This job's resolved configuration.
-    pub fn resolve(&self, opts: &GridOptions) -> Result<ExperimentConfig> {
-        self.flags(opts)
-            .resolve()
-            .with_context(|| format!("configuration of {} seed {}", self.task, self.seed))
+    pub fn resolve(&self, opts: &GridOptions) -> Result<JobConfig> {
+        let what = || format!("configuration of {} seed {}", self.task, self.seed);
+        if self.agent != AgentKind::Dreamer {
+            let cfg = self.flags(opts).resolve().with_context(what)?;
+            return Ok(JobConfig::Sac(Box::new(cfg)));
+        }
+        if opts.conv_precision.is_some() || opts.aug.is_some() {
+            bail!(
+                "Dreamer has its own networks: --conv-precision and --aug do not apply to it; \
+                 sweep Dreamer without them (its precision is `dreamer.compute` in a --config overlay)"
+            );
+        }
+        let req = self.flags(opts).request().with_context(what)?;
+        let cfg = crate::config::dreamer::compose(&req).with_context(what)?;
+        Ok(JobConfig::Dreamer(Box::new(cfg)))
     }
 
     /// The run label of this job's resolved configuration (as in its folder name).
@@ -150,7 +195,9 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     if let Some(a) = f.agent {
         cmd.arg("--agent").arg(a.name());
     }
-    cmd.arg("--encoder").arg(job.encoder.name());
+    if job.agent != AgentKind::Dreamer {
+        cmd.arg("--encoder").arg(job.encoder.name());
+    }
     if let Some(v) = f.variant {
         cmd.arg("--variant").arg(v.to_string());
     }
@@ -180,10 +227,9 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     if opts.jobs == 0 {
         bail!("--jobs must be at least 1");
     }
-    std::fs::create_dir_all(&opts.runs_root)
-        .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
     let logs = opts.runs_root.join("logs");
-    // Resolve every configuration first: a bad one fails before anything runs.
+    // Resolve every configuration first: a bad one fails before anything
+    // runs (or any folder is made).
     let mut queue: Vec<(String, Job, Plan)> = Vec::new();
     for job in jobs {
         let label = job.label(opts)?;
@@ -202,6 +248,8 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
         }
     }
     queue.reverse();
+    std::fs::create_dir_all(&opts.runs_root)
+        .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
     let mut running: Vec<(String, Child)> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
     let mut stopped: Vec<String> = Vec::new();

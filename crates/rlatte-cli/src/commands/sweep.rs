@@ -18,7 +18,8 @@ pub struct SweepArgs {
     #[arg(long, value_delimiter = ',', default_value = "cartpole_swingup")]
     tasks: Vec<Task>,
     /// Encoders, comma-separated: rlatte, pixel, state, rlatte-<variant> (e.g.
-    /// rlatte-concat), or drq (the whole DrQ agent, `--agent drq`).
+    /// rlatte-concat), drq (the whole DrQ agent, `--agent drq`) or dreamer
+    /// (`--agent dreamer`; its --config overlay is a Dreamer one).
     #[arg(long, default_value = "rlatte")]
     encoders: String,
     /// Seeds: a list and/or inclusive ranges, e.g. 1,2,3 or 1..3.
@@ -41,7 +42,7 @@ pub struct SweepArgs {
     status: Option<PathBuf>,
 }
 
-/// Parse `rlatte`, `pixel`, `state`, `drq` or `rlatte-<variant>`.
+/// Parse `rlatte`, `pixel`, `state`, `drq`, `dreamer` or `rlatte-<variant>`.
 pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>)> {
     let sac = |(e, v)| (AgentKind::Sac, e, v);
     match s {
@@ -49,12 +50,13 @@ pub fn parse_encoder(s: &str) -> Result<(AgentKind, EncoderKind, Option<Variant>
         "pixel" => Ok(sac((EncoderKind::Pixel, None))),
         "state" => Ok(sac((EncoderKind::State, None))),
         "drq" => Ok((AgentKind::Drq, EncoderKind::Pixel, None)),
-        "dreamer" => Err(anyhow!(
-            "sweeps do not run Dreamer yet: start each seed with `rlatte train --agent dreamer --seed N`"
-        )),
+        // Dreamer's own networks: the encoder field is not used
+        "dreamer" => Ok((AgentKind::Dreamer, EncoderKind::Pixel, None)),
         _ => {
             let v = s.strip_prefix("rlatte-").ok_or_else(|| {
-                anyhow!("unknown encoder `{s}`: use rlatte, pixel, state, drq or rlatte-<variant>")
+                anyhow!(
+                    "unknown encoder `{s}`: use rlatte, pixel, state, drq, dreamer or rlatte-<variant>"
+                )
             })?;
             let v: Variant = v.parse().map_err(|e| anyhow!("`{s}`: {e}"))?;
             Ok(sac((EncoderKind::Rlatte, Some(v))))

@@ -287,15 +287,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             if f.encoder.is_some() || f.variant.is_some() || f.aug.is_some() || f.conv_precision.is_some() {
                 bail!("--agent dreamer has its own networks: drop --encoder, --variant, --aug and --conv-precision");
             }
-            if args.stop_after_checkpoints.is_some() || args.restart_attempt {
-                bail!("--agent dreamer does not take --stop-after-checkpoints or --restart-attempt");
+            if args.stop_after_checkpoints.is_some() {
+                bail!("--agent dreamer does not take --stop-after-checkpoints");
             }
             let cfg = crate::config::dreamer::compose(&f.request()?)?;
             let dir = args
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| super::dreamer::default_run_dir(&args.runs_root, &cfg));
-            super::dreamer::fresh(&cfg, &dir, &device, stop)
+            super::dreamer::fresh(&cfg, &dir, &device, args.restart_attempt, stop)
         }
         None => {
             let cfg = args.flags.resolve()?;

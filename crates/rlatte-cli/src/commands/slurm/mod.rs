@@ -10,7 +10,7 @@ pub mod grid_file;
 pub mod script;
 pub mod status;
 
-use super::grid::{GridOptions, Job};
+use super::grid::{GridOptions, Job, JobConfig};
 use crate::device::DeviceChoice;
 use anyhow::{anyhow, bail, Context, Result};
 use grid_file::{Cell, GridFile};
@@ -75,16 +75,18 @@ pub fn write_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     if opts.jobs != 1 {
         bail!("--jobs is for grids run here; with --slurm use --max-parallel");
     }
-    std::fs::create_dir_all(&opts.runs_root)
-        .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
-    let root = opts
-        .runs_root
-        .canonicalize()
-        .with_context(|| format!("cannot resolve {}", opts.runs_root.display()))?;
+    // Every cell is resolved before the runs folder is created: a bad
+    // configuration leaves nothing behind.
     let created = crate::run_dir::timestamp();
     let mut cells = Vec::with_capacity(jobs.len());
     for job in jobs {
-        let config = job.resolve(opts)?;
+        let config = match job.resolve(opts)? {
+            JobConfig::Sac(c) => *c,
+            JobConfig::Dreamer(_) => bail!(
+                "Slurm grids do not run Dreamer yet: run its seeds with `rlatte sweep --encoders dreamer` \
+                 (without --slurm) or `rlatte train --agent dreamer` in a batch job"
+            ),
+        };
         let name = format!("{}__{}__s{}", job.task, config.label(), job.seed);
         if cells.iter().any(|c: &Cell| c.name == name) {
             bail!("the grid names `{name}` twice");
@@ -95,6 +97,12 @@ pub fn write_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
             config,
         });
     }
+    std::fs::create_dir_all(&opts.runs_root)
+        .with_context(|| format!("cannot create {}", opts.runs_root.display()))?;
+    let root = opts
+        .runs_root
+        .canonicalize()
+        .with_context(|| format!("cannot resolve {}", opts.runs_root.display()))?;
     let grid_path = root.join(grid_file::FILE_NAME);
     let mut grid = GridFile {
         format: grid_file::FORMAT.into(),
