@@ -11,7 +11,7 @@ for run in "$src"/*/; do
     [ -f "$run/config.ron" ] || continue
     name=$(basename "$run")
     mkdir -p "$dest/$name"
-    for f in config.ron eval.csv train.csv git_commit.txt machine.csv DONE; do
+    for f in config.ron eval.csv train.csv dreamer.csv git_commit.txt machine.csv DONE; do
         if [ -f "$run/$f" ]; then
             cp "$run/$f" "$dest/$name/.$f.tmp" && mv "$dest/$name/.$f.tmp" "$dest/$name/$f"
         fi

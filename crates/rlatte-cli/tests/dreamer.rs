@@ -226,6 +226,23 @@ fn a_sweep_runs_dreamer_seeds_restarts_a_dead_attempt_and_skips_finished_runs() 
     std::fs::create_dir_all(&dead).unwrap();
     std::fs::write(dead.join("config.ron"), "()").unwrap();
     std::fs::write(dead.join("dreamer.csv"), "stale\n").unwrap();
+    // `config` prints the resolved Dreamer configuration the sweep will use
+    let out = rlatte(
+        dir.path(),
+        &[
+            "config",
+            "--agent",
+            "dreamer",
+            "--config",
+            tiny.to_str().unwrap(),
+        ],
+    );
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success());
+    assert!(
+        printed.contains("dreamer:") && printed.contains("batch_length: 8"),
+        "{printed}"
+    );
     let sweep = [
         "sweep",
         "--encoders",
