@@ -1071,7 +1071,7 @@ fn a_slurm_grid_file_runs_cell_by_cell_and_reports_its_state() {
     // a grid file from another version, or none at all
     std::fs::write(
         d.join("g/grid.ron"),
-        text.replacen("version: 1", "version: 9", 1),
+        text.replacen("version: 2", "version: 9", 1),
     )
     .unwrap();
     let err = fails(d, &["sweep", "--status", "g"]);

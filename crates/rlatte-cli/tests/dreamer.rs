@@ -209,9 +209,65 @@ fn dreamer_refuses_sac_flags_and_locates_bad_values() {
         &["sweep", "--encoders", "dreamer", "--conv-precision", "bf16"],
     );
     assert!(e.contains("--conv-precision and --aug do not apply"), "{e}");
-    let e = fails(dir.path(), &["sweep", "--encoders", "dreamer", "--slurm"]);
-    assert!(e.contains("Slurm grids do not run Dreamer yet"), "{e}");
     assert!(!dir.path().join("runs").exists());
+}
+
+#[test]
+fn a_slurm_grid_holds_dreamer_cells_that_run_resume_and_report_status() {
+    // The grid file and one array task's command, run here (no cluster
+    // needed: the cell is what each Slurm array task executes).
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = dir.path().join("tiny.ron");
+    std::fs::write(&tiny, TINY).unwrap();
+    ok(
+        dir.path(),
+        &[
+            "sweep",
+            "--encoders",
+            "dreamer",
+            "--seeds",
+            "3",
+            "--env-steps",
+            "1000",
+            "--config",
+            tiny.to_str().unwrap(),
+            "--runs-root",
+            "g",
+            "--slurm",
+        ],
+    );
+    let grid = std::fs::read_to_string(dir.path().join("g/grid.ron")).unwrap();
+    assert!(
+        grid.contains("cartpole_swingup__dreamer__s3") && grid.contains("Dreamer("),
+        "{grid}"
+    );
+    let out = rlatte(dir.path(), &["sweep", "--status", "g"]);
+    let status = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        status.contains("1 cells: 0 done, 0 started, 1 not started"),
+        "{status}"
+    );
+    ok(
+        dir.path(),
+        &["sweep", "--grid", "g/grid.ron", "--cell", "0"],
+    );
+    let out = rlatte(dir.path(), &["sweep", "--status", "g"]);
+    let status = String::from_utf8_lossy(&out.stdout);
+    assert!(status.contains("done (1000 env steps)"), "{status}");
+    let runs: Vec<PathBuf> = std::fs::read_dir(dir.path().join("g"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("config.ron").is_file())
+        .collect();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(column(&runs[0], "eval.csv", "env_step"), ["0", "1000"]);
+    // the cell again: finished, left alone
+    let out = rlatte(
+        dir.path(),
+        &["sweep", "--grid", "g/grid.ron", "--cell", "0"],
+    );
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is finished"));
 }
 
 #[test]

@@ -17,6 +17,7 @@ use rlatte_encoder::Variant;
 use rlatte_envs::task::Task;
 use rlatte_nn::kernels::ConvPrecision;
 use rlatte_sac::AugmentationKind;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -37,8 +38,9 @@ pub struct Job {
     pub seed: u64,
 }
 
-/// A job's resolved configuration: SAC's (also DrQ's) or Dreamer's.
-#[derive(Debug, Clone, PartialEq)]
+/// A job's resolved configuration: SAC's (also DrQ's) or Dreamer's; a
+/// Slurm grid file holds one per cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum JobConfig {
     /// A SAC or DrQ run.
     Sac(Box<ExperimentConfig>),
@@ -52,6 +54,14 @@ impl JobConfig {
         match self {
             JobConfig::Sac(c) => c.label(),
             JobConfig::Dreamer(c) => c.label().to_string(),
+        }
+    }
+
+    /// Every value checked (for configurations read back from a file).
+    pub fn validate_or_bail(&self) -> Result<()> {
+        match self {
+            JobConfig::Sac(c) => c.validate_or_bail(),
+            JobConfig::Dreamer(c) => c.validate_or_bail(),
         }
     }
 }

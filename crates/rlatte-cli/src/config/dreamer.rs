@@ -45,6 +45,17 @@ impl DreamerExperiment {
         Ok(ron::ser::to_string_pretty(self, pretty)?)
     }
 
+    /// An error naming the first impossible value, if any (for a
+    /// configuration read back from a file, e.g. a Slurm grid's cell).
+    pub fn validate_or_bail(&self) -> anyhow::Result<()> {
+        match self.invalid() {
+            None => Ok(()),
+            Some((path, message)) => {
+                anyhow::bail!("invalid configuration:\n`{path}` {message}")
+            }
+        }
+    }
+
     /// The first impossible value, as `(dotted path, message)`: the library
     /// configs' own checks, then the frames' size against the networks'.
     fn invalid(&self) -> Option<(String, String)> {

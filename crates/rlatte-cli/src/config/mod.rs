@@ -708,7 +708,9 @@ mod tests {
 
     /// Every campaign overlay composes with its task (named by the file,
     /// `<task>_100k.ron`) into a 100k-env-step run that evaluates and
-    /// checkpoints every 5,000 env steps.
+    /// checkpoints every 5,000 env steps; Dreamer's (`dreamer_100k.ron`, any
+    /// task) into a 100k run that evaluates every 5,000 env steps and
+    /// checkpoints after every round of training.
     #[test]
     fn campaign_overlays_compose_with_their_tasks() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/campaigns");
@@ -716,6 +718,24 @@ mod tests {
         for e in std::fs::read_dir(&dir).unwrap().flatten() {
             let p = e.path();
             let name = p.file_stem().unwrap().to_string_lossy().into_owned();
+            if name == "dreamer_100k" {
+                for task in Task::ALL {
+                    let mut req = Request {
+                        config_file: Some(p.clone()),
+                        agent: Some(AgentKind::Dreamer),
+                        ..Request::default()
+                    };
+                    req.flags.set("--task", "env.task", task.name().into());
+                    let c =
+                        dreamer::compose(&req).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                    let t = &c.train;
+                    assert_eq!(c.env.task, task);
+                    assert_eq!(t.env_steps, 100_000);
+                    assert_eq!(t.eval_every_env_steps, 5_000);
+                    assert_eq!(t.checkpoint_every_env_steps, t.train_every_env_steps);
+                }
+                continue;
+            }
             let task = name.strip_suffix("_100k").expect("<task>_100k.ron");
             let mut req = Request {
                 config_file: Some(p.clone()),

@@ -1,12 +1,13 @@
 //! One cell of a grid file, as one Slurm array task runs it (`sweep --grid
 //! FILE --cell I`): a finished run is left alone, an unfinished one resumed
-//! from its checkpoint, a missing one started with the cell's configuration.
+//! from its checkpoint, a missing one started with the cell's configuration
+//! (a SAC or a Dreamer run).
 //! The run holds its folder's lock. SIGTERM or SIGINT: checkpoint and exit 75;
 //! SIGUSR1 (the time limit is near): the same, then `scontrol requeue` of
 //! this job. A failure is recorded in `cells/<I>.failed` for `--status`.
 
 use super::grid_file::GridFile;
-use crate::commands::grid::{plan, Plan};
+use crate::commands::grid::{plan, JobConfig, Plan};
 use crate::commands::train::{self, Fresh, TrainArgs};
 use crate::device::DeviceChoice;
 use crate::signals::{CellSignals, Interrupted};
@@ -56,21 +57,39 @@ pub fn run(grid_path: &Path, index: usize, device: DeviceChoice) -> Result<()> {
         }
         Plan::Resume(dir) => {
             tracing::info!("cell {index}: resuming {}", dir.display());
-            let args = TrainArgs {
-                resume: Some(dir.clone()),
-                ..TrainArgs::default()
-            };
-            train::resume(&args, &dir, &device, signals.stop.clone())
+            match &cell.config {
+                JobConfig::Sac(_) => {
+                    let args = TrainArgs {
+                        resume: Some(dir.clone()),
+                        ..TrainArgs::default()
+                    };
+                    train::resume(&args, &dir, &device, signals.stop.clone())
+                }
+                JobConfig::Dreamer(_) => {
+                    crate::commands::dreamer::resume(&dir, None, &device, signals.stop.clone())
+                }
+            }
         }
         Plan::Start(reuse) => {
             let restart_attempt = reuse.is_some();
             let dir = reuse.unwrap_or_else(|| root.join(&cell.run_dir));
             tracing::info!("cell {index}: starting {}", dir.display());
-            let how = Fresh {
-                stop_after: None,
-                restart_attempt,
-            };
-            train::fresh(&cell.config, &dir, &device, how, signals.stop.clone())
+            match &cell.config {
+                JobConfig::Sac(c) => {
+                    let how = Fresh {
+                        stop_after: None,
+                        restart_attempt,
+                    };
+                    train::fresh(c, &dir, &device, how, signals.stop.clone())
+                }
+                JobConfig::Dreamer(c) => crate::commands::dreamer::fresh(
+                    c,
+                    &dir,
+                    &device,
+                    restart_attempt,
+                    signals.stop.clone(),
+                ),
+            }
         }
     };
     match result {

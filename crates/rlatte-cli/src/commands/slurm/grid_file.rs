@@ -2,15 +2,16 @@
 //! task, each with its run folder's name and its full configuration, so a
 //! compute node needs nothing but this file and the binary.
 
-use crate::config::ExperimentConfig;
+use crate::commands::grid::JobConfig;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// The `format` field of every grid file.
 pub const FORMAT: &str = "rlatte-grid";
-/// The version this binary writes and reads.
-pub const VERSION: u32 = 1;
+/// The version this binary writes and reads (2: a cell's configuration is
+/// `Sac(…)` or `Dreamer(…)`; version 1 held SAC configurations only).
+pub const VERSION: u32 = 2;
 /// The file name inside the runs folder.
 pub const FILE_NAME: &str = "grid.ron";
 /// Largest grid file read (a cell's configuration is about 3 KB).
@@ -25,7 +26,7 @@ pub struct Cell {
     /// The run folder it starts in when none exists yet (inside the runs folder).
     pub run_dir: String,
     /// The resolved configuration.
-    pub config: ExperimentConfig,
+    pub config: JobConfig,
 }
 
 /// A grid file.
@@ -140,7 +141,7 @@ mod tests {
             cells: vec![Cell {
                 name: "cartpole_swingup__rlatte__s1".into(),
                 run_dir: "cartpole_swingup__rlatte__s1__20261217-000000".into(),
-                config: ExperimentConfig::default(),
+                config: JobConfig::Sac(Box::default()),
             }],
         }
     }
@@ -152,9 +153,9 @@ mod tests {
         let text = g.to_ron().unwrap();
         assert_eq!(GridFile::parse(&text, p).unwrap(), g);
 
-        let v2 = text.replacen("version: 1", "version: 2", 1);
-        let e = GridFile::parse(&v2, p).unwrap_err().to_string();
-        assert!(e.contains("version 2 grid file"), "{e}");
+        let v1 = text.replacen("version: 2", "version: 1", 1);
+        let e = GridFile::parse(&v1, p).unwrap_err().to_string();
+        assert!(e.contains("version 1 grid file"), "{e}");
         let other = text.replacen(FORMAT, "something-else", 1);
         let e = GridFile::parse(&other, p).unwrap_err().to_string();
         assert!(e.contains("not an rlatte grid file"), "{e}");
@@ -187,7 +188,7 @@ mod tests {
         g.cells.push(Cell {
             name: "walker_walk__pixel__s2".into(),
             run_dir: "walker_walk__pixel__s2__20261217-000000".into(),
-            config: ExperimentConfig::default(),
+            config: JobConfig::Sac(Box::default()),
         });
         let text = g.to_ron().unwrap();
         let p = Path::new("grid.ron");
@@ -222,7 +223,7 @@ mod tests {
                     if let Ok(g) = GridFile::parse(t, p) {
                         accepted.set(accepted.get() + 1);
                         for c in &g.cells {
-                            prop_assert!(c.config.validate().is_empty());
+                            prop_assert!(c.config.validate_or_bail().is_ok());
                         }
                     }
                 }

@@ -10,7 +10,7 @@ pub mod grid_file;
 pub mod script;
 pub mod status;
 
-use super::grid::{GridOptions, Job, JobConfig};
+use super::grid::{GridOptions, Job};
 use crate::device::DeviceChoice;
 use anyhow::{anyhow, bail, Context, Result};
 use grid_file::{Cell, GridFile};
@@ -80,13 +80,7 @@ pub fn write_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     let created = crate::run_dir::timestamp();
     let mut cells = Vec::with_capacity(jobs.len());
     for job in jobs {
-        let config = match job.resolve(opts)? {
-            JobConfig::Sac(c) => *c,
-            JobConfig::Dreamer(_) => bail!(
-                "Slurm grids do not run Dreamer yet: run its seeds with `rlatte sweep --encoders dreamer` \
-                 (without --slurm) or `rlatte train --agent dreamer` in a batch job"
-            ),
-        };
+        let config = job.resolve(opts)?;
         let name = format!("{}__{}__s{}", job.task, config.label(), job.seed);
         if cells.iter().any(|c: &Cell| c.name == name) {
             bail!("the grid names `{name}` twice");

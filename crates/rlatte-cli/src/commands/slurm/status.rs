@@ -4,7 +4,7 @@
 
 use super::cell::failed_file;
 use super::grid_file::{self, GridFile};
-use crate::commands::grid::{plan, Plan};
+use crate::commands::grid::{plan, JobConfig, Plan};
 use crate::run_dir::files;
 use crate::run_lock::{read_owner, LOCK_FILE};
 use anyhow::Result;
@@ -98,13 +98,18 @@ pub fn cell_state(root: &Path, grid: &GridFile, index: usize) -> CellState {
         Plan::Skip(_) => unreachable!("handled above"),
         Plan::Resume(dir) => {
             // through the checkpoint format's owner (bounded, checked)
-            let agent_steps = DirCheckpointSink::latest(&dir.join(files::CHECKPOINTS))
+            // (SAC's checkpoints are named by agent steps, Dreamer's by env steps)
+            let steps = DirCheckpointSink::latest(&dir.join(files::CHECKPOINTS))
                 .ok()
                 .flatten()
                 .and_then(|latest| DirCheckpointSink::agent_steps_of(&latest))
                 .unwrap_or(0);
+            let env_step = match &cell.config {
+                JobConfig::Sac(c) => steps.saturating_mul(c.train.action_repeat),
+                JobConfig::Dreamer(_) => steps,
+            };
             CellState::Started {
-                env_step: agent_steps.saturating_mul(cell.config.train.action_repeat),
+                env_step,
                 holder: holder(&dir),
             }
         }
@@ -147,7 +152,7 @@ pub fn run(root: &Path) -> Result<()> {
 mod tests {
     use super::*;
     use crate::commands::slurm::grid_file::{Cell, FORMAT, VERSION};
-    use crate::config::ExperimentConfig;
+    use crate::config::dreamer::DreamerExperiment;
 
     fn grid() -> GridFile {
         GridFile {
@@ -158,7 +163,7 @@ mod tests {
             cells: vec![Cell {
                 name: "cartpole_swingup__state__s1".into(),
                 run_dir: "cartpole_swingup__state__s1__20261217-000000".into(),
-                config: ExperimentConfig::default(),
+                config: JobConfig::Sac(Box::default()),
             }],
         }
     }
@@ -170,7 +175,10 @@ mod tests {
     fn hostile_status_files_give_a_state_not_a_hang() {
         let root = tempfile::tempdir().unwrap();
         let g = grid();
-        let ar = g.cells[0].config.train.action_repeat;
+        let JobConfig::Sac(c) = &g.cells[0].config else {
+            unreachable!("a SAC cell")
+        };
+        let ar = c.train.action_repeat;
         let run = root.path().join(&g.cells[0].run_dir);
         let ck = run.join(files::CHECKPOINTS);
         std::fs::create_dir_all(&ck).unwrap();
@@ -232,5 +240,36 @@ mod tests {
         ));
         tried += 3;
         eprintln!("{tried} hostile status files tried");
+    }
+
+    /// A Dreamer cell's checkpoints are named by env steps: shown as they are.
+    #[test]
+    fn a_dreamer_cell_shows_its_checkpoint_in_env_steps() {
+        let root = tempfile::tempdir().unwrap();
+        let dreamer: DreamerExperiment =
+            crate::config::dreamer::compose(&crate::config::Request::default()).unwrap();
+        let mut g = grid();
+        g.cells[0] = Cell {
+            name: "cartpole_swingup__dreamer__s1".into(),
+            run_dir: "cartpole_swingup__dreamer__s1__20261217-000000".into(),
+            config: JobConfig::Dreamer(Box::new(dreamer)),
+        };
+        let run = root.path().join(&g.cells[0].run_dir);
+        std::fs::create_dir_all(run.join(files::CHECKPOINTS)).unwrap();
+        std::fs::write(run.join(files::CONFIG), "()").unwrap();
+        std::fs::write(
+            run.join(files::CHECKPOINTS).join("latest"),
+            "step-0000004000",
+        )
+        .unwrap();
+        let s = cell_state(root.path(), &g, 0);
+        assert!(
+            matches!(s, CellState::Started { env_step: 4000, .. }),
+            "{s:?}"
+        );
+        // and the grid file holding it round-trips
+        let text = g.to_ron().unwrap();
+        assert!(text.contains("Dreamer("), "{text}");
+        assert_eq!(GridFile::parse(&text, Path::new("grid.ron")).unwrap(), g);
     }
 }
