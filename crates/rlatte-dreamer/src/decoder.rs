@@ -6,7 +6,10 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use rlatte_nn::{ConvTranspose2d, ConvTranspose2dConfig, Linear, LinearConfig, WeightInit};
+use rlatte_nn::{
+    forward_transpose_chain, ConvTranspose2d, ConvTranspose2dConfig, Linear, LinearConfig,
+    WeightInit,
+};
 
 use crate::config::DreamerConfig;
 use crate::error::Result;
@@ -57,10 +60,8 @@ impl Module for ConvDecoder {
     /// `feat: [N, stoch + deter]` → image mean `[N, 3, 64, 64]`.
     fn forward(&self, feat: &Tensor) -> candle_core::Result<Tensor> {
         let n = feat.dim(0)?;
-        let mut h = self.fc.forward(feat)?.reshape((n, self.width, 1, 1))?;
-        for c in &self.deconvs {
-            h = c.forward(&h)?;
-        }
-        Ok(h)
+        let h = self.fc.forward(feat)?.reshape((n, self.width, 1, 1))?;
+        // one op: no gradient accumulators over the maps between the layers
+        forward_transpose_chain(&self.deconvs, &h)
     }
 }

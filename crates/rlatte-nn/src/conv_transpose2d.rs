@@ -112,6 +112,25 @@ impl ConvTranspose2d {
     }
 }
 
+/// `layers[L−1](… layers[0](x))` as one op
+/// ([`crate::kernels::conv_transpose2d_chain`]: no gradient accumulators
+/// between the layers); the same values as applying them one by one.
+pub fn forward_transpose_chain(
+    layers: &[ConvTranspose2d],
+    x: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let chain: Vec<crate::kernels::TransposeLayer<'_>> = layers
+        .iter()
+        .map(|l| crate::kernels::TransposeLayer {
+            weight: &l.weight,
+            bias: &l.bias,
+            stride: l.cfg.stride,
+            relu: l.cfg.relu,
+        })
+        .collect();
+    crate::kernels::conv_transpose2d_chain(x, &chain)
+}
+
 impl Module for ConvTranspose2d {
     /// `x: [B, in, H, W] → [B, out, (H−1)s+k, (W−1)s+k]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {

@@ -41,7 +41,7 @@ pub use attention_block::{
     attention_block, attention_block_flat, reference_attention_block, AttentionParams,
 };
 pub use conv2d::{forward_chain, Conv2d, Conv2dConfig};
-pub use conv_transpose2d::{ConvTranspose2d, ConvTranspose2dConfig};
+pub use conv_transpose2d::{forward_transpose_chain, ConvTranspose2d, ConvTranspose2dConfig};
 pub use error::{NnError, Result};
 pub use grad_clip::clip_grad_norm;
 pub use gru_cell::{GruCell, GruCellConfig};

@@ -78,14 +78,23 @@ pub fn conv_transpose2d_bias(
 }
 
 /// The op of [`conv_transpose2d`] for `x` and `w` (checked shapes).
-fn geometry(x: &Tensor, w: &Tensor, stride: usize) -> Result<ConvTranspose> {
-    let (b, i, h, wd) = x.dims4()?;
-    let (wi, o, k, k2) = w.dims4()?;
+pub(super) fn geometry(x: &Tensor, w: &Tensor, stride: usize) -> Result<ConvTranspose> {
+    geometry_of(x.dims4()?, w.dims4()?, stride)
+}
+
+/// [`geometry`] from the shapes `x: [B, I, H, W]` and `w: [I, O, K, K]`.
+pub(super) fn geometry_of(
+    x: (usize, usize, usize, usize),
+    w: (usize, usize, usize, usize),
+    stride: usize,
+) -> Result<ConvTranspose> {
+    let (b, i, h, wd) = x;
+    let (wi, o, k, k2) = w;
     if wi != i || k != k2 {
         candle_core::bail!(
             "conv_transpose2d: input {:?} and kernel {:?} do not match",
-            x.dims(),
-            w.dims()
+            [b, i, h, wd],
+            [wi, o, k, k2]
         );
     }
     let (oh, ow) = ((h.max(1) - 1) * stride + k, (wd.max(1) - 1) * stride + k);
@@ -96,10 +105,69 @@ fn geometry(x: &Tensor, w: &Tensor, stride: usize) -> Result<ConvTranspose> {
 }
 
 /// [`ConvTranspose`] with the bias and (optionally) ReLU fused.
-struct BiasedConvTranspose {
-    inner: ConvTranspose,
-    relu: bool,
+pub(super) struct BiasedConvTranspose {
+    pub(super) inner: ConvTranspose,
+    pub(super) relu: bool,
 }
+
+impl BiasedConvTranspose {
+    /// `relu?(conv_transpose(x, w) + b)` on checked slices.
+    pub(super) fn forward_slices(&self, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        let g = &self.inner.geom;
+        let mut y = self.inner.forward(x, w);
+        let plane = g.h * g.w;
+        let relu = self.relu;
+        y.par_chunks_mut(g.in_len()).for_each(|yb| {
+            for (row, &bc) in yb.chunks_mut(plane).zip(b) {
+                if relu {
+                    row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
+                } else {
+                    row.iter_mut().for_each(|v| *v += bc);
+                }
+            }
+        });
+        y
+    }
+
+    /// `(dx, dw, db)` from the output `y` and its gradient `dy` (checked
+    /// sizes), each only where asked.
+    pub(super) fn backward_slices(
+        &self,
+        x: &[f32],
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        need: (bool, bool, bool),
+    ) -> BiasedGrads {
+        let g = &self.inner.geom;
+        let plane = g.h * g.w;
+        let masked: Vec<f32>;
+        let dy = if self.relu {
+            masked = dy
+                .par_iter()
+                .zip(y)
+                .map(|(&d, &y)| if y > 0.0 { d } else { 0.0 })
+                .collect();
+            &masked[..]
+        } else {
+            dy
+        };
+        let db = need.2.then(|| {
+            let mut db = vec![0.0f32; g.c_in];
+            for yb in dy.chunks(g.in_len()) {
+                for (acc, row) in db.iter_mut().zip(yb.chunks(plane)) {
+                    *acc += super::conv_cpu::sum_f32(row);
+                }
+            }
+            db
+        });
+        let (dx, dw) = self.inner.backward(x, w, dy, need.0, need.1);
+        (dx, dw, db)
+    }
+}
+
+/// `(dx, dw, db)` of one biased transposed convolution.
+pub(super) type BiasedGrads = (Option<Vec<f32>>, Option<Vec<f32>>, Option<Vec<f32>>);
 
 impl CustomOp3 for BiasedConvTranspose {
     fn name(&self) -> &'static str {
@@ -126,18 +194,7 @@ impl CustomOp3 for BiasedConvTranspose {
                 "conv_transpose2d: operand sizes do not match the geometry".into(),
             ));
         }
-        let mut y = self.inner.forward(x, w);
-        let plane = g.h * g.w;
-        let relu = self.relu;
-        y.par_chunks_mut(g.in_len()).for_each(|yb| {
-            for (row, &bc) in yb.chunks_mut(plane).zip(b) {
-                if relu {
-                    row.iter_mut().for_each(|v| *v = (*v + bc).max(0.0));
-                } else {
-                    row.iter_mut().for_each(|v| *v += bc);
-                }
-            }
-        });
+        let y = self.forward_slices(x, w, b);
         Ok((CpuStorage::F32(y), Shape::from((g.batch, g.c_in, g.h, g.w))))
     }
 
@@ -156,7 +213,6 @@ impl CustomOp3 for BiasedConvTranspose {
         }
         let grad = grad.contiguous()?;
         let res = res.contiguous()?;
-        let plane = g.h * g.w;
         let (dx, dw, db) = with_cpu_f32(x, "input", |xs| {
             with_cpu_f32(w, "weight", |ws| {
                 with_cpu_f32(&res, "output", |ys| {
@@ -166,28 +222,7 @@ impl CustomOp3 for BiasedConvTranspose {
                                 "conv_transpose2d: gradient size does not match the output".into(),
                             ));
                         }
-                        let masked: Vec<f32>;
-                        let dy = if self.relu {
-                            masked = dys
-                                .par_iter()
-                                .zip(ys)
-                                .map(|(&d, &y)| if y > 0.0 { d } else { 0.0 })
-                                .collect();
-                            &masked[..]
-                        } else {
-                            dys
-                        };
-                        let db = need_db.then(|| {
-                            let mut db = vec![0.0f32; g.c_in];
-                            for yb in dy.chunks(g.in_len()) {
-                                for (acc, row) in db.iter_mut().zip(yb.chunks(plane)) {
-                                    *acc += super::conv_cpu::sum_f32(row);
-                                }
-                            }
-                            db
-                        });
-                        let (dx, dw) = self.inner.backward(xs, ws, dy, need_dx, need_dw);
-                        Ok((dx, dw, db))
+                        Ok(self.backward_slices(xs, ws, ys, dys, (need_dx, need_dw, need_db)))
                     })
                 })
             })
@@ -205,8 +240,8 @@ impl CustomOp3 for BiasedConvTranspose {
 }
 
 /// The op; `geom` is the adjoint convolution's (see the module docs).
-struct ConvTranspose {
-    geom: ConvGeom,
+pub(super) struct ConvTranspose {
+    pub(super) geom: ConvGeom,
 }
 
 impl ConvTranspose {
