@@ -11,6 +11,9 @@ use rlatte_nn::{forward_chain, Conv2d, Conv2dConfig, WeightInit};
 use crate::config::DreamerConfig;
 use crate::error::Result;
 
+/// Batches of at least this many frames run the layers as one chained op.
+const CHAIN_MIN_BATCH: usize = 8;
+
 /// The image encoder; parameters `conv{0..3}.{weight,bias}`.
 #[derive(Debug, Clone)]
 pub struct ConvEncoder {
@@ -56,7 +59,16 @@ impl ConvEncoder {
 impl Module for ConvEncoder {
     /// `x: [N, 3, 64, 64]` (already scaled to `x/255 − ½`) → `[N, embed]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        forward_chain(&self.convs, x, 1.0, true)
+        if x.dim(0)? >= CHAIN_MIN_BATCH {
+            return forward_chain(&self.convs, x, 1.0, true);
+        }
+        // acting: a frame or a few, whose backward is never taken; the
+        // chain would first pack all four layers' parameters into one
+        let mut h = x.clone();
+        for c in &self.convs {
+            h = c.forward(&h)?;
+        }
+        h.flatten_from(1)
     }
 }
 
@@ -81,16 +93,18 @@ mod tests {
         };
         let enc = ConvEncoder::new(&cfg, g.vb()).unwrap();
         let x = Var::from_tensor(
-            &(Tensor::rand(0f32, 1.0, (3, 3, 64, 64), &dev).unwrap() - 0.5).unwrap(),
+            &(Tensor::rand(0f32, 1.0, (CHAIN_MIN_BATCH + 1, 3, 64, 64), &dev).unwrap() - 0.5)
+                .unwrap(),
         )
         .unwrap();
+        // a batch of CHAIN_MIN_BATCH or more takes the chain
         let chained = enc.forward(&x).unwrap();
         let mut h = x.as_tensor().clone();
         for c in &enc.convs {
             h = c.forward(&h).unwrap();
         }
         let apart = h.flatten_from(1).unwrap();
-        assert_eq!(chained.dims(), &[3, enc.embed_size()]);
+        assert_eq!(chained.dims(), &[CHAIN_MIN_BATCH + 1, enc.embed_size()]);
         assert_eq!(bits(&chained), bits(&apart));
         let r = Tensor::rand(-1f32, 1.0, chained.dims(), &dev).unwrap();
         let gc = (&chained * &r)
