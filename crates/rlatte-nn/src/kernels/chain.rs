@@ -140,16 +140,11 @@ struct ConvChain {
 impl ConvChain {
     /// Offsets of `(w_l, b_l)` in the packed parameters.
     fn offsets(&self) -> Vec<(usize, usize, usize)> {
-        let mut off = 0;
-        self.convs
-            .iter()
-            .map(|c| {
-                let (wl, bl) = (c.geom.c_out * c.geom.kdim(), c.geom.c_out);
-                let o = (off, wl, bl);
-                off += wl + bl;
-                o
-            })
-            .collect()
+        packed_offsets(
+            self.convs
+                .iter()
+                .map(|c| (c.geom.c_out * c.geom.kdim(), c.geom.c_out)),
+        )
     }
 
     fn param_len(&self) -> usize {
@@ -267,6 +262,21 @@ impl CustomOp2 for ConvChain {
             .transpose()?;
         Ok((dx, dp))
     }
+}
+
+/// `(offset, weight length, bias length)` of each layer in a packed
+/// parameter vector `[w0, b0, w1, b1, …]`, from each layer's
+/// `(weight length, bias length)` (shared with the transposed chain).
+pub(super) fn packed_offsets(
+    lens: impl Iterator<Item = (usize, usize)>,
+) -> Vec<(usize, usize, usize)> {
+    let mut off = 0;
+    lens.map(|(wl, bl)| {
+        let o = (off, wl, bl);
+        off += wl + bl;
+        o
+    })
+    .collect()
 }
 
 /// Runs `f` on the contiguous f32 CPU data of `t`.

@@ -95,17 +95,10 @@ impl Chain {
     /// `(offset, weight length, bias length)` of each layer's parameters in
     /// the packed vector `[w0, b0, w1, b1, …]`.
     fn offsets(&self) -> Vec<(usize, usize, usize)> {
-        let mut off = 0;
-        self.layers
-            .iter()
-            .map(|l| {
-                let g = &l.inner.geom;
-                let (wl, bl) = (g.c_out * g.kdim(), g.c_in);
-                let o = (off, wl, bl);
-                off += wl + bl;
-                o
-            })
-            .collect()
+        super::chain::packed_offsets(self.layers.iter().map(|l| {
+            let g = &l.inner.geom;
+            (g.c_out * g.kdim(), g.c_in)
+        }))
     }
 
     fn param_len(&self) -> usize {

@@ -73,7 +73,7 @@ struct Dense {
     elu: bool,
 }
 
-/// Elements per rayon task of the element-wise epilogues.
+/// Elements per rayon task of the ELU epilogue.
 const CHUNK: usize = 1 << 15;
 
 /// Dot product with 16 independent partial sums (vectorises).
@@ -307,15 +307,7 @@ impl CustomOp3 for Dense {
                     if y.len() != m * n {
                         return Err(Error::Msg("dense: output size does not match".into()));
                     }
-                    let mut d = vec![0.0f32; m * n];
-                    d.par_chunks_mut(CHUNK)
-                        .zip(y.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
-                        .for_each(|(d, (y, g))| {
-                            for ((d, &y), &g) in d.iter_mut().zip(y).zip(g) {
-                                *d = if y > 0.0 { g } else { g * (y + 1.0) };
-                            }
-                        });
-                    Ok(d)
+                    Ok(super::elu::grad_from_output(y, g))
                 })?;
                 &through_elu[..]
             } else {

@@ -124,6 +124,11 @@ impl CustomOp1 for Elu {
 /// `eˣ = y + 1` elsewhere.
 struct EluGrad;
 
+/// [`EluGrad`] on f32 slices (also the dense op's fused ELU backward).
+pub(crate) fn grad_from_output(y: &[f32], g: &[f32]) -> Vec<f32> {
+    zip_map(y, g, |y, g| if y > 0.0 { g } else { g * (y + 1.0) })
+}
+
 impl CustomOp2 for EluGrad {
     fn name(&self) -> &'static str {
         "rlatte-elu-grad"
@@ -138,12 +143,7 @@ impl CustomOp2 for EluGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let out = match (s1, s2) {
             (CpuStorage::F32(y), CpuStorage::F32(g)) => {
-                let (y, g) = (contiguous(y, l1)?, contiguous(g, l2)?);
-                CpuStorage::F32(zip_map(
-                    y,
-                    g,
-                    |y, g| if y > 0.0 { g } else { g * (y + 1.0) },
-                ))
+                CpuStorage::F32(grad_from_output(contiguous(y, l1)?, contiguous(g, l2)?))
             }
             (CpuStorage::F64(y), CpuStorage::F64(g)) => {
                 let (y, g) = (contiguous(y, l1)?, contiguous(g, l2)?);
