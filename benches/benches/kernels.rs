@@ -192,8 +192,16 @@ fn bench_convs(c: &mut Criterion) {
     }
 }
 
-/// FLOPs of one call of [`fma_loop`].
+/// Vector FMAs of one call of an FMA loop (rounded down to a whole number
+/// of passes over its accumulators).
 const FMA_ITERS: usize = 1 << 22;
+
+/// Accumulators of the AVX2 FMA loop: enough independent chains to cover
+/// the FMA latency on two ports (4 cycles × 2), and with the two constants
+/// within AVX2's 16 `ymm` registers. (16 accumulators did not fit: the
+/// compiler kept two of them on the stack, a load and a store in their
+/// chains, and the "peak" read about 15 % low.)
+const AVX2_ACC: usize = 12;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -218,10 +226,10 @@ fn fma_loop_avx512(seed: f32) -> f32 {
 #[target_feature(enable = "avx2,fma")]
 fn fma_loop_avx2(seed: f32) -> f32 {
     use std::arch::x86_64::*;
-    let mut acc = [_mm256_set1_ps(seed); 16];
+    let mut acc = [_mm256_set1_ps(seed); AVX2_ACC];
     let a = _mm256_set1_ps(0.999_999);
     let b = _mm256_set1_ps(1e-7);
-    for _ in 0..FMA_ITERS / 16 {
+    for _ in 0..FMA_ITERS / AVX2_ACC {
         for v in acc.iter_mut() {
             *v = _mm256_fmadd_ps(*v, a, b);
         }
@@ -261,7 +269,7 @@ fn fma_kernel() -> Option<FmaKernel> {
             return Some((
                 "avx2",
                 |s| unsafe { fma_loop_avx2(s) },
-                (FMA_ITERS * 8 * 2) as f64,
+                (FMA_ITERS / AVX2_ACC * AVX2_ACC * 8 * 2) as f64,
             ));
         }
     }

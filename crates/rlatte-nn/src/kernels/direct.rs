@@ -635,7 +635,8 @@ mod imp {
         /// The input; entry k reads `inp[entries[k] + p]`.
         inp: *const f32,
         entries: &'a [usize],
-        /// Weights `[entries][j_total]`.
+        /// Weights `[entries][j_total]` packed by [`pack_blocks`] for the
+        /// tiles' channel blocks.
         wt: &'a [f32],
         j_total: usize,
         /// Per-output-channel bias, or empty.
@@ -704,7 +705,8 @@ mod imp {
             }
         }
         let x0 = op.inp.add(p0);
-        let mut wp = op.wt.as_ptr().add(j0);
+        // this block's weights: `[entries][NJ]` from `entries · j0`
+        let mut wp = op.wt.as_ptr().add(op.entries.len() * j0);
         for &e in op.entries {
             let xs = x0.add(e);
             let mut xv = [S::zero(); NU];
@@ -721,7 +723,7 @@ mod imp {
                     row[u] = S::fmadd(xv[u], wb, row[u]);
                 }
             }
-            wp = wp.add(op.j_total);
+            wp = wp.add(NJ);
         }
         let split: [(usize, u32, isize, u32); NU] = std::array::from_fn(|u| {
             let valid = lanes(0, counts[u].min(S::N));
@@ -793,18 +795,48 @@ mod imp {
         // made every tile re-read all C_in·T·C_out weights: more than L1
         // holds.)
         let span = S::N * S::NU;
-        // blocks of at most NO channels, as even as possible (32 channels
-        // at NO = 6: 6, 6, 5, 5, 5, 5 rather than five of 6 and one of 2)
-        let blocks = op.j_total.div_ceil(S::NO);
-        let mut j0 = 0;
-        for blk in 0..blocks {
-            let nj = op.j_total / blocks + usize::from(blk < op.j_total % blocks);
+        for (j0, nj) in channel_blocks::<S>(op.j_total) {
             for pt in tiles.clone() {
                 let p0 = pt * span;
                 S::tap_tile_dyn(op, j0, nj, p0, p0 + span <= op.positions);
             }
-            j0 += nj;
         }
+    }
+
+    /// The output-channel blocks of `S`'s forward tiles over `j_total`
+    /// channels, as `(first channel, count)`: at most `S::NO` each and as
+    /// even as possible (32 channels at NO = 6: 6, 6, 5, 5, 5, 5 rather than
+    /// five of 6 and one of 2).
+    fn channel_blocks<S: Lanes>(j_total: usize) -> impl Iterator<Item = (usize, usize)> {
+        let blocks = j_total.div_ceil(S::NO);
+        (0..blocks).scan(0, move |j0, blk| {
+            let nj = j_total / blocks + usize::from(blk < j_total % blocks);
+            let first = *j0;
+            *j0 += nj;
+            Some((first, nj))
+        })
+    }
+
+    /// Weights `[entries][j_total]` re-laid block by block for
+    /// [`TapConv::wt`]: block `(j0, nj)` of [`channel_blocks`] holds
+    /// `[entries][nj]` contiguously from `entries · j0`. A tile then reads
+    /// its block's `entries · nj` floats as one dense run (7 KB for 32
+    /// input channels 3×3 at 6 channels) rather than `nj` floats from each
+    /// of `entries` rows `j_total` apart, which touched a cache line or two
+    /// per entry, mapped to half of L1's sets, and did not stay in L1 next
+    /// to the input rows.
+    fn pack_blocks<S: Lanes>(wt: &[f32], j_total: usize) -> Vec<f32> {
+        if j_total == 0 {
+            return Vec::new();
+        }
+        let n_entries = wt.len() / j_total;
+        let mut packed = Vec::with_capacity(wt.len());
+        for (j0, nj) in channel_blocks::<S>(j_total) {
+            for k in 0..n_entries {
+                packed.extend_from_slice(&wt[k * j_total + j0..k * j_total + j0 + nj]);
+            }
+        }
+        packed
     }
 
     /// Position tiles of `S`'s forward covering `positions`.
@@ -826,11 +858,32 @@ mod imp {
     ) -> bool {
         assert!(wt.len() == c_in * c_out && x.len() == c_in * n && out.len() == c_out * n);
         assert!(bias.is_empty() || bias.len() == c_out);
+        match at(isa) {
+            CpuIsa::Portable => return false,
+            CpuIsa::Avx2 => pointwise_with::<Avx2>(wt, c_in, c_out, bias, x, n, out),
+            _ => pointwise_with::<Avx512>(wt, c_in, c_out, bias, x, n, out),
+        }
+        true
+    }
+
+    /// [`pointwise`] with the kernels of `S` (whose features the CPU has;
+    /// sizes checked by the caller).
+    #[allow(clippy::too_many_arguments)]
+    fn pointwise_with<S: Lanes>(
+        wt: &[f32],
+        c_in: usize,
+        c_out: usize,
+        bias: &[f32],
+        x: &[f32],
+        n: usize,
+        out: &mut [f32],
+    ) {
         let entries: Vec<usize> = (0..c_in).map(|c| c * n).collect();
+        let packed = pack_blocks::<S>(wt, c_out);
         let op = TapConv {
             inp: x.as_ptr(),
             entries: &entries,
-            wt,
+            wt: &packed,
             j_total: c_out,
             bias,
             relu: false,
@@ -839,17 +892,10 @@ mod imp {
             positions: n,
             compact: None,
         };
-        // SAFETY: the level is lowered to what the CPU has (`at`); the
-        // sizes were asserted above, and the tiles read `x[c·n + p]` and
-        // write `out[o·n + p]` only for p < n.
-        unsafe {
-            match at(isa) {
-                CpuIsa::Portable => return false,
-                CpuIsa::Avx2 => tap_conv::<Avx2>(&op, 0..position_tiles::<Avx2>(n)),
-                _ => tap_conv::<Avx512>(&op, 0..position_tiles::<Avx512>(n)),
-            }
-        }
-        true
+        // SAFETY: `pointwise` picked `S` from the CPU's level and asserted
+        // the sizes, and the tiles read `x[c·n + p]` and write `out[o·n + p]`
+        // only for p < n.
+        unsafe { tap_conv::<S>(&op, 0..position_tiles::<S>(n)) }
     }
 
     /// `isa` lowered to what this CPU has, so that it can pick the kernels.
@@ -914,7 +960,7 @@ mod imp {
     ) -> Vec<f32> {
         let wide = Wide::new(g);
         let entries = wide.entries(g);
-        let wt = transpose_forward(g, w);
+        let wt = pack_blocks::<S>(&transpose_forward(g, w), g.c_out);
         let (in_len, out_len) = (g.in_len(), g.out_len());
         let n = g.batch * out_len;
         if n == 0 {
@@ -1279,7 +1325,7 @@ mod imp {
             Vec::new()
         };
         let wdt = if need.dx {
-            transpose_backward(g, w)
+            pack_blocks::<S>(&transpose_backward(g, w), g.c_in)
         } else {
             Vec::new()
         };
