@@ -3,8 +3,9 @@
 //! as root, and starts munged, slurmctld and slurmd with their files in a
 //! temporary folder), a small grid submitted with `--submit`, a cell stopped
 //! with SIGTERM and requeued by hand, a cell warned with SIGUSR1 that requeues
-//! itself, and a check that every interrupted cell ends with exactly the rows
-//! of an uninterrupted one. The daemons are stopped by their pids at the end.
+//! itself, a check that every interrupted cell ends with exactly the rows
+//! of an uninterrupted one, and a tiny Dreamer cell run to its end. The
+//! daemons are stopped by their pids at the end.
 //!
 //! It needs root (or Slurm and munge installed and root to run the daemons).
 //! `RLATTE_NO_SLURM_TEST=1` leaves the cluster out; the test then checks what
@@ -25,6 +26,18 @@ const STATE: &str = r#"// a small state-SAC run: a checkpoint every 2000 env ste
         replay: (capacity: 10000),
     ),
     log: (update_every: 25),
+)
+"#;
+
+const TINY_DREAMER: &str = r#"// a tiny Dreamer (the one of tests/dreamer.rs)
+(
+    env: (render: (mode: Fast)),
+    dreamer: (cnn_depth: 2, deter_size: 8, stoch_size: 4, hidden_size: 8, units: 8,
+              horizon: 3, actor_mode_samples: 3),
+    train: (prefill_env_steps: 1000, train_every_env_steps: 500, train_steps: 2,
+            batch_size: 2, batch_length: 8, eval_every_env_steps: 1000, eval_episodes: 1,
+            checkpoint_every_env_steps: 1000),
+    log: (update_every: 1),
 )
 "#;
 
@@ -182,6 +195,7 @@ fn a_grid_runs_as_a_slurm_job_array_and_survives_signals_and_requeues() {
     let work = tempfile::tempdir().unwrap();
     let w = work.path();
     std::fs::write(w.join("state.ron"), STATE).unwrap();
+    std::fs::write(w.join("dreamer.ron"), TINY_DREAMER).unwrap();
     if std::env::var_os("RLATTE_NO_SLURM_TEST").is_some() {
         // no cluster here: what a user without Slurm gets
         let out = Command::new(env!("CARGO_BIN_EXE_rlatte"))
@@ -399,4 +413,37 @@ fn a_grid_runs_as_a_slurm_job_array_and_survives_signals_and_requeues() {
             "a start and a resume: {machine}"
         );
     }
+
+    // 3. a Dreamer cell: the same job array script runs a Dreamer run
+    let dreamer = [
+        "sweep",
+        "--encoders",
+        "dreamer",
+        "--seeds",
+        "1",
+        "--env-steps",
+        "2000",
+        "--config",
+        "dreamer.ron",
+        "--runs-root",
+        "d",
+        "--slurm",
+        "--submit",
+    ];
+    let job = submitted_id(&ok(&cl, w, &dreamer));
+    cl.wait_until("the Dreamer array", 300, || cl.array_finished(&job));
+    let d = w.join("d");
+    let status = ok(&cl, w, &["sweep", "--status", "d"]);
+    assert!(
+        status.contains("1 cells: 1 done") && status.contains("done (2000 env steps)"),
+        "{status}\n{}",
+        std::fs::read_to_string(d.join("logs/cell-0.log")).unwrap_or_default()
+    );
+    let run = run_of(&d, "cartpole_swingup__dreamer__s1");
+    assert_eq!(env_steps(&run.join("eval.csv"), None), [0, 1000, 2000]);
+    assert_eq!(
+        env_steps(&run.join("dreamer.csv"), None),
+        [1000, 1000, 1500, 1500]
+    );
+    assert!(run.join("DONE").is_file() && !run.join("LOCK").exists());
 }
