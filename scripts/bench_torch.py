@@ -7,7 +7,8 @@ Times, on the CPU with 2 threads by default:
   * with --sac: one full SAC update (critic step with target computation, actor
     and alpha step every second update, amortised, soft target updates) at
     batch 128, 84x84, 3 frames, for the pixel and the R-LAtte encoder, and one
-    deterministic action at batch 1.
+    deterministic action at batch 1; and DrQ's update (pixel encoder, K = M = 2
+    copies of the observations and next observations, fp32 only).
 
 Prints one line per workload: name, median ms, GFLOP/s (analytic, multiply-add = 2).
 
@@ -235,6 +236,66 @@ class Agent:
                     tp.lerp_(p, tau)
         self.step += 1
 
+    def update_drq(self, obs, act, rew, next_obs, not_term):
+        """DrQ's update (Kostrikov et al. 2020) with K = len(next_obs) target
+        copies and M = len(obs) critic copies: the target is the mean of the
+        per-copy targets, the critic loss the sum of the per-copy losses, the
+        actor uses the first copy. Same schedules as `update`."""
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            ys = []
+            for nxt in next_obs:
+                a2, logp2 = self.actor(nxt)
+                tq1, tq2 = self.critic_target(nxt, a2)
+                ys.append(rew + 0.99 * not_term * (torch.min(tq1, tq2) - alpha * logp2))
+            y = sum(ys) / len(ys)
+        loss = 0
+        for o in obs:
+            q1, q2 = self.critic(o, act)
+            loss = loss + F.mse_loss(q1, y) + F.mse_loss(q2, y)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        if self.step % 2 == 0:
+            a, logp = self.actor(obs[0], detach=True)
+            aq1, aq2 = self.critic(obs[0], a, detach=True)
+            actor_loss = (alpha * logp - torch.min(aq1, aq2)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            alpha_loss = (self.log_alpha.exp() * (-logp - self.target_entropy).detach()).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            with torch.no_grad():
+                for (n, p), tp in zip(self.critic.named_parameters(), self.critic_target.parameters()):
+                    tau = 0.05 if n.startswith("convs.") else 0.01
+                    tp.lerp_(p, tau)
+        self.step += 1
+
+
+def bench_drq(only):
+    """`sac_update/drq_b128`: DrQ's update, pixel encoder, K = M = 2 (two
+    observation and two next-observation copies, each its own pixels; the
+    augmentation itself is not timed, as in benches/benches/sac.rs)."""
+    name = "sac_update/drq_b128"
+    if only and only not in name:
+        return
+    act_dim = 6
+    torch.manual_seed(0)
+    agent = Agent("pixel", act_dim)
+    px = lambda: torch.randint(0, 256, (B, 9, 84, 84), dtype=torch.uint8).float()
+    obs, next_obs = [px(), px()], [px(), px()]
+    act = torch.rand(B, act_dim) * 2 - 1
+    rew = torch.rand(B, 1)
+    not_term = torch.ones(B, 1)
+
+    def two_updates():
+        agent.update_drq(obs, act, rew, next_obs, not_term)
+        agent.update_drq(obs, act, rew, next_obs, not_term)
+
+    report(name, time_it(two_updates, min_time=6.0, min_reps=3, warmup=1) / 2, 0)
+
 
 def bench_sac(only, bf16=False, profile=None):
     import contextlib
@@ -308,6 +369,8 @@ def main():
         bench_convs(args.only)
     if args.sac or args.profile:
         bench_sac(args.only, args.bf16, args.profile)
+    if args.sac and not args.bf16 and not args.profile:
+        bench_drq(args.only)
 
 
 if __name__ == "__main__":
