@@ -200,7 +200,7 @@ const FMA_ITERS: usize = 1 << 22;
 /// the FMA latency on two ports (4 cycles × 2), and with the two constants
 /// within AVX2's 16 `ymm` registers. (16 accumulators did not fit: the
 /// compiler kept two of them on the stack, a load and a store in their
-/// chains, and the "peak" read about 15 % low.)
+/// chains, and the "peak" read about 30 % low.)
 const AVX2_ACC: usize = 12;
 
 #[cfg(target_arch = "x86_64")]
