@@ -208,17 +208,9 @@ class Agent:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=1e-4, betas=(0.5, 0.999))
         self.step = 0
 
-    def update(self, obs, act, rew, next_obs, not_term):
-        alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
-            a2, logp2 = self.actor(next_obs)
-            tq1, tq2 = self.critic_target(next_obs, a2)
-            y = rew + 0.99 * not_term * (torch.min(tq1, tq2) - alpha * logp2)
-        q1, q2 = self.critic(obs, act)
-        loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_opt.step()
+    def actor_and_targets(self, obs, alpha):
+        """The end of every update: the actor and alpha steps and the soft
+        target update every second update (encoder detached)."""
         if self.step % 2 == 0:
             a, logp = self.actor(obs, detach=True)
             aq1, aq2 = self.critic(obs, a, detach=True)
@@ -235,6 +227,19 @@ class Agent:
                     tau = 0.05 if n.startswith("convs.") else 0.01
                     tp.lerp_(p, tau)
         self.step += 1
+
+    def update(self, obs, act, rew, next_obs, not_term):
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            a2, logp2 = self.actor(next_obs)
+            tq1, tq2 = self.critic_target(next_obs, a2)
+            y = rew + 0.99 * not_term * (torch.min(tq1, tq2) - alpha * logp2)
+        q1, q2 = self.critic(obs, act)
+        loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        self.actor_and_targets(obs, alpha)
 
     def update_drq(self, obs, act, rew, next_obs, not_term):
         """DrQ's update (Kostrikov et al. 2020) with K = len(next_obs) target
@@ -256,22 +261,7 @@ class Agent:
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
-        if self.step % 2 == 0:
-            a, logp = self.actor(obs[0], detach=True)
-            aq1, aq2 = self.critic(obs[0], a, detach=True)
-            actor_loss = (alpha * logp - torch.min(aq1, aq2)).mean()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_opt.step()
-            alpha_loss = (self.log_alpha.exp() * (-logp - self.target_entropy).detach()).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_opt.step()
-            with torch.no_grad():
-                for (n, p), tp in zip(self.critic.named_parameters(), self.critic_target.parameters()):
-                    tau = 0.05 if n.startswith("convs.") else 0.01
-                    tp.lerp_(p, tau)
-        self.step += 1
+        self.actor_and_targets(obs[0], alpha)
 
 
 def bench_drq(only):

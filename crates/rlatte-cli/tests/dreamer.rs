@@ -9,17 +9,8 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-const TINY: &str = r#"// tiny Dreamer
-(
-    env: (render: (mode: Fast)),
-    dreamer: (cnn_depth: 2, deter_size: 8, stoch_size: 4, hidden_size: 8, units: 8,
-              horizon: 3, actor_mode_samples: 3),
-    train: (prefill_env_steps: 1000, train_every_env_steps: 500, train_steps: 2,
-            batch_size: 2, batch_length: 8, eval_every_env_steps: 1000, eval_episodes: 1,
-            checkpoint_every_env_steps: 1000),
-    log: (update_every: 1),
-)
-"#;
+/// The tiny Dreamer configuration the CLI tests share.
+const TINY: &str = include_str!("common/tiny_dreamer.ron");
 
 fn rlatte(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_rlatte"))

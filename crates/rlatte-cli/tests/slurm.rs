@@ -29,17 +29,8 @@ const STATE: &str = r#"// a small state-SAC run: a checkpoint every 2000 env ste
 )
 "#;
 
-const TINY_DREAMER: &str = r#"// a tiny Dreamer (the one of tests/dreamer.rs)
-(
-    env: (render: (mode: Fast)),
-    dreamer: (cnn_depth: 2, deter_size: 8, stoch_size: 4, hidden_size: 8, units: 8,
-              horizon: 3, actor_mode_samples: 3),
-    train: (prefill_env_steps: 1000, train_every_env_steps: 500, train_steps: 2,
-            batch_size: 2, batch_length: 8, eval_every_env_steps: 1000, eval_episodes: 1,
-            checkpoint_every_env_steps: 1000),
-    log: (update_every: 1),
-)
-"#;
+/// The tiny Dreamer configuration of tests/dreamer.rs.
+const TINY_DREAMER: &str = include_str!("common/tiny_dreamer.ron");
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
