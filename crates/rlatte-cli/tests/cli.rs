@@ -857,6 +857,83 @@ fn sigterm_checkpoints_and_the_resumed_run_logs_nothing_twice() {
     assert_eq!(alpha.len(), update_rows(&cut).len());
 }
 
+#[test]
+fn a_run_stopped_by_its_own_signal_stops_its_sweep_with_status_75() {
+    let (dir, tiny) = setup();
+    let d = dir.path();
+    let sweep = [
+        "sweep",
+        "--tasks",
+        "cartpole_swingup",
+        "--encoders",
+        "rlatte",
+        "--seeds",
+        "1,2",
+        "--env-steps",
+        "4000",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--runs-root",
+        "runs",
+        "--jobs",
+        "1",
+    ];
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rlatte"))
+        .args(sweep)
+        .current_dir(d)
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // wait until seed 1 is mid-run, then SIGTERM its `train` process (the
+    // pid its LOCK names), not the sweep
+    let runs = d.join("runs");
+    let mut waited = 0;
+    let (run, pid) = loop {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the sweep ended before its run could be interrupted"
+        );
+        let first = runs.is_dir().then(|| runs_in(&runs)).unwrap_or_default();
+        let found = first.into_iter().next().and_then(|r| {
+            let lock = std::fs::read_to_string(r.join("LOCK")).ok()?;
+            let pid = lock.split("pid:").nth(1)?.split(',').next()?.to_string();
+            (update_rows(&r).len() >= 3).then_some((r, pid))
+        });
+        if let Some(f) = found {
+            break f;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        waited += 1;
+        assert!(waited < 30_000, "seed 1 never logged its first updates");
+    };
+    assert!(
+        run.to_string_lossy().contains("__s1__"),
+        "{}",
+        run.display()
+    );
+    let kill = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(75), "{stderr}");
+    assert!(stderr.contains("a run was stopped by a signal"), "{stderr}");
+    assert!(
+        stderr.contains("starting none of the 1 runs left"),
+        "{stderr}"
+    );
+    // seed 2 never started; seed 1 is resumable and the same sweep finishes both
+    assert_eq!(runs_in(&runs), vec![run.clone()]);
+    assert!(!run.join("DONE").exists());
+    let log = ok(d, &sweep);
+    assert!(log.contains("resume cartpole_swingup__rlatte__s1"), "{log}");
+    assert!(log.contains("start  cartpole_swingup__rlatte__s2"), "{log}");
+    let all = runs_in(&runs);
+    assert_eq!(all.len(), 2);
+    assert!(all.iter().all(|r| r.join("DONE").is_file()));
+}
+
 /// The event files of a run (their number) and the `tag` scalars TensorBoard
 /// shows from them: a file's `SessionLog.START` at step s drops the earlier
 /// files' events from step s on.

@@ -227,7 +227,10 @@ fn command(job: &Job, plan: &Plan, opts: &GridOptions) -> Result<Command> {
     Ok(cmd)
 }
 
-/// Run the grid; an error lists the jobs that failed.
+/// Run the grid; an error lists the jobs that failed. A signal to this process,
+/// or one to a running child (which then exits with
+/// [`INTERRUPTED_EXIT`](crate::signals::INTERRUPTED_EXIT)), stops the grid:
+/// nothing new starts and the error is [`Interrupted`](crate::signals::Interrupted).
 pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
     if opts.slurm.slurm {
         return super::slurm::write_grid(jobs, opts);
@@ -276,6 +279,17 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
                 crate::signals::terminate(child);
             }
         }
+        if !stopped.is_empty() && !queue.is_empty() {
+            // a run stopped by a signal of its own (the machine going down, or
+            // someone stopping it by hand): start nothing more; the runs still
+            // going finish, and the sweep exits as interrupted
+            tracing::info!(
+                "{} stopped by a signal: starting none of the {} runs left",
+                stopped.join(", "),
+                queue.len()
+            );
+            queue.clear();
+        }
         while running.len() < opts.jobs && !stop.is_raised() {
             let Some((name, job, p)) = queue.pop() else {
                 break;
@@ -313,9 +327,15 @@ pub fn run_grid(jobs: &[Job], opts: &GridOptions) -> Result<()> {
             std::thread::sleep(Duration::from_millis(100));
         }
     }
-    if stop.is_raised() && failed.is_empty() {
+    if (stop.is_raised() || !stopped.is_empty()) && failed.is_empty() {
+        // interrupted, not done: a `sweep && next` chain must not go on
         return Err(crate::signals::Interrupted(format!(
-            "signal received; {} runs stopped at their checkpoints ({}); rerun the same command to resume them",
+            "{}; {} runs stopped at their checkpoints ({}); rerun the same command to resume them",
+            if stop.is_raised() {
+                "signal received"
+            } else {
+                "a run was stopped by a signal"
+            },
             stopped.len(),
             stopped.join(", ")
         ))
