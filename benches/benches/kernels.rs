@@ -144,9 +144,15 @@ fn bench_convs(c: &mut Criterion) {
         };
         let (x, w, b) = tensors(s);
         // ours with the direct kernels (where they apply), ours with
-        // im2col + sgemm only, bf16, and candle's own conv2d
-        let impls: [(&str, ConvFn, Compute); 4] = [
+        // Winograd for the 3×3 stride-1 shapes, ours with im2col + sgemm
+        // only, bf16, and candle's own conv2d
+        let impls: [(&str, ConvFn, Compute); 5] = [
             ("ours", conv2d, Compute::F32),
+            (
+                "ours_winograd",
+                conv2d,
+                Compute::F32.with_kernels(Kernels::Winograd),
+            ),
             (
                 "ours_im2col",
                 conv2d,

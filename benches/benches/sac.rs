@@ -108,12 +108,20 @@ fn bench_update(c: &mut Criterion) {
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(20));
     let b = batch();
-    // `<enc>_b128`: every fast fp32 kernel; `<enc>_b128_im2col`: the direct
-    // conv kernels off (im2col + sgemm for every conv); `<enc>_b128_bf16`:
-    // the experimental bf16 AMX convs. A/B in one run.
+    // `<enc>_b128`: every fast fp32 kernel; `<enc>_b128_winograd`: the 3×3
+    // stride-1 convs as Winograd instead of the direct kernels;
+    // `<enc>_b128_im2col`: the direct conv kernels off (im2col + sgemm for
+    // every conv); `<enc>_b128_bf16`: the experimental bf16 AMX convs. A/B
+    // in one run.
     let variants = encoders().into_iter().flat_map(|(name, enc)| {
         [
             (name, enc, Compute::F32, ""),
+            (
+                name,
+                enc,
+                Compute::F32.with_kernels(Kernels::Winograd),
+                "_winograd",
+            ),
             (
                 name,
                 enc,

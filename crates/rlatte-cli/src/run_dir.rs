@@ -24,7 +24,9 @@ pub mod files {
     /// Written when the run reached its env-step budget.
     pub const DONE: &str = "DONE";
     /// One row per start or resume: `started_utc,env_step,cpu_model,conv_isa,conv_precision,threads,git_commit`
-    /// (the machine and kernels each stretch of the run used).
+    /// (the machine and kernels each stretch of the run used; `conv_isa` is
+    /// e.g. `avx2`, or `avx2+winograd` where the 3×3 stride-1 convolutions
+    /// run as Winograd).
     pub const MACHINE_CSV: &str = "machine.csv";
 }
 
@@ -199,7 +201,11 @@ impl RunDir {
             "{},{env_step},{},{},{precision},{},{}\n",
             timestamp(),
             cpu_model().replace(',', ";"),
-            k.isa,
+            if k.winograd {
+                format!("{}+winograd", k.isa)
+            } else {
+                k.isa.to_string()
+            },
             rayon::current_num_threads(),
             git_commit()
         ));

@@ -14,8 +14,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use rlatte_nn::kernels::{
-    adam_step_tensors, bf16_convs_available, conv2d, uses_fast_path, AdamStep, Compute, ConvParams,
-    Kernels,
+    adam_step_tensors, bf16_convs_available, conv2d, direct_kernels_available, uses_fast_path,
+    AdamStep, Compute, ConvParams, Kernels,
 };
 
 struct Net {
@@ -221,6 +221,20 @@ fn fast_path_leaves_the_first_updates_unchanged() {
         5,
         Compute::F32.with_kernels(Kernels::Im2col),
     );
+    // and so do the Winograd convolutions of the three 3×3 stride-1 layers
+    let winograd = train(
+        &params,
+        &obs,
+        &target,
+        5,
+        Compute::F32.with_kernels(Kernels::Winograd),
+    );
+    if direct_kernels_available() {
+        // they really ran: their rounding is not the direct kernels'
+        assert_ne!(winograd, fast, "the Winograd layers did not run");
+    } else {
+        assert_eq!(winograd, im2col, "below AVX2, Winograd runs im2col");
+    }
 
     assert!(
         fast[4] < fast[0],
@@ -235,6 +249,11 @@ fn fast_path_leaves_the_first_updates_unchanged() {
             (c - b).abs() <= 1e-4 * b.abs().max(1e-3),
             "step {i}: im2col {c} vs reference {b}"
         );
+        let d = winograd[i];
+        assert!(
+            (d - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "step {i}: winograd {d} vs reference {b}"
+        );
     }
 }
 
@@ -247,7 +266,9 @@ fn compute_choices_round_trip_through_their_names_and_ron_defaults() {
     let err = "turbo".parse::<Kernels>().unwrap_err().to_string();
     assert!(err.contains("turbo") && err.contains("im2col"), "{err}");
     assert_eq!(Compute::default(), Compute::F32);
-    assert!(Kernels::Fast.direct() && Kernels::Fast.fast());
+    assert!(Kernels::Fast.direct() && Kernels::Fast.fast() && !Kernels::Fast.winograd());
+    assert!(Kernels::Winograd.direct() && Kernels::Winograd.winograd());
+    assert!(!Kernels::Im2col.winograd() && !Kernels::Reference.winograd());
     assert!(!Kernels::Im2col.direct() && Kernels::Im2col.fast());
     assert!(!Kernels::Reference.direct() && !Kernels::Reference.fast());
 }

@@ -76,6 +76,7 @@ pub fn conv_chain(x: &Tensor, layers: &[ChainLayer<'_>], flat: bool) -> Result<T
             input_grad: i > 0 || l.params.input_grad,
             precision: l.params.compute.precision,
             direct: l.params.compute.kernels.direct(),
+            winograd: l.params.compute.kernels.winograd(),
             isa,
         })
         .collect();

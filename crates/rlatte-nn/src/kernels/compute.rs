@@ -77,6 +77,13 @@ pub enum Kernels {
     /// On other devices and dtypes the same as [`Kernels::Reference`].
     #[default]
     Fast,
+    /// Experimental: like [`Kernels::Fast`], but the 3×3 stride-1 fp32
+    /// convolutions of at least 8 channels in and out run as Winograd
+    /// F(2×2, 3×3) (2.25× fewer multiplications, 16 matrix products per
+    /// layer and pass) where the batch has at least one sample per thread.
+    /// On a 2-core AMD EPYC (Zen 3) it ran about as fast as the direct
+    /// kernels, not faster (docs/benchmarks.md), so it stays opt-in.
+    Winograd,
     /// Like [`Kernels::Fast`], but every convolution on im2col + sgemm (no
     /// direct kernels): the path of a CPU without AVX2, for A/B comparisons
     /// of speed and results.
@@ -91,12 +98,18 @@ pub enum Kernels {
 
 impl Kernels {
     /// Every choice, the default first.
-    pub const ALL: [Kernels; 3] = [Kernels::Fast, Kernels::Im2col, Kernels::Reference];
+    pub const ALL: [Kernels; 4] = [
+        Kernels::Fast,
+        Kernels::Winograd,
+        Kernels::Im2col,
+        Kernels::Reference,
+    ];
 
-    /// The lower-case name (`fast`, `im2col`, `reference`).
+    /// The lower-case name (`fast`, `winograd`, `im2col`, `reference`).
     pub fn as_str(self) -> &'static str {
         match self {
             Kernels::Fast => "fast",
+            Kernels::Winograd => "winograd",
             Kernels::Im2col => "im2col",
             Kernels::Reference => "reference",
         }
@@ -107,10 +120,16 @@ impl Kernels {
         self != Kernels::Reference
     }
 
-    /// Whether the direct convolution kernels may run (`Fast` only; the
-    /// geometry and the CPU decide the rest).
+    /// Whether the direct convolution kernels may run (`Fast` and
+    /// `Winograd`; the geometry and the CPU decide the rest).
     pub fn direct(self) -> bool {
-        self == Kernels::Fast
+        matches!(self, Kernels::Fast | Kernels::Winograd)
+    }
+
+    /// Whether the Winograd convolutions may run (`Winograd` only; the
+    /// geometry, the precision and the CPU decide the rest).
+    pub fn winograd(self) -> bool {
+        self == Kernels::Winograd
     }
 }
 
@@ -123,14 +142,14 @@ impl std::fmt::Display for Kernels {
 impl std::str::FromStr for Kernels {
     type Err = crate::NnError;
 
-    /// `fast`, `im2col` or `reference` (any case).
+    /// `fast`, `winograd`, `im2col` or `reference` (any case).
     fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
         Kernels::ALL
             .into_iter()
             .find(|k| k.as_str().eq_ignore_ascii_case(s.trim()))
             .ok_or_else(|| crate::NnError::InvalidConfig {
                 field: "kernels",
-                reason: format!("unknown kernels `{s}`; use fast, im2col or reference"),
+                reason: format!("unknown kernels `{s}`; use fast, winograd, im2col or reference"),
             })
     }
 }

@@ -19,6 +19,10 @@ pub(crate) struct FastConv2d {
     /// Whether the direct kernels may run ([`super::Kernels::Fast`]);
     /// otherwise im2col + sgemm. Fixed when the op is built.
     pub direct: bool,
+    /// Whether the fp32 3×3 stride-1 convolutions may run as Winograd
+    /// ([`super::Kernels::Winograd`]; at the AVX2 level or above). Fixed
+    /// when the op is built.
+    pub winograd: bool,
     /// The instruction-set level of the kernels ([`super::isa`]), fixed
     /// when the op is built like `precision`.
     pub isa: CpuIsa,
@@ -78,7 +82,27 @@ impl FastConv2d {
         dy: &[f32],
         need: GradMask,
     ) -> ConvGrads {
+        if self.runs_winograd() {
+            return super::winograd::backward(
+                self.fp32_isa(),
+                &self.geom,
+                x,
+                w,
+                y,
+                dy,
+                self.relu,
+                need,
+            );
+        }
         backward(self.fp32_isa(), &self.geom, x, w, y, dy, self.relu, need)
+    }
+
+    /// Whether the fp32 path of this op is Winograd ([`super::winograd`]).
+    fn runs_winograd(&self) -> bool {
+        self.winograd
+            && self.direct
+            && self.fp32_isa() >= CpuIsa::Avx2
+            && super::winograd::supports(&self.geom)
     }
 
     // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels
@@ -110,6 +134,16 @@ impl FastConv2d {
         #[cfg(target_arch = "x86_64")]
         if self.precision == ConvPrecision::Bf16 {
             return Ok(self.amx_forward(x, w, b));
+        }
+        if self.runs_winograd() {
+            return Ok(super::winograd::forward(
+                self.fp32_isa(),
+                &self.geom,
+                x,
+                w,
+                b,
+                self.relu,
+            ));
         }
         Ok(forward(self.fp32_isa(), &self.geom, x, w, b, self.relu))
     }

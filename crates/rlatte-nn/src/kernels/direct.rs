@@ -48,7 +48,7 @@ use super::isa::CpuIsa;
 #[cfg(all(test, target_arch = "x86_64"))]
 use imp::deinterleave as imp_deinterleave;
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{backward, forward, staged_sample};
+pub(crate) use imp::{backward, deinterleave, forward, staged_sample};
 
 /// A 1×1 convolution of one sample on one thread:
 /// `out[o·n + p] = bias[o] + Σ_c wt[c·c_out + o] · x[c·n + p]` (`bias` empty:
@@ -466,7 +466,7 @@ mod imp {
     /// for `j < e.len() = o.len() = ⌈src.len() / 2⌉`: vector permutes (f32,
     /// and u8 converted on the way) at AVX-512 (u8: with BW) and AVX2, scalar
     /// code for what they leave.
-    pub(super) fn deinterleave<T: InputElem>(isa: CpuIsa, src: &[T], e: &mut [f32], o: &mut [f32]) {
+    pub(crate) fn deinterleave<T: InputElem>(isa: CpuIsa, src: &[T], e: &mut [f32], o: &mut [f32]) {
         assert!(e.len() == src.len().div_ceil(2) && o.len() == e.len());
         let isa = at(isa);
         // SAFETY (all four): the level is lowered to what the CPU has, BW

@@ -51,6 +51,7 @@ mod im2col;
 mod isa;
 mod optim;
 pub(crate) mod sgemm;
+mod winograd;
 mod workers;
 
 use candle_core::{DType, Result, Tensor};
@@ -168,6 +169,7 @@ fn conv2d_at(
                 input_grad: p.input_grad,
                 precision: p.compute.precision,
                 direct: p.compute.kernels.direct(),
+                winograd: p.compute.kernels.winograd(),
                 isa,
             };
             let x = if p.input_grad {
@@ -209,6 +211,10 @@ pub struct KernelsInUse {
     pub isa: ConvIsa,
     /// The precision the convolutions run at.
     pub precision: ConvPrecision,
+    /// Whether the 3×3 stride-1 fp32 convolutions run as Winograd
+    /// F(2×2, 3×3) ([`Kernels::Winograd`] with the direct kernels available;
+    /// the layer's geometry and batch decide per op).
+    pub winograd: bool,
 }
 
 /// Instruction set of the fast convolutions.
@@ -247,6 +253,7 @@ pub fn kernels_in_use(compute: Compute) -> KernelsInUse {
         return KernelsInUse {
             isa: ConvIsa::Reference,
             precision: ConvPrecision::F32,
+            winograd: false,
         };
     }
     let bf16 = compute.precision == ConvPrecision::Bf16 && bf16_convs_available();
@@ -268,6 +275,9 @@ pub fn kernels_in_use(compute: Compute) -> KernelsInUse {
         } else {
             ConvPrecision::F32
         },
+        winograd: !bf16
+            && compute.kernels.winograd()
+            && matches!(isa, ConvIsa::Avx2 | ConvIsa::Avx512),
     }
 }
 
