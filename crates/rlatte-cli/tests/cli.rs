@@ -895,7 +895,11 @@ fn a_run_stopped_by_its_own_signal_stops_its_sweep_with_status_75() {
             child.try_wait().unwrap().is_none(),
             "the sweep ended before its run could be interrupted"
         );
-        let first = runs.is_dir().then(|| runs_in(&runs)).unwrap_or_default();
+        let first = if runs.is_dir() {
+            runs_in(&runs)
+        } else {
+            Vec::new()
+        };
         let found = first.into_iter().next().and_then(|r| {
             let lock = std::fs::read_to_string(r.join("LOCK")).ok()?;
             let pid = lock.split("pid:").nth(1)?.split(',').next()?.to_string();

@@ -476,7 +476,7 @@ unsafe fn interleave<L: Lane>(e: *const f32, o: *const f32, dst: *mut f32, n: us
         j += L::N;
     }
     for c in 2 * j..n {
-        *dst.add(c) = if c % 2 == 0 {
+        *dst.add(c) = if c.is_multiple_of(2) {
             *e.add(c / 2)
         } else {
             *o.add(c / 2)
@@ -551,17 +551,24 @@ impl Scratch {
     }
 }
 
+/// Where the columns of an input row sit in the padded even/odd halves:
+/// input column `c` is padded column `c + pad`, so with an even `pad` the
+/// even input columns land in the even half (`true`), with an odd one in the
+/// odd half (`false`); and the offsets of input columns 0 (or 1) in the even
+/// and in the odd half.
+fn column_split(pad: usize) -> (bool, usize, usize) {
+    if pad.is_multiple_of(2) {
+        (true, pad / 2, pad / 2)
+    } else {
+        (false, pad.div_ceil(2), pad / 2)
+    }
+}
+
 /// The input sample `[c_in][h][w]` into the padded even/odd planes.
 fn split_input(job: &Job<'_>, x: &[f32], xe: &mut [f32], xo: &mut [f32]) {
     let (g, t) = (job.g, &job.t);
     let (half, pad, cw) = (t.half(), g.pad, g.w.div_ceil(2));
-    // padded column c + pad of input column c: even inputs land in the even
-    // half when the padding is even, in the odd half when it is odd
-    let (first, e_off, o_off) = if pad % 2 == 0 {
-        (true, pad / 2, pad / 2)
-    } else {
-        (false, (pad + 1) / 2, (pad - 1) / 2)
-    };
+    let (first, e_off, o_off) = column_split(pad);
     for ci in 0..g.c_in {
         for i in 0..g.h {
             let src = &x[(ci * g.h + i) * g.w..][..g.w];
@@ -749,11 +756,7 @@ unsafe fn sample_backward<L: Lane>(
     if let Some(dxs) = dxs {
         // the padded planes' interior, interleaved back into input rows
         let pad = g.pad;
-        let (first, e_off, o_off) = if pad % 2 == 0 {
-            (true, pad / 2, pad / 2)
-        } else {
-            (false, (pad + 1) / 2, (pad - 1) / 2)
-        };
+        let (first, e_off, o_off) = column_split(pad);
         for ci in 0..nci {
             for i in 0..g.h {
                 let row = ci * t.plane() + (i + pad) * half;
