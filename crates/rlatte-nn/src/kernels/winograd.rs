@@ -292,9 +292,10 @@ mod avx2 {
     }
 }
 
-/// `f::<L>` over `0..n` in whole vectors, then `f::<One>` over the rest:
-/// `run!(L, n, |L2, a, b| body)` calls the body once per lane type with the
-/// range of tiles it covers.
+/// `by_lanes!(L, n, f(args…))`: `f::<L>(args…, 0, full)` over the whole
+/// vectors of `0..n`, then `f::<One>(args…, full, n)` over the rest (the
+/// tile functions take the range of tiles they cover as their last two
+/// arguments).
 macro_rules! by_lanes {
     ($lane:ty, $n:expr, $f:ident ( $($arg:expr),* )) => {{
         let n = $n;
