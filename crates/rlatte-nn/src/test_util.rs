@@ -57,3 +57,18 @@ fn from_f64(v: Vec<f64>, shape: Shape, dtype: candle_core::DType, dev: &Device) 
         .and_then(|t| t.to_dtype(dtype))
         .expect("seeded test tensor")
 }
+
+/// `n` values drawn uniformly from `[-1, 1)`.
+pub fn uniform_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
+}
+
+/// Max-norm relative error `max|a − b| / max|b|` of two f32 slices of one length.
+pub fn max_rel_err(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let s = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-20);
+    a.iter()
+        .zip(b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+        / s
+}

@@ -99,10 +99,7 @@ impl FastConv2d {
 
     /// Whether the fp32 path of this op is Winograd ([`super::winograd`]).
     fn runs_winograd(&self) -> bool {
-        self.winograd
-            && self.direct
-            && self.fp32_isa() >= CpuIsa::Avx2
-            && super::winograd::supports(&self.geom)
+        self.winograd && self.fp32_isa() >= CpuIsa::Avx2 && super::winograd::supports(&self.geom)
     }
 
     // With `Bf16`, the AMX kernels take the op; they run the fp32 kernels

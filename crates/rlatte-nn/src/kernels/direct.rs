@@ -1438,18 +1438,7 @@ mod tests {
     use super::super::isa::{detected_cpu_isa, CpuIsa};
     use super::*;
 
-    fn rel(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        let s = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-20);
-        a.iter()
-            .zip(b)
-            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
-            / s
-    }
-
-    fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-        (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
-    }
+    use crate::test_util::{max_rel_err as rel, uniform_vec as random};
 
     const VECTOR: [CpuIsa; 2] = [CpuIsa::Avx2, CpuIsa::Avx512];
 

@@ -347,6 +347,16 @@ unsafe fn input_tiles<L: Lane>(
     }
 }
 
+/// The vectors at tile `t` of the 16 rows `p[ξ]`.
+#[inline(always)]
+unsafe fn load_rows<L: Lane>(p: [*const f32; XI], t: usize) -> [L::V; XI] {
+    let mut v = [L::splat(0.0); XI];
+    for (v, p) in v.iter_mut().zip(p) {
+        *v = L::load(p.add(t));
+    }
+    v
+}
+
 /// One row of tiles of the output transform: for tiles `a..b`,
 /// `relu?(Aᵀ·m·A + bias)` from `m[ξ][t]`, its two rows interleaved (even
 /// and odd columns) into `y0` and `y1` at column `2t`.
@@ -362,10 +372,7 @@ unsafe fn output_tiles<L: Lane>(
     let (bv, z) = (L::splat(bias), L::splat(0.0));
     let mut t = a;
     while t < b {
-        let mut mv = [z; XI];
-        for (v, p) in mv.iter_mut().zip(m) {
-            *v = L::load(p.add(t));
-        }
+        let mv = load_rows::<L>(m, t);
         // the two rows of Aᵀ·m (Aᵀ on each column q)
         let mut r = [[z; 4]; 2];
         for q in 0..4 {
@@ -430,10 +437,7 @@ unsafe fn scatter_tiles<L: Lane>(
     let z = L::splat(0.0);
     let mut t = a;
     while t < b {
-        let mut v = [z; XI];
-        for (v, p) in v.iter_mut().zip(dv) {
-            *v = L::load(p.add(t));
-        }
+        let v = load_rows::<L>(dv, t);
         // the row transform's adjoint: er[r][c]
         let mut er = [[z; 4]; 4];
         for r in 0..4 {
@@ -941,18 +945,7 @@ mod tests {
     use super::super::isa::CpuIsa;
     use super::*;
 
-    fn rel(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        let s = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-20);
-        a.iter()
-            .zip(b)
-            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
-            / s
-    }
-
-    fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-        (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
-    }
+    use crate::test_util::{max_rel_err as rel, uniform_vec as random};
 
     /// The vector levels of the transforms this CPU runs: scalar, and AVX2
     /// where it has it.

@@ -89,9 +89,7 @@ fn rel_err(a: &[f32], r: &[f64]) -> f64 {
     diff / scale
 }
 
-fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
-}
+use crate::test_util::uniform_vec as random;
 
 /// Checks forward and all three gradients of one stride-1 shape against
 /// the f64 reference (see [`check_strided`]).
