@@ -231,31 +231,15 @@ impl CsvRow for TrainRow {
     }
 }
 
-/// One Dreamer training step of `dreamer.csv` (every `log.update_every` steps).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// One Dreamer training step of `dreamer.csv` (every `log.update_every` steps):
+/// the step's metrics as rlatte-dreamer returns them, with the env step and
+/// the wall clock.
+#[derive(Debug, Clone, PartialEq)]
 pub struct DreamerStepRow {
     /// Env steps when the step ran.
     pub env_step: u64,
-    /// 0-based training step.
-    pub train_step: u64,
-    /// World-model loss.
-    pub model_loss: f32,
-    /// Mean image log-likelihood per frame.
-    pub image_log_lik: f32,
-    /// Mean reward log-likelihood per step.
-    pub reward_log_lik: f32,
-    /// Mean KL(posterior ‖ prior), before the free-nats floor.
-    pub kl: f32,
-    /// Actor loss (−λ-return).
-    pub actor_loss: f32,
-    /// Value loss.
-    pub value_loss: f32,
-    /// Mean imagined reward.
-    pub imagined_reward: f32,
-    /// Mean std of the actor's pre-tanh Gaussian.
-    pub actor_std: f32,
-    /// Gradient norms before clipping: model, actor, value.
-    pub grad_norms: [f32; 3],
+    /// What the step reported.
+    pub metrics: rlatte_dreamer::TrainStepMetrics,
     /// Wall-clock seconds since the (re)start of the process.
     pub wall_s: f64,
 }
@@ -278,19 +262,20 @@ impl CsvRow for DreamerStepRow {
         "wall_s",
     ];
     fn cells(&self) -> Vec<String> {
-        let mut v = vec![self.env_step.to_string(), self.train_step.to_string()];
+        let m = &self.metrics;
+        let mut v = vec![self.env_step.to_string(), m.train_step.to_string()];
         for x in [
-            self.model_loss,
-            self.image_log_lik,
-            self.reward_log_lik,
-            self.kl,
-            self.actor_loss,
-            self.value_loss,
-            self.imagined_reward,
-            self.actor_std,
-            self.grad_norms[0],
-            self.grad_norms[1],
-            self.grad_norms[2],
+            m.model_loss,
+            m.image_log_lik,
+            m.reward_log_lik,
+            m.kl,
+            m.actor_loss,
+            m.value_loss,
+            m.imagined_reward,
+            m.actor_std,
+            m.grad_norms[0],
+            m.grad_norms[1],
+            m.grad_norms[2],
         ] {
             v.push(x.to_string());
         }
@@ -369,15 +354,10 @@ impl<R: CsvRow> CsvWriter<R> {
                         kept.push('\n');
                     }
                 }
-                let tmp = path.with_extension("csv.tmp");
-                std::fs::write(&tmp, kept)
-                    .with_context(|| format!("cannot rewrite {}", path.display()))?;
-                std::fs::rename(&tmp, path)
-                    .with_context(|| format!("cannot rewrite {}", path.display()))?;
+                crate::atomic_file::write(path, kept)?;
             }
         } else {
-            std::fs::write(path, format!("{header}\n"))
-                .with_context(|| format!("cannot write {}", path.display()))?;
+            crate::atomic_file::write(path, format!("{header}\n"))?;
         }
         let f = OpenOptions::new()
             .append(true)

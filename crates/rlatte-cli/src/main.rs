@@ -2,9 +2,10 @@
 //!
 //! Each subcommand lives in its own file under `src/commands/`; `commands/mod.rs`
 //! lists them in one macro call. Configuration is in `config/`, run folders in
-//! `run_dir.rs`, CSV files in `csv.rs`, figures in `plot.rs`, the progress bar
+//! `run_dir.rs`, whole-file writes in `atomic_file.rs`, CSV files in `csv.rs`, figures in `plot.rs`, the progress bar
 //! and log routing in `progress.rs`.
 
+mod atomic_file;
 mod bc_files;
 mod commands;
 mod config;

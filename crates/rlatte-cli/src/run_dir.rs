@@ -1,10 +1,13 @@
 //! Run folders: naming (`<task>__<label>__s<seed>__<time>`, the label from
-//! `ExperimentConfig::label`, or `dreamer`), creation, the recorded git commit and
-//! `machine.csv`, and the markers that tell a finished run from an
-//! unfinished one.
+//! `ExperimentConfig::label`, or `dreamer`), starting a fresh run in one
+//! (lock, `config.ron`, the recorded git commit), `machine.csv`, pruning
+//! superseded checkpoints, and the markers that tell a finished run from an
+//! unfinished one. SAC and Dreamer runs share all of it.
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
+
+use crate::run_lock::RunLock;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 /// File names inside a run folder.
@@ -108,6 +111,45 @@ impl RunDir {
         })
     }
 
+    /// Refuse to start a fresh run in `root` when it already holds one,
+    /// unless `restart_attempt` says it holds an attempt that ended before its
+    /// first checkpoint. Checked before anything is built or created.
+    pub fn ensure_free(root: &Path, restart_attempt: bool) -> Result<()> {
+        if root.join(files::CONFIG).exists() && !restart_attempt {
+            bail!(
+                "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
+                root.display(),
+                root.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// Create `root` for a fresh run and take its lock; then, holding it,
+    /// clear the attempt it holds (`restart_attempt`; refused when that
+    /// attempt has a checkpoint by now) or refuse when another run started
+    /// there meanwhile, and write `config_ron` (the resolved configuration)
+    /// and the git commit.
+    pub fn start(root: &Path, config_ron: &str, restart_attempt: bool) -> Result<(Self, RunLock)> {
+        let run = Self::create(root)?;
+        let lock = RunLock::acquire(run.path())?;
+        if restart_attempt {
+            if run.checkpoints().join("latest").exists() {
+                bail!(
+                    "{} has a checkpoint now; continue it with `train --resume {}`",
+                    root.display(),
+                    root.display()
+                );
+            }
+            run.clear_attempt()?;
+        } else if run.file(files::CONFIG).exists() {
+            bail!("{} was started by another run meanwhile", root.display());
+        }
+        crate::atomic_file::write(&run.file(files::CONFIG), config_ron)?;
+        run.write_git_commit()?;
+        Ok((run, lock))
+    }
+
     /// Open an existing run folder (it must hold a `config.ron`).
     pub fn open(root: &Path) -> Result<Self> {
         if !root.join(files::CONFIG).is_file() {
@@ -167,14 +209,13 @@ impl RunDir {
 
     /// Mark the run finished at `env_step`.
     pub fn mark_finished(&self, env_step: u64) -> Result<()> {
-        std::fs::write(self.file(files::DONE), format!("{env_step}\n"))
-            .with_context(|| format!("cannot write {}", self.file(files::DONE).display()))
+        crate::atomic_file::write(&self.file(files::DONE), format!("{env_step}\n"))
     }
 
     /// Append this process's row to `machine.csv`: the CPU, the kernels the
     /// convolutions of an agent built with `compute` run on it, the rayon
     /// threads and the commit, from `env_step` on. The file is rewritten
-    /// whole through a temporary file and a rename.
+    /// whole, atomically.
     pub fn record_machine(
         &self,
         env_step: u64,
@@ -209,15 +250,31 @@ impl RunDir {
             rayon::current_num_threads(),
             git_commit()
         ));
-        let tmp = self.file(".machine.csv.tmp");
-        std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))
+        crate::atomic_file::write(&path, text)
     }
 
     /// Record the git commit.
     pub fn write_git_commit(&self) -> Result<()> {
-        std::fs::write(self.file(files::GIT_COMMIT), format!("{}\n", git_commit()))
-            .context("cannot write the git commit file")
+        crate::atomic_file::write(&self.file(files::GIT_COMMIT), format!("{}\n", git_commit()))
+    }
+}
+
+/// Remove every periodic checkpoint folder (`step-*`) in the checkpoints
+/// folder `root` but `keep`: each holds the agent, its optimisers and
+/// usually the replay (up to gigabytes), and the newest supersedes the
+/// others. A folder that cannot be removed is logged and left.
+pub fn prune_checkpoints(root: &Path, keep: &Path) {
+    let Ok(entries) = std::fs::read_dir(root) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let p = e.path();
+        let periodic = e.file_name().to_string_lossy().starts_with("step-");
+        if periodic && p.is_dir() && p != keep {
+            if let Err(err) = std::fs::remove_dir_all(&p) {
+                tracing::warn!("cannot remove old checkpoint {}: {err}", p.display());
+            }
+        }
     }
 }
 

@@ -142,9 +142,7 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
         Ok(())
     })?;
     let stats = args.out.join("attention_share.csv");
-    let tmp = args.out.join(".attention_share.csv.tmp");
-    std::fs::write(&tmp, &shares).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &stats).with_context(|| format!("cannot write {}", stats.display()))?;
+    crate::atomic_file::write(&stats, &shares)?;
     if let Some(sigma) = encoder.trunk().sigma() {
         let v = sigma.flatten_all()?.to_vec1::<f32>()?;
         let mean_abs = v.iter().map(|x| x.abs()).sum::<f32>() / v.len().max(1) as f32;

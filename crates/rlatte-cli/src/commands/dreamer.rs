@@ -44,34 +44,13 @@ pub fn fresh(
     restart_attempt: bool,
     stop: StopFlag,
 ) -> Result<()> {
-    if dir.join(files::CONFIG).exists() && !restart_attempt {
-        bail!(
-            "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
-            dir.display(),
-            dir.display()
-        );
-    }
+    RunDir::ensure_free(dir, restart_attempt)?;
+    // Everything that can be checked is checked before the run folder exists.
     let mut env = crate::envs::dreamer(cfg)?;
     let mut eval_env = crate::envs::dreamer(cfg)?;
     let mut trainer = DreamerTrainer::new(&cfg.dreamer, &cfg.train, env.spec(), device)
         .context("the configuration does not fit the environment")?;
-    let run = RunDir::create(dir)?;
-    let _lock = RunLock::acquire(run.path())?;
-    if restart_attempt {
-        if run.checkpoints().join("latest").exists() {
-            bail!(
-                "{} has a checkpoint now; continue it with `train --resume {}`",
-                dir.display(),
-                dir.display()
-            );
-        }
-        run.clear_attempt()?;
-    } else if run.file(files::CONFIG).exists() {
-        bail!("{} was started by another run meanwhile", dir.display());
-    }
-    std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)
-        .with_context(|| format!("cannot write {}", run.file(files::CONFIG).display()))?;
-    run.write_git_commit()?;
+    let (run, _lock) = RunDir::start(dir, &cfg.to_ron()?, restart_attempt)?;
     tracing::info!(
         "training dreamer on {} (seed {}, {} env steps) in {}",
         cfg.env.task,
@@ -118,7 +97,7 @@ pub fn resume(dir: &Path, env_steps: Option<u64>, device: &Device, stop: StopFla
     }
     if let Some(steps) = env_steps {
         cfg.train.env_steps = steps;
-        std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)?;
+        crate::atomic_file::write(&run.file(files::CONFIG), cfg.to_ron()?)?;
     }
     if run.file(files::DONE).exists() {
         std::fs::remove_file(run.file(files::DONE))?;
@@ -164,19 +143,7 @@ impl DreamerCheckpointSink for Sink {
         rlatte_sac::fileio::atomic_write(&self.root.join("latest"), |w| {
             std::io::Write::write_all(w, name.as_bytes())
         })?;
-        if let Ok(entries) = std::fs::read_dir(&self.root) {
-            for e in entries.flatten() {
-                let old = e.file_name().to_string_lossy().starts_with("step-");
-                if old && e.path() != dir && e.path().is_dir() {
-                    if let Err(err) = std::fs::remove_dir_all(e.path()) {
-                        tracing::warn!(
-                            "cannot remove old checkpoint {}: {err}",
-                            e.path().display()
-                        );
-                    }
-                }
-            }
-        }
+        run_dir::prune_checkpoints(&self.root, &dir);
         Ok(())
     }
 }
@@ -251,16 +218,7 @@ impl DreamerObserver for Observer {
         }
         let row = DreamerStepRow {
             env_step,
-            train_step: m.train_step,
-            model_loss: m.model_loss,
-            image_log_lik: m.image_log_lik,
-            reward_log_lik: m.reward_log_lik,
-            kl: m.kl,
-            actor_loss: m.actor_loss,
-            value_loss: m.value_loss,
-            imagined_reward: m.imagined_reward,
-            actor_std: m.actor_std,
-            grad_norms: m.grad_norms,
+            metrics: m.clone(),
             wall_s: self.started.elapsed().as_secs_f64(),
         };
         let r = self.steps.write(&row);

@@ -4,7 +4,7 @@
 use crate::device::DeviceArg;
 use super::agent;
 use crate::commands::common::chw_to_rgb;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Frame, RgbaImage};
 use std::path::PathBuf;
@@ -74,13 +74,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent)?;
         }
-        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
-        enc.set_repeat(Repeat::Infinite)?;
         let delay = Delay::from_numer_denom_ms(delay_ms.round() as u32, 1);
         let count = frames.len();
-        enc.encode_frames(frames.into_iter().map(|f| Frame::from_parts(f, 0, 0, delay)))
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::atomic_file::write_with(path, |w| {
+            let mut enc = GifEncoder::new_with_speed(w, 10);
+            enc.set_repeat(Repeat::Infinite)?;
+            enc.encode_frames(frames.into_iter().map(|f| Frame::from_parts(f, 0, 0, delay)))?;
+            Ok(())
+        })?;
         tracing::info!("wrote {} ({count} frames)", path.display());
     }
     Ok(())

@@ -173,10 +173,7 @@ pub fn run(args: &PlotArgs) -> Result<()> {
     }
     if let Some(step) = args.table_at {
         let md = out.with_extension("md");
-        let tmp = out.with_extension("md.tmp");
-        std::fs::write(&tmp, table_at(&curves, &args.reference, step))
-            .with_context(|| format!("cannot write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &md).with_context(|| format!("cannot write {}", md.display()))?;
+        crate::atomic_file::write(&md, table_at(&curves, &args.reference, step))?;
         tracing::info!("wrote {}", md.display());
     }
     tracing::info!(

@@ -68,10 +68,6 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)?;
     }
-    let out = std::io::BufWriter::new(
-        std::fs::File::create(&args.out)
-            .with_context(|| format!("cannot create {}", args.out.display()))?,
-    );
     let frames_dir = args.frames.clone();
     let mut sink = move |t: usize, px: &[u8], shape: PixelShape| -> Result<(), EnvError> {
         let dir = frames_dir.as_ref().expect("sink only with --frames");
@@ -79,14 +75,18 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
         img.save(dir.join(format!("frame_{t:04}.png")))
             .map_err(|e| EnvError::Other(format!("writing a frame: {e}")))
     };
-    let summary = rollout(
-        &mut env,
-        args.seed,
-        args.steps,
-        &actions,
-        out,
-        if args.frames.is_some() { Some(&mut sink) } else { None },
-    )?;
+    // written whole or not at all: a failed or interrupted rollout leaves no
+    // partial trajectory under the name
+    let summary = crate::atomic_file::write_with(&args.out, |out| {
+        Ok(rollout(
+            &mut env,
+            args.seed,
+            args.steps,
+            &actions,
+            out,
+            if args.frames.is_some() { Some(&mut sink) } else { None },
+        )?)
+    })?;
     tracing::info!(
         "{task}: {} steps, return {:.3}{}, wrote {}",
         summary.steps,

@@ -62,34 +62,16 @@ struct Sink {
     stop_after: Option<u64>,
 }
 
-impl Sink {
-    /// Remove every `step-*` folder but `keep`.
-    fn prune(&self, keep: &Path) {
-        let Ok(entries) = std::fs::read_dir(&self.root) else { return };
-        for e in entries.flatten() {
-            let p = e.path();
-            let periodic = e.file_name().to_string_lossy().starts_with("step-");
-            if periodic && p.is_dir() && p != keep {
-                if let Err(err) = std::fs::remove_dir_all(&p) {
-                    tracing::warn!("cannot remove old checkpoint {}: {err}", p.display());
-                }
-            }
-        }
-    }
-}
-
 impl CheckpointSink for Sink {
     fn save(&mut self, ckpt: &Checkpoint<'_>, kind: &CheckpointKind) -> rlatte_sac::Result<()> {
         self.inner.save(ckpt, kind)?;
         let superseding = matches!(kind, CheckpointKind::Periodic | CheckpointKind::Interrupted);
         if let (true, Some(newest)) = (superseding, self.inner.written().last()) {
-            let newest = newest.clone();
-            self.prune(&newest);
+            run_dir::prune_checkpoints(&self.root, newest);
         }
         if matches!(kind, CheckpointKind::Final) {
             // `latest` names `final` now; the periodic ones are superseded.
-            let fin = self.root.join("final");
-            self.prune(&fin);
+            run_dir::prune_checkpoints(&self.root, &self.root.join("final"));
         }
         if matches!(kind, CheckpointKind::Periodic) {
             if let Some(n) = self.stop_after.as_mut() {
@@ -330,35 +312,13 @@ pub fn fresh(
     how: Fresh,
     stop: StopFlag,
 ) -> Result<()> {
-    if dir.join(files::CONFIG).exists() && !how.restart_attempt {
-        bail!(
-            "{} already holds a run; continue it with `train --resume {}` or pick another --run-dir",
-            dir.display(),
-            dir.display()
-        );
-    }
+    RunDir::ensure_free(dir, how.restart_attempt)?;
     // Everything that can be checked is checked before the run folder exists.
     let mut env = envs::build(cfg)?;
     let mut eval_env = envs::build(cfg)?;
     let mut trainer = Trainer::new(&cfg.sac, &cfg.train, env.spec(), device)
         .context("the configuration does not fit the environment")?;
-    let run = RunDir::create(dir)?;
-    let _lock = RunLock::acquire(run.path())?;
-    if how.restart_attempt {
-        if run.checkpoints().join("latest").exists() {
-            bail!(
-                "{} has a checkpoint now; continue it with `train --resume {}`",
-                dir.display(),
-                dir.display()
-            );
-        }
-        run.clear_attempt()?;
-    } else if run.file(files::CONFIG).exists() {
-        bail!("{} was started by another run meanwhile", dir.display());
-    }
-    std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)
-        .with_context(|| format!("cannot write {}", run.file(files::CONFIG).display()))?;
-    run.write_git_commit()?;
+    let (run, _lock) = RunDir::start(dir, &cfg.to_ron()?, how.restart_attempt)?;
     tracing::info!(
         "training {} on {} (seed {}, {} env steps) in {}",
         cfg.label(),
@@ -417,7 +377,7 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
     if let Some(steps) = f.env_steps {
         cfg.train.total_env_steps = steps;
         cfg.validate_or_bail()?;
-        std::fs::write(run.file(files::CONFIG), cfg.to_ron()?)?;
+        crate::atomic_file::write(&run.file(files::CONFIG), cfg.to_ron()?)?;
     }
     if run.file(files::DONE).exists() {
         std::fs::remove_file(run.file(files::DONE))?;

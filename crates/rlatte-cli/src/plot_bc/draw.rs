@@ -63,10 +63,8 @@ pub fn plot_bc(studies: &[BcStudy], out: &Path) -> Result<BcFigure> {
     let (png, svg) = draw_figure(&panels, out)?;
     let markdown = out.with_extension("md");
     let csv = out.with_extension("csv");
-    std::fs::write(&markdown, markdown_table(studies))
-        .with_context(|| format!("cannot write {}", markdown.display()))?;
-    std::fs::write(&csv, csv_table(studies))
-        .with_context(|| format!("cannot write {}", csv.display()))?;
+    crate::atomic_file::write(&markdown, markdown_table(studies))?;
+    crate::atomic_file::write(&csv, csv_table(studies))?;
     Ok(BcFigure {
         png,
         svg,

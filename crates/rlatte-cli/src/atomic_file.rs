@@ -1,0 +1,113 @@
+//! Writing a whole file atomically: the bytes go to a temporary file next to
+//! it (synced), which is then renamed over it, so a reader, a crash or a
+//! signal mid-write sees the old file or the new one, never a part. Every
+//! file the CLI writes whole goes through here (run-folder files such as
+//! `config.ron`, `DONE`, `git_commit.txt` and `machine.csv`, rewritten CSV
+//! files, tables, JSON side files, datasets and videos); files that grow
+//! row by row during a run (`eval.csv`, `train.csv`, TensorBoard events) are
+//! appended instead, and a resume trims them back through here.
+//! The temporary-file rule itself is rlatte-sac's
+//! [`rlatte_sac::fileio::atomic_write`], which its checkpoints use.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+/// Replace `path` by `bytes`, atomically.
+pub fn write(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    write_with(path, |w| {
+        std::io::Write::write_all(w, bytes.as_ref())?;
+        Ok(())
+    })
+}
+
+/// Replace `path` by what `fill` writes, atomically. When `fill` fails, its
+/// error is returned, the temporary file is removed and `path` is left as
+/// it was.
+pub fn write_with<T>(
+    path: &Path,
+    fill: impl FnOnce(&mut BufWriter<File>) -> Result<T>,
+) -> Result<T> {
+    let mut filled: Option<Result<T>> = None;
+    let written = rlatte_sac::fileio::atomic_write(path, |w| {
+        let r = fill(w);
+        let failed = r.is_err();
+        filled = Some(r);
+        if failed {
+            Err(std::io::Error::other("the content could not be produced"))
+        } else {
+            Ok(())
+        }
+    });
+    match (filled, written) {
+        (Some(Err(e)), _) => Err(e.context(format!("cannot write {}", path.display()))),
+        (_, Err(e)) => Err(e).with_context(|| format!("cannot write {}", path.display())),
+        (Some(Ok(v)), Ok(())) => Ok(v),
+        (None, Ok(())) => unreachable!("atomic_write calls its closure before it succeeds"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn a_write_replaces_the_file_and_leaves_no_temporary() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join("config.ron");
+        write(&p, "old").unwrap();
+        write(&p, "new").unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "new");
+        assert_eq!(names(t.path()), ["config.ron"]);
+    }
+
+    #[test]
+    fn a_failing_fill_keeps_the_old_file_and_returns_its_error() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join("table.md");
+        write(&p, "old").unwrap();
+        let e = write_with(&p, |w| -> Result<()> {
+            std::io::Write::write_all(w, b"half of the n")?;
+            anyhow::bail!("the encoder gave up")
+        })
+        .unwrap_err();
+        let text = format!("{e:#}");
+        assert!(text.contains("the encoder gave up"), "{text}");
+        assert!(text.contains("table.md"), "{text}");
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "old");
+        assert_eq!(names(t.path()), ["table.md"]);
+    }
+
+    #[test]
+    fn a_missing_folder_is_an_error_naming_the_file() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join("no/such/DONE");
+        let e = write(&p, "1\n").unwrap_err();
+        assert!(format!("{e:#}").contains("DONE"), "{e:#}");
+        assert!(!p.exists());
+    }
+
+    #[test]
+    fn the_fill_value_is_returned() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join("x.csv");
+        let n = write_with(&p, |w| {
+            std::io::Write::write_all(w, b"a,b\n")?;
+            Ok(4usize)
+        })
+        .unwrap();
+        assert_eq!(n, 4);
+        assert_eq!(std::fs::read(&p).unwrap(), b"a,b\n");
+    }
+}
