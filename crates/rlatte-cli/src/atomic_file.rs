@@ -3,7 +3,8 @@
 //! signal mid-write sees the old file or the new one, never a part. Every
 //! file the CLI writes whole goes through here (run-folder files such as
 //! `config.ron`, `DONE`, `git_commit.txt` and `machine.csv`, rewritten CSV
-//! files, tables, JSON side files, datasets and videos); files that grow
+//! files, tables, figures, pictures, JSON side files, datasets and videos);
+//! files that grow
 //! row by row during a run (`eval.csv`, `train.csv`, TensorBoard events) are
 //! appended instead, and a resume trims them back through here.
 //! The temporary-file rule itself is rlatte-sac's
@@ -47,6 +48,14 @@ pub fn write_with<T>(
         (Some(Ok(v)), Ok(())) => Ok(v),
         (None, Ok(())) => unreachable!("atomic_write calls its closure before it succeeds"),
     }
+}
+
+/// Replace `path` by `img` encoded as PNG, atomically.
+pub fn write_png(path: &Path, img: &image::RgbImage) -> Result<()> {
+    write_with(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)?;
+        Ok(())
+    })
 }
 
 #[cfg(test)]
@@ -96,6 +105,17 @@ mod tests {
         let e = write(&p, "1\n").unwrap_err();
         assert!(format!("{e:#}").contains("DONE"), "{e:#}");
         assert!(!p.exists());
+    }
+
+    #[test]
+    fn a_png_reads_back_as_the_same_pixels() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join("step_000.png");
+        let img =
+            image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([x as u8 * 40, y as u8 * 90, 7]));
+        write_png(&p, &img).unwrap();
+        assert_eq!(image::open(&p).unwrap().to_rgb8(), img);
+        assert_eq!(names(t.path()), ["step_000.png"]);
     }
 
     #[test]

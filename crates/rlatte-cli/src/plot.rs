@@ -430,18 +430,25 @@ pub fn draw_figure(panels: &[Panel], out: &Path) -> Result<(PathBuf, PathBuf)> {
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
     let text = font_loaded();
+    // drawn in memory, then written atomically: a figure on disk is always whole
+    let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
     draw_panels(
-        BitMapBackend::new(&png, size).into_drawing_area(),
+        BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area(),
         panels,
         text,
     )
     .with_context(|| format!("cannot draw {}", png.display()))?;
+    let img = image::RgbImage::from_raw(size.0, size.1, rgb)
+        .context("the drawn figure has the wrong size")?;
+    crate::atomic_file::write_png(&png, &img)?;
+    let mut svg_text = String::new();
     draw_panels(
-        SVGBackend::new(&svg, size).into_drawing_area(),
+        SVGBackend::with_string(&mut svg_text, size).into_drawing_area(),
         panels,
         true,
     )
     .with_context(|| format!("cannot draw {}", svg.display()))?;
+    crate::atomic_file::write(&svg, svg_text)?;
     Ok((png, svg))
 }
 

@@ -137,7 +137,7 @@ pub fn run(args: &AttentionArgs) -> Result<()> {
             paste(&mut canvas, (j as u32 + 1) * p, p, mh, mw, |y, x| colour((v[y * mw + x] - lo) / span));
         }
         let path = out.join(format!("step_{:03}.png", view.t));
-        canvas.save(&path).with_context(|| format!("cannot write {}", path.display()))?;
+        crate::atomic_file::write_png(&path, &canvas)?;
         written += 1;
         Ok(())
     })?;

@@ -72,8 +72,8 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
     let mut sink = move |t: usize, px: &[u8], shape: PixelShape| -> Result<(), EnvError> {
         let dir = frames_dir.as_ref().expect("sink only with --frames");
         let img = crate::commands::common::chw_to_rgb(px, shape);
-        img.save(dir.join(format!("frame_{t:04}.png")))
-            .map_err(|e| EnvError::Other(format!("writing a frame: {e}")))
+        crate::atomic_file::write_png(&dir.join(format!("frame_{t:04}.png")), &img)
+            .map_err(|e| EnvError::Other(format!("writing a frame: {e:#}")))
     };
     // written whole or not at all: a failed or interrupted rollout leaves no
     // partial trajectory under the name
