@@ -240,7 +240,6 @@ mod tests {
     #[test]
     fn truncated_corrupted_and_hostile_manifests_are_errors_not_panics() {
         use proptest::prelude::*;
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("manifest");
         let mut m = sample();
@@ -272,32 +271,13 @@ mod tests {
         for cut in 0..good.len() {
             load(&good[..cut]).unwrap();
         }
-        let tried = std::cell::Cell::new(0usize);
-        let config = Config {
-            cases: 1024,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let mut runner =
-            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-        let flips = proptest::collection::vec((0..good.len(), any::<u8>()), 1..4);
-        runner
-            .run(&flips, |flips| {
-                tried.set(tried.get() + 1);
-                let mut b = good.clone();
-                for (at, v) in flips {
-                    b[at] = v;
-                }
-                load(&b)
-            })
-            .unwrap();
+        let tried = rlatte_testkit::corrupted_copies(&good, 1024, load);
         println!(
-            "manifest: {} truncations, {} corrupted copies",
-            good.len(),
-            tried.get()
+            "manifest: {} truncations, {tried} corrupted copies",
+            good.len()
         );
         assert!(good.len() > 1000);
-        assert_eq!(tried.get(), 1024);
+        assert_eq!(tried, 1024);
 
         let text = String::from_utf8(good).unwrap();
         for hostile in ["/dev/zero", "../../outside", "dmc/../../x", "./lib", ""] {

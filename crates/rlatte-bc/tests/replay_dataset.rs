@@ -337,8 +337,7 @@ fn sac_actor_learns_from_a_replay_file() {
 /// file, never a panic.
 #[test]
 fn truncated_and_corrupted_datasets_are_errors_not_panics() {
-    use proptest::prelude::*;
-    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    use rlatte_testkit::TestCaseError;
     let dir = tempfile::tempdir().unwrap();
     let (good, _) = saved(dir.path(), 2, 3);
     let bytes = std::fs::read(&good).unwrap();
@@ -371,35 +370,18 @@ fn truncated_and_corrupted_datasets_are_errors_not_panics() {
     for cut in 0..bytes.len() {
         assert_eq!(load(&bytes[..cut]), Ok(false), "cut at {cut}");
     }
-    let tried = std::cell::Cell::new(0usize);
     let read = std::cell::Cell::new(0usize);
-    let config = Config {
-        cases: 512,
-        failure_persistence: None,
-        ..Config::default()
-    };
-    let mut runner =
-        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-    let flips = proptest::collection::vec((0..bytes.len(), any::<u8>()), 1..4);
-    runner
-        .run(&flips, |flips| {
-            tried.set(tried.get() + 1);
-            let mut b = bytes.clone();
-            for (at, v) in flips {
-                b[at] = v;
-            }
-            let ok = load(&b).map_err(TestCaseError::fail)?;
-            read.set(read.get() + ok as usize);
-            Ok(())
-        })
-        .unwrap();
+    let tried = rlatte_testkit::corrupted_copies(&bytes, 512, |b| {
+        let ok = load(b).map_err(TestCaseError::fail)?;
+        read.set(read.get() + ok as usize);
+        Ok(())
+    });
     println!(
-        "BC dataset ({} bytes): {} truncations, {} corrupted copies ({} still read)",
+        "BC dataset ({} bytes): {} truncations, {tried} corrupted copies ({} still read)",
         bytes.len(),
         bytes.len(),
-        tried.get(),
         read.get()
     );
     assert!(bytes.len() > 5000);
-    assert_eq!(tried.get(), 512);
+    assert_eq!(tried, 512);
 }

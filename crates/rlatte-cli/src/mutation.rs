@@ -1,12 +1,10 @@
 //! Test support (compiled for tests only): mutation tests of the readers of
 //! files a user hands `rlatte`. [`mutate`] gives a reader every truncation of
 //! a good file and a fixed number of random 1-3 byte corruptions of it
-//! (proptest with a ChaCha generator and a fixed seed, so every run tries the
-//! same inputs) and checks that each is either read or refused with an error
+//! ([`rlatte_testkit::corrupted_copies`]: the same inputs every run) and checks that each is either read or refused with an error
 //! naming the file; a panic fails the test.
 
-use proptest::prelude::*;
-use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+use rlatte_testkit::TestCaseError;
 use std::cell::Cell;
 use std::path::Path;
 
@@ -69,28 +67,12 @@ pub fn mutate(
         let read = check(&good[..cut]).unwrap_or_else(|e| panic!("cut at {cut}: {e}"));
         assert!(!(read && truncations_fail), "{name} cut at {cut} was read");
     }
-    let corrupted = Cell::new(0usize);
-    let config = Config {
-        cases,
-        failure_persistence: None,
-        ..Config::default()
-    };
-    let mut runner =
-        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-    let flips = proptest::collection::vec((0..good.len(), any::<u8>()), 1..4);
-    runner
-        .run(&flips, |flips| {
-            corrupted.set(corrupted.get() + 1);
-            let mut b = good.to_vec();
-            for (at, v) in flips {
-                b[at] = v;
-            }
-            check(&b).map(|_| ()).map_err(TestCaseError::fail)
-        })
-        .unwrap();
+    let corrupted = rlatte_testkit::corrupted_copies(good, cases, |b| {
+        check(b).map(|_| ()).map_err(TestCaseError::fail)
+    });
     let tried = Tried {
         truncations: good.len(),
-        corrupted: corrupted.get(),
+        corrupted,
         accepted: accepted.get(),
     };
     println!(

@@ -261,8 +261,6 @@ mod tests {
     /// or an owner, never a panic; an oversized file is refused unread.
     #[test]
     fn truncated_corrupted_and_huge_lock_files_are_errors_not_panics() {
-        use proptest::prelude::*;
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(LOCK_FILE);
         let text = ron::to_string(&owner("node7", 9, Some("7"))).unwrap();
@@ -270,34 +268,13 @@ mod tests {
             std::fs::write(&path, &text[..cut]).unwrap();
             assert!(read_owner(&path).is_err(), "cut at {cut}");
         }
-        let bytes = text.as_bytes().to_vec();
-        let tried = std::cell::Cell::new(0usize);
-        let config = Config {
-            cases: 256,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let mut runner =
-            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-        let flips = proptest::collection::vec((0..bytes.len(), any::<u8>()), 1..4);
-        runner
-            .run(&flips, |flips| {
-                tried.set(tried.get() + 1);
-                let mut b = bytes.clone();
-                for (at, v) in flips {
-                    b[at] = v;
-                }
-                std::fs::write(&path, &b).unwrap();
-                let _ = read_owner(&path);
-                Ok(())
-            })
-            .unwrap();
-        println!(
-            "LOCK: {} truncations, {} corrupted copies",
-            text.len(),
-            tried.get()
-        );
-        assert_eq!(tried.get(), 256);
+        let tried = rlatte_testkit::corrupted_copies(text.as_bytes(), 256, |b| {
+            std::fs::write(&path, b).unwrap();
+            let _ = read_owner(&path);
+            Ok(())
+        });
+        println!("LOCK: {} truncations, {tried} corrupted copies", text.len());
+        assert_eq!(tried, 256);
         let f = std::fs::File::create(&path).unwrap();
         f.set_len(1 << 30).unwrap(); // sparse
         let e = read_owner(&path).unwrap_err().to_string();

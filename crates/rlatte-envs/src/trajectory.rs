@@ -254,7 +254,6 @@ mod tests {
     #[test]
     fn truncated_and_corrupted_actions_are_errors_not_panics() {
         use proptest::prelude::*;
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
         let text: String = (0..40)
             .map(|i| format!("[{}, -0.25, 1e-3]\n", i as f32 / 40.0))
             .collect();
@@ -272,32 +271,13 @@ mod tests {
         for cut in 0..good.len() {
             read(&good[..cut]).unwrap();
         }
-        let tried = std::cell::Cell::new(0usize);
-        let config = Config {
-            cases: 1024,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let mut runner =
-            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-        let flips = proptest::collection::vec((0..good.len(), any::<u8>()), 1..4);
-        runner
-            .run(&flips, |flips| {
-                tried.set(tried.get() + 1);
-                let mut b = good.to_vec();
-                for (at, v) in flips {
-                    b[at] = v;
-                }
-                read(&b)
-            })
-            .unwrap();
+        let tried = rlatte_testkit::corrupted_copies(good, 1024, read);
         println!(
-            "actions JSONL: {} truncations, {} corrupted copies",
-            good.len(),
-            tried.get()
+            "actions JSONL: {} truncations, {tried} corrupted copies",
+            good.len()
         );
         assert!(good.len() > 500);
-        assert_eq!(tried.get(), 1024);
+        assert_eq!(tried, 1024);
     }
 
     #[test]

@@ -478,7 +478,6 @@ fn exercise(buf: &mut ReplayBuffer) {
 #[test]
 fn truncated_corrupted_and_huge_replay_files_are_errors_not_panics() {
     use proptest::prelude::*;
-    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("replay.bin");
     let mut buf = ReplayBuffer::new(&cfg(20, 0.1), layout()).unwrap();
@@ -532,40 +531,24 @@ fn truncated_corrupted_and_huge_replay_files_are_errors_not_panics() {
         }
     }
 
-    let tried = std::cell::Cell::new(0usize);
     let loaded = std::cell::Cell::new(0usize);
-    let config = Config {
-        cases: 2048,
-        failure_persistence: None,
-        ..Config::default()
-    };
-    let mut runner =
-        TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-    let flips = proptest::collection::vec((0..n, any::<u8>()), 1..4);
-    runner
-        .run(&flips, |flips| {
-            tried.set(tried.get() + 1);
-            let mut b = bytes.clone();
-            for (at, v) in flips {
-                b[at] = v;
+    let tried = rlatte_testkit::corrupted_copies(&bytes, 2048, |b| {
+        match load(b) {
+            Ok(mut buf) => {
+                loaded.set(loaded.get() + 1);
+                prop_assert!(buf.allocated_bytes() <= n);
+                exercise(&mut buf);
             }
-            match load(&b) {
-                Ok(mut buf) => {
-                    loaded.set(loaded.get() + 1);
-                    prop_assert!(buf.allocated_bytes() <= n);
-                    exercise(&mut buf);
-                }
-                Err(e) => prop_assert!(named(&e), "{}", e),
-            }
-            Ok(())
-        })
-        .unwrap();
+            Err(e) => prop_assert!(named(&e), "{}", e),
+        }
+        Ok(())
+    });
     println!(
         "replay.bin ({n} bytes): {n} truncations, {words} header values, {} corrupted copies ({} still loadable)",
-        tried.get(),
+        tried,
         loaded.get()
     );
     assert!(n > 500);
     assert_eq!(words, 128);
-    assert_eq!(tried.get(), 2048);
+    assert_eq!(tried, 2048);
 }

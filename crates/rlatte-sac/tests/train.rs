@@ -364,8 +364,7 @@ impl rlatte_sac::CheckpointSink for Discard {
 /// for a few steps; never a panic or an abort.
 #[test]
 fn truncated_corrupted_and_huge_checkpoint_files_are_errors_not_panics() {
-    use proptest::prelude::*;
-    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    use rlatte_testkit::TestCaseError;
     let sac = SacConfig {
         hidden_dims: vec![8],
         batch_size: 8,
@@ -499,28 +498,11 @@ fn truncated_corrupted_and_huge_checkpoint_files_are_errors_not_panics() {
     assert!(e.contains("state.ron") && e.contains("bytes"), "{e}");
     reset();
 
-    let tried = [0usize; 3].map(std::cell::Cell::new);
+    let mut tried = [0usize; 3];
     for (i, (f, b)) in files.iter().zip(&originals).enumerate() {
-        let config = Config {
-            cases: 256,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let mut runner =
-            TestRunner::new_with_rng(config, TestRng::deterministic_rng(RngAlgorithm::ChaCha));
-        let flips = proptest::collection::vec((0..b.len(), any::<u8>()), 1..4);
-        runner
-            .run(&flips, |flips| {
-                tried[i].set(tried[i].get() + 1);
-                let mut m = b.clone();
-                for (at, v) in flips {
-                    m[at] = v;
-                }
-                check(f, &m).map_err(TestCaseError::fail)
-            })
-            .unwrap();
+        tried[i] =
+            rlatte_testkit::corrupted_copies(b, 256, |m| check(f, m).map_err(TestCaseError::fail));
     }
-    let tried = tried.map(|c| c.get());
     println!(
         "checkpoint ({} + {} + {} bytes): {truncations} truncations, {edits} hostile values, \
          {tried:?} corrupted state.ron / agent.safetensors / replay.bin ({} resumed and trained)",

@@ -183,7 +183,6 @@ mod tests {
     #[test]
     fn truncated_and_corrupted_grid_files_are_errors_not_panics() {
         use proptest::prelude::*;
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
         let mut g = grid();
         g.cells.push(Cell {
             name: "walker_walk__pixel__s2".into(),
@@ -199,43 +198,24 @@ mod tests {
                 truncations += 1;
             }
         }
-        let bytes = text.as_bytes().to_vec();
-        let n = bytes.len();
-        let tried = std::cell::Cell::new(0usize);
         let accepted = std::cell::Cell::new(0usize);
-        let config = Config {
-            cases: 512,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let rng = TestRng::deterministic_rng(RngAlgorithm::ChaCha);
-        let mut runner = TestRunner::new_with_rng(config, rng);
-        let flips = proptest::collection::vec((0..n, any::<u8>()), 1..4);
-        runner
-            .run(&flips, |flips| {
-                tried.set(tried.get() + 1);
-                let mut b = bytes.clone();
-                for (at, v) in flips {
-                    b[at] = v;
-                }
-                // a corrupted file need not be UTF-8: read() would fail on it
-                if let Ok(t) = std::str::from_utf8(&b) {
-                    if let Ok(g) = GridFile::parse(t, p) {
-                        accepted.set(accepted.get() + 1);
-                        for c in &g.cells {
-                            prop_assert!(c.config.validate_or_bail().is_ok());
-                        }
+        let tried = rlatte_testkit::corrupted_copies(text.as_bytes(), 512, |b| {
+            // a corrupted file need not be UTF-8: read() would fail on it
+            if let Ok(t) = std::str::from_utf8(b) {
+                if let Ok(g) = GridFile::parse(t, p) {
+                    accepted.set(accepted.get() + 1);
+                    for c in &g.cells {
+                        prop_assert!(c.config.validate_or_bail().is_ok());
                     }
                 }
-                Ok(())
-            })
-            .unwrap();
+            }
+            Ok(())
+        });
         println!(
-            "grid.ron: {truncations} truncations, {} corrupted copies ({} still valid grids)",
-            tried.get(),
+            "grid.ron: {truncations} truncations, {tried} corrupted copies ({} still valid grids)",
             accepted.get()
         );
-        assert_eq!(tried.get(), 512);
+        assert_eq!(tried, 512);
         assert!(truncations > 1000);
     }
 
