@@ -27,23 +27,6 @@ fn env(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
-/// User + system CPU seconds of this process so far (Linux; 0 elsewhere).
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // fields after the parenthesised command name; utime and stime are the
-    // 12th and 13th of them, in clock ticks (100 per second on Linux)
-    let rest = stat.rfind(')').map_or("", |i| &stat[i + 1..]);
-    let f: Vec<f64> = rest
-        .split_whitespace()
-        .map(|v| v.parse().unwrap_or(0.0))
-        .collect();
-    f.get(11)
-        .zip(f.get(12))
-        .map_or(0.0, |(u, s)| (u + s) / 100.0)
-}
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     rlatte_nn::allocator::keep_freed_memory();
     let (b, t) = (env("DREAMER_B", 50), env("DREAMER_T", 50));
@@ -69,12 +52,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into())
     );
     for i in 0..steps {
-        let (wall, cpu) = (Instant::now(), cpu_seconds());
+        let (wall, cpu) = (Instant::now(), rlatte_testkit::process_cpu_seconds());
         agent.train_step(&batch, &mut rng)?;
         println!(
             "step {i}: {:.2} s wall, {:.2} s cpu",
             wall.elapsed().as_secs_f64(),
-            cpu_seconds() - cpu
+            rlatte_testkit::process_cpu_seconds() - cpu
         );
     }
     Ok(())

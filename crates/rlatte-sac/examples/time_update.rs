@@ -29,23 +29,6 @@ const SHAPE: PixelShape = PixelShape {
     width: 84,
 };
 
-/// User + system CPU seconds of this process so far (Linux; 0 elsewhere).
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // fields after the parenthesised command name; utime and stime are the
-    // 12th and 13th of them, in clock ticks (100 per second on Linux)
-    let rest = stat.rfind(')').map_or("", |i| &stat[i + 1..]);
-    let f: Vec<f64> = rest
-        .split_whitespace()
-        .map(|v| v.parse().unwrap_or(0.0))
-        .collect();
-    f.get(11)
-        .zip(f.get(12))
-        .map_or(0.0, |(u, s)| (u + s) / 100.0)
-}
-
 fn pixels(n: usize, seed: u64) -> Vec<u8> {
     (0..n)
         .map(|i| ((i as u64).wrapping_mul(2654435761).wrapping_add(seed) >> 7) as u8)
@@ -91,10 +74,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let (mut wall, mut cpu) = (0.0, 0.0);
     for pair in 0..=pairs {
-        let (t0, c0) = (Instant::now(), cpu_seconds());
+        let (t0, c0) = (Instant::now(), rlatte_testkit::process_cpu_seconds());
         agent.update(&batch)?;
         agent.update(&batch)?;
-        let (w, c) = (t0.elapsed().as_secs_f64() / 2.0, (cpu_seconds() - c0) / 2.0);
+        let (w, c) = (
+            t0.elapsed().as_secs_f64() / 2.0,
+            (rlatte_testkit::process_cpu_seconds() - c0) / 2.0,
+        );
         if pair == 0 {
             println!("warm-up pair: {w:.3} s wall, {c:.3} CPU-s per update");
         } else {

@@ -6,7 +6,8 @@
 //! must give differs from reader to reader) and the fixed set of
 //! [`corrupted_copies`] below, and asserts that each is read or refused with
 //! an error naming the file, never a panic or an allocation beyond what the
-//! file holds.
+//! file holds. Also the CPU-time reading of the timing examples
+//! ([`process_cpu_seconds`]).
 
 pub use proptest::test_runner::TestCaseError;
 
@@ -50,6 +51,27 @@ pub fn corrupted_copies(
         panic!("a corrupted copy failed the check: {e}");
     }
     tried.get()
+}
+
+/// User + system CPU seconds this process has used so far, from
+/// `/proc/self/stat` (Linux, in clock ticks of 1/100 s); 0 where that file
+/// cannot be read. The timing examples (`time_update`, `time_train_step`)
+/// report it beside the wall clock, so a sitting on a shared machine shows
+/// how much of the wall time the process actually ran.
+pub fn process_cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // fields after the parenthesised command name (which may hold spaces):
+    // utime and stime are the 12th and 13th of them
+    let rest = stat.rfind(')').map_or("", |i| &stat[i + 1..]);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .map(|v| v.parse().unwrap_or(0.0))
+        .collect();
+    f.get(11)
+        .zip(f.get(12))
+        .map_or(0.0, |(u, s)| (u + s) / 100.0)
 }
 
 #[cfg(test)]
@@ -101,6 +123,30 @@ mod tests {
             prop_assert_eq!(b, b"0123456789".as_slice());
             Ok(())
         });
+    }
+
+    #[test]
+    fn cpu_seconds_grow_with_work_and_never_fall() {
+        let start = process_cpu_seconds();
+        assert!(start >= 0.0, "{start}");
+        // spin until the tick counter moves (one tick is 10 ms of CPU); the
+        // wall-clock cap only bounds a broken reading, it asserts no speed
+        let wall = std::time::Instant::now();
+        let mut x = 1u64;
+        let mut last = start;
+        while last <= start && wall.elapsed().as_secs() < 60 {
+            for i in 0..1_000_000u64 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(i));
+            }
+            let now = process_cpu_seconds();
+            assert!(now >= last, "{now} after {last}");
+            last = now;
+        }
+        assert!(
+            last > start,
+            "no CPU time counted after {:?}",
+            wall.elapsed()
+        );
     }
 
     #[test]
