@@ -6,9 +6,9 @@
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use crate::run_lock::RunLock;
-use std::time::{SystemTime, UNIX_EPOCH};
 
 /// File names inside a run folder.
 pub mod files {
