@@ -25,8 +25,9 @@ pub fn write(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
 }
 
 /// Replace `path` by what `fill` writes, atomically. When `fill` fails, its
-/// error is returned, the temporary file is removed and `path` is left as
-/// it was.
+/// error is returned as it is (it says what could not be produced; a
+/// failure of the file itself names `path`), the temporary file is removed
+/// and `path` is left as it was.
 pub fn write_with<T>(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<File>) -> Result<T>,
@@ -43,7 +44,7 @@ pub fn write_with<T>(
         }
     });
     match (filled, written) {
-        (Some(Err(e)), _) => Err(e.context(format!("cannot write {}", path.display()))),
+        (Some(Err(e)), _) => Err(e),
         (_, Err(e)) => Err(e).with_context(|| format!("cannot write {}", path.display())),
         (Some(Ok(v)), Ok(())) => Ok(v),
         (None, Ok(())) => unreachable!("atomic_write calls its closure before it succeeds"),
@@ -53,8 +54,8 @@ pub fn write_with<T>(
 /// Replace `path` by `img` encoded as PNG, atomically.
 pub fn write_png(path: &Path, img: &image::RgbImage) -> Result<()> {
     write_with(path, |w| {
-        img.write_to(w, image::ImageFormat::Png)?;
-        Ok(())
+        img.write_to(w, image::ImageFormat::Png)
+            .with_context(|| format!("cannot encode {} as PNG", path.display()))
     })
 }
 
@@ -91,9 +92,7 @@ mod tests {
             anyhow::bail!("the encoder gave up")
         })
         .unwrap_err();
-        let text = format!("{e:#}");
-        assert!(text.contains("the encoder gave up"), "{text}");
-        assert!(text.contains("table.md"), "{text}");
+        assert_eq!(format!("{e:#}"), "the encoder gave up");
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "old");
         assert_eq!(names(t.path()), ["table.md"]);
     }

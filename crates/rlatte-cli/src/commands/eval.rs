@@ -4,7 +4,7 @@
 use crate::device::DeviceArg;
 use super::agent;
 use crate::commands::common::chw_to_rgb;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Frame, RgbaImage};
 use std::path::PathBuf;
@@ -79,8 +79,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         crate::atomic_file::write_with(path, |w| {
             let mut enc = GifEncoder::new_with_speed(w, 10);
             enc.set_repeat(Repeat::Infinite)?;
-            enc.encode_frames(frames.into_iter().map(|f| Frame::from_parts(f, 0, 0, delay)))?;
-            Ok(())
+            enc.encode_frames(frames.into_iter().map(|f| Frame::from_parts(f, 0, 0, delay)))
+                .with_context(|| format!("cannot encode {} as a GIF", path.display()))
         })?;
         tracing::info!("wrote {} ({count} frames)", path.display());
     }
