@@ -14,7 +14,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 
 /// Replace `path` by `bytes`, atomically.
 pub fn write(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
@@ -27,11 +27,22 @@ pub fn write(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
 /// Replace `path` by what `fill` writes, atomically. When `fill` fails, its
 /// error is returned as it is (it says what could not be produced; a
 /// failure of the file itself names `path`), the temporary file is removed
-/// and `path` is left as it was.
+/// and `path` is left as it was. Only a regular file (or nothing) is
+/// replaced: a rename would put a new file in place of a link, a device
+/// such as `/dev/stdout` or a folder, so those are an error, untouched.
 pub fn write_with<T>(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<File>) -> Result<T>,
 ) -> Result<T> {
+    if let Ok(m) = std::fs::symlink_metadata(path) {
+        if !m.file_type().is_file() {
+            bail!(
+                "{} exists and is not a regular file (a link, a device or a folder); \
+                 it is not replaced: pass the path of a file",
+                path.display()
+            );
+        }
+    }
     let mut filled: Option<Result<T>> = None;
     let written = rlatte_sac::fileio::atomic_write(path, |w| {
         let r = fill(w);
@@ -104,6 +115,30 @@ mod tests {
         let e = write(&p, "1\n").unwrap_err();
         assert!(format!("{e:#}").contains("DONE"), "{e:#}");
         assert!(!p.exists());
+    }
+
+    #[test]
+    fn links_and_folders_are_not_replaced() {
+        let t = tempfile::tempdir().unwrap();
+        let target = t.path().join("real.csv");
+        write(&target, "kept").unwrap();
+        let link = t.path().join("link.csv");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let e = format!("{:#}", write(&link, "new").unwrap_err());
+        assert!(
+            e.contains("link.csv") && e.contains("not a regular file"),
+            "{e}"
+        );
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        assert_eq!(std::fs::read_to_string(&target).unwrap(), "kept");
+        let dir = t.path().join("figs");
+        std::fs::create_dir(&dir).unwrap();
+        assert!(write(&dir, "x").is_err());
+        assert!(dir.is_dir());
+        assert_eq!(names(t.path()), ["figs", "link.csv", "real.csv"]);
     }
 
     #[test]
