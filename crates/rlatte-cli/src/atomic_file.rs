@@ -4,9 +4,9 @@
 //! file the CLI writes whole goes through here (run-folder files such as
 //! `config.ron`, `DONE`, `git_commit.txt` and `machine.csv`, rewritten CSV
 //! files, tables, figures, pictures, JSON side files, datasets and videos);
-//! files that grow
-//! row by row during a run (`eval.csv`, `train.csv`, TensorBoard events) are
-//! appended instead, and a resume trims them back through here.
+//! files that grow row by row during a run (`eval.csv`, `train.csv`,
+//! TensorBoard events) are appended instead, and a resume trims them back
+//! through here.
 //! The temporary-file rule itself is rlatte-sac's
 //! [`rlatte_sac::fileio::atomic_write`], which its checkpoints use.
 

@@ -1,8 +1,9 @@
 //! Test support (compiled for tests only): mutation tests of the readers of
 //! files a user hands `rlatte`. [`mutate`] gives a reader every truncation of
 //! a good file and a fixed number of random 1-3 byte corruptions of it
-//! ([`rlatte_testkit::corrupted_copies`]: the same inputs every run) and checks that each is either read or refused with an error
-//! naming the file; a panic fails the test.
+//! ([`rlatte_testkit::corrupted_copies`]: the same inputs every run) and
+//! checks that each is either read or refused with an error naming the
+//! file; a panic fails the test.
 
 use rlatte_testkit::TestCaseError;
 use std::cell::Cell;
