@@ -19,6 +19,7 @@ mod plot_bc;
 mod progress;
 mod run_dir;
 mod run_lock;
+mod run_log;
 mod signals;
 mod tensorboard;
 mod text_file;

@@ -11,9 +11,11 @@ pub enum DreamerError {
     /// A layer, optimizer or parameter-group operation failed.
     #[error("nn error: {0}")]
     Nn(#[from] rlatte_nn::NnError),
-    /// A shared loop facility (atomic write, checkpoint helpers) failed.
+    /// A shared loop facility (atomic write, checkpoint helpers) failed with
+    /// something other than an i/o error or a bad file (those become
+    /// [`DreamerError::Io`] and [`DreamerError::BadFile`]).
     #[error("{0}")]
-    Sac(#[from] rlatte_sac::SacError),
+    Sac(#[source] rlatte_sac::SacError),
     /// The environment failed.
     #[error("environment error: {0}")]
     Env(#[from] rlatte_envs::EnvError),
@@ -66,6 +68,18 @@ pub enum DreamerError {
 
 /// Result alias of rlatte-dreamer.
 pub type Result<T> = std::result::Result<T, DreamerError>;
+
+impl From<rlatte_sac::SacError> for DreamerError {
+    fn from(e: rlatte_sac::SacError) -> Self {
+        match e {
+            rlatte_sac::SacError::Io { path, source } => DreamerError::Io { path, source },
+            rlatte_sac::SacError::BadFile { path, reason } => {
+                DreamerError::BadFile { path, reason }
+            }
+            other => DreamerError::Sac(other),
+        }
+    }
+}
 
 impl DreamerError {
     /// Wrap an i/o error with the path it happened on.

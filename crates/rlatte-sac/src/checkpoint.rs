@@ -4,11 +4,13 @@
 //! [`read_checkpoint_dir`]), and [`DirCheckpointSink`], a sink that keeps
 //! numbered checkpoint folders and a `latest` pointer file.
 //!
-//! A folder holds `agent.safetensors` (every parameter group and optimizer
-//! state), `state.ron` ([`CheckpointMeta`]: format version, configs, step
-//! counters, generator states, failure report) and optionally `replay.bin`.
+//! A folder holds [`crate::checkpoint_files`]' three files: `agent.safetensors`
+//! (every parameter group and optimizer state), `state.ron`
+//! ([`CheckpointMeta`]: format version, configs, step counters, generator
+//! states, failure report) and optionally `replay.bin` ([`ReplayBuffer`]'s
+//! format).
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -17,9 +19,12 @@ use rlatte_envs::EnvSpec;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{AgentMeta, SacAgent};
+use crate::checkpoint_files::{
+    read_checkpoint_state, read_checkpoint_tensors, write_checkpoint_files, REPLAY_FILE, STATE_FILE,
+};
 use crate::config::{SacConfig, TrainConfig};
 use crate::error::{Result, SacError};
-use crate::fileio::{atomic_dir, atomic_write};
+use crate::fileio::atomic_write;
 use crate::replay::ReplayBuffer;
 use crate::train::TrainerState;
 
@@ -105,48 +110,30 @@ pub struct LoadedCheckpoint {
     pub replay: Option<ReplayBuffer>,
 }
 
-pub(crate) const AGENT_FILE: &str = "agent.safetensors";
-const STATE_FILE: &str = "state.ron";
-pub(crate) const REPLAY_FILE: &str = "replay.bin";
-/// Largest `state.ron` read: configs, counters and a failure report's batch
-/// positions take kilobytes; anything larger is refused before it is read.
-const MAX_STATE_BYTES: u64 = 16 << 20;
-
 /// Write `ckpt` as folder `dir`, atomically: everything goes to a temporary
 /// sibling folder which is renamed to `dir` once complete (an existing `dir`
-/// is replaced).
+/// is replaced). The files are [`crate::checkpoint_files`]'.
 pub fn write_checkpoint_dir(
     ckpt: &Checkpoint<'_>,
     kind: &CheckpointKind,
     dir: &Path,
 ) -> Result<()> {
-    atomic_dir(dir, |tmp| {
-        let tensors: HashMap<String, Tensor> = ckpt.agent.state_tensors()?.into_iter().collect();
-        let agent_path = tmp.join(AGENT_FILE);
-        candle_core::safetensors::save(&tensors, &agent_path)?;
-        fs::File::open(&agent_path)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| SacError::io(&agent_path, e))?;
-        let meta = CheckpointMeta {
-            format_version: CHECKPOINT_FORMAT_VERSION,
-            kind: kind.clone(),
-            sac: ckpt.sac.clone(),
-            train: ckpt.train.clone(),
-            spec: ckpt.spec.clone(),
-            agent: ckpt.agent.meta(),
-            trainer: ckpt.state.clone(),
-            has_replay: ckpt.replay.is_some(),
-        };
-        let text = ron::ser::to_string_pretty(&meta, ron::ser::PrettyConfig::default())
-            .map_err(|e| SacError::Input(format!("cannot serialise checkpoint state: {e}")))?;
-        atomic_write(&tmp.join(STATE_FILE), |w| {
-            std::io::Write::write_all(w, text.as_bytes())
-        })?;
-        if let Some(r) = ckpt.replay {
-            r.save(&tmp.join(REPLAY_FILE))?;
-        }
-        Ok(())
-    })
+    let meta = CheckpointMeta {
+        format_version: CHECKPOINT_FORMAT_VERSION,
+        kind: kind.clone(),
+        sac: ckpt.sac.clone(),
+        train: ckpt.train.clone(),
+        spec: ckpt.spec.clone(),
+        agent: ckpt.agent.meta(),
+        trainer: ckpt.state.clone(),
+        has_replay: ckpt.replay.is_some(),
+    };
+    write_checkpoint_files(
+        dir,
+        ckpt.agent.state_tensors()?,
+        &meta,
+        ckpt.replay.map(|r| move |path: &Path| r.save(path)),
+    )
 }
 
 /// Read a folder written by [`write_checkpoint_dir`], tensors onto `device`.
@@ -162,50 +149,24 @@ pub fn read_checkpoint_agent(dir: &Path, device: &Device) -> Result<LoadedCheckp
 }
 
 fn read_checkpoint(dir: &Path, device: &Device, with_replay: bool) -> Result<LoadedCheckpoint> {
-    let state_path = dir.join(STATE_FILE);
-    let bad = |path: &Path, reason: String| SacError::BadFile {
-        path: path.to_path_buf(),
+    let meta: CheckpointMeta = read_checkpoint_state(dir, "a checkpoint state")?;
+    let bad = |reason: String| SacError::BadFile {
+        path: dir.join(STATE_FILE),
         reason,
     };
-    let len = fs::metadata(&state_path)
-        .map_err(|e| SacError::io(&state_path, e))?
-        .len();
-    if len > MAX_STATE_BYTES {
-        return Err(bad(
-            &state_path,
-            format!("{len} bytes, more than any checkpoint state ({MAX_STATE_BYTES} at most)"),
-        ));
-    }
-    let text = fs::read_to_string(&state_path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::InvalidData => bad(&state_path, "not UTF-8 text".into()),
-        _ => SacError::io(&state_path, e),
-    })?;
-    let meta: CheckpointMeta = ron::from_str(&text).map_err(|e| {
-        bad(
-            &state_path,
-            format!("not a checkpoint state of this version: {e}"),
-        )
-    })?;
     if meta.format_version != CHECKPOINT_FORMAT_VERSION {
-        return Err(bad(
-            &state_path,
-            format!(
-                "checkpoint format version {}; this build reads {CHECKPOINT_FORMAT_VERSION}",
-                meta.format_version
-            ),
-        ));
+        return Err(bad(format!(
+            "checkpoint format version {}; this build reads {CHECKPOINT_FORMAT_VERSION}",
+            meta.format_version
+        )));
     }
     // Out-of-range settings (a network or a replay too large to allocate)
     // are this file's fault, reported before anything is built from them.
     meta.sac
         .validate()
         .and_then(|()| meta.train.validate())
-        .map_err(|e| bad(&state_path, e.to_string()))?;
-    let agent_path = dir.join(AGENT_FILE);
-    let tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(&agent_path, device)
-        .map_err(|e| bad(&agent_path, e.to_string()))?
-        .into_iter()
-        .collect();
+        .map_err(|e| bad(e.to_string()))?;
+    let tensors = read_checkpoint_tensors(dir, device)?;
     let replay = if meta.has_replay && with_replay {
         Some(ReplayBuffer::load(&dir.join(REPLAY_FILE))?)
     } else {

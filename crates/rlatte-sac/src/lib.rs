@@ -13,6 +13,7 @@ pub mod actor;
 pub mod agent;
 pub mod augment;
 pub mod checkpoint;
+pub mod checkpoint_files;
 pub mod config;
 pub mod critic;
 pub mod error;

@@ -319,7 +319,7 @@ impl Trainer {
         t.agent
             .load_state(&ckpt.tensors, &ckpt.meta.agent)
             .map_err(|e| SacError::BadFile {
-                path: ckpt.dir.join(crate::checkpoint::AGENT_FILE),
+                path: ckpt.dir.join(crate::checkpoint_files::AGENT_FILE),
                 reason: format!("does not hold the agent its state.ron describes: {e}"),
             })?;
         if let Some(r) = ckpt.replay {
@@ -327,7 +327,7 @@ impl Trainer {
                 || r.config().frame_stack != t.train.replay.frame_stack
             {
                 return Err(SacError::BadFile {
-                    path: ckpt.dir.join(crate::checkpoint::REPLAY_FILE),
+                    path: ckpt.dir.join(crate::checkpoint_files::REPLAY_FILE),
                     reason: format!(
                         "holds {:?} with frame_stack {}; the checkpoint's agent and env need {:?} with frame_stack {} (the checkpoint replay layout does not match the env)",
                         r.layout(),

@@ -7,7 +7,6 @@
 //! run holds the folder's lock; SIGTERM/SIGINT checkpoint and exit 75.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
@@ -18,11 +17,11 @@ use rlatte_dreamer::{
 use rlatte_sac::{EpisodeMetrics, EvalMetrics, StepCounter, StopFlag};
 
 use crate::config::dreamer::{self as config, DreamerExperiment};
-use crate::csv::{CsvWriter, DreamerStepRow, EvalRow, TrainRow, TrainRowKind};
+use crate::csv::{CsvWriter, DreamerStepRow};
 use crate::progress::TrainProgress;
 use crate::run_dir::{self, files, RunDir};
 use crate::run_lock::RunLock;
-use crate::tensorboard::TensorBoard;
+use crate::run_log::{last_eval_text, Resumed, RunEnd, RunLog};
 
 /// `<runs-root>/<task>__dreamer__s<seed>__<time>`.
 pub fn default_run_dir(root: &Path, cfg: &DreamerExperiment) -> PathBuf {
@@ -118,7 +117,10 @@ pub fn resume(dir: &Path, env_steps: Option<u64>, device: &Device, stop: StopFla
         &mut trainer,
         &mut *env,
         &mut *eval_env,
-        Some((start, eval_done)),
+        Some(Resumed {
+            env_step: start,
+            eval_done,
+        }),
         stop,
     )
 }
@@ -149,82 +151,33 @@ impl DreamerCheckpointSink for Sink {
 }
 
 /// Writes metrics to the CSV files, TensorBoard, the progress bar and the log.
+/// Dreamer's observer: the run's logs and `dreamer.csv`.
 struct Observer {
-    eval: CsvWriter<EvalRow>,
-    train: CsvWriter<TrainRow>,
+    log: RunLog,
     steps: CsvWriter<DreamerStepRow>,
-    progress: TrainProgress,
-    started: Instant,
     update_every: u64,
-    tensorboard: Option<TensorBoard>,
-    error: Option<anyhow::Error>,
-}
-
-impl Observer {
-    fn record<T>(&mut self, r: Result<T>) {
-        if let (Err(e), true) = (r, self.error.is_none()) {
-            self.error = Some(e);
-        }
-    }
-
-    fn scalars(&mut self, step: u64, values: &[(&str, f64)], flush: bool) {
-        let Some(tb) = self.tensorboard.as_mut() else {
-            return;
-        };
-        let mut r = Ok(());
-        for (tag, v) in values {
-            if r.is_ok() {
-                r = tb.scalar(tag, step, *v);
-            }
-        }
-        if flush && r.is_ok() {
-            r = tb.flush();
-        }
-        self.record(r);
-    }
 }
 
 impl DreamerObserver for Observer {
     fn on_episode(&mut self, m: &EpisodeMetrics) {
-        self.progress.episode(m.episode_return);
-        let row = TrainRow {
-            kind: Some(TrainRowKind::Episode),
-            env_step: m.total_env_steps,
-            episode: Some(m.episode),
-            episode_return: Some(m.episode_return),
-            episode_length: Some(m.agent_steps),
-            agent_steps_per_sec: Some(m.agent_steps_per_sec),
-            wall_s: self.started.elapsed().as_secs_f64(),
-            ..TrainRow::default()
-        };
-        let r = self.train.write(&row);
-        self.record(r);
-        self.scalars(
-            m.total_env_steps,
-            &[
-                ("train/episode_return", m.episode_return),
-                ("train/agent_steps_per_sec", m.agent_steps_per_sec),
-            ],
-            true,
-        );
-        self.progress.update(m.total_env_steps, None);
+        self.log.episode(m);
     }
 
     fn on_train_step(&mut self, m: &TrainStepMetrics, at: &StepCounter) {
         let env_step = at.env_steps();
-        self.progress.update(env_step, Some(m.train_step + 1));
+        self.log.progress(env_step, Some(m.train_step + 1));
         if !m.train_step.is_multiple_of(self.update_every) {
             return;
         }
         let row = DreamerStepRow {
             env_step,
             metrics: m.clone(),
-            wall_s: self.started.elapsed().as_secs_f64(),
+            wall_s: self.log.wall_s(),
         };
         let r = self.steps.write(&row);
-        self.record(r);
-        let f = f64::from;
-        self.scalars(
+        self.log.record(r);
+        let f = |x: f32| Some(f64::from(x));
+        self.log.scalars(
             env_step,
             &[
                 ("dreamer/model_loss", f(m.model_loss)),
@@ -241,18 +194,7 @@ impl DreamerObserver for Observer {
     }
 
     fn on_eval(&mut self, m: &EvalMetrics) {
-        let row = super::train::log_eval(m);
-        let std = row.std_return;
-        let r = self.eval.write(&row);
-        self.record(r);
-        self.scalars(
-            m.env_steps,
-            &[
-                ("eval/mean_return", m.mean_return),
-                ("eval/std_return", std),
-            ],
-            true,
-        );
+        self.log.eval(m);
     }
 }
 
@@ -262,31 +204,17 @@ fn drive(
     trainer: &mut DreamerTrainer,
     env: &mut dyn rlatte_envs::Env,
     eval_env: &mut dyn rlatte_envs::Env,
-    resumed: Option<(u64, bool)>,
+    resumed: Option<Resumed>,
     stop: StopFlag,
 ) -> Result<()> {
-    // On resume, drop what was logged after the checkpoint: it is logged again.
-    let start = resumed.map_or(0, |r| r.0);
-    let eval_keep = resumed.map(|(s, done)| s + u64::from(done));
-    let keep = resumed.map(|r| r.0);
-    // The CSV files are trimmed first, so the rows at the resume step that
-    // they keep are the ones written to TensorBoard again after its marker.
-    let eval = CsvWriter::open(&run.file(files::EVAL_CSV), eval_keep)?;
-    let train = CsvWriter::open(&run.file(files::TRAIN_CSV), keep)?;
-    let tensorboard = if cfg.log.tensorboard {
-        Some(super::train::open_tensorboard(run, keep)?)
-    } else {
-        None
-    };
+    let start = resumed.map_or(0, |r| r.env_step);
+    let progress = TrainProgress::new(start, cfg.train.env_steps, trainer.agent().train_steps());
     let mut obs = Observer {
-        eval,
-        train,
-        steps: CsvWriter::open(&run.file(files::DREAMER_CSV), keep)?,
-        progress: TrainProgress::new(start, cfg.train.env_steps, trainer.agent().train_steps()),
-        started: Instant::now(),
+        log: RunLog::open(run, resumed, cfg.log.tensorboard, progress)?,
+        // On resume, the training-step rows after the checkpoint are dropped
+        // too: they are logged again.
+        steps: CsvWriter::open(&run.file(files::DREAMER_CSV), resumed.map(|r| r.env_step))?,
         update_every: cfg.log.update_every.max(1),
-        tensorboard,
-        error: None,
     };
     run.record_machine(start, cfg.dreamer.compute)?;
     let mut sink = Sink {
@@ -296,20 +224,14 @@ fn drive(
         .with_context(|| format!("cannot create {}", sink.root.display()))?;
     trainer.set_stop_flag(stop);
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
-    let Observer {
-        progress,
-        error,
-        tensorboard,
-        ..
-    } = obs;
-    let end = result.map(|s| super::train::RunEnd {
+    let end = result.map(|s| RunEnd {
         env_steps: s.env_steps,
         interrupted: s.interrupted,
         done: format!(
             "{} env steps{}",
             s.env_steps,
-            super::train::last_eval_text(s.last_eval.as_ref())
+            last_eval_text(s.last_eval.as_ref())
         ),
     });
-    super::train::finish_run(run, progress, tensorboard, error, end)
+    obs.log.finish(run, end)
 }

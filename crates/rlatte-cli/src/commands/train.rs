@@ -9,12 +9,12 @@
 use crate::device::DeviceArg;
 use super::common::ExperimentFlags;
 use crate::config::{load_run_config, AgentKind, ExperimentConfig};
-use crate::csv::{CsvWriter, EvalRow, TrainRow, TrainRowKind};
+use crate::csv::{TrainRow, TrainRowKind};
 use crate::envs;
 use crate::progress::TrainProgress;
 use crate::run_dir::{self, files, RunDir};
 use crate::run_lock::RunLock;
-use crate::tensorboard::TensorBoard;
+use crate::run_log::{last_eval_text, Resumed, RunEnd, RunLog};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rlatte_sac::checkpoint::read_checkpoint_dir;
@@ -24,7 +24,6 @@ use rlatte_sac::{
     StepCounter, StopFlag, TrainObserver, Trainer, UpdateMetrics,
 };
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 /// Arguments of `rlatte train`.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -89,74 +88,20 @@ impl CheckpointSink for Sink {
 }
 
 /// Writes metrics to the run's CSV files, the progress bar and the log.
+/// SAC's observer: the run's logs and its `update` rows of `train.csv`.
 struct Observer {
-    eval: CsvWriter<EvalRow>,
-    train: CsvWriter<TrainRow>,
-    progress: TrainProgress,
-    started: Instant,
+    log: RunLog,
     update_every: u64,
-    env_step: u64,
-    tensorboard: Option<TensorBoard>,
-    error: Option<anyhow::Error>,
-}
-
-impl Observer {
-    fn record<T>(&mut self, r: Result<T>) {
-        if let Err(e) = r {
-            if self.error.is_none() {
-                self.error = Some(e);
-            }
-        }
-    }
-
-    /// Log `values` (tag, value; `None` skipped) to TensorBoard at `step`.
-    fn tensorboard(&mut self, step: u64, values: &[(&str, Option<f64>)], flush: bool) {
-        let Some(tb) = self.tensorboard.as_mut() else {
-            return;
-        };
-        let mut r = Ok(());
-        for (tag, v) in values {
-            if let (Some(v), true) = (v, r.is_ok()) {
-                r = tb.scalar(tag, step, *v);
-            }
-        }
-        if flush && r.is_ok() {
-            r = tb.flush();
-        }
-        self.record(r);
-    }
 }
 
 impl TrainObserver for Observer {
     fn on_episode(&mut self, m: &EpisodeMetrics) {
-        self.env_step = m.total_env_steps;
-        self.progress.episode(m.episode_return);
-        let row = TrainRow {
-            kind: Some(TrainRowKind::Episode),
-            env_step: m.total_env_steps,
-            episode: Some(m.episode),
-            episode_return: Some(m.episode_return),
-            episode_length: Some(m.agent_steps),
-            agent_steps_per_sec: Some(m.agent_steps_per_sec),
-            wall_s: self.started.elapsed().as_secs_f64(),
-            ..TrainRow::default()
-        };
-        let r = self.train.write(&row);
-        self.record(r);
-        self.tensorboard(
-            m.total_env_steps,
-            &[
-                ("train/episode_return", Some(m.episode_return)),
-                ("train/agent_steps_per_sec", Some(m.agent_steps_per_sec)),
-            ],
-            true,
-        );
-        self.progress.update(m.total_env_steps, None);
+        self.log.episode(m);
     }
 
     fn on_update(&mut self, m: &UpdateMetrics, at: &StepCounter) {
         let env_step = at.env_steps();
-        self.progress.update(env_step, Some(m.update + 1));
+        self.log.progress(env_step, Some(m.update + 1));
         if !m.update.is_multiple_of(self.update_every) {
             return;
         }
@@ -172,13 +117,12 @@ impl TrainObserver for Observer {
             alpha: Some(m.alpha),
             entropy: m.entropy,
             sigma_abs_mean: m.sigma_abs_mean,
-            wall_s: self.started.elapsed().as_secs_f64(),
+            wall_s: self.log.wall_s(),
             ..TrainRow::default()
         };
-        let r = self.train.write(&row);
-        self.record(r);
+        self.log.train_row(&row);
         let f = |x: f32| Some(f64::from(x));
-        self.tensorboard(
+        self.log.scalars(
             env_step,
             &[
                 ("train/critic_loss", f(m.critic_loss)),
@@ -195,42 +139,8 @@ impl TrainObserver for Observer {
     }
 
     fn on_eval(&mut self, m: &EvalMetrics) {
-        let row = log_eval(m);
-        let std = row.std_return;
-        let r = self.eval.write(&row);
-        self.record(r);
-        self.tensorboard(
-            m.env_steps,
-            &[
-                ("eval/mean_return", Some(m.mean_return)),
-                ("eval/std_return", Some(std)),
-            ],
-            true,
-        );
+        self.log.eval(m);
     }
-}
-
-/// Log one evaluation (one line, as every agent's runs print it) and return
-/// its eval.csv row.
-pub(crate) fn log_eval(m: &EvalMetrics) -> EvalRow {
-    let row = EvalRow::from_metrics(m);
-    tracing::info!(
-        "eval  env_step {:>8}  return {:>8.2} ± {:<7.2} ({} episodes)",
-        row.env_step,
-        row.mean_return,
-        row.std_return,
-        row.episodes
-    );
-    row
-}
-
-/// Where a resumed run starts.
-#[derive(Debug, Clone, Copy)]
-struct Resumed {
-    /// Env steps at the checkpoint.
-    env_step: u64,
-    /// The evaluation at that step was done before the checkpoint.
-    eval_done: bool,
 }
 
 /// The default run folder of a configuration.
@@ -407,31 +317,6 @@ pub fn resume(args: &TrainArgs, dir: &Path, device: &Device, stop: StopFlag) -> 
     )
 }
 
-/// A new event file for this start. On resume its restart marker supersedes
-/// the earlier files from the checkpoint's env step on; the rows at that
-/// very step that the CSV files keep (an evaluation done before the
-/// checkpoint, the episode that ended there) are logged again after it.
-pub(crate) fn open_tensorboard(run: &RunDir, resumed_at: Option<u64>) -> Result<TensorBoard> {
-    let Some(at) = resumed_at else {
-        return TensorBoard::create(run.path(), None);
-    };
-    let mut tb = TensorBoard::create(run.path(), Some(at))?;
-    for row in crate::csv::read_eval(&run.file(files::EVAL_CSV))? {
-        if row.env_step >= at {
-            tb.scalar("eval/mean_return", row.env_step, row.mean_return)?;
-            tb.scalar("eval/std_return", row.env_step, row.std_return)?;
-        }
-    }
-    for (step, ret, sps) in crate::csv::read_episodes(&run.file(files::TRAIN_CSV))? {
-        if step >= at {
-            tb.scalar("train/episode_return", step, ret)?;
-            tb.scalar("train/agent_steps_per_sec", step, sps)?;
-        }
-    }
-    tb.flush()?;
-    Ok(tb)
-}
-
 /// When a run stops before its budget.
 struct Stopping {
     /// `--stop-after-checkpoints`.
@@ -449,29 +334,17 @@ fn drive(
     resumed: Option<Resumed>,
     stop: Stopping,
 ) -> Result<()> {
-    // On resume, drop what was logged after the checkpoint: the resumed run
-    // logs it again.
-    let eval_keep = resumed.map(|r| r.env_step + u64::from(r.eval_done));
-    let eval = CsvWriter::<EvalRow>::open(&run.file(files::EVAL_CSV), eval_keep)?;
-    let train = CsvWriter::<TrainRow>::open(&run.file(files::TRAIN_CSV), resumed.map(|r| r.env_step))?;
     let start = resumed.map_or(0, |r| r.env_step);
-    run.record_machine(start, cfg.sac.compute)?;
-    let updates = trainer.agent().updates();
-    let tensorboard = if cfg.log.tensorboard {
-        Some(open_tensorboard(run, resumed.map(|r| r.env_step))?)
-    } else {
-        None
-    };
+    let progress = TrainProgress::new(
+        start,
+        cfg.train.total_env_steps,
+        trainer.agent().updates(),
+    );
     let mut obs = Observer {
-        eval,
-        train,
-        progress: TrainProgress::new(start, cfg.train.total_env_steps, updates),
-        started: Instant::now(),
+        log: RunLog::open(run, resumed, cfg.log.tensorboard, progress)?,
         update_every: cfg.log.update_every.max(1),
-        env_step: start,
-        tensorboard,
-        error: None,
     };
+    run.record_machine(start, cfg.sac.compute)?;
     let mut sink = Sink {
         inner: DirCheckpointSink::new(run.checkpoints())?,
         root: run.checkpoints(),
@@ -479,12 +352,6 @@ fn drive(
     };
     trainer.set_stop_flag(stop.flag);
     let result = trainer.run(env, eval_env, &mut obs, &mut sink);
-    let Observer {
-        progress,
-        error,
-        tensorboard,
-        ..
-    } = obs;
     let end = result.map(|s| RunEnd {
         env_steps: s.env_steps,
         interrupted: s.interrupted,
@@ -495,58 +362,6 @@ fn drive(
             last_eval_text(s.last_eval.as_ref())
         ),
     });
-    finish_run(run, progress, tensorboard, error, end)
+    obs.log.finish(run, end)
 }
 
-/// How a training loop ended, for [`finish_run`].
-pub(crate) struct RunEnd {
-    /// Env steps done.
-    pub env_steps: u64,
-    /// Stopped by a signal (an interrupted checkpoint was written).
-    pub interrupted: bool,
-    /// What the final log line says after "done: ".
-    pub done: String,
-}
-
-/// `", last eval return R"`, or nothing before the first evaluation.
-pub(crate) fn last_eval_text(last: Option<&EvalMetrics>) -> String {
-    last.map(|e| format!(", last eval return {:.2}", e.mean_return))
-        .unwrap_or_default()
-}
-
-/// The end of every agent's run: flush TensorBoard, close the progress bar,
-/// report the loop's error, then a logging error, then an interruption (exit
-/// 75 with the resume command), else mark the run folder finished.
-pub(crate) fn finish_run<E>(
-    run: &RunDir,
-    progress: TrainProgress,
-    tensorboard: Option<TensorBoard>,
-    mut error: Option<anyhow::Error>,
-    end: std::result::Result<RunEnd, E>,
-) -> Result<()>
-where
-    E: std::error::Error + Send + Sync + 'static,
-{
-    if let Some(mut tb) = tensorboard {
-        if let (Err(e), None) = (tb.flush(), &error) {
-            error = Some(e);
-        }
-    }
-    progress.finish();
-    let end = end.context("training failed")?;
-    if let Some(e) = error {
-        return Err(e.context("writing the run's CSV or TensorBoard files failed"));
-    }
-    if end.interrupted {
-        return Err(crate::signals::Interrupted(format!(
-            "signal received; checkpoint written at env step {} in {}; continue with `rlatte train --resume {}`",
-            end.env_steps,
-            run.checkpoints().display(),
-            run.path().display()
-        ))
-        .into());
-    }
-    run.mark_finished(end.env_steps)?;
-    tracing::info!("done: {}; run folder {}", end.done, run.path().display());
-    Ok(())
-}
