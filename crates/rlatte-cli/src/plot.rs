@@ -1,7 +1,8 @@
 //! Figures: the learning curves (one panel per task, one line per encoder or
 //! variant, mean ± standard deviation across seeds, x in env steps, optional
 //! dashed reference levels such as published scores), the table of every
-//! label's returns at one env step ([`table_at`]), and the shared panel
+//! label's returns at one env step ([`table_at`]), labels pooled or renamed
+//! on request ([`relabel`], which also refuses a seed counted twice), and the shared panel
 //! drawing that `plot_bc` uses for Figure 4; PNG and SVG.
 //!
 //! Text in the PNG uses plotters' pure-Rust `ab_glyph` backend with a TrueType
@@ -70,6 +71,80 @@ impl std::str::FromStr for Reference {
             value,
         })
     }
+}
+
+/// `--relabel FROM=TO`: draw and tabulate the runs labelled FROM as TO, so
+/// that runs of two labels (e.g. the bf16 and the fp32 seeds of one agent)
+/// make one curve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Relabel {
+    /// A run label, as in run folder names (`rlatte-bf16`).
+    pub from: String,
+    /// The label drawn instead.
+    pub to: String,
+}
+
+impl std::str::FromStr for Relabel {
+    type Err = String;
+
+    /// `FROM=TO`, e.g. `rlatte-bf16=R-LAtte`.
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        let (from, to) = s
+            .split_once('=')
+            .ok_or_else(|| format!("`{s}`: expected FROM=TO"))?;
+        let (from, to) = (from.trim(), to.trim());
+        if from.is_empty() || to.is_empty() {
+            return Err(format!("`{s}`: both labels must be given, FROM=TO"));
+        }
+        Ok(Relabel {
+            from: from.to_string(),
+            to: to.to_string(),
+        })
+    }
+}
+
+/// Apply `relabels` to `curves` (read from `dirs`, one each, in order), then
+/// check that no task has two runs of one seed under one label, which would
+/// count that seed twice. A FROM given twice, a FROM no run has, and such a
+/// double seed are errors naming the label or both folders.
+pub fn relabel(curves: &mut [Curve], dirs: &[PathBuf], relabels: &[Relabel]) -> Result<()> {
+    for (i, r) in relabels.iter().enumerate() {
+        if relabels[..i].iter().any(|o| o.from == r.from) {
+            bail!("--relabel: `{}` is relabelled twice", r.from);
+        }
+        if !curves.iter().any(|c| c.label == r.from) {
+            let mut have: Vec<&str> = curves.iter().map(|c| c.label.as_str()).collect();
+            have.sort_unstable();
+            have.dedup();
+            bail!(
+                "--relabel {}={}: no run is labelled `{}` (the runs' labels: {})",
+                r.from,
+                r.to,
+                r.from,
+                have.join(", ")
+            );
+        }
+    }
+    for c in curves.iter_mut() {
+        if let Some(r) = relabels.iter().find(|r| r.from == c.label) {
+            c.label = r.to.clone();
+        }
+    }
+    let mut seen: BTreeMap<(&str, &str, u64), &Path> = BTreeMap::new();
+    for (c, d) in curves.iter().zip(dirs) {
+        if let Some(first) = seen.insert((&c.task, &c.label, c.seed), d) {
+            bail!(
+                "{} and {} are both seed {} of `{}` on {}: a seed would count twice; \
+                 pass only one of them (or give one another label with --relabel)",
+                first.display(),
+                d.display(),
+                c.seed,
+                c.label,
+                c.task
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Mean and standard deviation across seeds at one env step.
@@ -691,5 +766,71 @@ mod tests {
             let _ = table_at(&curves, &[], 0);
         }
         assert_eq!(drawn, values.len());
+    }
+
+    #[test]
+    fn relabel_pools_labels_and_refuses_a_seed_counted_twice() {
+        let curve = |label: &str, seed: u64, y: f64| Curve {
+            task: "t".into(),
+            label: label.into(),
+            seed,
+            rows: vec![row(10, y)],
+        };
+        let dirs: Vec<PathBuf> = ["a", "b", "c", "d"].iter().map(PathBuf::from).collect();
+        let pool = |from: &str| Relabel {
+            from: from.into(),
+            to: "R-LAtte".into(),
+        };
+        let mut curves = vec![
+            curve("rlatte-bf16", 1, 100.0),
+            curve("rlatte-bf16", 2, 200.0),
+            curve("rlatte", 3, 600.0),
+            curve("pixel", 1, 5.0),
+        ];
+        relabel(&mut curves, &dirs, &[pool("rlatte-bf16"), pool("rlatte")]).unwrap();
+        let agg = aggregate(&curves);
+        assert_eq!(agg["t"].len(), 2);
+        let p = agg["t"]["R-LAtte"][0];
+        assert_eq!((p.n, p.mean), (3, 300.0));
+        assert_eq!(agg["t"]["pixel"][0].n, 1);
+        let table = table_at(&curves, &[], 10);
+        assert!(
+            table.contains("| t | R-LAtte | 3 | 300.0 ± 216.0 |"),
+            "{table}"
+        );
+
+        // seed 1 twice under one label: by relabelling, or as given
+        let mut twice = vec![curve("rlatte-bf16", 1, 1.0), curve("rlatte", 1, 2.0)];
+        let e = relabel(&mut twice, &dirs, &[pool("rlatte-bf16"), pool("rlatte")])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a and b are both seed 1 of `R-LAtte`"), "{e}");
+        let mut twice = vec![curve("pixel", 2, 1.0), curve("pixel", 2, 2.0)];
+        let e = relabel(&mut twice, &dirs, &[]).unwrap_err().to_string();
+        assert!(e.contains("both seed 2 of `pixel`"), "{e}");
+        // the same seed on two tasks is two runs, not a double count
+        let mut tasks = vec![curve("pixel", 1, 1.0), curve("pixel", 1, 2.0)];
+        tasks[1].task = "u".into();
+        relabel(&mut tasks, &dirs, &[]).unwrap();
+
+        let mut c = vec![curve("pixel", 1, 1.0)];
+        let e = relabel(&mut c, &dirs, &[pool("drq")])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("no run is labelled `drq` (the runs' labels: pixel)"),
+            "{e}"
+        );
+        let e = relabel(&mut c, &dirs, &[pool("pixel"), pool("pixel")])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("relabelled twice"), "{e}");
+        assert_eq!(
+            "rlatte-bf16 = R-LAtte".parse::<Relabel>().unwrap(),
+            pool("rlatte-bf16")
+        );
+        for bad in ["rlatte", "=x", "x=", " = "] {
+            assert!(bad.parse::<Relabel>().is_err(), "{bad}");
+        }
     }
 }

@@ -5,7 +5,9 @@
 
 use crate::config::run_identity;
 use crate::csv::{read_eval, read_update_metric};
-use crate::plot::{plot, plot_train_metrics, table_at, Curve, MetricSeries, Reference};
+use crate::plot::{
+    plot, plot_train_metrics, relabel, table_at, Curve, MetricSeries, Reference, Relabel,
+};
 use crate::plot_bc::{dedup_labels, is_bc_folder, load_bc_folder, plot_bc};
 use crate::run_dir::files;
 use anyhow::{bail, Context, Result};
@@ -38,6 +40,13 @@ pub struct PlotArgs {
     /// metric, mean ± std over seeds.
     #[arg(long, value_delimiter = ',', value_name = "METRICS")]
     train_metrics: Vec<String>,
+    /// Draw and tabulate the runs labelled FROM (as in run folder names) as
+    /// TO, e.g. `rlatte-bf16=R-LAtte` and `rlatte=R-LAtte` to pool an
+    /// agent's bf16 and fp32 seeds in one curve; repeatable. Whatever the
+    /// labels, two runs of one seed under one label on one task are an
+    /// error: pass the folders of the seeds to pool.
+    #[arg(long, value_name = "FROM=TO")]
+    relabel: Vec<Relabel>,
 }
 
 /// The folders found, by kind.
@@ -153,6 +162,7 @@ pub fn run(args: &PlotArgs) -> Result<()> {
             rows,
         });
     }
+    relabel(&mut curves, &found.runs, &args.relabel)?;
     let (png, svg) = plot(&curves, &args.reference, &out)?;
     if !args.train_metrics.is_empty() {
         let mut series = Vec::new();
