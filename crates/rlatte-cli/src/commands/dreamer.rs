@@ -150,7 +150,6 @@ impl DreamerCheckpointSink for Sink {
     }
 }
 
-/// Writes metrics to the CSV files, TensorBoard, the progress bar and the log.
 /// Dreamer's observer: the run's logs and `dreamer.csv`.
 struct Observer {
     log: RunLog,

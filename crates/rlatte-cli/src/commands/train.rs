@@ -87,7 +87,6 @@ impl CheckpointSink for Sink {
     }
 }
 
-/// Writes metrics to the run's CSV files, the progress bar and the log.
 /// SAC's observer: the run's logs and its `update` rows of `train.csv`.
 struct Observer {
     log: RunLog,
