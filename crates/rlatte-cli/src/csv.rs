@@ -78,8 +78,9 @@ pub trait CsvRow {
     /// The cells of this row, in header order (empty string for "not applicable").
     fn cells(&self) -> Vec<String>;
     /// Whether a row read back from the file (`cells` in header order) was
-    /// logged before a checkpoint taken at env step `at` (rows from `at` on are
-    /// logged again by the resumed run); `None` when its step is unreadable.
+    /// logged before a checkpoint taken at `at` (rows from `at` on are logged
+    /// again by the resumed run); `None` when its step is unreadable. `at` is
+    /// an env step unless the row type says otherwise.
     fn keep_on_resume(cells: &[&str], at: u64) -> Option<bool> {
         let col = Self::HEADER
             .iter()
@@ -282,6 +283,13 @@ impl CsvRow for DreamerStepRow {
         v.push(format!("{:.3}", self.wall_s));
         v
     }
+    /// `at` counts training steps here, not env steps: a stop request can
+    /// checkpoint in the middle of a round, whose steps all log the same env
+    /// step, so the rows kept are those of the steps the checkpoint has done.
+    fn keep_on_resume(cells: &[&str], at: u64) -> Option<bool> {
+        let step = cells.get(1)?.parse::<u64>().ok()?;
+        Some(step < at)
+    }
 }
 
 /// Appends rows of one type to a CSV file, writing the header when the file is new.
@@ -293,8 +301,9 @@ pub struct CsvWriter<R: CsvRow> {
 
 impl<R: CsvRow> CsvWriter<R> {
     /// Open `path` for appending. An existing file must have the same header;
-    /// with `resume_at = Some(env_step)`, rows logged after a checkpoint at that
-    /// step are dropped first (see [`CsvRow::keep_on_resume`]).
+    /// with `resume_at = Some(at)`, rows logged after a checkpoint taken at
+    /// `at` (an env step, or the row type's own count) are dropped first (see
+    /// [`CsvRow::keep_on_resume`]).
     pub fn open(path: &Path, resume_at: Option<u64>) -> Result<Self> {
         let header = R::HEADER.join(",");
         if path.exists() {
@@ -344,7 +353,7 @@ impl<R: CsvRow> CsvWriter<R> {
                         // dropped silently: the file stays as it is
                         Some(at) => R::keep_on_resume(&cells, at).with_context(|| {
                             format!(
-                                "{} line {line}: no readable env step in `{l}`, so it is unclear whether the row precedes the checkpoint; fix or remove that line (the file was not changed)",
+                                "{} line {line}: no readable step in `{l}`, so it is unclear whether the row precedes the checkpoint; fix or remove that line (the file was not changed)",
                                 path.display(),
                             )
                         })?,
@@ -641,6 +650,22 @@ mod tests {
         assert!(!keep("update", 1000));
         assert_eq!(TrainRow::keep_on_resume(&["update", "x"], 1000), None);
         assert_eq!(TrainRow::keep_on_resume(&["update"], 1000), None);
+    }
+
+    #[test]
+    fn dreamer_rows_are_kept_by_training_step_not_env_step() {
+        // a checkpoint inside the round at env step 5000 after its first 3
+        // steps: training steps 0..=102 are done, so rows 100-102 (logged at
+        // env step 5000) stay and row 103 (also at 5000) goes
+        let keep = |env_step: &str, train_step: &str| {
+            DreamerStepRow::keep_on_resume(&[env_step, train_step, "1.0"], 103).unwrap()
+        };
+        assert!(keep("4000", "99"));
+        assert!(keep("5000", "102"));
+        assert!(!keep("5000", "103"));
+        assert!(!keep("6000", "200"));
+        assert_eq!(DreamerStepRow::keep_on_resume(&["5000", "x"], 103), None);
+        assert_eq!(DreamerStepRow::keep_on_resume(&["5000"], 103), None);
     }
 
     #[test]

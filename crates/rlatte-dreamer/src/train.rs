@@ -10,9 +10,15 @@
 //! replay sampling and training noise, acting, environment seeds) is seeded
 //! from the run's seed and saved in checkpoints, so a resumed run continues
 //! exactly as an uninterrupted one, provided it is resumed from an
-//! episode-end checkpoint. A stop request mid-episode checkpoints at once
-//! and drops the unfinished episode (only finished episodes enter the
-//! replay), so that resume starts a fresh episode.
+//! episode-end checkpoint. A stop request is honoured before the next
+//! training step or env step, whichever comes first, so a round of training
+//! steps (minutes on a CPU) is not waited for: the checkpoint records the
+//! round's steps still to do and the resumed run does them first. If the
+//! episode in progress has taken no env step yet (a round at an episode's
+//! start, where Dreamer's rounds fall on DMC tasks), it is un-started and
+//! the resume is exact too; otherwise the unfinished episode is dropped
+//! (only finished episodes enter the replay) and the resume starts a fresh
+//! one.
 
 use std::time::Instant;
 
@@ -87,6 +93,12 @@ pub struct DreamerTrainerState {
     pub next_eval_at: u64,
     /// Env step of the last training round (`None` before the first).
     pub last_train_at: Option<u64>,
+    /// Training steps of the current round still to do: 0 between rounds,
+    /// more in a checkpoint taken by a stop request mid-round (the resumed
+    /// run does them before anything else). Absent in checkpoints from
+    /// before this field existed, which were all taken between rounds.
+    #[serde(default)]
+    pub round_steps_left: u64,
     /// Env step after which the next periodic checkpoint is due.
     pub next_checkpoint_at: u64,
     /// Replay sampling and training noise.
@@ -169,6 +181,7 @@ impl DreamerTrainer {
             evals: 0,
             next_eval_at: 0,
             last_train_at: None,
+            round_steps_left: 0,
             next_checkpoint_at: train.checkpoint_every_env_steps,
             train_rng: RngState::of(&train_rng),
             act_rng: RngState::of(&act_rng),
@@ -357,26 +370,38 @@ impl DreamerTrainer {
             let mut act_state: Option<ActState> = None;
             let (mut ret, mut steps, start) = (0.0f64, 0u64, Instant::now());
             loop {
-                if self.stop.as_ref().is_some_and(StopFlag::is_raised) {
-                    let ck = self.checkpoint();
-                    sink.save(&ck, DreamerCheckpointKind::Interrupted)?;
-                    return Ok(DreamerSummary {
-                        agent_steps: self.state.counter.agent_steps(),
-                        env_steps: self.state.counter.env_steps(),
-                        last_eval,
-                        interrupted: true,
-                    });
+                if self.state.round_steps_left == 0 && self.train_due() {
+                    self.state.round_steps_left = self.train.train_steps;
                 }
-                if self.train_due() {
-                    for _ in 0..self.train.train_steps {
-                        let batch = self.replay.sample(
-                            self.train.batch_size,
-                            self.train.batch_length,
-                            &mut self.train_rng,
-                        )?;
-                        let m = self.agent.train_step(&batch, &mut self.train_rng)?;
-                        observer.on_train_step(&m, &self.state.counter);
+                // the stop flag is looked at before every training step and
+                // before acting
+                loop {
+                    if self.stop.as_ref().is_some_and(StopFlag::is_raised) {
+                        if steps == 0 {
+                            // nothing of this episode happened: the resumed
+                            // run starts it again from the same seed
+                            self.state.episodes -= 1;
+                        }
+                        let ck = self.checkpoint();
+                        sink.save(&ck, DreamerCheckpointKind::Interrupted)?;
+                        return Ok(DreamerSummary {
+                            agent_steps: self.state.counter.agent_steps(),
+                            env_steps: self.state.counter.env_steps(),
+                            last_eval,
+                            interrupted: true,
+                        });
                     }
+                    if self.state.round_steps_left == 0 {
+                        break;
+                    }
+                    let batch = self.replay.sample(
+                        self.train.batch_size,
+                        self.train.batch_length,
+                        &mut self.train_rng,
+                    )?;
+                    let m = self.agent.train_step(&batch, &mut self.train_rng)?;
+                    self.state.round_steps_left -= 1;
+                    observer.on_train_step(&m, &self.state.counter);
                 }
                 let frame = self.frame(&ts.observation)?;
                 let action = if self.state.counter.env_steps() < self.train.prefill_env_steps {

@@ -189,6 +189,95 @@ fn a_stop_request_checkpoints_and_the_run_resumes_from_it() {
     assert_eq!(s.env_steps, 120);
 }
 
+/// Raises a stop flag when a given training step has been reported.
+struct StopAt(Log, rlatte_sac::StopFlag, u64);
+
+impl DreamerObserver for StopAt {
+    fn on_episode(&mut self, m: &rlatte_sac::EpisodeMetrics) {
+        self.0.on_episode(m);
+    }
+    fn on_train_step(&mut self, m: &TrainStepMetrics, at: &StepCounter) {
+        self.0.on_train_step(m, at);
+        if m.train_step == self.2 {
+            self.1.raise();
+        }
+    }
+    fn on_eval(&mut self, m: &EvalMetrics) {
+        self.0.on_eval(m);
+    }
+}
+
+/// A stop raised inside a round (here after the first of the round's two
+/// steps at env step 40, where an episode starts) checkpoints before the
+/// round's second step rather than after the round, and the resumed run does
+/// that step first and then continues exactly as the uninterrupted run: same
+/// weights, replay and logged steps. The episode that had taken no env step
+/// is started again from the same seed rather than dropped.
+#[test]
+fn a_stop_inside_a_round_checkpoints_before_the_next_step_and_resumes_exactly() {
+    let dev = Device::Cpu;
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, train) = (common::tiny_config(), common::tiny_train());
+    let mut eval_env = common::PointEnv::new(10);
+    let spec = rlatte_envs::Env::spec(&common::PointEnv::new(10)).clone();
+
+    let mut full = DreamerTrainer::new(&cfg, &train, &spec, &dev).unwrap();
+    let mut log = Log::default();
+    full.run(
+        &mut common::PointEnv::new(10),
+        &mut eval_env,
+        &mut log,
+        &mut rlatte_dreamer::NoopDreamerSink,
+    )
+    .unwrap();
+
+    let mut eval_env = common::PointEnv::new(10);
+    let mut first = DreamerTrainer::new(&cfg, &train, &spec, &dev).unwrap();
+    let flag = rlatte_sac::StopFlag::new();
+    first.set_stop_flag(flag.clone());
+    let mut stop = StopAt(Log::default(), flag, 4);
+    let mut sink = DirSink(dir.path().to_path_buf(), vec![]);
+    let s = first
+        .run(
+            &mut common::PointEnv::new(10),
+            &mut eval_env,
+            &mut stop,
+            &mut sink,
+        )
+        .unwrap();
+    assert!(s.interrupted);
+    assert_eq!(s.env_steps, 40);
+    // training steps 0..=4 ran (rounds at 20 and 30, the first step of 40's)
+    assert_eq!(stop.0.train, log.train[..5].to_vec());
+    assert_eq!(
+        sink.1,
+        vec![
+            (40, DreamerCheckpointKind::Periodic),
+            (40, DreamerCheckpointKind::Interrupted)
+        ]
+    );
+    assert_eq!(first.state().round_steps_left, 1);
+    assert_eq!(first.state().episodes, 4);
+
+    let ck = read_dreamer_checkpoint(&dir.path().join("step-40"), &dev, true).unwrap();
+    assert_eq!(ck.meta.state.round_steps_left, 1);
+    let mut resumed = DreamerTrainer::resume(ck, &dev).unwrap();
+    let mut log2 = Log::default();
+    resumed
+        .run(
+            &mut common::PointEnv::new(10),
+            &mut eval_env,
+            &mut log2,
+            &mut rlatte_dreamer::NoopDreamerSink,
+        )
+        .unwrap();
+    assert_eq!(log2.train, log.train[5..].to_vec());
+    assert_eq!(log2.episodes + stop.0.episodes, log.episodes);
+    tensors_equal(&full, &resumed);
+    assert_eq!(full.replay(), resumed.replay());
+    assert_eq!(resumed.state().round_steps_left, 0);
+}
+
 #[test]
 fn checkpoints_of_another_version_or_without_replay_are_clear_errors() {
     let dev = Device::Cpu;

@@ -210,9 +210,13 @@ fn drive(
     let progress = TrainProgress::new(start, cfg.train.env_steps, trainer.agent().train_steps());
     let mut obs = Observer {
         log: RunLog::open(run, resumed, cfg.log.tensorboard, progress)?,
-        // On resume, the training-step rows after the checkpoint are dropped
-        // too: they are logged again.
-        steps: CsvWriter::open(&run.file(files::DREAMER_CSV), resumed.map(|r| r.env_step))?,
+        // On resume, the rows of training steps after the checkpoint are
+        // dropped too (they are logged again); a checkpoint may fall inside a
+        // round, so they are told apart by training step, not env step.
+        steps: CsvWriter::open(
+            &run.file(files::DREAMER_CSV),
+            resumed.map(|_| trainer.agent().train_steps()),
+        )?,
         update_every: cfg.log.update_every.max(1),
     };
     run.record_machine(start, cfg.dreamer.compute)?;
