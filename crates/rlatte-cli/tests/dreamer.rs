@@ -1,7 +1,8 @@
 //! End-to-end tests of `rlatte train --agent dreamer`: a tiny Dreamer on
 //! cartpole (64×64 fast renders, small networks, 2,000 env steps at action
-//! repeat 2) writes a run folder like SAC's, resumes to a larger budget, and
-//! refuses flags and values that do not apply, with file, line and column.
+//! repeat 2) writes a run folder like SAC's, resumes to a larger budget, is
+//! evaluated (with a video) by `rlatte eval`, and refuses flags and values
+//! that do not apply, with file, line and column.
 //! They need MuJoCo (rpath from .cargo/config.toml).
 
 mod common;
@@ -142,8 +143,68 @@ fn dreamer_trains_in_a_run_folder_and_resumes_to_a_larger_budget() {
         ],
     );
     assert!(std::fs::metadata(&png).unwrap().len() > 0);
-    let e = fails(dir.path(), &["eval", "--run-dir", r]);
+
+    // `eval` acts with the final checkpoint's policy mode and records what
+    // it sees: 500 agent steps of 64×64 frames; the same seed gives the same
+    // returns, another seed other episodes.
+    let eval = |seed: &str, video: &str| {
+        let args = [
+            "eval",
+            "--run-dir",
+            r,
+            "--episodes",
+            "2",
+            "--seed",
+            seed,
+            "--video",
+            video,
+        ];
+        let out = rlatte(dir.path(), &args);
+        assert!(
+            out.status.success(),
+            "rlatte {args:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let line = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        assert!(
+            line.contains("checkpoints/final (env step 3000)") && line.contains("over 2 episodes"),
+            "{line}"
+        );
+        line.split("return ").nth(1).unwrap().to_string()
+    };
+    let first = eval("7", "a.gif");
+    assert_eq!(eval("7", "b.gif"), first);
+    assert_ne!(eval("8", "c.gif"), first);
+    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(dir.path().join("a.gif")).unwrap(),
+    ))
+    .unwrap();
+    let frames = image::AnimationDecoder::into_frames(gif)
+        .collect_frames()
+        .unwrap();
+    assert_eq!(frames.len(), 500);
+    assert_eq!(frames[0].buffer().dimensions(), (64, 64));
+    assert_eq!(
+        std::fs::read(dir.path().join("a.gif")).unwrap(),
+        std::fs::read(dir.path().join("b.gif")).unwrap()
+    );
+    let e = fails(dir.path(), &["attention", "--run-dir", r, "--out", "att"]);
     assert!(e.contains("is a Dreamer run"), "{e}");
+    // A config.ron whose task is not the checkpoint's (two actions, not one)
+    // is refused before acting.
+    let cfg_path = run.join("config.ron");
+    let text = std::fs::read_to_string(&cfg_path).unwrap();
+    assert!(text.contains("task: cartpole_swingup"), "{text}");
+    std::fs::write(
+        &cfg_path,
+        text.replace("task: cartpole_swingup", "task: reacher_easy"),
+    )
+    .unwrap();
+    let e = fails(dir.path(), &["eval", "--run-dir", r, "--episodes", "1"]);
+    assert!(
+        e.contains("the checkpoint was trained on `cartpole_swingup`") && e.contains("2 actions"),
+        "{e}"
+    );
 }
 
 #[test]

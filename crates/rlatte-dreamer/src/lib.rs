@@ -45,6 +45,6 @@ pub use metrics::TrainStepMetrics;
 pub use replay::{Episode, EpisodeReplay, SequenceBatch};
 pub use rssm::{LatentState, Rssm};
 pub use train::{
-    DreamerCheckpointKind, DreamerCheckpointSink, DreamerObserver, DreamerSummary, DreamerTrainer,
-    DreamerTrainerState, NoopDreamerObserver, NoopDreamerSink,
+    eval_episode, DreamerCheckpointKind, DreamerCheckpointSink, DreamerObserver, DreamerSummary,
+    DreamerTrainer, DreamerTrainerState, NoopDreamerObserver, NoopDreamerSink,
 };

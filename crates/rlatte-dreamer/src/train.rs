@@ -25,7 +25,7 @@ use std::time::Instant;
 use candle_core::Device;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rlatte_envs::{run_episode, Env, EnvSpec, Observation, Observe, PolicyObs};
+use rlatte_envs::{run_episode, Env, EnvSpec, EpisodeSummary, Observation, Observe, PolicyObs};
 use rlatte_sac::{Budget, EpisodeMetrics, EvalMetrics, RngState, StepCounter, StopFlag};
 use serde::{Deserialize, Serialize};
 
@@ -286,23 +286,13 @@ impl DreamerTrainer {
     }
 
     /// Evaluate the policy's mode for `eval_episodes` episodes on `env`
-    /// (through rlatte-envs' episode runner, one frame per observation).
+    /// ([`eval_episode`] each, from seeds of the run's seed and the count of
+    /// evaluations so far).
     pub fn evaluate(&mut self, env: &mut dyn Env) -> Result<EvalMetrics> {
-        let observe = Observe::Pixels {
-            frames: 1,
-            resize: None,
-        };
         let mut returns = Vec::with_capacity(self.train.eval_episodes);
         for ep in 0..self.train.eval_episodes {
             let seed = mix(self.train.seed, 3, self.state.evals * 1_000_003 + ep as u64);
-            let mut act_state: Option<ActState> = None;
-            let (agent, rng) = (&self.agent, &mut self.eval_rng);
-            let episode = run_episode(env, seed, observe, |obs| match obs {
-                PolicyObs::Pixels(frame) => agent.act(frame, &mut act_state, false, rng),
-                PolicyObs::State(_) => Err(DreamerError::Input(
-                    "Dreamer acts on pixels, the runner showed it the state".into(),
-                )),
-            })?;
+            let episode = eval_episode(&self.agent, env, seed, &mut self.eval_rng, |_| Ok(()))?;
             returns.push(episode.episode_return);
         }
         self.state.evals += 1;
@@ -479,4 +469,33 @@ impl DreamerTrainer {
         }
         Ok(true)
     }
+}
+
+/// One episode of `agent`'s deterministic policy (the mode of its action
+/// distribution; the posterior still samples its stochastic state from
+/// `rng`) on `env` from `seed`, through rlatte-envs' episode runner, one
+/// frame per observation: what [`DreamerTrainer::evaluate`] runs for each of
+/// its episodes. `each` sees every frame the agent acts on (`u8 [3, H, W]`),
+/// before its action, e.g. to record a video. Returns the episode's summary.
+pub fn eval_episode(
+    agent: &DreamerAgent,
+    env: &mut dyn Env,
+    seed: u64,
+    rng: &mut ChaCha8Rng,
+    mut each: impl FnMut(&[u8]) -> Result<()>,
+) -> Result<EpisodeSummary> {
+    let observe = Observe::Pixels {
+        frames: 1,
+        resize: None,
+    };
+    let mut act_state: Option<ActState> = None;
+    run_episode(env, seed, observe, |obs| match obs {
+        PolicyObs::Pixels(frame) => {
+            each(frame)?;
+            agent.act(frame, &mut act_state, false, rng)
+        }
+        PolicyObs::State(_) => Err(DreamerError::Input(
+            "Dreamer acts on pixels, the runner showed it the state".into(),
+        )),
+    })
 }

@@ -34,8 +34,8 @@ pub fn load(dir: &Path, device: &Device, render: bool) -> Result<(LoadedAgent, B
     let run = RunDir::open(dir)?;
     if crate::config::dreamer::is_dreamer_run(&run.file(files::CONFIG)) {
         anyhow::bail!(
-            "{} is a Dreamer run: `eval`, `attention` and `collect` take SAC runs only for now \
-             (its eval.csv holds the evaluations made during training)",
+            "{} is a Dreamer run: `attention` and `collect` take SAC runs only \
+             (`rlatte eval` evaluates it; its eval.csv holds the evaluations made during training)",
             dir.display()
         );
     }

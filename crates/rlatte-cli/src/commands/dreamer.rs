@@ -5,15 +5,18 @@
 //! TensorBoard events, and `checkpoints/` (the newest periodic one and
 //! `final`, with a `latest` pointer); `train --resume DIR` continues it. The
 //! run holds the folder's lock; SIGTERM/SIGINT checkpoint and exit 75.
+//! [`load`] reads a run's latest agent back for `rlatte eval`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rlatte_dreamer::{
-    read_dreamer_checkpoint, write_dreamer_checkpoint, DreamerCheckpoint, DreamerCheckpointKind,
-    DreamerCheckpointSink, DreamerObserver, DreamerTrainer, TrainStepMetrics,
+    read_dreamer_checkpoint, write_dreamer_checkpoint, DreamerAgent, DreamerCheckpoint,
+    DreamerCheckpointKind, DreamerCheckpointSink, DreamerObserver, DreamerTrainer,
+    TrainStepMetrics,
 };
+use rlatte_envs::Env;
 use rlatte_sac::{EpisodeMetrics, EvalMetrics, StepCounter, StopFlag};
 
 use crate::config::dreamer::{self as config, DreamerExperiment};
@@ -125,6 +128,69 @@ pub fn resume(dir: &Path, env_steps: Option<u64>, device: &Device, stop: StopFla
     )
 }
 
+/// A trained Dreamer agent read from a run folder's latest checkpoint
+/// (without its replay), for `rlatte eval`.
+pub struct LoadedDreamer {
+    /// The run's configuration.
+    pub cfg: DreamerExperiment,
+    /// The agent.
+    pub agent: DreamerAgent,
+    /// The checkpoint folder it came from.
+    pub checkpoint: PathBuf,
+    /// Env steps of training at that checkpoint.
+    pub env_steps: u64,
+}
+
+/// Load the latest checkpoint of the Dreamer run in `dir` and build its
+/// environment (64×64 frames, the run's action repeat). The checkpoint's env
+/// must be the one `config.ron` builds (same action size and frames).
+pub fn load(dir: &Path, device: &Device) -> Result<(LoadedDreamer, Box<dyn Env>)> {
+    let run = RunDir::open(dir)?;
+    let cfg = config::load_run_config(&run.file(files::CONFIG))?;
+    let latest = rlatte_sac::DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
+        format!(
+            "{} has no checkpoint yet; train it first (`rlatte train --resume {}`)",
+            dir.display(),
+            dir.display()
+        )
+    })?;
+    let ckpt = read_dreamer_checkpoint(&latest, device, false)
+        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    let env = crate::envs::dreamer(&cfg)?;
+    let (spec, saved) = (env.spec(), &ckpt.meta.spec);
+    if spec.action_dim() != saved.action_dim() || spec.pixels != saved.pixels {
+        bail!(
+            "{}: the checkpoint was trained on `{}` ({} actions, frames {:?}) but config.ron builds `{}` ({} actions, frames {:?})",
+            latest.display(),
+            saved.name,
+            saved.action_dim(),
+            saved.pixels,
+            spec.name,
+            spec.action_dim(),
+            spec.pixels
+        );
+    }
+    let mut agent = DreamerAgent::new(
+        &ckpt.meta.dreamer,
+        saved.action_dim(),
+        ckpt.meta.train.seed,
+        device,
+    )?;
+    agent
+        .load_state_tensors(&ckpt.agent_state)
+        .with_context(|| format!("cannot load {}", latest.display()))?;
+    let env_steps = ckpt.meta.state.counter.env_steps();
+    Ok((
+        LoadedDreamer {
+            cfg,
+            agent,
+            checkpoint: latest,
+            env_steps,
+        },
+        env,
+    ))
+}
+
 /// Keeps the newest periodic checkpoint and `final`, with a `latest` pointer.
 struct Sink {
     root: PathBuf,
@@ -201,8 +267,8 @@ fn drive(
     cfg: &DreamerExperiment,
     run: &RunDir,
     trainer: &mut DreamerTrainer,
-    env: &mut dyn rlatte_envs::Env,
-    eval_env: &mut dyn rlatte_envs::Env,
+    env: &mut dyn Env,
+    eval_env: &mut dyn Env,
     resumed: Option<Resumed>,
     stop: StopFlag,
 ) -> Result<()> {
