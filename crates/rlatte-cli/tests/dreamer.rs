@@ -205,6 +205,19 @@ fn dreamer_trains_in_a_run_folder_and_resumes_to_a_larger_budget() {
         e.contains("the checkpoint was trained on `cartpole_swingup`") && e.contains("2 actions"),
         "{e}"
     );
+    // Without a checkpoint, `eval` and `train --resume` say what to do.
+    std::fs::write(&cfg_path, text).unwrap();
+    std::fs::remove_dir_all(run.join("checkpoints")).unwrap();
+    let e = fails(dir.path(), &["eval", "--run-dir", r]);
+    assert!(
+        e.contains("has no checkpoint yet; a Dreamer run has one after"),
+        "{e}"
+    );
+    let e = fails(dir.path(), &["train", "--resume", r]);
+    assert!(
+        e.contains("has no checkpoint yet; delete the folder"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -14,7 +14,7 @@ use candle_core::Device;
 use rlatte_dreamer::{
     read_dreamer_checkpoint, write_dreamer_checkpoint, DreamerAgent, DreamerCheckpoint,
     DreamerCheckpointKind, DreamerCheckpointSink, DreamerObserver, DreamerTrainer,
-    TrainStepMetrics,
+    LoadedDreamerCheckpoint, TrainStepMetrics,
 };
 use rlatte_envs::Env;
 use rlatte_sac::{EpisodeMetrics, EvalMetrics, StepCounter, StopFlag};
@@ -77,15 +77,12 @@ pub fn resume(dir: &Path, env_steps: Option<u64>, device: &Device, stop: StopFla
     let run = RunDir::open(dir)?;
     let _lock = RunLock::acquire(run.path())?;
     let mut cfg = config::load_run_config(&run.file(files::CONFIG))?;
-    let latest = rlatte_sac::DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
+    let (latest, ckpt) = read_latest(&run, device, true, || {
         format!(
-            "{} has no checkpoint yet; delete the folder and start again with `train --agent dreamer --run-dir {}`",
-            dir.display(),
+            "delete the folder and start again with `train --agent dreamer --run-dir {}`",
             dir.display()
         )
     })?;
-    let ckpt = read_dreamer_checkpoint(&latest, device, true)
-        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
     let start = ckpt.meta.state.counter.env_steps();
     // A checkpoint at an episode end precedes the evaluation at its step,
     // unless that evaluation was done (the final checkpoint follows it).
@@ -147,15 +144,9 @@ pub struct LoadedDreamer {
 pub fn load(dir: &Path, device: &Device) -> Result<(LoadedDreamer, Box<dyn Env>)> {
     let run = RunDir::open(dir)?;
     let cfg = config::load_run_config(&run.file(files::CONFIG))?;
-    let latest = rlatte_sac::DirCheckpointSink::latest(&run.checkpoints())?.with_context(|| {
-        format!(
-            "{} has no checkpoint yet; train it first (`rlatte train --resume {}`)",
-            dir.display(),
-            dir.display()
-        )
+    let (latest, ckpt) = read_latest(&run, device, false, || {
+        "a Dreamer run has one after `train.checkpoint_every_env_steps`".to_string()
     })?;
-    let ckpt = read_dreamer_checkpoint(&latest, device, false)
-        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
     let env = crate::envs::dreamer(&cfg)?;
     let (spec, saved) = (env.spec(), &ckpt.meta.spec);
     if spec.action_dim() != saved.action_dim() || spec.pixels != saved.pixels {
@@ -189,6 +180,21 @@ pub fn load(dir: &Path, device: &Device) -> Result<(LoadedDreamer, Box<dyn Env>)
         },
         env,
     ))
+}
+
+/// The run's latest checkpoint folder and what it holds (the replay only
+/// `with_replay`); no checkpoint is an error ending with `hint()`.
+fn read_latest(
+    run: &RunDir,
+    device: &Device,
+    with_replay: bool,
+    hint: impl FnOnce() -> String,
+) -> Result<(PathBuf, LoadedDreamerCheckpoint)> {
+    let latest = rlatte_sac::DirCheckpointSink::latest(&run.checkpoints())?
+        .with_context(|| format!("{} has no checkpoint yet; {}", run.path().display(), hint()))?;
+    let ckpt = read_dreamer_checkpoint(&latest, device, with_replay)
+        .with_context(|| format!("cannot read checkpoint {}", latest.display()))?;
+    Ok((latest, ckpt))
 }
 
 /// Keeps the newest periodic checkpoint and `final`, with a `latest` pointer.
