@@ -12,6 +12,10 @@
 #   PRECISION  f32 or bf16 convolutions [default: bf16 where the CPU has
 #              AMX-BF16, else f32]; bf16 runs are labelled `-bf16`.
 # Then: scripts/collect_results.sh RUNS_ROOT results/<TASK>_100k
+# Building beside it: where the kernel groups processes by session
+# (/proc/sys/kernel/sched_autogroup_enabled = 1), `nice` alone does not give
+# the runs priority over a build in another session; `echo 19 >
+# /proc/self/autogroup` in the building shell does (docs/results.md).
 set -euo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 task=${1:?usage: campaign_100k.sh TASK [RUNS_ROOT] [PRECISION]}
