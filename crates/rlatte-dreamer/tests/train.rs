@@ -1,5 +1,6 @@
 //! Dreamer's loop on a small pixel env: schedule, checkpoints, an exact
-//! resume, and the replay's handling of short episodes and bad files.
+//! resume, the evaluation episode, and the replay's handling of short
+//! episodes and bad files.
 
 mod common;
 
@@ -421,4 +422,57 @@ fn replay_files_round_trip_and_every_truncation_or_bad_header_is_an_error() {
         .to_string()
         .contains("version 2"));
     println!("replay reader: {} mutated files refused", tried + 2);
+}
+
+#[test]
+fn eval_episode_is_the_trainers_evaluation_and_shows_every_frame() {
+    let device = Device::Cpu;
+    let (cfg, train) = (common::tiny_config(), common::tiny_train());
+    let mut env = common::PointEnv::new(10);
+    let spec = rlatte_envs::Env::spec(&env).clone();
+    let mut trainer = DreamerTrainer::new(&cfg, &train, &spec, &device).unwrap();
+
+    // The trainer's first evaluation is eval_episode from its first
+    // evaluation seed with its evaluation stream's initial state.
+    let seed = rlatte_sac::mix_seed(train.seed, 3, 0);
+    let mut rng = trainer.state().eval_rng.restore();
+    let mut frames: Vec<Vec<u8>> = Vec::new();
+    let summary = rlatte_dreamer::eval_episode(trainer.agent(), &mut env, seed, &mut rng, |f| {
+        frames.push(f.to_vec());
+        Ok(())
+    })
+    .unwrap();
+    let m = trainer.evaluate(&mut common::PointEnv::new(10)).unwrap();
+    assert_eq!(m.returns, vec![summary.episode_return]);
+
+    // One frame per action, before it: the reset's frame first, then each
+    // step's but the last (the episode is over after it).
+    assert_eq!(frames.len(), 10);
+    assert_eq!(summary.steps, 10);
+    let mut replayed = common::PointEnv::new(10);
+    let first = rlatte_envs::Env::reset(&mut replayed, seed).unwrap();
+    assert_eq!(&frames[0], first.observation.pixels.as_ref().unwrap());
+    assert!(
+        frames.windows(2).any(|w| w[0] != w[1]),
+        "the point never moved"
+    );
+
+    // The same stream gives the same episode; an error from `each` ends it.
+    let mut rng = trainer.state().eval_rng.restore();
+    let again = rlatte_dreamer::eval_episode(trainer.agent(), &mut env, seed, &mut rng, |_| Ok(()))
+        .unwrap();
+    assert_eq!(again.episode_return, summary.episode_return);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut seen = 0;
+    let err = rlatte_dreamer::eval_episode(trainer.agent(), &mut env, seed, &mut rng, |_| {
+        seen += 1;
+        if seen == 3 {
+            Err(DreamerError::Input("stop here".into()))
+        } else {
+            Ok(())
+        }
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("stop here"), "{err}");
+    assert_eq!(seen, 3);
 }
