@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # Start or resume issue 16's learning-results campaign on one task: 100k env
 # steps, SAC:State, R-LAtte, SAC:Pixel and DrQ, seed 1 of all four first, then
-# seed 2, then seed 3; two runs at a time, one thread each. Finished runs are
+# seed 2, then seed 3; two runs at a time, one thread each (JOBS=1 THREADS=2
+# in the environment: one run at a time on two threads, so that the first
+# unfinished run ends sooner on a machine that may not last; SEEDS="3"
+# ENCODERS=rlatte,drq: only those runs, e.g. the ones a lost machine left
+# unfinished, whose finished siblings are in the repository). Finished runs are
 # skipped and unfinished ones resumed from their checkpoint, so run it again
 # after any interruption (SIGTERM/SIGINT stop it cleanly).
 # Usage: scripts/campaign_100k.sh TASK [RUNS_ROOT] [PRECISION]
@@ -39,12 +43,12 @@ cargo build --release -p rlatte-cli
 mkdir -p "$root"
 bin="$root/rlatte-$(git rev-parse --short HEAD)"
 cp target/release/rlatte "$bin.tmp" && mv "$bin.tmp" "$bin"
-export RAYON_NUM_THREADS=1
+export RAYON_NUM_THREADS=${THREADS:-1}
 export LD_LIBRARY_PATH="$repo/.mujoco/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export RLATTE_DMC_MODELS=${RLATTE_DMC_MODELS:-$repo/.mujoco/dmc/suite}
-for seed in 1 2 3; do
+for seed in ${SEEDS:-1 2 3}; do
     "$bin" sweep --tasks "$task" \
-        --encoders state,rlatte,pixel,drq --seeds "$seed" --jobs 2 \
+        --encoders "${ENCODERS:-state,rlatte,pixel,drq}" --seeds "$seed" --jobs "${JOBS:-2}" \
         --config "$config" \
         --conv-precision "$precision" --runs-root "$root"
 done
