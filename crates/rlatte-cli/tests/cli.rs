@@ -181,13 +181,7 @@ fn train_eval_attention_and_plot_end_to_end() {
         ],
     );
     assert!(out.contains("over 2 episodes"), "{out}");
-    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
-        std::fs::File::open(d.join("ep.gif")).unwrap(),
-    ))
-    .unwrap();
-    let frames = image::AnimationDecoder::into_frames(gif)
-        .collect_frames()
-        .unwrap();
+    let frames = common::gif_frames(&d.join("ep.gif"));
     assert_eq!(frames.len(), 125);
     assert_eq!(frames[0].buffer().dimensions(), (32, 32));
 
@@ -736,13 +730,7 @@ fn pixel_encoder_with_crop_stores_the_render_and_crops_to_the_image_size() {
             "v.gif",
         ],
     );
-    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
-        std::fs::File::open(d.join("v.gif")).unwrap(),
-    ))
-    .unwrap();
-    let frames = image::AnimationDecoder::into_frames(gif)
-        .collect_frames()
-        .unwrap();
+    let frames = common::gif_frames(&d.join("v.gif"));
     // The agent stores (and the video shows) the 40x40 render; it sees 32x32 crops.
     assert_eq!(frames[0].buffer().dimensions(), (40, 40));
     let err = fails(d, &["attention", "--run-dir", "run", "--out", "att"]);

@@ -175,13 +175,7 @@ fn dreamer_trains_in_a_run_folder_and_resumes_to_a_larger_budget() {
     let first = eval("7", "a.gif");
     assert_eq!(eval("7", "b.gif"), first);
     assert_ne!(eval("8", "c.gif"), first);
-    let gif = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
-        std::fs::File::open(dir.path().join("a.gif")).unwrap(),
-    ))
-    .unwrap();
-    let frames = image::AnimationDecoder::into_frames(gif)
-        .collect_frames()
-        .unwrap();
+    let frames = common::gif_frames(&dir.path().join("a.gif"));
     assert_eq!(frames.len(), 500);
     assert_eq!(frames[0].buffer().dimensions(), (64, 64));
     assert_eq!(

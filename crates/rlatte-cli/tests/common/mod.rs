@@ -1,5 +1,6 @@
 //! Helpers shared by the CLI's integration tests: reading back the
-//! TensorBoard scalars of a run folder as TensorBoard shows them.
+//! TensorBoard scalars of a run folder as TensorBoard shows them, and the
+//! frames of a GIF that `rlatte eval --video` wrote.
 
 use std::path::{Path, PathBuf};
 
@@ -37,4 +38,13 @@ pub fn tensorboard_scalars(run: &Path, tag: &str) -> (usize, Vec<(i64, f32)>) {
         }
     }
     (files.len(), shown)
+}
+
+/// The frames of the GIF at `path`, decoded.
+pub fn gif_frames(path: &Path) -> Vec<image::Frame> {
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let gif = image::codecs::gif::GifDecoder::new(file).unwrap();
+    image::AnimationDecoder::into_frames(gif)
+        .collect_frames()
+        .unwrap()
 }
