@@ -5,7 +5,7 @@ For every run folder under ROOT (results/<campaign>/<task>__<label>__s<seed>__<s
 averages SAC's update metrics of train.csv (alpha, entropy, q1_mean,
 critic_loss by default) over the update rows within +-WINDOW env steps of
 each step asked for, and prints one row per run and step. A run that has no
-update row near a step shows "-" there. Standard library only; reads CSV
+update row near a step, or no value of a metric there, shows "-". Standard library only; reads CSV
 files and nothing else, so it runs on the committed results alone.
 
 Usage: scripts/train_metrics_at.py [ROOT] [--at 20000,40000,...] [--window 2000]
@@ -16,6 +16,13 @@ import argparse
 import csv
 import os
 import sys
+
+
+def mean_cell(rows, metric: str) -> str:
+    """Mean of `metric` over the rows that have a value for it ("-" if none
+    does: e.g. sigma_abs_mean of an agent without R-LAtte's encoder)."""
+    values = [float(r[metric]) for r in rows if r[metric] != ""]
+    return f"{sum(values) / len(values):.3g}" if values else "-"
 
 
 def main() -> int:
@@ -48,7 +55,7 @@ def main() -> int:
             if not near:
                 cells = ["-"] * len(metrics)
             else:
-                cells = [f"{sum(float(r[m]) for r in near) / len(near):.3g}" for m in metrics]
+                cells = [mean_cell(near, m) for m in metrics]
             print(f"| {run} | {at} | " + " | ".join(cells) + f" | {len(near)} |")
     return 0
 
