@@ -5,7 +5,9 @@
 # in the environment: one run at a time on two threads, so that the first
 # unfinished run ends sooner on a machine that may not last; SEEDS="3"
 # ENCODERS=rlatte,drq: only those runs, e.g. the ones a lost machine left
-# unfinished, whose finished siblings are in the repository). Finished runs are
+# unfinished, whose finished siblings are in the repository; AUG=crop or
+# AUG=shift: every pixel run with that augmentation, labelled e.g.
+# `rlatte-crop`). Finished runs are
 # skipped and unfinished ones resumed from their checkpoint, so run it again
 # after any interruption (SIGTERM/SIGINT stop it cleanly).
 # Usage: scripts/campaign_100k.sh TASK [RUNS_ROOT] [PRECISION]
@@ -46,9 +48,13 @@ cp target/release/rlatte "$bin.tmp" && mv "$bin.tmp" "$bin"
 export RAYON_NUM_THREADS=${THREADS:-1}
 export LD_LIBRARY_PATH="$repo/.mujoco/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export RLATTE_DMC_MODELS=${RLATTE_DMC_MODELS:-$repo/.mujoco/dmc/suite}
+aug=()
+if [ -n "${AUG:-}" ]; then
+    aug=(--aug "$AUG")
+fi
 for seed in ${SEEDS:-1 2 3}; do
     "$bin" sweep --tasks "$task" \
         --encoders "${ENCODERS:-state,rlatte,pixel,drq}" --seeds "$seed" --jobs "${JOBS:-2}" \
-        --config "$config" \
+        --config "$config" "${aug[@]}" \
         --conv-precision "$precision" --runs-root "$root"
 done
